@@ -1,0 +1,32 @@
+# The two commands the README opens with. Each sets up .venv when it is missing.
+# CUDA users: make test TORCH_SPEC="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu128"
+PYTHON ?= python3
+TORCH_SPEC ?= torch==2.13.0
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test setup clean-venv bench
+
+demo: $(STAMP)
+	$(VENV)/bin/dgs demo
+
+test: $(STAMP)
+	$(PY) -m pytest
+
+setup: $(STAMP)
+
+bench: $(STAMP)
+	$(PY) benchmarks/bench_render.py
+
+$(STAMP): pyproject.toml scripts/ensure_system_deps.sh
+	sh scripts/ensure_system_deps.sh
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q $(TORCH_SPEC)
+	$(PY) -m pip install -q -e ".[test]"
+	$(PY) -c "import open3d, warp, torch, pybullet, pycolmap"
+	touch $(STAMP)
+
+clean-venv:
+	rm -rf $(VENV)

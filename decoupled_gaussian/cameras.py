@@ -1,0 +1,141 @@
+"""Pinhole cameras in one convention: world-to-camera 4x4, OpenCV axes.
+
+OpenCV axes are x right, y down, z forward. Loaders of other conventions
+(OpenGL camera-to-world in transforms.json) convert on the way in, so nothing
+downstream ever has to ask which convention a camera uses.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+# Flips y and z: OpenGL camera axes (y up, looking down -z) <-> OpenCV (y down, +z).
+OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+@dataclass
+class Camera:
+    """One posed view. Intrinsics are in pixels of ``width`` x ``height`` images."""
+
+    name: str
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    world_to_camera: np.ndarray  # [4, 4] float64, OpenCV axes
+    image_path: Path | None = None
+    mask_path: Path | None = None
+
+    def __post_init__(self) -> None:
+        self.world_to_camera = np.asarray(self.world_to_camera, dtype=np.float64).reshape(4, 4)
+
+    @property
+    def K(self) -> np.ndarray:
+        """Intrinsic matrix ``[3, 3]``."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def camera_to_world(self) -> np.ndarray:
+        return np.linalg.inv(self.world_to_camera)
+
+    @property
+    def center(self) -> np.ndarray:
+        """Camera centre in world coordinates ``[3]``."""
+        r, t = self.world_to_camera[:3, :3], self.world_to_camera[:3, 3]
+        return -r.T @ t
+
+    @property
+    def forward(self) -> np.ndarray:
+        """Optical axis (+z of the camera) in world coordinates ``[3]``."""
+        return self.world_to_camera[2, :3].copy()
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel coordinates ``[M, 2]`` and camera depth ``[M]`` of world ``points [M, 3]``.
+
+        Pixel centres are at integer + 0.5 (gsplat's convention): the 2D point is
+        (fx·x/z + cx, fy·y/z + cy).
+        """
+        p = points @ self.world_to_camera[:3, :3].T + self.world_to_camera[:3, 3]
+        z = p[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.stack([self.fx * p[:, 0] / z + self.cx, self.fy * p[:, 1] / z + self.cy], axis=-1)
+        return uv, z
+
+    def scaled(self, factor: float) -> "Camera":
+        """The same camera for images resized by ``factor`` (0.25 for a 4x downscale)."""
+        return replace(
+            self,
+            fx=self.fx * factor,
+            fy=self.fy * factor,
+            cx=self.cx * factor,
+            cy=self.cy * factor,
+            width=int(round(self.width * factor)),
+            height=int(round(self.height * factor)),
+        )
+
+    def to_json(self, root: Path | None = None) -> dict:
+        """A JSON-ready dict; paths are written relative to ``root`` when given."""
+
+        def rel(p: Path | None) -> str | None:
+            if p is None:
+                return None
+            p = Path(p)
+            if root is not None:
+                try:
+                    return p.resolve().relative_to(Path(root).resolve()).as_posix()
+                except ValueError:
+                    pass
+            return str(p)
+
+        return {
+            "name": self.name,
+            "image": rel(self.image_path),
+            "mask": rel(self.mask_path),
+            "width": int(self.width),
+            "height": int(self.height),
+            "K": self.K.tolist(),
+            "world_to_camera": self.world_to_camera.tolist(),
+        }
+
+
+def camera_from_opengl_c2w(name: str, c2w: np.ndarray, fx: float, fy: float, cx: float, cy: float,
+                           width: int, height: int, **paths) -> Camera:
+    """A :class:`Camera` from an OpenGL-axes camera-to-world matrix (instant-ngp, nerfstudio, Blender)."""
+    c2w_cv = np.asarray(c2w, dtype=np.float64) @ OPENGL_TO_OPENCV
+    return Camera(name, fx, fy, cx, cy, width, height, np.linalg.inv(c2w_cv), **paths)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """World-to-camera ``[4, 4]`` (OpenCV axes) of a camera at ``eye`` looking at ``target``."""
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:
+        raise ValueError("look_at: the up vector is parallel to the viewing direction")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    w2c = np.eye(4)
+    w2c[:3, :3] = np.stack([x, y, z])
+    w2c[:3, 3] = -w2c[:3, :3] @ eye
+    return w2c
+
+
+def closest_point_to_axes(cameras: list[Camera]) -> np.ndarray:
+    """The least-squares point nearest to every camera's optical axis ``[3]``.
+
+    Where a capture orbits one object this is that object; the foundation
+    tests use it to verify that a loader got the axis convention right.
+    """
+    a = np.zeros((3, 3))
+    b = np.zeros(3)
+    for cam in cameras:
+        d = cam.forward / np.linalg.norm(cam.forward)
+        p = np.eye(3) - np.outer(d, d)
+        a += p
+        b += p @ cam.center
+    return np.linalg.solve(a, b)

@@ -1,0 +1,1 @@
+"""Readers and writers: 3DGS PLY, datasets (own format, COLMAP, transforms.json)."""

@@ -1,0 +1,168 @@
+"""Datasets: posed images (+ optional masks and an initial point cloud), one typed value.
+
+Our own folder format, written by the benchmark scenes and later stages::
+
+    dataset.json   {"format": "decoupled-gaussian-dataset", "version": 1,
+                    "cameras": [{"name", "image", "mask" | null, "width", "height",
+                                 "K": 3x3, "world_to_camera": 4x4 (OpenCV axes)}, ...],
+                    "points": "points3d.ply" | null, "meta": {...}}
+    images/...     paths in "image"/"mask" are relative to the folder
+    points3d.ply   optional x y z red green blue point cloud for initialisation
+
+:func:`load_dataset` also reads COLMAP models and transforms.json, so every
+stage takes any of the three.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..cameras import Camera
+from ..errors import UserError
+from ..workspace import atomic_write, write_json
+
+FORMAT_NAME = "decoupled-gaussian-dataset"
+DATASET_FILE = "dataset.json"
+
+
+@dataclass
+class Dataset:
+    """Cameras with their image/mask paths, and optional initial points (world frame)."""
+
+    root: Path
+    cameras: list[Camera]
+    points: np.ndarray | None = None  # [M, 3] float
+    point_colors: np.ndarray | None = None  # [M, 3] uint8
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def has_masks(self) -> bool:
+        return bool(self.cameras) and all(c.mask_path is not None for c in self.cameras)
+
+
+def write_points_ply(path: Path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
+    """A plain coloured point cloud PLY (binary little-endian), written atomically."""
+    from plyfile import PlyData, PlyElement
+
+    points = np.asarray(points, dtype=np.float32)
+    cols = np.zeros((len(points), 3), np.uint8) if colors is None else np.asarray(colors, np.uint8)
+    v = np.empty(len(points), dtype=[(n, "f4") for n in "xyz"] + [(n, "u1") for n in ("red", "green", "blue")])
+    v["x"], v["y"], v["z"] = points.T
+    v["red"], v["green"], v["blue"] = cols.T
+    with atomic_write(path) as f:
+        PlyData([PlyElement.describe(v, "vertex")]).write(f)
+
+
+def read_points_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    from plyfile import PlyData
+
+    try:
+        v = PlyData.read(str(path))["vertex"]
+        pts = np.stack([v["x"], v["y"], v["z"]], -1).astype(np.float32)
+        names = v.data.dtype.names
+        cols = (np.stack([v["red"], v["green"], v["blue"]], -1).astype(np.uint8)
+                if "red" in names else np.full((len(pts), 3), 128, np.uint8))
+    except Exception as e:  # plyfile raises many types on bad input
+        raise UserError(f"{path}: not a readable point cloud PLY ({e})") from None
+    return pts, cols
+
+
+def write_dataset(root: str | Path, cameras: list[Camera], points: np.ndarray | None = None,
+                  point_colors: np.ndarray | None = None, meta: dict | None = None) -> Path:
+    """Write ``dataset.json`` (and ``points3d.ply``) for cameras whose files lie under ``root``."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    points_name = None
+    if points is not None:
+        points_name = "points3d.ply"
+        write_points_ply(root / points_name, points, point_colors)
+    write_json(
+        root / DATASET_FILE,
+        {
+            "format": FORMAT_NAME,
+            "version": 1,
+            "cameras": [c.to_json(root) for c in cameras],
+            "points": points_name,
+            "meta": meta or {},
+        },
+    )
+    return root / DATASET_FILE
+
+
+def _require(entry: dict, key: str, where: str):
+    if key not in entry:
+        raise UserError(f"{where}: missing field '{key}'")
+    return entry[key]
+
+
+def read_own_dataset(root: Path, downscale: int = 1) -> Dataset:
+    """Read our ``dataset.json`` folder. ``downscale`` scales intrinsics (images are resized on load)."""
+    path = root / DATASET_FILE
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise UserError(f"{path}: invalid JSON ({e.msg} at line {e.lineno})") from None
+    if data.get("format") != FORMAT_NAME:
+        raise UserError(f"{path}: field 'format' must be '{FORMAT_NAME}'")
+    cams = []
+    for i, c in enumerate(_require(data, "cameras", str(path))):
+        where = f"{path}: cameras[{i}]"
+        try:
+            k = np.asarray(_require(c, "K", where), dtype=np.float64).reshape(3, 3)
+            w2c = np.asarray(_require(c, "world_to_camera", where), dtype=np.float64).reshape(4, 4)
+        except ValueError:
+            raise UserError(f"{where}: 'K' must be 3x3 and 'world_to_camera' 4x4") from None
+        if not np.isfinite(w2c).all() or not np.isfinite(k).all():
+            raise UserError(f"{where}: non-finite values in 'K' or 'world_to_camera'")
+        image = c.get("image")
+        mask = c.get("mask")
+        cam = Camera(
+            name=str(c.get("name", f"{i:04d}")),
+            fx=k[0, 0], fy=k[1, 1], cx=k[0, 2], cy=k[1, 2],
+            width=int(_require(c, "width", where)), height=int(_require(c, "height", where)),
+            world_to_camera=w2c,
+            image_path=(root / image) if image else None,
+            mask_path=(root / mask) if mask else None,
+        )
+        cams.append(cam.scaled(1.0 / downscale) if downscale != 1 else cam)
+    if not cams:
+        raise UserError(f"{path}: no cameras")
+    pts = cols = None
+    if data.get("points"):
+        pts, cols = read_points_ply(root / data["points"])
+    return Dataset(root, cams, pts, cols, data.get("meta", {}))
+
+
+def load_dataset(path: str | Path, downscale: int = 1, skip_missing: bool = False) -> Dataset:
+    """Load any supported dataset: our ``dataset.json``, ``transforms.json``, or a COLMAP model.
+
+    ``path`` may be the folder or the JSON file itself.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"{path}: no such file or folder")
+    if downscale < 1:
+        raise UserError(f"--downscale must be a positive integer, got {downscale}")
+    if path.is_file():
+        if path.name == DATASET_FILE:
+            return read_own_dataset(path.parent, downscale)
+        if path.suffix == ".json":
+            from .transforms import read_transforms
+
+            return read_transforms(path, downscale=downscale, skip_missing=skip_missing)
+        raise UserError(f"{path}: not a dataset (expected a folder, dataset.json or transforms.json)")
+    if (path / DATASET_FILE).exists():
+        return read_own_dataset(path, downscale)
+    if (path / "transforms.json").exists():
+        from .transforms import read_transforms
+
+        return read_transforms(path / "transforms.json", downscale=downscale, skip_missing=skip_missing)
+    from .colmap import find_colmap_model, read_colmap
+
+    model = find_colmap_model(path)
+    if model is not None:
+        return read_colmap(path, model, downscale=downscale, skip_missing=skip_missing)
+    raise UserError(f"{path}: not a dataset (no dataset.json, transforms.json or COLMAP sparse model found)")
