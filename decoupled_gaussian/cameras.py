@@ -29,9 +29,12 @@ class Camera:
     world_to_camera: np.ndarray  # [4, 4] float64, OpenCV axes
     image_path: Path | None = None
     mask_path: Path | None = None
+    distortion: tuple[float, ...] | None = None  # OpenCV (k1, k2, p1, p2[, k3]); None when undistorted
 
     def __post_init__(self) -> None:
         self.world_to_camera = np.asarray(self.world_to_camera, dtype=np.float64).reshape(4, 4)
+        if self.distortion is not None and not any(self.distortion):
+            self.distortion = None
 
     @property
     def K(self) -> np.ndarray:
@@ -91,7 +94,7 @@ class Camera:
                     pass
             return str(p)
 
-        return {
+        out = {
             "name": self.name,
             "image": rel(self.image_path),
             "mask": rel(self.mask_path),
@@ -100,6 +103,9 @@ class Camera:
             "K": self.K.tolist(),
             "world_to_camera": self.world_to_camera.tolist(),
         }
+        if self.distortion is not None:
+            out["distortion"] = list(self.distortion)
+        return out
 
 
 def camera_from_opengl_c2w(name: str, c2w: np.ndarray, fx: float, fy: float, cx: float, cy: float,

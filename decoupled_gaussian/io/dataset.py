@@ -126,6 +126,7 @@ def read_own_dataset(root: Path, downscale: int = 1) -> Dataset:
             world_to_camera=w2c,
             image_path=(root / image) if image else None,
             mask_path=(root / mask) if mask else None,
+            distortion=tuple(c["distortion"]) if c.get("distortion") else None,
         )
         cams.append(cam.scaled(1.0 / downscale) if downscale != 1 else cam)
     if not cams:

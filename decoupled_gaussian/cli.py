@@ -1,0 +1,117 @@
+"""The ``dgs`` command: a thin layer over the library's stage functions.
+
+Each subcommand module exposes ``add_parser(subparsers)`` that registers its
+parser with ``func=run``. A :class:`UserError` becomes a one-line message and
+exit code 2; anything else is a bug and keeps its traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from pathlib import Path
+
+from .errors import UserError
+from . import log
+
+EPILOG = """examples:
+  dgs make-scene out/duck --object duck --support table   # a benchmark scene with ground truth
+  dgs info out/duck                                       # what is in a dataset or a PLY
+  dgs demo                                                # the whole pipeline on the default scene
+"""
+
+
+def _add_info(sub) -> None:
+    p = sub.add_parser(
+        "info",
+        help="summarise a 3DGS PLY or a dataset",
+        description="Summarise a 3DGS PLY (count, SH degree, bbox, opacity/scale statistics, extra fields) "
+        "or a dataset (our dataset.json folder, transforms.json, or a COLMAP model: camera count, "
+        "resolution, intrinsics, masks).",
+        epilog="example:\n  dgs info ../shared/data/fox --downscale 4 --json",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("path", type=Path, help="a .ply file, a dataset folder, or a dataset.json/transforms.json file")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON (datasets include every camera)")
+    p.add_argument("--downscale", type=int, default=1, help="dataset downscale factor N (reads images_N/, divides intrinsics)")
+    p.add_argument("--skip-missing", action="store_true", help="drop frames whose image file is missing instead of failing")
+    p.set_defaults(func=_run_info)
+
+
+def _run_info(args) -> int:
+    from .info import format_summary, summarize_cloud, summarize_dataset
+
+    if args.path.suffix.lower() == ".ply":
+        from .io.ply import read_ply
+
+        summary = summarize_cloud(read_ply(args.path), args.path)
+    else:
+        from .io.dataset import load_dataset
+
+        summary = summarize_dataset(load_dataset(args.path, args.downscale, args.skip_missing), args.downscale)
+    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+    return 0
+
+
+def _add_demo(sub) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="run the whole pipeline on the built-in duck-on-a-table scene (not built yet)",
+        description="Generate the default scene, prepare, segment from a click, decouple, simulate, render. "
+        "Not built yet: the stages it chains are still being implemented.",
+        epilog="example:\n  dgs demo out/demo",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("out", nargs="?", type=Path, default=Path("out/demo"), help="output folder")
+    p.set_defaults(func=_run_demo)
+
+
+def _run_demo(args) -> int:
+    log.console.print(
+        "dgs demo is not built yet: it needs the prepare, segment, decouple and simulate stages, "
+        "which have not landed. See the README for what works today."
+    )
+    return 1
+
+
+# Stage modules that register their own subcommands via ``add_parser(subparsers)``.
+SUBCOMMAND_MODULES: list[str] = []
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dgs",
+        description="DecoupledGaussian: separate an object from the surface it rests on in a 3D Gaussian "
+        "Splatting scene, restore both, and simulate the object with MLS-MPM.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bars or info messages")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    _add_info(sub)
+    _add_demo(sub)
+    for name in SUBCOMMAND_MODULES:
+        importlib.import_module(name).add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    log.set_quiet(args.quiet)
+    try:
+        return int(args.func(args) or 0)
+    except UserError as e:
+        log.console.print(f"[red]error:[/red] {e}", highlight=False, soft_wrap=True)
+        return 2
+    except KeyboardInterrupt:
+        log.console.print("interrupted")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,61 @@
+"""Loading a camera's image and mask as the camera sees them.
+
+Images are resized to the camera's resolution when a downscaled dataset has no
+``images_N/`` folder, and undistorted with OpenCV when the camera carries
+distortion coefficients, so every stage sees ideal pinhole images.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..cameras import Camera
+from ..errors import UserError
+
+
+def _read(path: Path, flags: int) -> np.ndarray:
+    import cv2
+
+    if not Path(path).exists():
+        raise UserError(f"{path}: image file not found")
+    img = cv2.imread(str(path), flags)
+    if img is None:
+        raise UserError(f"{path}: not a readable image")
+    return img
+
+
+def _to_camera(img: np.ndarray, cam: Camera, interpolation: int) -> np.ndarray:
+    import cv2
+
+    if img.shape[1] != cam.width or img.shape[0] != cam.height:
+        img = cv2.resize(img, (cam.width, cam.height), interpolation=interpolation)
+    if cam.distortion is not None:
+        # OpenCV puts pixel centres at integer coordinates; ours (COLMAP, gsplat) at +0.5.
+        k = cam.K - np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
+        map1, map2 = cv2.initUndistortRectifyMap(k, np.asarray(cam.distortion), None, k, (cam.width, cam.height), cv2.CV_32FC1)
+        img = cv2.remap(img, map1, map2, interpolation, borderMode=cv2.BORDER_REPLICATE)
+    return img
+
+
+def load_image(cam: Camera) -> np.ndarray:
+    """RGB float32 image ``[H, W, 3]`` in [0, 1]."""
+    import cv2
+
+    if cam.image_path is None:
+        raise UserError(f"camera '{cam.name}' has no image")
+    img = _read(cam.image_path, cv2.IMREAD_COLOR)
+    img = _to_camera(img, cam, cv2.INTER_AREA if img.shape[1] > cam.width else cv2.INTER_LINEAR)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+
+
+def load_mask(cam: Camera) -> np.ndarray:
+    """Integer label map ``[H, W]`` (0 = background); nearest-neighbour resampled."""
+    import cv2
+
+    if cam.mask_path is None:
+        raise UserError(f"camera '{cam.name}' has no mask")
+    img = _read(cam.mask_path, cv2.IMREAD_UNCHANGED)
+    if img.ndim == 3:
+        img = img[..., 0]
+    return _to_camera(img, cam, cv2.INTER_NEAREST).astype(np.int64)
