@@ -1,0 +1,4 @@
+"""Differentiable Gaussian rendering: the N-channel Warp rasterizer and its helpers."""
+from .rasterize import rasterize
+
+__all__ = ["rasterize"]

@@ -1,0 +1,545 @@
+"""Differentiable N-channel Gaussian rasterizer (paper eq. 1) in NVIDIA Warp.
+
+One code path for device "cpu" and "cuda". Semantics are those of the original
+3DGS rasterizer, with gsplat's pixel convention:
+
+* EWA projection, 2D mean ``(fx·x/z + cx, fy·y/z + cy)``, 0.3 px² low-pass on the
+  2D covariance diagonal, culling outside ``(near, far)``, radius
+  ``ceil(3·sqrt(λ_max))``; a Gaussian reaches every pixel of the 16x16 tiles its
+  radius square touches.
+* Pairs sorted by (tile, depth) with one ``torch.sort`` of int64 keys.
+* Front-to-back compositing at pixel centres ``(u+0.5, v+0.5)``:
+  ``α = min(0.99, o·exp(-power))``, skip ``α < 1/255``, and stop before the
+  Gaussian that would take transmittance below 1e-4.
+* Hand-written backward kernels (back-to-front, transmittance recovered by
+  division as in 3DGS) inside one ``torch.autograd.Function``.
+
+Any number of channels C is blended in the same pass, which is how RGB,
+normals, distances and 32-d affinity features share one rasterizer.
+The dense float64 twin lives in :mod:`.reference`; tests hold the two together.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import warp as wp
+
+from .reference import ALPHA_MAX, ALPHA_MIN, LOW_PASS, T_MIN, TILE_SIZE
+
+wp.set_module_options({"enable_backward": False})  # gradients are hand-written below
+
+vec8 = wp.types.vector(length=8, dtype=wp.float32)  # splat: mx, my, conic a, b, c, opacity, z, max power
+mat23 = wp.types.matrix(shape=(2, 3), dtype=wp.float32)
+
+
+@wp.struct
+class ViewParams:
+    """Camera constants of one call: world-to-camera rotation/translation, pinhole, tile grid."""
+
+    rot: wp.mat33
+    trans: wp.vec3
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    lim_x_neg: float  # clamp of x/z used by the EWA Jacobian (1.3 × half-FOV for a centred camera)
+    lim_x_pos: float
+    lim_y_neg: float
+    lim_y_pos: float
+    near: float
+    far: float
+    tiles_x: int
+    tiles_y: int
+
+
+@wp.func
+def quat_to_rotmat(q: wp.vec4) -> wp.mat33:
+    """Rotation of a unit quaternion stored w, x, y, z."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return wp.mat33(
+        1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y),
+        2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x),
+        2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y),
+    )
+
+
+@wp.func
+def quat_to_rotmat_vjp(q: wp.vec4, g: wp.mat33) -> wp.vec4:
+    """∂L/∂q of :func:`quat_to_rotmat` given ∂L/∂R (q unit, w x y z)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return 2.0 * wp.vec4(
+        -z * g[0, 1] + y * g[0, 2] + z * g[1, 0] - x * g[1, 2] - y * g[2, 0] + x * g[2, 1],
+        y * g[0, 1] + z * g[0, 2] + y * g[1, 0] - 2.0 * x * g[1, 1] - w * g[1, 2] + z * g[2, 0] + w * g[2, 1] - 2.0 * x * g[2, 2],
+        -2.0 * y * g[0, 0] + x * g[0, 1] + w * g[0, 2] + x * g[1, 0] + z * g[1, 2] - w * g[2, 0] + z * g[2, 1] - 2.0 * y * g[2, 2],
+        -2.0 * z * g[0, 0] - w * g[0, 1] + x * g[0, 2] + w * g[1, 0] - 2.0 * z * g[1, 1] + y * g[1, 2] + x * g[2, 0] + y * g[2, 1],
+    )
+
+
+@wp.func
+def ewa_jacobian(p: wp.vec3, view: ViewParams) -> mat23:
+    """∂(pixel)/∂(camera point), with x/z and y/z clamped to the widened frustum (3DGS)."""
+    z = p[2]
+    tx = z * wp.clamp(p[0] / z, -view.lim_x_neg, view.lim_x_pos)
+    ty = z * wp.clamp(p[1] / z, -view.lim_y_neg, view.lim_y_pos)
+    return mat23(view.fx / z, 0.0, -view.fx * tx / (z * z), 0.0, view.fy / z, -view.fy * ty / (z * z))
+
+
+@wp.func
+def world_cov(q: wp.vec4, s: wp.vec3) -> wp.mat33:
+    m = quat_to_rotmat(wp.normalize(q)) * wp.diag(s)
+    return m * wp.transpose(m)
+
+
+@wp.kernel
+def project_kernel(
+    means: wp.array(dtype=wp.vec3),
+    quats: wp.array(dtype=wp.vec4),
+    scales: wp.array(dtype=wp.vec3),
+    opacities: wp.array(dtype=float),
+    view: ViewParams,
+    means2d: wp.array(dtype=wp.vec2),
+    splats: wp.array(dtype=vec8),
+    depths: wp.array(dtype=float),
+    radii: wp.array(dtype=wp.int32),
+    rects: wp.array(dtype=wp.vec4i),
+    counts: wp.array(dtype=wp.int32),
+):
+    i = wp.tid()
+    p = view.rot * means[i] + view.trans
+    z = p[2]
+    depths[i] = z
+    radii[i] = 0
+    counts[i] = 0
+    means2d[i] = wp.vec2(0.0)
+    if z <= view.near or z >= view.far:
+        return
+    jac = ewa_jacobian(p, view)
+    cov2 = jac * (view.rot * world_cov(quats[i], scales[i]) * wp.transpose(view.rot)) * wp.transpose(jac)
+    a = cov2[0, 0] + LOW_PASS
+    b = cov2[0, 1]
+    c = cov2[1, 1] + LOW_PASS
+    det = a * c - b * b
+    if det <= 0.0:
+        return
+    mx = view.fx * p[0] / z + view.cx
+    my = view.fy * p[1] / z + view.cy
+    means2d[i] = wp.vec2(mx, my)
+    mid = 0.5 * (a + c)
+    r = wp.ceil(3.0 * wp.sqrt(mid + wp.sqrt(wp.max(0.1, mid * mid - det))))
+    tx, ty = float(view.tiles_x), float(view.tiles_y)
+    x0 = int(wp.min(wp.max(wp.floor((mx - r) / float(TILE_SIZE)), 0.0), tx))
+    x1 = int(wp.min(wp.max(wp.ceil((mx + r) / float(TILE_SIZE)), 0.0), tx))
+    y0 = int(wp.min(wp.max(wp.floor((my - r) / float(TILE_SIZE)), 0.0), ty))
+    y1 = int(wp.min(wp.max(wp.ceil((my + r) / float(TILE_SIZE)), 0.0), ty))
+    if x1 <= x0 or y1 <= y0:
+        return
+    o = opacities[i]
+    # power above log(255·o) means α < 1/255: lets the pixel loop skip exp() for most pairs
+    splats[i] = vec8(mx, my, c / det, -b / det, a / det, o, z, wp.log(255.0 * o))
+    radii[i] = int(r)
+    rects[i] = wp.vec4i(x0, y0, x1, y1)
+    counts[i] = (x1 - x0) * (y1 - y0)
+
+
+@wp.kernel
+def emit_kernel(
+    counts: wp.array(dtype=wp.int32),
+    offsets: wp.array(dtype=wp.int32),  # inclusive cumulative sum of counts
+    rects: wp.array(dtype=wp.vec4i),
+    depth_bits: wp.array(dtype=wp.int32),  # float32 depths viewed as int32: order-preserving for z > 0
+    tiles_x: int,
+    keys: wp.array(dtype=wp.int64),
+    ids: wp.array(dtype=wp.int32),
+):
+    i = wp.tid()
+    n = counts[i]
+    if n == 0:
+        return
+    k = offsets[i] - n
+    r = rects[i]
+    zb = wp.int64(depth_bits[i])
+    for ty in range(r[1], r[3]):
+        for tx in range(r[0], r[2]):
+            keys[k] = (wp.int64(ty * tiles_x + tx) << wp.int64(32)) | zb
+            ids[k] = i
+            k += 1
+
+
+@wp.kernel
+def tile_ranges_kernel(keys: wp.array(dtype=wp.int64), ranges: wp.array2d(dtype=wp.int32)):
+    i = wp.tid()
+    n = keys.shape[0]
+    tile = int(keys[i] >> wp.int64(32))
+    if i == 0:
+        ranges[tile, 0] = i
+    elif int(keys[i - 1] >> wp.int64(32)) != tile:
+        ranges[tile, 0] = i
+    if i == n - 1:
+        ranges[tile, 1] = i + 1
+    elif int(keys[i + 1] >> wp.int64(32)) != tile:
+        ranges[tile, 1] = i + 1
+
+
+@wp.func
+def splat_power(s: vec8, px: float, py: float) -> float:
+    dx = s[0] - px
+    dy = s[1] - py
+    return 0.5 * (s[2] * dx * dx + s[4] * dy * dy) + s[3] * dx * dy
+
+
+@wp.kernel
+def raster_forward_kernel(
+    ranges: wp.array2d(dtype=wp.int32),
+    ids: wp.array(dtype=wp.int32),
+    splats: wp.array(dtype=vec8),
+    colors: wp.array2d(dtype=float),
+    background: wp.array(dtype=float),
+    width: int,
+    tiles_x: int,
+    image: wp.array2d(dtype=float),  # [H*W, C]
+    alpha: wp.array(dtype=float),
+    depth: wp.array(dtype=float),
+    final_t: wp.array(dtype=float),
+    last_ids: wp.array(dtype=wp.int32),
+    n_touched: wp.array(dtype=wp.int32),
+):
+    pix = wp.tid()
+    v = pix // width
+    u = pix - v * width
+    tile = (v // TILE_SIZE) * tiles_x + u // TILE_SIZE
+    start = ranges[tile, 0]
+    end = ranges[tile, 1]
+    px = float(u) + 0.5
+    py = float(v) + 0.5
+    nc = colors.shape[1]
+    for c in range(nc):
+        image[pix, c] = 0.0
+    t = float(1.0)
+    d = float(0.0)
+    last = start - 1
+    n = int(0)
+    for i in range(start, end):
+        g = ids[i]
+        s = splats[g]
+        power = splat_power(s, px, py)
+        if power < 0.0 or power > s[7]:
+            continue
+        a = wp.min(ALPHA_MAX, s[5] * wp.exp(-power))
+        if a < ALPHA_MIN:
+            continue
+        t_next = t * (1.0 - a)
+        if t_next < T_MIN:
+            break
+        w = a * t
+        for c in range(nc):
+            image[pix, c] += w * colors[g, c]
+        d += w * s[6]
+        t = t_next
+        last = i
+        n += 1
+    for c in range(nc):
+        image[pix, c] += t * background[c]
+    alpha[pix] = 1.0 - t
+    depth[pix] = d
+    final_t[pix] = t
+    last_ids[pix] = last
+    n_touched[pix] = n
+
+
+@wp.kernel
+def raster_backward_kernel(
+    ranges: wp.array2d(dtype=wp.int32),
+    ids: wp.array(dtype=wp.int32),
+    splats: wp.array(dtype=vec8),
+    colors: wp.array2d(dtype=float),
+    background: wp.array(dtype=float),
+    width: int,
+    tiles_x: int,
+    final_t: wp.array(dtype=float),
+    last_ids: wp.array(dtype=wp.int32),
+    grad_image: wp.array2d(dtype=float),
+    grad_alpha: wp.array(dtype=float),
+    grad_depth: wp.array(dtype=float),
+    rest: wp.array2d(dtype=float),  # scratch [H*W, C]: colour of everything behind the current Gaussian
+    grad_means2d: wp.array(dtype=wp.vec2),
+    grad_conics: wp.array(dtype=wp.vec3),
+    grad_opacities: wp.array(dtype=float),
+    grad_colors: wp.array2d(dtype=float),
+    grad_z: wp.array(dtype=float),
+):
+    pix = wp.tid()
+    v = pix // width
+    u = pix - v * width
+    tile = (v // TILE_SIZE) * tiles_x + u // TILE_SIZE
+    start = ranges[tile, 0]
+    last = last_ids[pix]
+    px = float(u) + 0.5
+    py = float(v) + 0.5
+    nc = colors.shape[1]
+    for c in range(nc):
+        rest[pix, c] = background[c]
+    rest_alpha = float(0.0)
+    rest_depth = float(0.0)
+    g_alpha = grad_alpha[pix]
+    g_depth = grad_depth[pix]
+    t = final_t[pix]
+    for k in range(last - start + 1):
+        i = last - k
+        g = ids[i]
+        s = splats[g]
+        power = splat_power(s, px, py)
+        if power < 0.0 or power > s[7]:
+            continue
+        gauss = wp.exp(-power)
+        raw = s[5] * gauss
+        a = wp.min(ALPHA_MAX, raw)
+        if a < ALPHA_MIN:
+            continue
+        t = t / (1.0 - a)  # transmittance in front of Gaussian i
+        w = a * t
+        # ∂pixel/∂α_i = T_i (q_i − rest_i): rest is what the pixel shows behind Gaussian i
+        g_a = float(0.0)
+        for c in range(nc):
+            gc = grad_image[pix, c]
+            col = colors[g, c]
+            r = rest[pix, c]
+            wp.atomic_add(grad_colors, g, c, w * gc)
+            g_a += (col - r) * gc
+            rest[pix, c] = a * col + (1.0 - a) * r
+        g_a += (1.0 - rest_alpha) * g_alpha
+        rest_alpha = a + (1.0 - a) * rest_alpha
+        z = s[6]
+        wp.atomic_add(grad_z, g, w * g_depth)
+        g_a += (z - rest_depth) * g_depth
+        rest_depth = a * z + (1.0 - a) * rest_depth
+        g_a *= t
+        if raw < ALPHA_MAX:  # the 0.99 clamp has zero gradient
+            wp.atomic_add(grad_opacities, g, gauss * g_a)
+            g_p = -a * g_a  # ∂L/∂power
+            dx = s[0] - px
+            dy = s[1] - py
+            wp.atomic_add(grad_conics, g, wp.vec3(0.5 * dx * dx * g_p, dx * dy * g_p, 0.5 * dy * dy * g_p))
+            wp.atomic_add(grad_means2d, g, wp.vec2((s[2] * dx + s[3] * dy) * g_p, (s[3] * dx + s[4] * dy) * g_p))
+
+
+@wp.kernel
+def project_backward_kernel(
+    means: wp.array(dtype=wp.vec3),
+    quats: wp.array(dtype=wp.vec4),
+    scales: wp.array(dtype=wp.vec3),
+    view: ViewParams,
+    radii: wp.array(dtype=wp.int32),
+    splats: wp.array(dtype=vec8),
+    grad_means2d: wp.array(dtype=wp.vec2),
+    grad_conics: wp.array(dtype=wp.vec3),
+    grad_z: wp.array(dtype=float),
+    grad_means: wp.array(dtype=wp.vec3),
+    grad_quats: wp.array(dtype=wp.vec4),
+    grad_scales: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    if radii[i] == 0:
+        grad_means[i] = wp.vec3(0.0)
+        grad_quats[i] = wp.vec4(0.0)
+        grad_scales[i] = wp.vec3(0.0)
+        return
+    p = view.rot * means[i] + view.trans
+    x, y, z = p[0], p[1], p[2]
+    q = quats[i]
+    qn = wp.normalize(q)
+    rot = quat_to_rotmat(qn)
+    s = scales[i]
+    m = rot * wp.diag(s)
+    cov3 = view.rot * (m * wp.transpose(m)) * wp.transpose(view.rot)
+    jac = ewa_jacobian(p, view)
+    sp = splats[i]
+    conic = wp.mat22(sp[2], sp[3], sp[3], sp[4])
+    gc = grad_conics[i]
+    # conic = Σ2d⁻¹ ⇒ ∂L/∂Σ2d = −Q Gq Q (symmetric Gq: the off-diagonal entry appears twice)
+    g_cov2 = -(conic * wp.mat22(gc[0], 0.5 * gc[1], 0.5 * gc[1], gc[2]) * conic)
+    g_cov3 = wp.transpose(jac) * g_cov2 * jac
+    g_jac = 2.0 * (g_cov2 * jac * cov3)
+    g_sigma = wp.transpose(view.rot) * g_cov3 * view.rot
+    g_m = 2.0 * (g_sigma * m)
+    g_rot = g_m * wp.diag(s)
+    g_s = wp.vec3(0.0)
+    for a in range(3):
+        for b in range(3):
+            g_s[b] += rot[a, b] * g_m[a, b]
+    g_qn = quat_to_rotmat_vjp(qn, g_rot)
+    g_q = (g_qn - qn * wp.dot(qn, g_qn)) / wp.length(q)
+    # camera-space point: 2D mean, depth, and the Jacobian's own dependence on p
+    fx, fy = view.fx, view.fy
+    gm = grad_means2d[i]
+    iz = 1.0 / z
+    iz2 = iz * iz
+    g_px = fx * iz * gm[0]
+    g_py = fy * iz * gm[1]
+    g_pz = -fx * x * iz2 * gm[0] - fy * y * iz2 * gm[1] + grad_z[i]
+    g_pz += -fx * iz2 * g_jac[0, 0] - fy * iz2 * g_jac[1, 1]
+    ux = x * iz
+    if ux >= -view.lim_x_neg and ux <= view.lim_x_pos:
+        g_px += -fx * iz2 * g_jac[0, 2]
+        g_pz += 2.0 * fx * x * iz2 * iz * g_jac[0, 2]
+    else:
+        g_pz += fx * wp.clamp(ux, -view.lim_x_neg, view.lim_x_pos) * iz2 * g_jac[0, 2]
+    uy = y * iz
+    if uy >= -view.lim_y_neg and uy <= view.lim_y_pos:
+        g_py += -fy * iz2 * g_jac[1, 2]
+        g_pz += 2.0 * fy * y * iz2 * iz * g_jac[1, 2]
+    else:
+        g_pz += fy * wp.clamp(uy, -view.lim_y_neg, view.lim_y_pos) * iz2 * g_jac[1, 2]
+    grad_means[i] = wp.transpose(view.rot) * wp.vec3(g_px, g_py, g_pz)
+    grad_quats[i] = g_q
+    grad_scales[i] = g_s
+
+
+def _view_params(viewmat: torch.Tensor, K: torch.Tensor, width: int, height: int, near: float, far: float) -> ViewParams:
+    v = viewmat.detach().double().cpu().tolist()
+    k = K.detach().double().cpu().tolist()
+    fx, fy, cx, cy = k[0][0], k[1][1], k[0][2], k[1][2]
+    p = ViewParams()
+    p.rot = wp.mat33(*(v[r][c] for r in range(3) for c in range(3)))
+    p.trans = wp.vec3(v[0][3], v[1][3], v[2][3])
+    p.fx, p.fy, p.cx, p.cy = fx, fy, cx, cy
+    tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
+    p.lim_x_neg, p.lim_x_pos = cx / fx + 0.3 * tan_x, (width - cx) / fx + 0.3 * tan_x
+    p.lim_y_neg, p.lim_y_pos = cy / fy + 0.3 * tan_y, (height - cy) / fy + 0.3 * tan_y
+    p.near, p.far = float(near), float(far)
+    p.tiles_x, p.tiles_y = math.ceil(width / TILE_SIZE), math.ceil(height / TILE_SIZE)
+    return p
+
+
+def _w(t: torch.Tensor, dtype=None):
+    return wp.from_torch(t, dtype=dtype) if dtype is not None else wp.from_torch(t)
+
+
+class _RasterizeFunction(torch.autograd.Function):
+    """Projection + binning + compositing, with the hand-written backward of both."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, opacities, colors, means2d, background, view, width, height):
+        wp.init()  # idempotent; Warp needs it before device queries
+        device = wp.device_from_torch(means.device)
+        n, nc, npix = means.shape[0], colors.shape[1], width * height
+        f32, i32 = dict(dtype=torch.float32, device=means.device), dict(dtype=torch.int32, device=means.device)
+        splats = torch.empty(n, 8, **f32)
+        depths = torch.empty(n, **f32)
+        radii = torch.empty(n, **i32)
+        rects = torch.empty(n, 4, **i32)
+        counts = torch.empty(n, **i32)
+        wp.launch(project_kernel, dim=n, device=device, inputs=[
+            _w(means, wp.vec3), _w(quats, wp.vec4), _w(scales, wp.vec3), _w(opacities), view,
+            _w(means2d, wp.vec2), _w(splats, vec8), _w(depths), _w(radii), _w(rects, wp.vec4i), _w(counts)])
+        offsets = torch.cumsum(counts, 0, dtype=torch.int32)
+        total = int(offsets[-1]) if n else 0
+        ranges = torch.zeros(view.tiles_x * view.tiles_y, 2, **i32)
+        keys = torch.empty(total, dtype=torch.int64, device=means.device)
+        ids = torch.empty(total, **i32)
+        if total:
+            wp.launch(emit_kernel, dim=n, device=device, inputs=[
+                _w(counts), _w(offsets), _w(rects, wp.vec4i), _w(depths.view(torch.int32)), view.tiles_x,
+                _w(keys), _w(ids)])
+            keys, order = torch.sort(keys)
+            ids = ids[order]
+            wp.launch(tile_ranges_kernel, dim=total, device=device, inputs=[_w(keys), _w(ranges)])
+        image = torch.empty(npix, nc, **f32)
+        alpha = torch.empty(npix, **f32)
+        depth = torch.empty(npix, **f32)
+        final_t = torch.empty(npix, **f32)
+        last_ids = torch.empty(npix, **i32)
+        n_touched = torch.empty(npix, **i32)
+        wp.launch(raster_forward_kernel, dim=npix, device=device, inputs=[
+            _w(ranges), _w(ids), _w(splats, vec8), _w(colors), _w(background), width, view.tiles_x,
+            _w(image), _w(alpha), _w(depth), _w(final_t), _w(last_ids), _w(n_touched)])
+        ctx.view, ctx.width = view, width
+        ctx.save_for_backward(means, quats, scales, colors, background, splats, radii, ranges, ids, final_t, last_ids)
+        ctx.mark_non_differentiable(radii, n_touched)
+        shape = (height, width)
+        return image.view(*shape, nc), alpha.view(*shape, 1), depth.view(*shape, 1), radii, n_touched.view(shape)
+
+    @staticmethod
+    def backward(ctx, g_image, g_alpha, g_depth, _g_radii, _g_touched):
+        means, quats, scales, colors, background, splats, radii, ranges, ids, final_t, last_ids = ctx.saved_tensors
+        view, width = ctx.view, ctx.width
+        device = wp.device_from_torch(means.device)
+        n, nc, npix = means.shape[0], colors.shape[1], final_t.shape[0]
+        f32 = dict(dtype=torch.float32, device=means.device)
+        g_means2d = torch.zeros(n, 2, **f32)
+        g_conics = torch.zeros(n, 3, **f32)
+        g_opacities = torch.zeros(n, **f32)
+        g_colors = torch.zeros(n, nc, **f32)
+        g_z = torch.zeros(n, **f32)
+        rest = torch.empty(npix, nc, **f32)
+        wp.launch(raster_backward_kernel, dim=npix, device=device, inputs=[
+            _w(ranges), _w(ids), _w(splats, vec8), _w(colors), _w(background), width, view.tiles_x,
+            _w(final_t), _w(last_ids), _w(g_image.reshape(npix, nc).contiguous()),
+            _w(g_alpha.reshape(npix).contiguous()), _w(g_depth.reshape(npix).contiguous()), _w(rest),
+            _w(g_means2d, wp.vec2), _w(g_conics, wp.vec3), _w(g_opacities), _w(g_colors), _w(g_z)])
+        g_means = torch.empty(n, 3, **f32)
+        g_quats = torch.empty(n, 4, **f32)
+        g_scales = torch.empty(n, 3, **f32)
+        wp.launch(project_backward_kernel, dim=n, device=device, inputs=[
+            _w(means, wp.vec3), _w(quats, wp.vec4), _w(scales, wp.vec3), view, _w(radii), _w(splats, vec8),
+            _w(g_means2d, wp.vec2), _w(g_conics, wp.vec3), _w(g_z), _w(g_means, wp.vec3), _w(g_quats, wp.vec4),
+            _w(g_scales, wp.vec3)])
+        return g_means, g_quats, g_scales, g_opacities, g_colors, g_means2d, None, None, None, None
+
+
+def _check(name: str, t: torch.Tensor, shape: tuple, device: torch.device) -> torch.Tensor:
+    if t.dim() != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape)):
+        raise ValueError(f"rasterize: {name} has shape {tuple(t.shape)}, expected {shape} (None = any)")
+    if t.device != device:
+        raise ValueError(f"rasterize: {name} is on {t.device}, means are on {device}")
+    return t.detach().float().contiguous() if not t.requires_grad else t.float().contiguous()
+
+
+def rasterize(
+    means: torch.Tensor,  # [N, 3] world space
+    quats: torch.Tensor,  # [N, 4] wxyz, any norm (normalised inside)
+    scales: torch.Tensor,  # [N, 3] activated (exp of log-scales)
+    opacities: torch.Tensor,  # [N] activated (sigmoid of logits)
+    colors: torch.Tensor,  # [N, C] any C ≥ 1
+    viewmat: torch.Tensor,  # [4, 4] world-to-camera, OpenCV axes
+    K: torch.Tensor,  # [3, 3] pinhole intrinsics in pixels
+    width: int,
+    height: int,
+    background: torch.Tensor | None = None,  # [C], default zeros
+    near: float = 0.01,
+    far: float = 1e10,
+) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """Blend any per-Gaussian quantity into an image (paper eq. 1), differentiably.
+
+    Returns ``image [H, W, C]``, ``alpha [H, W, 1]`` and ``meta`` with
+
+    * ``depth [H, W, 1]``: blended camera-space z, Σ z_i α_i T_i (differentiable;
+      divide by alpha for the expected depth of the covered part),
+    * ``means2d [N, 2]``: projected centres in pixels; after ``backward()`` its
+      ``.grad`` holds ∂L/∂means2d (densification reads its norm),
+    * ``radii [N]`` int32 pixel radius (0 = culled),
+    * ``n_touched [H, W]`` int32: Gaussians blended into each pixel.
+
+    Gradients flow to means, quats, scales, opacities and colors; the camera
+    and background are constants. The same call runs on CPU and CUDA tensors.
+    """
+    device = means.device
+    n = means.shape[0]
+    means = _check("means", means, (None, 3), device)
+    quats = _check("quats", quats, (n, 4), device)
+    scales = _check("scales", scales, (n, 3), device)
+    opacities = _check("opacities", opacities, (n,), device)
+    colors = _check("colors", colors, (n, None), device)
+    if colors.shape[1] < 1:
+        raise ValueError("rasterize: colors needs at least one channel")
+    if background is None:
+        background = torch.zeros(colors.shape[1], dtype=torch.float32, device=device)
+    background = _check("background", background, (colors.shape[1],), device).detach()
+    view = _view_params(viewmat, K, int(width), int(height), near, far)
+    needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (means, quats, scales, opacities, colors))
+    means2d = torch.zeros(n, 2, dtype=torch.float32, device=device, requires_grad=needs_grad)
+    image, alpha, depth, radii, n_touched = _RasterizeFunction.apply(
+        means, quats, scales, opacities, colors, means2d, background, view, int(width), int(height)
+    )
+    meta = {"depth": depth, "means2d": means2d, "radii": radii, "n_touched": n_touched}
+    return image, alpha, meta
