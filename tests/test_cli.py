@@ -1,0 +1,49 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from decoupled_gaussian.cli import build_parser, main
+from decoupled_gaussian.workspace import Workspace, atomic_write
+
+
+def test_every_subcommand_has_help_with_an_example(capsys):
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    assert {"info", "demo"} <= set(sub.choices)
+    for name, p in sub.choices.items():
+        text = p.format_help()
+        assert "example" in text, name
+        assert p.description, name
+
+
+def test_demo_says_it_is_not_built_and_fails():
+    out = subprocess.run([sys.executable, "-m", "decoupled_gaussian.cli", "demo"], capture_output=True, text=True)
+    assert out.returncode != 0 and "not built yet" in out.stderr
+
+
+def test_user_error_is_one_line_exit_2(tmp_path, capsys):
+    assert main(["--quiet", "info", str(tmp_path / "missing.ply")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "missing.ply" in err and len(err.splitlines()) == 1
+
+
+def test_atomic_write_keeps_old_file_on_failure(tmp_path):
+    target = tmp_path / "out.txt"
+    target.write_text("old")
+    with pytest.raises(RuntimeError):
+        with atomic_write(target, "w") as f:
+            f.write("half")
+            raise RuntimeError("crash mid-write")
+    assert target.read_text() == "old"
+    assert list(tmp_path.iterdir()) == [target]  # no temp file left behind
+
+
+def test_report_appends_stages(tmp_path):
+    ws = Workspace(tmp_path / "ws")
+    ws.append_report("prepare", {"iterations": 3}, {"total_s": 1.5}, {"psnr": 30.0})
+    ws.append_report("segment", {}, {}, {})
+    report = json.loads(ws.report_path.read_text())
+    assert [s["stage"] for s in report["stages"]] == ["prepare", "segment"]
+    assert report["stages"][0]["metrics"]["psnr"] == 30.0
