@@ -1,0 +1,120 @@
+"""Adaptive density control as a strategy (3DGS §5.2): when to clone, split, prune, reset.
+
+The strategy owns its hyperparameters (:class:`DensifyConfig`) and an explicit
+state dict (accumulated screen-space gradients, visibility counts, max radii);
+the training loop only calls :meth:`DensifyStrategy.step_post_backward`. The
+edits themselves are the pure ops in :mod:`densify_ops`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+
+from . import densify_ops as ops
+
+# 3DGS's schedule is for 30k iterations; shorter runs scale it (see DensifyConfig.for_iterations).
+_REFERENCE_ITERATIONS = 30_000
+
+
+@dataclass
+class DensifyConfig:
+    """3DGS densification hyperparameters (defaults from the 3DGS paper's code release)."""
+
+    grad_threshold: float = 0.0002
+    """Mean norm of ∂L/∂(2D mean) in NDC units above which a Gaussian is densified."""
+    percent_dense: float = 0.01
+    """Gaussians whose largest scale is below this fraction of the scene extent are cloned, larger ones split."""
+    start_iter: int = 500
+    """First iteration at which densification runs."""
+    stop_iter: int = 15_000
+    """Last iteration at which densification runs."""
+    interval: int = 100
+    """Iterations between densification steps."""
+    reset_every: int = 3000
+    """Iterations between opacity resets (0 disables)."""
+    prune_opacity: float = 0.005
+    """Gaussians less opaque than this are removed."""
+    max_screen_radius: float = 20.0
+    """After the first opacity reset, Gaussians with a 2D radius above this many pixels are removed."""
+    max_world_scale: float = 0.1
+    """Gaussians whose largest scale exceeds this fraction of the scene extent are removed."""
+    max_gaussians: int = 200_000
+    """Hard cap on the number of Gaussians (densification stops adding beyond it)."""
+
+    def for_iterations(self, iterations: int) -> "DensifyConfig":
+        """The same schedule compressed to a run of ``iterations`` (the interval shrinks, never below 20)."""
+        f = iterations / _REFERENCE_ITERATIONS
+        return replace(
+            self,
+            start_iter=max(1, int(self.start_iter * f)),
+            stop_iter=int(self.stop_iter * f),
+            interval=max(20, int(self.interval * f)),
+            reset_every=int(self.reset_every * f) if self.reset_every else 0,
+        )
+
+
+class DensifyStrategy:
+    def __init__(self, config: DensifyConfig, scene_extent: float, seed: int = 0):
+        self.config = config
+        self.extent = scene_extent
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def init_state(self, n: int, device: torch.device | str = "cpu") -> dict:
+        return {
+            "grad_accum": torch.zeros(n, device=device),
+            "count": torch.zeros(n, device=device),
+            "max_radii": torch.zeros(n, device=device),
+        }
+
+    def accumulate(self, state: dict, means2d_grad: torch.Tensor, radii: torch.Tensor, width: int, height: int) -> None:
+        """Add one view's screen-space gradient norms (converted to NDC) for visible Gaussians."""
+        visible = radii > 0
+        g = means2d_grad[visible] * torch.tensor([width / 2.0, height / 2.0], device=means2d_grad.device)
+        state["grad_accum"][visible] += g.norm(dim=-1)
+        state["count"][visible] += 1
+        state["max_radii"][visible] = torch.maximum(state["max_radii"][visible], radii[visible].to(state["max_radii"]))
+
+    def step_post_backward(self, params: ops.Params, optimizer: torch.optim.Optimizer, state: dict, step: int,
+                           means2d_grad: torch.Tensor, radii: torch.Tensor, width: int, height: int) -> dict:
+        """Call after ``loss.backward()`` at 1-based ``step``; returns the (possibly resized) state."""
+        c = self.config
+        if step > c.stop_iter:
+            return state
+        self.accumulate(state, means2d_grad, radii, width, height)
+        if step >= c.start_iter and step % c.interval == 0:
+            state = self._densify_and_prune(params, optimizer, state, after_reset=bool(c.reset_every) and step > c.reset_every)
+        if c.reset_every and step % c.reset_every == 0:
+            ops.reset_opacity(params, optimizer, 0.01)
+        return state
+
+    def _densify_and_prune(self, params, optimizer, state, after_reset: bool) -> dict:
+        c = self.config
+        mean_grad = state["grad_accum"] / state["count"].clamp_min(1)
+        big_grad = mean_grad >= c.grad_threshold
+        room = c.max_gaussians - params["means"].shape[0]
+        if room <= 0:
+            big_grad[:] = False
+        elif int(big_grad.sum()) > room:  # keep the strongest gradients within the cap
+            idx = torch.topk(torch.where(big_grad, mean_grad, -1.0), room).indices
+            big_grad = torch.zeros_like(big_grad)
+            big_grad[idx] = True
+        max_scale = torch.exp(params["log_scales"].detach()).max(dim=-1).values
+        small = max_scale <= c.percent_dense * self.extent
+        n0 = params["means"].shape[0]
+        ops.duplicate(params, optimizer, big_grad & small)
+        n1 = params["means"].shape[0]
+        split_mask = torch.cat([big_grad & ~small, big_grad.new_zeros(n1 - n0)])
+        ops.split(params, optimizer, split_mask, n=2, generator=self.generator)
+        opac = torch.sigmoid(params["opacity_logits"].detach())
+        max_scale = torch.exp(params["log_scales"].detach()).max(dim=-1).values
+        prune = (opac < c.prune_opacity) | (max_scale > c.max_world_scale * self.extent)
+        if after_reset:
+            # radii are only known for the Gaussians that existed before this step; new ones are kept
+            kept = torch.cat([state["max_radii"], state["max_radii"][big_grad & small]])[~split_mask]
+            radii = torch.cat([kept, kept.new_zeros(params["means"].shape[0] - kept.shape[0])])
+            prune |= radii > c.max_screen_radius
+        if bool(prune.all()):
+            prune[torch.argmax(opac)] = False  # never remove every Gaussian
+        ops.remove(params, optimizer, prune)
+        return self.init_state(params["means"].shape[0], params["means"].device)

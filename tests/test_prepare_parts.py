@@ -1,0 +1,139 @@
+"""Unit tests of the prepare stage's pieces: losses, densification ops, init, normal votes."""
+import math
+
+import numpy as np
+import pytest
+import torch
+from skimage.metrics import structural_similarity
+
+from decoupled_gaussian.cameras import Camera, look_at
+from decoupled_gaussian.gaussians import GaussianCloud
+from decoupled_gaussian.prepare import densify_ops as ops
+from decoupled_gaussian.prepare.densify import DensifyConfig, DensifyStrategy
+from decoupled_gaussian.prepare.init import cloud_from_points, knn_scales, random_points_in_frusta
+from decoupled_gaussian.prepare.normals import voted_normals
+from decoupled_gaussian.render.losses import psnr, ssim
+
+
+def test_ssim_matches_scikit_image():
+    rng = np.random.default_rng(0)
+    a = rng.uniform(size=(40, 48, 3)).astype(np.float64)
+    b = np.clip(a + rng.normal(scale=0.1, size=a.shape), 0, 1)
+    ours = float(ssim(torch.from_numpy(a), torch.from_numpy(b)))
+    # skimage with the same Gaussian window; it crops the border, we zero-pad (as 3DGS), so compare loosely
+    ref = structural_similarity(a, b, channel_axis=2, gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1.0)
+    assert ours == pytest.approx(ref, abs=0.02)
+    assert float(ssim(torch.from_numpy(a), torch.from_numpy(a))) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_psnr_of_known_mse():
+    a = torch.zeros(8, 8, 3)
+    assert psnr(a, a + 0.1) == pytest.approx(20.0, abs=1e-4)
+
+
+def make_params(n=6):
+    g = torch.Generator().manual_seed(0)
+    params = {
+        "means": torch.nn.Parameter(torch.randn(n, 3, generator=g)),
+        "quats": torch.nn.Parameter(torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1)),
+        "log_scales": torch.nn.Parameter(torch.randn(n, 3, generator=g) - 3),
+        "opacity_logits": torch.nn.Parameter(torch.randn(n, generator=g)),
+        "sh_dc": torch.nn.Parameter(torch.randn(n, 1, 3, generator=g)),
+    }
+    opt = torch.optim.Adam([{"params": [p], "name": k, "lr": 0.01} for k, p in params.items()])
+    loss = sum((p**2).sum() for p in params.values())
+    loss.backward()
+    opt.step()
+    return params, opt
+
+
+def test_ops_keep_adam_state_aligned():
+    params, opt = make_params()
+    old_avg = opt.state[params["means"]]["exp_avg"].clone()
+    mask = torch.tensor([True, False, True, False, False, False])
+    ops.duplicate(params, opt, mask)
+    assert params["means"].shape[0] == 8
+    st = opt.state[params["means"]]
+    assert st["exp_avg"].shape == (8, 3)
+    torch.testing.assert_close(st["exp_avg"][:6], old_avg)
+    assert torch.all(st["exp_avg"][6:] == 0)
+    torch.testing.assert_close(params["means"][6:], params["means"][[0, 2]])
+    ops.remove(params, opt, torch.tensor([True] + [False] * 7))
+    assert all(p.shape[0] == 7 for p in params.values())
+    assert opt.state[params["sh_dc"]]["exp_avg_sq"].shape == (7, 1, 3)
+    # the optimizer still steps the new tensors
+    (params["means"] ** 2).sum().backward()
+    before = params["means"].detach().clone()
+    opt.step()
+    assert not torch.equal(before, params["means"])
+
+
+def test_split_samples_from_the_parent_gaussian():
+    params, opt = make_params(1)
+    with torch.no_grad():
+        params["means"].zero_()
+        params["log_scales"].copy_(torch.log(torch.tensor([[1.0, 0.1, 0.01]])))
+        params["quats"].copy_(torch.tensor([[1.0, 0, 0, 0]]))
+    n = 4000
+    ops.split(params, opt, torch.tensor([True]), n=n, generator=torch.Generator().manual_seed(1))
+    m = params["means"].detach()
+    assert m.shape == (n, 3)
+    np.testing.assert_allclose(m.std(0).numpy(), [1.0, 0.1, 0.01], rtol=0.05)
+    torch.testing.assert_close(torch.exp(params["log_scales"][0]), torch.tensor([1.0, 0.1, 0.01]) / (0.8 * n))
+
+
+def test_reset_opacity_caps_and_clears_state():
+    params, opt = make_params()
+    ops.reset_opacity(params, opt, 0.01)
+    assert torch.sigmoid(params["opacity_logits"]).max() <= 0.01 + 1e-6
+    assert torch.all(opt.state[params["opacity_logits"]]["exp_avg"] == 0)
+
+
+def test_strategy_clones_small_and_splits_large_with_big_gradient():
+    params, opt = make_params(4)
+    with torch.no_grad():
+        params["log_scales"].copy_(torch.log(torch.tensor([[0.001] * 3, [0.5] * 3, [0.001] * 3, [0.5] * 3])))
+        params["opacity_logits"].fill_(2.0)
+    cfg = DensifyConfig(start_iter=1, interval=1, stop_iter=10, reset_every=0, max_world_scale=10)
+    strat = DensifyStrategy(cfg, scene_extent=1.0)
+    state = strat.init_state(4)
+    grad = torch.tensor([[1e-2, 0], [1e-2, 0], [0, 0], [0, 0]])  # only 0 (small) and 1 (large) exceed the threshold
+    strat.step_post_backward(params, opt, state, 1, grad, torch.ones(4), 64, 64)
+    assert params["means"].shape[0] == 4 + 1 + 1  # one clone, one split into two replacing its parent
+    scales = torch.exp(params["log_scales"]).max(-1).values
+    assert int((scales > 0.4).sum()) == 1  # the untouched large one only
+
+
+def test_schedule_scales_with_iterations():
+    c = DensifyConfig().for_iterations(3000)
+    assert (c.start_iter, c.stop_iter, c.reset_every) == (50, 1500, 300)
+
+
+def test_knn_scales_of_a_grid():
+    g = np.stack(np.meshgrid(*[np.arange(5.0)] * 3), -1).reshape(-1, 3) * 0.1
+    s = knn_scales(g)
+    assert np.median(s) == pytest.approx(0.1)
+
+
+def test_random_init_lies_where_cameras_look():
+    cams = [Camera(str(i), 50, 50, 32, 32, 64, 64, look_at([3 * math.cos(a), 3 * math.sin(a), 1], [0, 0, 0], [0, 0, 1]))
+            for i, a in enumerate(np.linspace(0, 2 * math.pi, 8, endpoint=False))]
+    pts = random_points_in_frusta(cams, 1000, seed=0)
+    lo, hi = pts.min(0), pts.max(0)
+    assert np.all(lo < 0) and np.all(hi > 0)
+    assert cloud_from_points(pts, np.full((1000, 3), 128)).sh_degree == 3
+
+
+def test_normal_vote_points_towards_the_cameras():
+    # a flat patch in the z=0 plane, seen from above: normals must be +z whatever the initial sign
+    n = 50
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-0.5, 0.5, (n, 2)), np.zeros(n)].astype(np.float32)
+    cloud = cloud_from_points(pts, np.full((n, 3), 100))
+    q = torch.tensor([0.0, 1.0, 0.0, 0.0]).repeat(n, 1)  # 180° about x flips the axes' signs
+    q[: n // 2] = torch.tensor([1.0, 0, 0, 0])
+    cloud = GaussianCloud(cloud.means, q, torch.log(torch.tensor([0.05, 0.05, 0.001])).repeat(n, 1), cloud.opacity_logits, cloud.sh)
+    cams = [Camera(str(i), 50, 50, 32, 32, 64, 64, look_at([2 * math.cos(a), 2 * math.sin(a), 2], [0, 0, 0], [0, 0, 1]))
+            for i, a in enumerate(np.linspace(0, 2 * math.pi, 6, endpoint=False))]
+    normals = voted_normals(cloud, cams)
+    torch.testing.assert_close(normals, torch.tensor([0.0, 0, 1]).repeat(n, 1), atol=1e-6, rtol=0)
