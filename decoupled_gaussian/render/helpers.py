@@ -1,0 +1,113 @@
+"""Renders built on :func:`rasterize`: SH colour for a camera, and PGSR planar depth.
+
+Both put everything they blend into one rasterizer pass as extra channels
+(DESIGN.md, "The rasterizer"), so a colour image, a normal map and a distance
+map cost one sort and one compositing loop.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..cameras import Camera
+from ..gaussians import quat_to_rotmat
+from ..sh import sh_to_rgb
+from .rasterize import rasterize
+
+
+def camera_tensors(camera: Camera, device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor, int, int]:
+    """``(viewmat [4,4], K [3,3], width, height)`` of a :class:`Camera` as float32 tensors."""
+    viewmat = torch.as_tensor(camera.world_to_camera, dtype=torch.float32, device=device)
+    K = torch.as_tensor(camera.K, dtype=torch.float32, device=device)
+    return viewmat, K, int(camera.width), int(camera.height)
+
+
+def camera_center(viewmat: torch.Tensor) -> torch.Tensor:
+    """World position ``[3]`` of a world-to-camera ``viewmat [4,4]``: −Rᵀt."""
+    return -viewmat[:3, :3].T @ viewmat[:3, 3]
+
+
+def sh_colors(means: torch.Tensor, sh: torch.Tensor, viewmat: torch.Tensor, degree: int | None = None) -> torch.Tensor:
+    """Per-Gaussian RGB ``[N, 3]`` seen from this camera, as 3DGS: SH evaluated along
+    the unit direction from the camera centre to each mean, + 0.5, clamped at 0."""
+    dirs = means - camera_center(viewmat).to(means)
+    dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return sh_to_rgb(sh, dirs, degree)
+
+
+def render_sh(
+    means: torch.Tensor,  # [N, 3]
+    quats: torch.Tensor,  # [N, 4] wxyz
+    scales: torch.Tensor,  # [N, 3] activated
+    opacities: torch.Tensor,  # [N] activated
+    sh: torch.Tensor,  # [N, K, 3] SH coefficients, K = (degree+1)²
+    camera: Camera,
+    sh_degree: int | None = None,  # active degree (≤ stored); None = all
+    background: torch.Tensor | None = None,  # [3]
+) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """RGB image ``[H,W,3]``, alpha ``[H,W,1]`` and meta of :func:`rasterize` for ``camera``."""
+    viewmat, K, width, height = camera_tensors(camera, means.device)
+    colors = sh_colors(means, sh, viewmat, sh_degree)
+    return rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height, background)
+
+
+def plane_normals_distances(
+    means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, viewmat: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """PGSR per-Gaussian plane (paper §4.1.1): camera-frame normal ``[N,3]`` along the
+    shortest axis, flipped to face the camera, and distance ``[N]`` d = |nᵀ(k − c)|."""
+    rot = viewmat[:3, :3].to(means)
+    axes = quat_to_rotmat(quats)  # [N, 3, 3], columns are the Gaussian's axes
+    shortest = scales.detach().argmin(dim=-1)
+    normal = axes.gather(2, shortest[:, None, None].expand(-1, 3, 1))[..., 0] @ rot.T
+    centre = means @ rot.T + viewmat[:3, 3].to(means)  # k − c in camera frame
+    dot = (normal * centre).sum(-1)
+    facing = torch.where(dot > 0, -torch.ones_like(dot), torch.ones_like(dot))
+    return normal * facing[:, None], dot.abs()
+
+
+@dataclass
+class PlanarRender:
+    """One PGSR pass: colours plus the maps of paper eq. 2 (all ``[H, W, ·]``)."""
+
+    image: torch.Tensor  # [H, W, C]
+    alpha: torch.Tensor  # [H, W, 1]
+    normal: torch.Tensor  # [H, W, 3] blended camera-frame normal n(p) (not renormalised)
+    distance: torch.Tensor  # [H, W, 1] blended plane distance d(p)
+    depth: torch.Tensor  # [H, W, 1] unbiased depth D(p) (camera z); 0 where no plane faces the pixel
+    meta: dict
+
+
+def render_planar(
+    means: torch.Tensor,  # [N, 3]
+    quats: torch.Tensor,  # [N, 4] wxyz
+    scales: torch.Tensor,  # [N, 3] activated
+    opacities: torch.Tensor,  # [N] activated
+    colors: torch.Tensor,  # [N, C]
+    camera: Camera,
+    background: torch.Tensor | None = None,  # [C]
+) -> PlanarRender:
+    """Colours, normal and distance maps in one pass, and the unbiased depth (paper eq. 2).
+
+    With normals facing the camera, a point X on the local plane satisfies
+    nᵀX = −d, so along the pixel ray X = D·K⁻¹p̃ the depth is D = d / (−nᵀK⁻¹p̃):
+    the paper's formula with the sign of its outward-facing normal made explicit.
+    Blending n and d with the same weights leaves the ratio unbiased by alpha.
+    """
+    viewmat, K, width, height = camera_tensors(camera, means.device)
+    normal, dist = plane_normals_distances(means, quats, scales, viewmat)
+    nc = colors.shape[1]
+    stacked = torch.cat([colors, normal, dist[:, None]], dim=1)
+    bg = None
+    if background is not None:
+        bg = torch.cat([background.to(stacked), torch.zeros(4, dtype=stacked.dtype, device=stacked.device)])
+    out, alpha, meta = rasterize(means, quats, scales, opacities, stacked, viewmat, K, width, height, bg)
+    n_map, d_map = out[..., nc : nc + 3], out[..., nc + 3 :]
+    v, u = torch.meshgrid(torch.arange(height, device=means.device), torch.arange(width, device=means.device), indexing="ij")
+    pix = torch.stack([u + 0.5, v + 0.5, torch.ones_like(u, dtype=torch.float32)], -1).float()  # p̃ at pixel centres
+    rays = pix @ torch.linalg.inv(K).T  # K⁻¹p̃, z = 1
+    denom = -(n_map * rays).sum(-1, keepdim=True)
+    ok = denom > 1e-6
+    depth = torch.where(ok, d_map / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(denom))
+    return PlanarRender(out[..., :nc], alpha, n_map, d_map, depth, meta)
