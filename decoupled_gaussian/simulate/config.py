@@ -1,0 +1,285 @@
+"""The JSON simulation config: PhysGaussian / DecoupledGaussian keys plus our extensions.
+
+Users of the peers bring their configs unchanged. Every key is known: an unknown
+key or an out-of-range value raises UserError naming the key. Our extensions:
+
+- ``materials``: a list of material blocks, block k for object k (several
+  objects on one grid, each its own material). A block takes the same keys as
+  the top level (material, E, nu, density, yield_stress, …) and inherits the
+  top-level values it does not set.
+- ``melting`` (top level or in a block): ``{start_time, end_time, E_end,
+  yield_stress_end}`` ramps stiffness and yield stress between two times.
+- ``cfl_safety``: the fraction of the elastic CFL bound Δt may use.
+- ``bounding_box`` takes optional ``padding`` (cells) and ``surface`` (slip/sticky);
+  ``object_impulse`` takes ``force, num_dt, start_time`` and optional ``object``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from decoupled_gaussian.errors import UserError
+from decoupled_gaussian.simulate import boundary as bcm
+from decoupled_gaussian.simulate.checks import CFL_SAFETY
+from decoupled_gaussian.simulate.materials import Material, Melting
+from decoupled_gaussian.simulate.solver import SolverOptions
+
+
+@dataclass
+class CameraConfig:
+    """The orbiting camera of PhysGaussian configs (degrees; radius in scene units)."""
+
+    default_camera_index: int = -1
+    init_azimuthm: float = 0.0
+    init_elevation: float = 0.0
+    init_radius: float = 0.0
+    move_camera: bool = False
+    delta_a: float = 0.0
+    delta_e: float = 0.0
+    delta_r: float = 0.0
+
+
+@dataclass
+class SceneTranslation:
+    """enforce_scene_translation: the scene's Dirichlet nodes move at `velocity` during the window."""
+
+    velocity: tuple[float, float, float]
+    start_time: float = 0.0
+    end_time: float = bcm.INF
+
+
+@dataclass
+class SimConfig:
+    """A parsed, validated simulation config."""
+
+    materials: list[Material]
+    options: SolverOptions
+    frame_dt: float = 0.04
+    frame_num: int = 125
+    opacity_threshold: float = 0.02
+    sim_area: list[float] | None = None
+    """[xmin, xmax, ymin, ymax, zmin, zmax] in world units, or None to derive it from the object."""
+    boundary_conditions: list = field(default_factory=list)
+    scene_translation: SceneTranslation | None = None
+    camera: CameraConfig = field(default_factory=CameraConfig)
+
+    def grid_conditions_with_scene(self, scene_points: torch.Tensor | None) -> list:
+        """The boundary conditions plus the scene Dirichlet condition when scene points are given."""
+        bcs = list(self.boundary_conditions)
+        if scene_points is not None:
+            st = self.scene_translation
+            extra = {} if st is None else dict(velocity=st.velocity, start_time=st.start_time, end_time=st.end_time)
+            bcs.append(bcm.SceneDirichlet(points=scene_points, **extra))
+        return bcs
+
+
+_MATERIAL_KEYS = {
+    "material": "model", "E": "E", "nu": "nu", "density": "density", "yield_stress": "yield_stress",
+    "hardening": "hardening", "friction_angle": "friction_angle", "cohesion": "cohesion",
+    "viscosity": "viscosity", "xi": "snow_hardening", "fracture_stretch": "fracture_stretch",
+    "fracture_softening": "fracture_softening", "melting": "melting",
+}
+_OPTION_KEYS = {"n_grid", "grid_lim", "substep_dt", "g", "grid_v_damping_scale", "rpic_damping", "cfl_safety"}
+_FRAME_KEYS = {"frame_dt", "frame_num", "opacity_threshold", "sim_area"}
+_CAMERA_KEYS = {f.name for f in dataclasses.fields(CameraConfig)}
+_TOP_KEYS = set(_MATERIAL_KEYS) | _OPTION_KEYS | _FRAME_KEYS | _CAMERA_KEYS | {"boundary_conditions", "materials"}
+
+_BC_TYPES = {
+    "bounding_box": None,
+    "cuboid": bcm.Cuboid,
+    "particle_impulse": bcm.ParticleImpulse,
+    "object_impulse": bcm.ObjectImpulse,
+    "enforce_scene_translation": SceneTranslation,
+    "enforce_particle_translation": bcm.EnforceParticleTranslation,
+    "enforce_particle_velocity_rotation": bcm.EnforceParticleRotation,
+    "surface_collider": bcm.PlaneCollider,
+    "release_particles_sequentially": bcm.ReleaseParticlesSequentially,
+    "tear_object": bcm.TearObject,
+}
+_BC_KEY_ALIASES = {"object_impulse": {"object": "object_id"}}
+
+
+def _number(where: str, value, *, positive=False, nonneg=False, integer=False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise UserError(f"{where} = {value!r} must be a finite number")
+    if integer and int(value) != value:
+        raise UserError(f"{where} = {value!r} must be an integer")
+    if positive and not value > 0:
+        raise UserError(f"{where} = {value!r} must be > 0")
+    if nonneg and not value >= 0:
+        raise UserError(f"{where} = {value!r} must be >= 0")
+    return int(value) if integer else float(value)
+
+
+def _vector(where: str, value, n: int) -> tuple[float, ...]:
+    if not isinstance(value, (list, tuple)) or len(value) != n:
+        raise UserError(f"{where} = {value!r} must be a list of {n} numbers")
+    return tuple(_number(f"{where}[{i}]", v) for i, v in enumerate(value))
+
+
+def _check_keys(where: str, d: dict, allowed: set) -> None:
+    if not isinstance(d, dict):
+        raise UserError(f"{where} must be a JSON object")
+    for k in d:
+        if k not in allowed:
+            raise UserError(f"{where}: unknown key {k!r}")
+
+
+def _material(where: str, block: dict) -> Material:
+    kw = {}
+    for key, name in _MATERIAL_KEYS.items():
+        if key not in block:
+            continue
+        value = block[key]
+        if key == "material":
+            if not isinstance(value, str):
+                raise UserError(f"{where}.material = {value!r} must be a string")
+            kw[name] = value
+        elif key == "melting":
+            _check_keys(f"{where}.melting", value, {f.name for f in dataclasses.fields(Melting)})
+            for req in ("start_time", "end_time", "E_end"):
+                if req not in value:
+                    raise UserError(f"{where}.melting: missing key {req!r}")
+            kw[name] = Melting(**{k: _number(f"{where}.melting.{k}", v) for k, v in value.items()})
+        else:
+            kw[name] = _number(f"{where}.{key}", value)
+    m = Material(**kw)
+    m.validate(where)
+    return m
+
+
+def _boundary_condition(where: str, d: dict):
+    if not isinstance(d, dict) or "type" not in d:
+        raise UserError(f"{where}: needs a 'type' key")
+    kind = d["type"]
+    if kind not in _BC_TYPES:
+        raise UserError(f"{where}.type: unknown boundary condition {kind!r}; choose one of {', '.join(_BC_TYPES)}")
+    body = {k: v for k, v in d.items() if k != "type"}
+    if kind == "bounding_box":
+        _check_keys(where, body, {"padding", "surface"})
+        surface = body.get("surface", "slip")
+        if surface not in ("slip", "sticky"):
+            raise UserError(f"{where}.surface = {surface!r} must be 'slip' or 'sticky'")
+        return bcm.BoundingBox(padding=_number(f"{where}.padding", body.get("padding", 3), integer=True, positive=True),
+                               sticky=surface == "sticky")
+    cls = _BC_TYPES[kind]
+    aliases = _BC_KEY_ALIASES.get(kind, {})
+    body = {aliases.get(k, k): v for k, v in body.items()}
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "points"}
+    inverse = {v: k for k, v in aliases.items()}
+    for k in body:
+        if k not in fields:
+            raise UserError(f"{where}: unknown key {inverse.get(k, k)!r} for type {kind!r}")
+    kw = {}
+    for name, f in fields.items():
+        if name not in body:
+            if f.default is dataclasses.MISSING:
+                raise UserError(f"{where}: missing key {inverse.get(name, name)!r} for type {kind!r}")
+            continue
+        value, w = body[name], f"{where}.{inverse.get(name, name)}"
+        if name == "surface":
+            if value not in bcm.SURFACES:
+                raise UserError(f"{w} = {value!r} must be one of {', '.join(bcm.SURFACES)}")
+            kw[name] = value
+        elif name == "half_height_and_radius":
+            kw[name] = _vector(w, value, 2)
+        elif name in ("point", "normal", "size", "velocity", "force"):
+            kw[name] = _vector(w, value, 3)
+        elif name in ("num_dt", "num_layers", "object_id"):
+            kw[name] = _number(w, value, integer=True, positive=name != "object_id")
+        else:
+            kw[name] = _number(w, value, nonneg=name in ("start_time", "end_time", "width", "friction"))
+    if "normal" in kw and math.hypot(*kw["normal"]) == 0:
+        raise UserError(f"{where}.normal must be non-zero")
+    if "size" in kw and min(kw["size"]) < 0:
+        raise UserError(f"{where}.size must be >= 0")
+    if "start_time" in kw and "end_time" in kw and kw["end_time"] < kw["start_time"]:
+        raise UserError(f"{where}.end_time must be >= start_time")
+    return cls(**kw)
+
+
+def parse_config(d: dict, where: str = "config") -> SimConfig:
+    """Validate a config dict (already loaded from JSON) into a SimConfig."""
+    _check_keys(where, d, _TOP_KEYS)
+    base = {k: d[k] for k in _MATERIAL_KEYS if k in d}
+    if "materials" in d:
+        blocks = d["materials"]
+        if not isinstance(blocks, list) or not blocks:
+            raise UserError(f"{where}.materials must be a non-empty list of material blocks")
+        materials = []
+        for i, b in enumerate(blocks):
+            _check_keys(f"{where}.materials[{i}]", b, set(_MATERIAL_KEYS))
+            materials.append(_material(f"{where}.materials[{i}]", {**base, **b}))
+    else:
+        materials = [_material(where, base)]
+    opt = SolverOptions()
+    if "n_grid" in d:
+        opt.n_grid = _number(f"{where}.n_grid", d["n_grid"], integer=True, positive=True)
+        if opt.n_grid < 8:
+            raise UserError(f"{where}.n_grid = {opt.n_grid} must be >= 8")
+    if "grid_lim" in d:
+        opt.grid_lim = _number(f"{where}.grid_lim", d["grid_lim"], positive=True)
+    if "substep_dt" in d:
+        opt.dt = _number(f"{where}.substep_dt", d["substep_dt"], positive=True)
+    if "g" in d:
+        opt.gravity = _vector(f"{where}.g", d["g"], 3)
+    if "grid_v_damping_scale" in d:
+        opt.grid_v_damping_scale = _number(f"{where}.grid_v_damping_scale", d["grid_v_damping_scale"], positive=True)
+    if "rpic_damping" in d:
+        opt.rpic_damping = _number(f"{where}.rpic_damping", d["rpic_damping"], nonneg=True)
+        if opt.rpic_damping > 1:
+            raise UserError(f"{where}.rpic_damping = {opt.rpic_damping} must be in [0, 1]")
+    opt.cfl_safety = CFL_SAFETY
+    if "cfl_safety" in d:
+        opt.cfl_safety = _number(f"{where}.cfl_safety", d["cfl_safety"], positive=True)
+    cfg = SimConfig(materials=materials, options=opt)
+    if "frame_dt" in d:
+        cfg.frame_dt = _number(f"{where}.frame_dt", d["frame_dt"], positive=True)
+    if "frame_num" in d:
+        cfg.frame_num = _number(f"{where}.frame_num", d["frame_num"], integer=True, positive=True)
+    steps = cfg.frame_dt / opt.dt
+    if abs(steps - round(steps)) > 1e-6 * steps or round(steps) < 1:
+        raise UserError(f"{where}.frame_dt = {cfg.frame_dt} must be a whole multiple of substep_dt = {opt.dt}")
+    if "opacity_threshold" in d:
+        cfg.opacity_threshold = _number(f"{where}.opacity_threshold", d["opacity_threshold"], nonneg=True)
+    if d.get("sim_area") is not None:
+        area = list(_vector(f"{where}.sim_area", d["sim_area"], 6))
+        if not all(area[2 * i] < area[2 * i + 1] for i in range(3)):
+            raise UserError(f"{where}.sim_area = {area} must be [xmin, xmax, ymin, ymax, zmin, zmax] with min < max")
+        cfg.sim_area = area
+    for key in _CAMERA_KEYS & set(d):
+        value = d[key]
+        if key == "move_camera":
+            if not isinstance(value, bool) and value not in (0, 1):
+                raise UserError(f"{where}.move_camera = {value!r} must be true or false")
+            setattr(cfg.camera, key, bool(value))
+        else:
+            setattr(cfg.camera, key, _number(f"{where}.{key}", value, integer=key == "default_camera_index"))
+    bcs = d.get("boundary_conditions", [])
+    if not isinstance(bcs, list):
+        raise UserError(f"{where}.boundary_conditions must be a list")
+    for i, b in enumerate(bcs):
+        bc = _boundary_condition(f"{where}.boundary_conditions[{i}]", b)
+        if isinstance(bc, SceneTranslation):
+            cfg.scene_translation = bc
+        else:
+            cfg.boundary_conditions.append(bc)
+    return cfg
+
+
+def load_config(path: str | Path) -> SimConfig:
+    """Read and validate a JSON config file; errors name the file and the key."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"--config: file not found: {path}")
+    try:
+        d = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise UserError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    return parse_config(d, where=str(path))

@@ -1,0 +1,534 @@
+"""MLS-MPM solver in NVIDIA Warp, CPU and CUDA from the same code (paper §3.2, §4.3; Hu et al. 2018).
+
+One substep reads in the order of the algorithm:
+
+1. particle conditions (impulses, enforced velocities, tears) on particle velocities;
+2. P2G: mass, APIC momentum and the stress term −Δt·V·(4/Δx²)·τ scattered with
+   quadratic B-splines (MLS-MPM, Hu et al. 2018 eq. 16–17);
+3. grid update on the touched blocks only: v = mv/m + Δt g, damping, scene
+   Dirichlet nodes, colliders, cuboids and the bounding box;
+4. G2P: v, APIC C, x += Δt v, F ← (I + Δt C) F, then in the same pass the
+   return mapping and the Kirchhoff stress of the next substep;
+5. clear the touched grid blocks.
+
+Speed: the stress is computed in G2P where F is already in registers (no
+separate stress pass), the fixed-corotated rotation is a polar decomposition
+warm-started from the last substep (no SVD), and only 4³-node blocks that a
+particle touched are updated and cleared, not the whole n_grid³ grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+import warp as wp
+
+from decoupled_gaussian.errors import UserError
+from decoupled_gaussian.simulate import boundary as bcm
+from decoupled_gaussian.simulate.checks import (
+    CFL_SAFETY,
+    SimulationError,
+    check_finite,
+    check_inside_grid,
+    check_time_step,
+)
+from decoupled_gaussian.simulate.materials import Material, MaterialParams, update_material
+
+BLOCK = wp.constant(4)
+"""Edge of a grid block in nodes; blocks are the unit of sparse update and clearing."""
+
+ERR_OUTSIDE = wp.constant(1)
+ERR_CFL = wp.constant(2)
+ERR_NONFINITE = wp.constant(3)
+_ERR_TEXT = {
+    1: "a particle left the grid (its B-spline stencil is out of range)",
+    2: "|v|·Δt exceeded Δx (a particle moved more than one cell in one substep)",
+    3: "a non-finite position or velocity appeared",
+}
+
+
+@dataclass
+class SolverOptions:
+    """Grid and time stepping; the PhysGaussian config keys of the same names map onto these."""
+
+    n_grid: int = 64
+    """Grid nodes per axis."""
+    grid_lim: float = 1.0
+    """Edge length of the cubic domain [0, grid_lim]³ in simulation units."""
+    dt: float = 1e-4
+    """Substep Δt [s] (config key substep_dt)."""
+    gravity: tuple[float, float, float] = (0.0, 0.0, -9.8)
+    """Gravity vector in simulation space [m/s²] (config key g)."""
+    grid_v_damping_scale: float = 1.1
+    """Node velocities are multiplied by this each substep when it is < 1 (PhysGaussian semantics)."""
+    rpic_damping: float = 0.0
+    """RPIC: fraction of the non-rotational part of C removed each substep (0 = pure APIC)."""
+    cfl_safety: float = CFL_SAFETY
+    """Fraction of the elastic CFL bound Δt may use."""
+
+    @property
+    def dx(self) -> float:
+        return self.grid_lim / self.n_grid
+
+
+@dataclass
+class Particles:
+    """Particles in simulation space: the object's Gaussians plus its interior points."""
+
+    x: torch.Tensor  # [N, 3]
+    vol: torch.Tensor  # [N] particle volumes
+    material: torch.Tensor | None = None  # [N] int index into the material list (default 0)
+    object_id: torch.Tensor | None = None  # [N] int object index (default 0)
+    v: torch.Tensor | None = None  # [N, 3] initial velocity (default 0)
+    F: torch.Tensor | None = None  # [N, 3, 3] initial deformation gradient (default I)
+
+
+def estimate_particle_volumes(x: torch.Tensor, dx: float) -> torch.Tensor:  # [N]
+    """Split each occupied cell's volume Δx³ among its particles (PhysGaussian's estimate)."""
+    cell = torch.floor(x / dx).to(torch.int64)
+    _, inverse, counts = torch.unique(cell, dim=0, return_inverse=True, return_counts=True)
+    return (dx**3 / counts[inverse].to(x.dtype)).to(torch.float32)
+
+
+@wp.func
+def bspline_weights(fx: wp.vec3) -> wp.mat33:
+    """Quadratic B-spline weights, row i = node offset i, column = axis."""
+    w0 = 0.5 * wp.cw_mul(wp.vec3(1.5) - fx, wp.vec3(1.5) - fx)
+    w1 = wp.vec3(0.75) - wp.cw_mul(fx - wp.vec3(1.0), fx - wp.vec3(1.0))
+    w2 = 0.5 * wp.cw_mul(fx - wp.vec3(0.5), fx - wp.vec3(0.5))
+    return wp.mat33(w0[0], w0[1], w0[2], w1[0], w1[1], w1[2], w2[0], w2[1], w2[2])
+
+
+@wp.func
+def stencil_base(xp: wp.vec3, n: int) -> wp.vec3i:
+    """Lowest stencil node, or (-1, ·, ·) when the 3×3×3 stencil leaves the grid."""
+    b = wp.vec3i(int(wp.floor(xp[0] - 0.5)), int(wp.floor(xp[1] - 0.5)), int(wp.floor(xp[2] - 0.5)))
+    if b[0] < 0 or b[1] < 0 or b[2] < 0 or b[0] > n - 3 or b[1] > n - 3 or b[2] > n - 3:
+        return wp.vec3i(-1, 0, 0)
+    return b
+
+
+@wp.kernel
+def p2g(
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    C: wp.array(dtype=wp.mat33),
+    tau: wp.array(dtype=wp.mat33),
+    mass: wp.array(dtype=float),
+    vol: wp.array(dtype=float),
+    inv_dx: float,
+    dt: float,
+    n: int,
+    grid: wp.array3d(dtype=wp.vec4),
+    flags: wp.array3d(dtype=wp.int32),
+    err: wp.array(dtype=wp.int32),
+):
+    p = wp.tid()
+    xp = x[p] * inv_dx
+    base = stencil_base(xp, n)
+    if base[0] < 0:
+        wp.atomic_max(err, 0, ERR_OUTSIDE)
+        return
+    fx = xp - wp.vec3(float(base[0]), float(base[1]), float(base[2]))
+    w = bspline_weights(fx)
+    m = mass[p]
+    dx = 1.0 / inv_dx
+    # MLS-MPM eq. 16–17: the stress enters as an affine momentum term.
+    affine = (-dt * vol[p] * 4.0 * inv_dx * inv_dx) * tau[p] + m * C[p]
+    mv = m * v[p]
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                dpos = (wp.vec3(float(i), float(j), float(k)) - fx) * dx
+                weight = w[i, 0] * w[j, 1] * w[k, 2]
+                mom = weight * (mv + affine * dpos)
+                wp.atomic_add(grid, base[0] + i, base[1] + j, base[2] + k, wp.vec4(mom[0], mom[1], mom[2], weight * m))
+    for a in range(2):
+        for b in range(2):
+            for c in range(2):
+                flags[(base[0] + 2 * a) // BLOCK, (base[1] + 2 * b) // BLOCK, (base[2] + 2 * c) // BLOCK] = 1
+
+
+@wp.struct
+class GridParams:
+    """Everything the grid update needs besides the arrays of conditions."""
+
+    n: int
+    blocks_per_axis: int
+    dx: float
+    dt: float
+    t: float
+    gravity: wp.vec3
+    damping: float
+    padding: int
+    bbox: int  # 0 off, 1 slip, 2 sticky
+    scene: int  # 1 when a scene Dirichlet mask is given
+    scene_velocity: wp.vec3
+
+
+@wp.kernel
+def grid_update(
+    active: wp.array(dtype=wp.int32),
+    prm: GridParams,
+    grid: wp.array3d(dtype=wp.vec4),
+    scene_mask: wp.array3d(dtype=wp.uint8),
+    conds: wp.array(dtype=bcm.GridCondition),
+):
+    tid = wp.tid()
+    blk = active[tid // (BLOCK * BLOCK * BLOCK)]
+    loc = tid % (BLOCK * BLOCK * BLOCK)
+    nb = prm.blocks_per_axis
+    i = (blk // (nb * nb)) * BLOCK + loc // (BLOCK * BLOCK)
+    j = ((blk // nb) % nb) * BLOCK + (loc // BLOCK) % BLOCK
+    k = (blk % nb) * BLOCK + loc % BLOCK
+    if i >= prm.n or j >= prm.n or k >= prm.n:
+        return
+    g = grid[i, j, k]
+    m = g[3]
+    if m <= 0.0:
+        return
+    v = wp.vec3(g[0], g[1], g[2]) / m + prm.dt * prm.gravity
+    v = v * prm.damping
+    if prm.scene == 1:
+        if scene_mask[i, j, k] != wp.uint8(0):
+            v = prm.scene_velocity
+    xn = wp.vec3(float(i), float(j), float(k)) * prm.dx
+    for c in range(conds.shape[0]):
+        if prm.t >= conds[c].t0 and prm.t < conds[c].t1:
+            v = bcm.apply_grid_condition(conds[c], xn, v)
+    if prm.bbox > 0:
+        lo = prm.padding
+        hi = prm.n - prm.padding
+        idx = wp.vec3i(i, j, k)
+        for a in range(3):
+            if (idx[a] < lo and v[a] < 0.0) or (idx[a] > hi and v[a] > 0.0):
+                if prm.bbox == 2:
+                    v = wp.vec3(0.0)
+                else:
+                    v[a] = 0.0
+    grid[i, j, k] = wp.vec4(v[0], v[1], v[2], m)
+
+
+@wp.struct
+class G2PParams:
+    inv_dx: float
+    dt: float
+    t_next: float
+    n: int
+    rpic: float
+    t: float
+
+
+@wp.kernel
+def g2p(
+    prm: G2PParams,
+    grid: wp.array3d(dtype=wp.vec4),
+    materials: wp.array(dtype=MaterialParams),
+    mat: wp.array(dtype=wp.int32),
+    hold_until: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    C: wp.array(dtype=wp.mat33),
+    F: wp.array(dtype=wp.mat33),
+    tau: wp.array(dtype=wp.mat33),
+    q: wp.array(dtype=wp.quat),
+    plastic: wp.array(dtype=float),
+    damage: wp.array(dtype=float),
+    err: wp.array(dtype=wp.int32),
+):
+    p = wp.tid()
+    xp = x[p] * prm.inv_dx
+    base = stencil_base(xp, prm.n)
+    if base[0] < 0:
+        return
+    fx = xp - wp.vec3(float(base[0]), float(base[1]), float(base[2]))
+    w = bspline_weights(fx)
+    dx = 1.0 / prm.inv_dx
+    new_v = wp.vec3(0.0)
+    new_C = wp.mat33(0.0)
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                dpos = (wp.vec3(float(i), float(j), float(k)) - fx) * dx
+                weight = w[i, 0] * w[j, 1] * w[k, 2]
+                g = grid[base[0] + i, base[1] + j, base[2] + k]
+                gv = wp.vec3(g[0], g[1], g[2])
+                new_v += weight * gv
+                new_C += (4.0 * prm.inv_dx * prm.inv_dx * weight) * wp.outer(gv, dpos)
+    if prm.rpic > 0.0:
+        skew = 0.5 * (new_C - wp.transpose(new_C))
+        new_C = (1.0 - prm.rpic) * new_C + prm.rpic * skew
+    if prm.t < hold_until[p]:
+        new_v = wp.vec3(0.0)
+        new_C = wp.mat33(0.0)
+    x_new = x[p] + prm.dt * new_v
+    if wp.length(new_v) * prm.dt > dx:
+        wp.atomic_max(err, 0, ERR_CFL)
+    if not (wp.isfinite(x_new) and wp.isfinite(new_v)):
+        wp.atomic_max(err, 0, ERR_NONFINITE)
+    F_trial = (wp.identity(n=3, dtype=float) + prm.dt * new_C) * F[p]
+    u = update_material(materials[mat[p]], F_trial, q[p], plastic[p], damage[p], prm.t_next, prm.dt)
+    x[p] = x_new
+    v[p] = new_v
+    C[p] = new_C
+    F[p] = u.F
+    tau[p] = u.tau
+    q[p] = u.q
+    plastic[p] = u.plastic
+    damage[p] = u.damage
+
+
+@wp.kernel
+def init_stress(
+    materials: wp.array(dtype=MaterialParams),
+    mat: wp.array(dtype=wp.int32),
+    dt: float,
+    R0: wp.array(dtype=wp.mat33),
+    F: wp.array(dtype=wp.mat33),
+    tau: wp.array(dtype=wp.mat33),
+    q: wp.array(dtype=wp.quat),
+    plastic: wp.array(dtype=float),
+    damage: wp.array(dtype=float),
+):
+    """Stress of the initial state; the polar rotation is warm-started from an exact (SVD) one."""
+    p = wp.tid()
+    u = update_material(materials[mat[p]], F[p], wp.quat_from_matrix(R0[p]), plastic[p], damage[p], 0.0, dt)
+    F[p] = u.F
+    tau[p] = u.tau
+    q[p] = u.q
+    plastic[p] = u.plastic
+    damage[p] = u.damage
+
+
+@wp.kernel
+def clear_blocks(
+    active: wp.array(dtype=wp.int32),
+    n: int,
+    nb: int,
+    grid: wp.array3d(dtype=wp.vec4),
+    flags: wp.array3d(dtype=wp.int32),
+):
+    tid = wp.tid()
+    blk = active[tid // (BLOCK * BLOCK * BLOCK)]
+    loc = tid % (BLOCK * BLOCK * BLOCK)
+    bi = blk // (nb * nb)
+    bj = (blk // nb) % nb
+    bk = blk % nb
+    i = bi * BLOCK + loc // (BLOCK * BLOCK)
+    j = bj * BLOCK + (loc // BLOCK) % BLOCK
+    k = bk * BLOCK + loc % BLOCK
+    if loc == 0:
+        flags[bi, bj, bk] = 0
+    if i < n and j < n and k < n:
+        grid[i, j, k] = wp.vec4(0.0)
+
+
+@wp.kernel
+def mark_scene_nodes(points: wp.array(dtype=wp.vec3), inv_dx: float, n: int, mask: wp.array3d(dtype=wp.uint8)):
+    """A node is a scene node when a scene Gaussian centre is nearest to it (§4.3 Dirichlet condition)."""
+    p = wp.tid()
+    c = points[p] * inv_dx
+    i = int(wp.round(c[0]))
+    j = int(wp.round(c[1]))
+    k = int(wp.round(c[2]))
+    if i >= 0 and j >= 0 and k >= 0 and i < n and j < n and k < n:
+        mask[i, j, k] = wp.uint8(1)
+
+
+def _wp(t: torch.Tensor, dtype) -> wp.array:
+    return wp.from_torch(t, dtype=dtype)
+
+
+class MPMSolver:
+    """Owns the particle and grid buffers of one simulation and advances them by substeps.
+
+    Particle state is kept in torch tensors (``x``, ``v``, ``C``, ``F``, ``tau``,
+    ``q`` …) that the Warp kernels see as zero-copy views, so callers read the
+    state directly (Gaussian kinematics, output) without copies.
+    """
+
+    def __init__(self, particles: Particles, materials: list[Material], boundary_conditions: list,
+                 options: SolverOptions, device: str = "cpu"):
+        self.options, self.device, self.materials = options, device, list(materials)
+        self.boundary_conditions = list(boundary_conditions)
+        self.time, self.substep = 0.0, 0
+        o = options
+        dev = torch.device(device)
+        f32 = dict(dtype=torch.float32, device=dev)
+        n_p = particles.x.shape[0]
+        if n_p == 0:
+            raise UserError("simulation: no particles to simulate")
+        if o.n_grid < 8:
+            raise UserError(f"n_grid = {o.n_grid} must be >= 8")
+        for i, m in enumerate(self.materials):
+            m.validate(f"materials[{i}]")
+        for bc in self.boundary_conditions:
+            if not isinstance(bc, bcm.GRID_TYPES + bcm.PARTICLE_TYPES + (bcm.ReleaseParticlesSequentially,)):
+                raise UserError(f"boundary_conditions: unsupported condition {type(bc).__name__}")
+        self.x = particles.x.to(**f32).contiguous().clone()
+        self.vol = particles.vol.to(**f32).contiguous().clone()
+        self.mat = self._ints(particles.material, n_p, dev)
+        self.obj = self._ints(particles.object_id, n_p, dev)
+        if int(self.mat.max()) >= len(self.materials) or int(self.mat.min()) < 0:
+            raise UserError(f"particle material ids must lie in [0, {len(self.materials)}); got up to {int(self.mat.max())}")
+        self.v = (torch.zeros(n_p, 3, **f32) if particles.v is None else particles.v.to(**f32).clone()).contiguous()
+        eye = torch.eye(3, **f32).expand(n_p, 3, 3)
+        self.F = (eye.clone() if particles.F is None else particles.F.to(**f32).clone()).contiguous()
+        self.C = torch.zeros(n_p, 3, 3, **f32)
+        self.tau = torch.zeros(n_p, 3, 3, **f32)
+        self.q = torch.zeros(n_p, 4, **f32)
+        self.q[:, 3] = 1.0  # Warp quaternions are (x, y, z, w)
+        self.plastic = torch.zeros(n_p, **f32)
+        self.damage = torch.zeros(n_p, **f32)
+        density = torch.tensor([m.density for m in self.materials], **f32)
+        self.mass = (self.vol * density[self.mat.long()]).contiguous()
+        self.hold_until = torch.full((n_p,), -1.0, **f32)
+        for bc in self.boundary_conditions:
+            if isinstance(bc, bcm.ReleaseParticlesSequentially):
+                self.hold_until = torch.maximum(self.hold_until, bc.hold_until(self.x)).contiguous()
+
+        bbox = next((bc for bc in self.boundary_conditions if isinstance(bc, bcm.BoundingBox)), None)
+        self.padding = max(bbox.padding if bbox else 2, 2)
+        for name, t in (("positions", self.x), ("velocities", self.v), ("volumes", self.vol), ("F", self.F)):
+            check_finite(name, t)
+        if (self.vol <= 0).any():
+            raise UserError("particle volumes must be > 0")
+        check_inside_grid(self.x, o.n_grid, o.dx, self.padding)
+        check_time_step(o.dt, self.materials, o.dx, self.v, o.cfl_safety)
+
+        n, nb = o.n_grid, -(-o.n_grid // 4)
+        self.blocks_per_axis = nb
+        self.grid = torch.zeros(n, n, n, 4, **f32)
+        self.flags = torch.zeros(nb, nb, nb, dtype=torch.int32, device=dev)
+        self.err = torch.zeros(1, dtype=torch.int32, device=dev)
+        self.scene_mask = torch.zeros(1, 1, 1, dtype=torch.uint8, device=dev)
+        scene = next((bc for bc in self.boundary_conditions if isinstance(bc, bcm.SceneDirichlet)), None)
+        self._scene = scene
+        if scene is not None:
+            self.scene_mask = torch.zeros(n, n, n, dtype=torch.uint8, device=dev)
+            pts = scene.points.to(**f32).contiguous()
+            check_finite("scene points", pts)
+            wp.launch(mark_scene_nodes, dim=pts.shape[0], inputs=[_wp(pts, wp.vec3), 1.0 / o.dx, n,
+                                                                  _wp(self.scene_mask, wp.uint8)], device=device)
+
+        self._materials_wp = wp.array([m.to_struct() for m in self.materials], dtype=MaterialParams, device=device)
+        gconds = bcm.grid_condition_structs(self.boundary_conditions, o.dt)
+        self._gconds = wp.array(gconds, dtype=bcm.GridCondition, device=device)
+        object_mass = {-1: float(self.mass.sum())}
+        for oid in torch.unique(self.obj).tolist():
+            object_mass[oid] = float(self.mass[self.obj == oid].sum())
+        for bc in self.boundary_conditions:
+            if isinstance(bc, bcm.ObjectImpulse) and bc.object_id not in object_mass:
+                raise UserError(f"object_impulse.object_id = {bc.object_id} names no object")
+        pconds = bcm.particle_condition_structs(self.boundary_conditions, o.dt, object_mass)
+        self._pconds = wp.array(pconds, dtype=bcm.ParticleCondition, device=device)
+        self._pwindows = [(c.t0, c.t1) for c in pconds]
+
+        self._wx, self._wv = _wp(self.x, wp.vec3), _wp(self.v, wp.vec3)
+        self._wC, self._wF, self._wtau = (_wp(t, wp.mat33) for t in (self.C, self.F, self.tau))
+        self._wq = _wp(self.q, wp.quat)
+        self._wplastic, self._wdamage = _wp(self.plastic, wp.float32), _wp(self.damage, wp.float32)
+        self._wmass, self._wvol = _wp(self.mass, wp.float32), _wp(self.vol, wp.float32)
+        self._wmat, self._wobj = _wp(self.mat, wp.int32), _wp(self.obj, wp.int32)
+        self._whold = _wp(self.hold_until, wp.float32)
+        self._wgrid = wp.from_torch(self.grid, dtype=wp.vec4)
+        self._wflags, self._werr = _wp(self.flags, wp.int32), _wp(self.err, wp.int32)
+        self._wscene = _wp(self.scene_mask, wp.uint8)
+        R0 = self.rotations().contiguous()
+        wp.launch(init_stress, dim=n_p, inputs=[self._materials_wp, self._wmat, o.dt, _wp(R0, wp.mat33), self._wF, self._wtau,
+                                                self._wq, self._wplastic, self._wdamage], device=device)
+
+    @staticmethod
+    def _ints(t: torch.Tensor | None, n: int, dev: torch.device) -> torch.Tensor:
+        if t is None:
+            return torch.zeros(n, dtype=torch.int32, device=dev)
+        return t.to(device=dev, dtype=torch.int32).contiguous().clone()
+
+    def _grid_params(self) -> GridParams:
+        o = self.options
+        g = GridParams()
+        g.n, g.blocks_per_axis, g.dx, g.dt, g.t = o.n_grid, self.blocks_per_axis, o.dx, o.dt, self.time
+        g.gravity = wp.vec3(*o.gravity)
+        g.damping = o.grid_v_damping_scale if o.grid_v_damping_scale < 1.0 else 1.0
+        bbox = next((bc for bc in self.boundary_conditions if isinstance(bc, bcm.BoundingBox)), None)
+        g.padding = self.padding
+        g.bbox = 0 if bbox is None else (2 if bbox.sticky else 1)
+        s = self._scene
+        g.scene = 0 if s is None else 1
+        moving = s is not None and s.start_time <= self.time < s.end_time
+        g.scene_velocity = wp.vec3(*s.velocity) if moving else wp.vec3(0.0)
+        return g
+
+    def step(self, n_substeps: int = 1) -> None:
+        """Advance by n substeps; raises SimulationError naming the first substep that went wrong."""
+        o, dev = self.options, self.device
+        n_p = self.x.shape[0]
+        g2p_prm = G2PParams()
+        g2p_prm.inv_dx, g2p_prm.dt, g2p_prm.n, g2p_prm.rpic = 1.0 / o.dx, o.dt, o.n_grid, o.rpic_damping
+        for _ in range(n_substeps):
+            t = self.time
+            if any(t0 <= t < t1 for t0, t1 in self._pwindows):
+                wp.launch(bcm.apply_particle_conditions, dim=n_p,
+                          inputs=[self._pconds, t, o.dt, self._wx, self._wv, self._wmass, self._wobj, self._wdamage],
+                          device=dev)
+            wp.launch(p2g, dim=n_p, inputs=[self._wx, self._wv, self._wC, self._wtau, self._wmass, self._wvol,
+                                            1.0 / o.dx, o.dt, o.n_grid, self._wgrid, self._wflags, self._werr],
+                      device=dev)
+            active = torch.nonzero(self.flags.view(-1)).to(torch.int32).view(-1)
+            wactive = _wp(active, wp.int32)
+            n_nodes = active.shape[0] * 64
+            wp.launch(grid_update, dim=n_nodes, inputs=[wactive, self._grid_params(), self._wgrid, self._wscene,
+                                                        self._gconds], device=dev)
+            g2p_prm.t, g2p_prm.t_next = t, t + o.dt
+            wp.launch(g2p, dim=n_p, inputs=[g2p_prm, self._wgrid, self._materials_wp, self._wmat, self._whold,
+                                            self._wx, self._wv, self._wC, self._wF, self._wtau, self._wq,
+                                            self._wplastic, self._wdamage, self._werr], device=dev)
+            wp.launch(clear_blocks, dim=n_nodes, inputs=[wactive, o.n_grid, self.blocks_per_axis, self._wgrid,
+                                                         self._wflags], device=dev)
+            self.substep += 1
+            self.time = self.substep * o.dt
+            code = int(self.err[0])
+            if code:
+                self._raise(code)
+
+    def _raise(self, code: int) -> None:
+        o = self.options
+        vmax = float(torch.nan_to_num(self.v.norm(dim=1), nan=float("inf")).max())
+        hint = f"; max |v| = {vmax:.3g}, largest advective-stable substep_dt = {o.dx / vmax:.3g}" if vmax > 0 else ""
+        raise SimulationError(
+            f"simulation stopped at substep {self.substep} (t = {self.time:.5g} s): {_ERR_TEXT[code]}{hint}"
+        )
+
+    def rotations(self) -> torch.Tensor:  # [N, 3, 3]
+        """Rotation of each particle's polar decomposition of F (for Gaussian kinematics)."""
+        from decoupled_gaussian.simulate.kinematics import polar_rotation
+
+        return polar_rotation(self.F)
+
+
+@dataclass
+class FrameState:
+    """What `simulate` hands to `on_frame`: views of the solver state at one frame."""
+
+    index: int
+    time: float
+    solver: MPMSolver = field(repr=False)
+
+
+def simulate(particles: Particles, materials: list[Material], boundary_conditions: list, options: SolverOptions,
+             frame_dt: float, frame_num: int, on_frame: Callable[[FrameState], None] | None = None,
+             device: str = "cpu") -> MPMSolver:
+    """Run frame_num frames of frame_dt each; on_frame sees frame 0 (initial state) to frame_num."""
+    steps = round(frame_dt / options.dt)
+    if steps < 1 or abs(steps * options.dt - frame_dt) > 1e-6 * frame_dt + 1e-12:
+        raise UserError(f"frame_dt = {frame_dt} must be a whole multiple of substep_dt = {options.dt}")
+    solver = MPMSolver(particles, materials, boundary_conditions, options, device)
+    if on_frame:
+        on_frame(FrameState(0, 0.0, solver))
+    for f in range(1, frame_num + 1):
+        solver.step(steps)
+        if on_frame:
+            on_frame(FrameState(f, solver.time, solver))
+    return solver
