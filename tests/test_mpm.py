@@ -114,17 +114,18 @@ def test_stiff_jelly_rests_on_dirichlet_scene_surface():
     surface = 0.3
     floor = cube((0.1, 0.1, surface - dx / 4), (0.9, 0.9, surface + dx / 4), dx / 2)  # a sheet of scene Gaussians
     floor[:, 2] = surface
-    x = cube((0.4, 0.4, surface + 0.08), (0.6, 0.6, surface + 0.28), dx / 2)
+    x = cube((0.4, 0.4, surface + 0.05), (0.6, 0.6, surface + 0.25), dx / 2)
     mat = Material("jelly", E=2e5, nu=0.3, density=1000.0)
-    s = MPMSolver(particles(x, dx / 2), [mat], [bc.BoundingBox(), bc.SceneDirichlet(points=floor)],
-                  SolverOptions(n_grid=n, dt=dt, gravity=(0.0, 0.0, -G), rpic_damping=0.2))
+    # Damping lets the elastic bounce die out within the test's 0.8 s.
+    opt = SolverOptions(n_grid=n, dt=dt, gravity=(0.0, 0.0, -G), rpic_damping=0.5, grid_v_damping_scale=0.999)
+    s = MPMSolver(particles(x, dx / 2), [mat], [bc.BoundingBox(), bc.SceneDirichlet(points=floor)], opt)
     deepest = 1.0
-    for _ in range(25):  # 0.5 s: falls 0.08 in 0.13 s, then settles
-        s.step(50)
+    for _ in range(20):
+        s.step(100)
         deepest = min(deepest, float(s.x[:, 2].min()))
     assert deepest > surface - dx
-    assert float(s.x[:, 2].min()) < surface + 2 * dx  # it did come down onto the surface
-    assert float(s.v.norm(dim=1).max()) < 0.05  # and is at rest
+    assert float(s.x[:, 2].min()) < surface + 2 * dx  # it did come down onto the surface, not stop in the air
+    assert float(s.v.norm(dim=1).max()) < 0.02  # and is at rest
 
 
 def _sand_pile(friction_angle: float) -> tuple[float, float]:

@@ -351,6 +351,7 @@ class MPMSolver:
 
     def __init__(self, particles: Particles, materials: list[Material], boundary_conditions: list,
                  options: SolverOptions, device: str = "cpu"):
+        wp.init()  # idempotent; from_torch needs the runtime
         self.options, self.device, self.materials = options, device, list(materials)
         self.boundary_conditions = list(boundary_conditions)
         self.time, self.substep = 0.0, 0
