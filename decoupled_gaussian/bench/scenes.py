@@ -21,7 +21,7 @@ import json
 import math
 import shutil
 import xml.etree.ElementTree as ET
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -53,7 +53,7 @@ SUPPORT_ASSETS: dict[str, tuple[str, ...]] = {
 GRAVITY = (0.0, 0.0, -1.0)
 OBJECT_BACKGROUND = (0, 0, 0)  # gt_object background colour (3DGS renders on black by default)
 TIME_STEP = 1.0 / 240.0
-REST_SPEED = 1e-3  # m/s and rad/s
+REST_SPEED = 1e-3  # m/s, of the fastest point of a body
 REST_STEPS = 50
 MAX_SETTLE_STEPS = 12000  # 50 s of simulated time
 COLLISION_MARGIN = 1e-4  # metres; Bullet's default pads hulls by millimetres, a visible gap
@@ -333,8 +333,8 @@ def _layout(k: int, size: float, rng: np.random.Generator) -> np.ndarray:
 def settle_scene(config: SceneConfig) -> SettledScene:
     """Drop the objects with a random yaw onto the support and step until they are at rest.
 
-    At rest means every object's linear (m/s) and angular (rad/s) speed stayed
-    below 1e-3 for 50 consecutive steps. Close the returned scene when done.
+    At rest means no point of any object moved faster than 1e-3 m/s for 50
+    consecutive steps. Close the returned scene when done.
     """
     config.validate()
     import pybullet as p
@@ -385,11 +385,20 @@ def settle_scene(config: SceneConfig) -> SettledScene:
 
 
 def _step_until_rest(p, client: int, objects: list[PlacedObject], config: SceneConfig) -> int:
+    """Step until the fastest point of every object moved slower than 1e-3 m/s for 50 steps.
+
+    A point's speed is bounded by |v| + |w| r (r: the farthest vertex from the
+    centre of mass); using it, not |w| alone, keeps the sub-millimetre rocking
+    of a flat-bottomed hull on its contact points from counting as motion.
+    """
+    reach = [float(np.linalg.norm(o.vertices, axis=1).max()) for o in objects]
     calm = 0
     for step in range(1, MAX_SETTLE_STEPS + 1):
         p.stepSimulation(physicsClientId=client)
-        speeds = [max(np.linalg.norm(v) for v in p.getBaseVelocity(o.body, physicsClientId=client))
-                  for o in objects]
+        speeds = []
+        for o, r in zip(objects, reach):
+            lin, ang = p.getBaseVelocity(o.body, physicsClientId=client)
+            speeds.append(np.linalg.norm(lin) + np.linalg.norm(ang) * r)
         calm = calm + 1 if max(speeds) < REST_SPEED else 0
         if calm >= REST_STEPS:
             return step
@@ -470,8 +479,11 @@ def framing_distance(vertices: np.ndarray, target: np.ndarray, config: SceneConf
 def _render(p, client: int, cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """RGB ``[H, W, 3]`` uint8, z-depth ``[H, W]`` float32 metres (0 = nothing), body ids ``[H, W]`` (-1 = none)."""
     view = OPENGL_TO_OPENCV @ cam.world_to_camera
+    # TinyRenderer samples at integer window coordinates (pixel corners, y up); shifting the
+    # principal point by half a pixel puts its samples on our pixel centres (u + 0.5, v + 0.5).
+    sampled = replace(cam, cx=cam.cx - 0.5, cy=cam.cy + 0.5)
     _, _, rgba, zbuf, seg = p.getCameraImage(
-        cam.width, cam.height, view.T.reshape(-1).tolist(), opengl_projection(cam).T.reshape(-1).tolist(),
+        cam.width, cam.height, view.T.reshape(-1).tolist(), opengl_projection(sampled).T.reshape(-1).tolist(),
         renderer=p.ER_TINY_RENDERER, physicsClientId=client, **LIGHT)
     shape = (cam.height, cam.width)
     rgb = np.asarray(rgba, np.uint8).reshape(*shape, 4)[..., :3].copy()
