@@ -65,7 +65,9 @@ def make_scene(seed: int, n: int, width: int, height: int, channels: int):
     v = torch.cat([v, torch.full((n_stack,), sv, dtype=torch.float64)])
     z = torch.cat([z, 1.0 + 0.05 * torch.arange(n_stack, dtype=torch.float64)])
     sigma_px = torch.cat([sigma_px, torch.full((n_stack, 3), 3.0, dtype=torch.float64)])
-    opac = torch.cat([0.1 + 0.85 * rnd(n_rest), torch.tensor([0.975, 0.97, 0.98, 0.96], dtype=torch.float64)])
+    opac = 0.1 + 0.85 * rnd(n_rest)
+    opac[0] = 0.996  # above the 0.99 clamp near its centre, like the stack's front Gaussian
+    opac = torch.cat([opac, torch.tensor([0.995, 0.97, 0.98, 0.96], dtype=torch.float64)])
     cam = torch.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
     scales = sigma_px * z.abs()[:, None] / f
     scales[k - 6 : k, 2] = 1e-6

@@ -415,13 +415,25 @@ def _w(t: torch.Tensor, dtype=None):
     return wp.from_torch(t, dtype=dtype) if dtype is not None else wp.from_torch(t)
 
 
+def _launcher(tensor: torch.Tensor):
+    """``launch(kernel, dim, inputs)`` on the tensor's device, in torch's current CUDA
+    stream there so Warp and torch work on the shared buffers in order."""
+    wp.init()  # idempotent; Warp needs it before device queries
+    device = wp.device_from_torch(tensor.device)
+    stream = wp.stream_from_torch(torch.cuda.current_stream(tensor.device)) if tensor.is_cuda else None
+
+    def launch(kernel, dim: int, inputs: list) -> None:
+        wp.launch(kernel, dim=dim, inputs=inputs, device=device, stream=stream)
+
+    return launch
+
+
 class _RasterizeFunction(torch.autograd.Function):
     """Projection + binning + compositing, with the hand-written backward of both."""
 
     @staticmethod
     def forward(ctx, means, quats, scales, opacities, colors, means2d, background, view, width, height):
-        wp.init()  # idempotent; Warp needs it before device queries
-        device = wp.device_from_torch(means.device)
+        launch = _launcher(means)
         n, nc, npix = means.shape[0], colors.shape[1], width * height
         f32, i32 = dict(dtype=torch.float32, device=means.device), dict(dtype=torch.int32, device=means.device)
         splats = torch.empty(n, 8, **f32)
@@ -429,7 +441,7 @@ class _RasterizeFunction(torch.autograd.Function):
         radii = torch.empty(n, **i32)
         rects = torch.empty(n, 4, **i32)
         counts = torch.empty(n, **i32)
-        wp.launch(project_kernel, dim=n, device=device, inputs=[
+        launch(project_kernel, n, [
             _w(means, wp.vec3), _w(quats, wp.vec4), _w(scales, wp.vec3), _w(opacities), view,
             _w(means2d, wp.vec2), _w(splats, vec8), _w(depths), _w(radii), _w(rects, wp.vec4i), _w(counts)])
         offsets = torch.cumsum(counts, 0, dtype=torch.int32)
@@ -438,19 +450,19 @@ class _RasterizeFunction(torch.autograd.Function):
         keys = torch.empty(total, dtype=torch.int64, device=means.device)
         ids = torch.empty(total, **i32)
         if total:
-            wp.launch(emit_kernel, dim=n, device=device, inputs=[
+            launch(emit_kernel, n, [
                 _w(counts), _w(offsets), _w(rects, wp.vec4i), _w(depths.view(torch.int32)), view.tiles_x,
                 _w(keys), _w(ids)])
             keys, order = torch.sort(keys)
             ids = ids[order]
-            wp.launch(tile_ranges_kernel, dim=total, device=device, inputs=[_w(keys), _w(ranges)])
+            launch(tile_ranges_kernel, total, [_w(keys), _w(ranges)])
         image = torch.empty(npix, nc, **f32)
         alpha = torch.empty(npix, **f32)
         depth = torch.empty(npix, **f32)
         final_t = torch.empty(npix, **f32)
         last_ids = torch.empty(npix, **i32)
         n_touched = torch.empty(npix, **i32)
-        wp.launch(raster_forward_kernel, dim=npix, device=device, inputs=[
+        launch(raster_forward_kernel, npix, [
             _w(ranges), _w(ids), _w(splats, vec8), _w(colors), _w(background), width, view.tiles_x,
             _w(image), _w(alpha), _w(depth), _w(final_t), _w(last_ids), _w(n_touched)])
         ctx.view, ctx.width = view, width
@@ -463,7 +475,7 @@ class _RasterizeFunction(torch.autograd.Function):
     def backward(ctx, g_image, g_alpha, g_depth, _g_radii, _g_touched):
         means, quats, scales, colors, background, splats, radii, ranges, ids, final_t, last_ids = ctx.saved_tensors
         view, width = ctx.view, ctx.width
-        device = wp.device_from_torch(means.device)
+        launch = _launcher(means)
         n, nc, npix = means.shape[0], colors.shape[1], final_t.shape[0]
         f32 = dict(dtype=torch.float32, device=means.device)
         g_means2d = torch.zeros(n, 2, **f32)
@@ -472,7 +484,7 @@ class _RasterizeFunction(torch.autograd.Function):
         g_colors = torch.zeros(n, nc, **f32)
         g_z = torch.zeros(n, **f32)
         rest = torch.empty(npix, nc, **f32)
-        wp.launch(raster_backward_kernel, dim=npix, device=device, inputs=[
+        launch(raster_backward_kernel, npix, [
             _w(ranges), _w(ids), _w(splats, vec8), _w(colors), _w(background), width, view.tiles_x,
             _w(final_t), _w(last_ids), _w(g_image.reshape(npix, nc).contiguous()),
             _w(g_alpha.reshape(npix).contiguous()), _w(g_depth.reshape(npix).contiguous()), _w(rest),
@@ -480,7 +492,7 @@ class _RasterizeFunction(torch.autograd.Function):
         g_means = torch.empty(n, 3, **f32)
         g_quats = torch.empty(n, 4, **f32)
         g_scales = torch.empty(n, 3, **f32)
-        wp.launch(project_backward_kernel, dim=n, device=device, inputs=[
+        launch(project_backward_kernel, n, [
             _w(means, wp.vec3), _w(quats, wp.vec4), _w(scales, wp.vec3), view, _w(radii), _w(splats, vec8),
             _w(g_means2d, wp.vec2), _w(g_conics, wp.vec3), _w(g_z), _w(g_means, wp.vec3), _w(g_quats, wp.vec4),
             _w(g_scales, wp.vec3)])
