@@ -76,7 +76,9 @@ def _run_demo(args) -> int:
 
 
 # Stage modules that register their own subcommands via ``add_parser(subparsers)``.
-SUBCOMMAND_MODULES: list[str] = []
+SUBCOMMAND_MODULES: list[str] = [
+    "decoupled_gaussian.bench.scene_cli",
+]
 
 
 def build_parser() -> argparse.ArgumentParser:
