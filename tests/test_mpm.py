@@ -58,8 +58,8 @@ def test_warp_matches_numpy_reference(model):
         rx, rv, rC, rF = reference.substep(rx, rv, rC, rF, vol, mat.density, mu, lam, n, dx, dt, (0, 0, -G),
                                            padding=3, model=model)
     assert np.abs(rx - rx.mean(0)).max() > 0.1  # the test exercises a real deformation, not a tiny cube
-    np.testing.assert_allclose(s.x.double().numpy(), rx, atol=1e-5, rtol=0)
-    np.testing.assert_allclose(s.F.double().numpy(), rF, atol=1e-4, rtol=0)
+    np.testing.assert_allclose(s.in_input_order(s.x).double().numpy(), rx, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(s.in_input_order(s.F).double().numpy(), rF, atol=1e-4, rtol=0)
 
 
 def test_elastic_stress_matches_reference_and_vanishes_under_rotation():
@@ -74,7 +74,7 @@ def test_elastic_stress_matches_reference_and_vanishes_under_rotation():
         opt = SolverOptions(n_grid=16, dt=1e-5)
         s = MPMSolver(particles(x, 0.01, F=F), [mat], [], opt)
         expected = reference.kirchhoff(model, F.double().numpy(), mu, lam)
-        np.testing.assert_allclose(s.tau.double().numpy(), expected, rtol=2e-4, atol=2e-4 * mu)
+        np.testing.assert_allclose(s.in_input_order(s.tau).double().numpy(), expected, rtol=2e-4, atol=2e-4 * mu)
         s_rot = MPMSolver(particles(x, 0.01, F=R), [mat], [], opt)
         # A pure rotation stores no elastic energy: every model's stress is zero (relative to μ).
         assert s_rot.tau.abs().max() < 1e-5 * mu, model

@@ -216,7 +216,7 @@ def polar_rotation(A: wp.mat33, q: wp.quat) -> wp.quat:
         omega = wp.cross(Rt[0], At[0]) + wp.cross(Rt[1], At[1]) + wp.cross(Rt[2], At[2])
         omega = omega / (wp.abs(wp.dot(Rt[0], At[0]) + wp.dot(Rt[1], At[1]) + wp.dot(Rt[2], At[2])) + 1.0e-9)
         w = wp.length(omega)
-        if w < 1.0e-7:
+        if w < 1.0e-6:
             break
         q = wp.normalize(wp.quat_from_axis_angle(omega / w, w) * q)
     return q

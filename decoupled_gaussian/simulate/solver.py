@@ -67,6 +67,8 @@ class SolverOptions:
     """RPIC: fraction of the non-rotational part of C removed each substep (0 = pure APIC)."""
     cfl_safety: float = CFL_SAFETY
     """Fraction of the elastic CFL bound Δt may use."""
+    sort_every: int = 100
+    """Reorder particles by grid block every this many substeps (memory locality; 0 = only at start)."""
 
     @property
     def dx(self) -> float:
@@ -175,7 +177,9 @@ def grid_update(
     grid: wp.array3d(dtype=wp.vec4),
     scene_mask: wp.array3d(dtype=wp.uint8),
     conds: wp.array(dtype=bcm.GridCondition),
+    grid_v: wp.array3d(dtype=wp.vec3),
 ):
+    """Node velocities into grid_v; the momentum grid is zeroed on the way (it is clear for the next P2G)."""
     tid = wp.tid()
     blk = active[tid // (BLOCK * BLOCK * BLOCK)]
     loc = tid % (BLOCK * BLOCK * BLOCK)
@@ -188,7 +192,9 @@ def grid_update(
     g = grid[i, j, k]
     m = g[3]
     if m <= 0.0:
+        grid_v[i, j, k] = wp.vec3(0.0)
         return
+    grid[i, j, k] = wp.vec4(0.0)
     v = wp.vec3(g[0], g[1], g[2]) / m + prm.dt * prm.gravity
     v = v * prm.damping
     if prm.scene == 1:
@@ -208,7 +214,7 @@ def grid_update(
                     v = wp.vec3(0.0)
                 else:
                     v[a] = 0.0
-    grid[i, j, k] = wp.vec4(v[0], v[1], v[2], m)
+    grid_v[i, j, k] = v
 
 
 @wp.struct
@@ -224,7 +230,7 @@ class G2PParams:
 @wp.kernel
 def g2p(
     prm: G2PParams,
-    grid: wp.array3d(dtype=wp.vec4),
+    grid_v: wp.array3d(dtype=wp.vec3),
     materials: wp.array(dtype=MaterialParams),
     mat: wp.array(dtype=wp.int32),
     hold_until: wp.array(dtype=float),
@@ -253,8 +259,7 @@ def g2p(
             for k in range(3):
                 dpos = (wp.vec3(float(i), float(j), float(k)) - fx) * dx
                 weight = w[i, 0] * w[j, 1] * w[k, 2]
-                g = grid[base[0] + i, base[1] + j, base[2] + k]
-                gv = wp.vec3(g[0], g[1], g[2])
+                gv = grid_v[base[0] + i, base[1] + j, base[2] + k]
                 new_v += weight * gv
                 new_C += (4.0 * prm.inv_dx * prm.inv_dx * weight) * wp.outer(gv, dpos)
     if prm.rpic > 0.0:
@@ -300,29 +305,6 @@ def init_stress(
     q[p] = u.q
     plastic[p] = u.plastic
     damage[p] = u.damage
-
-
-@wp.kernel
-def clear_blocks(
-    active: wp.array(dtype=wp.int32),
-    n: int,
-    nb: int,
-    grid: wp.array3d(dtype=wp.vec4),
-    flags: wp.array3d(dtype=wp.int32),
-):
-    tid = wp.tid()
-    blk = active[tid // (BLOCK * BLOCK * BLOCK)]
-    loc = tid % (BLOCK * BLOCK * BLOCK)
-    bi = blk // (nb * nb)
-    bj = (blk // nb) % nb
-    bk = blk % nb
-    i = bi * BLOCK + loc // (BLOCK * BLOCK)
-    j = bj * BLOCK + (loc // BLOCK) % BLOCK
-    k = bk * BLOCK + loc % BLOCK
-    if loc == 0:
-        flags[bi, bj, bk] = 0
-    if i < n and j < n and k < n:
-        grid[i, j, k] = wp.vec4(0.0)
 
 
 @wp.kernel
@@ -402,6 +384,7 @@ class MPMSolver:
         n, nb = o.n_grid, -(-o.n_grid // 4)
         self.blocks_per_axis = nb
         self.grid = torch.zeros(n, n, n, 4, **f32)
+        self.grid_v = torch.zeros(n, n, n, 3, **f32)
         self.flags = torch.zeros(nb, nb, nb, dtype=torch.int32, device=dev)
         self.err = torch.zeros(1, dtype=torch.int32, device=dev)
         self.scene_mask = torch.zeros(1, 1, 1, dtype=torch.uint8, device=dev)
@@ -435,8 +418,11 @@ class MPMSolver:
         self._wmat, self._wobj = _wp(self.mat, wp.int32), _wp(self.obj, wp.int32)
         self._whold = _wp(self.hold_until, wp.float32)
         self._wgrid = wp.from_torch(self.grid, dtype=wp.vec4)
+        self._wgrid_v = wp.from_torch(self.grid_v, dtype=wp.vec3)
         self._wflags, self._werr = _wp(self.flags, wp.int32), _wp(self.err, wp.int32)
         self._wscene = _wp(self.scene_mask, wp.uint8)
+        self.order = torch.arange(n_p, device=dev)
+        self._sort()
         R0 = self.rotations().contiguous()
         wp.launch(init_stress, dim=n_p, inputs=[self._materials_wp, self._wmat, o.dt, _wp(R0, wp.mat33), self._wF, self._wtau,
                                                 self._wq, self._wplastic, self._wdamage], device=device)
@@ -477,22 +463,45 @@ class MPMSolver:
             wp.launch(p2g, dim=n_p, inputs=[self._wx, self._wv, self._wC, self._wtau, self._wmass, self._wvol,
                                             1.0 / o.dx, o.dt, o.n_grid, self._wgrid, self._wflags, self._werr],
                       device=dev)
-            active = torch.nonzero(self.flags.view(-1)).to(torch.int32).view(-1)
-            wactive = _wp(active, wp.int32)
-            n_nodes = active.shape[0] * 64
-            wp.launch(grid_update, dim=n_nodes, inputs=[wactive, self._grid_params(), self._wgrid, self._wscene,
-                                                        self._gconds], device=dev)
+            active = torch.nonzero(self.flags.view(-1)).view(-1)
+            wp.launch(grid_update, dim=active.shape[0] * 64,
+                      inputs=[_wp(active.to(torch.int32), wp.int32), self._grid_params(), self._wgrid, self._wscene,
+                              self._gconds, self._wgrid_v], device=dev)
+            self.flags.view(-1)[active] = 0
             g2p_prm.t, g2p_prm.t_next = t, t + o.dt
-            wp.launch(g2p, dim=n_p, inputs=[g2p_prm, self._wgrid, self._materials_wp, self._wmat, self._whold,
+            wp.launch(g2p, dim=n_p, inputs=[g2p_prm, self._wgrid_v, self._materials_wp, self._wmat, self._whold,
                                             self._wx, self._wv, self._wC, self._wF, self._wtau, self._wq,
                                             self._wplastic, self._wdamage, self._werr], device=dev)
-            wp.launch(clear_blocks, dim=n_nodes, inputs=[wactive, o.n_grid, self.blocks_per_axis, self._wgrid,
-                                                         self._wflags], device=dev)
             self.substep += 1
             self.time = self.substep * o.dt
+            if o.sort_every and self.substep % o.sort_every == 0:
+                self._sort()
             code = int(self.err[0])
             if code:
                 self._raise(code)
+
+    def _per_particle(self) -> list[torch.Tensor]:
+        return [self.x, self.v, self.C, self.F, self.tau, self.q, self.plastic, self.damage, self.mass, self.vol,
+                self.mat, self.obj, self.hold_until, self.order]
+
+    def _sort(self) -> None:
+        """Permute all particle arrays in place into grid-block order, so P2G/G2P touch memory in sequence.
+
+        `order` keeps each slot's index in the input; `in_input_order` undoes the permutation.
+        """
+        nb = self.blocks_per_axis
+        c = torch.clamp((self.x / self.options.dx).long(), 0, self.options.n_grid - 1)
+        b, loc = c // 4, c % 4
+        key = (((b[:, 0] * nb + b[:, 1]) * nb + b[:, 2]) * 4 + loc[:, 0]) * 16 + loc[:, 1] * 4 + loc[:, 2]
+        perm = torch.argsort(key)
+        for t in self._per_particle():
+            t.copy_(t[perm])
+
+    def in_input_order(self, t: torch.Tensor) -> torch.Tensor:
+        """A per-particle tensor of this solver reordered to the order the particles were given in."""
+        out = torch.empty_like(t)
+        out[self.order] = t
+        return out
 
     def _raise(self, code: int) -> None:
         o = self.options
