@@ -81,8 +81,15 @@ def check_views(root: Path, scene_root: Path, with_support: bool) -> list[float]
             ious.append(iou(mask == lab, ref == lab))
         both = (mask > 0) & (ref > 0)
         assert both.sum() > 50, f"view {cam.name}: the objects are barely visible"
-        rel = np.abs(depth[both] - t_hit[both]) / t_hit[both]
-        assert rel.max() < 0.01, f"view {cam.name}: depth off by {rel.max():.2%}"
+        t_hit = np.nan_to_num(t_hit, posinf=0.0)  # misses are inf
+        rel = np.abs(depth - t_hit) / np.maximum(t_hit, 1e-9)
+        # A pixel centre on an occluding edge may fall either side of it in either renderer:
+        # every pixel whose 4 neighbours have a continuous depth agrees, and nearly all others.
+        smooth = both.copy()
+        for shift in ((0, 1), (0, -1), (1, 1), (1, -1)):
+            smooth &= np.abs(np.roll(t_hit, shift[1], shift[0]) - t_hit) < 0.02 * t_hit
+        assert rel[smooth].max() < 0.01, f"view {cam.name}: depth off by {rel[smooth].max():.2%}"
+        assert (rel[both] < 0.01).mean() > 0.995, f"view {cam.name}: depth off on edges"
     return ious
 
 
@@ -252,3 +259,16 @@ def test_cli_refuses_non_empty_folder_and_overwrites_a_scene(tmp_path, duck_scen
     assert args.func(args) == 0
     assert sorted(p.name for p in (out / "images").iterdir()) == ["0000.png", "0001.png"]
     assert json.loads((out / "gt_geometry" / "meta.json").read_text())["objects"][0]["name"] == "bunny"
+
+
+def test_object_from_an_obj_path_is_scaled_and_rests(tmp_path):
+    corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 2) for z in (0, 0.5)], float)  # a 1 x 2 x 0.5 box
+    quads = [(1, 2, 4, 3), (5, 7, 8, 6), (1, 5, 6, 2), (3, 4, 8, 7), (1, 3, 7, 5), (2, 6, 8, 4)]
+    path = tmp_path / "box.obj"
+    path.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in corners) + "".join(f"f {a} {b} {c} {d}\n" for a, b, c, d in quads))
+    scene = settle_scene(SceneConfig(objects=(str(path),), support="plane", object_scale=0.5))
+    scene.close()
+    wv = scene.objects[0].world_vertices
+    # Longest side 0.2 m x 0.5; it lies flat, so it is 0.025 m high and touches the ground.
+    np.testing.assert_allclose(np.sort(np.linalg.norm(wv[[0, 1, 2, 4]] - wv[0], axis=1))[1:], [0.025, 0.05, 0.1], rtol=1e-6)
+    assert abs(np.ptp(wv[:, 2]) - 0.025) < 1e-3 and abs(wv[:, 2].min()) < 0.01 * 0.025 + 1e-4

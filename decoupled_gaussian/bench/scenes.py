@@ -277,19 +277,29 @@ def _add_body(p, client: int, part: MeshPart, scale: np.ndarray, rotation: np.nd
     if part.rgba is not None:
         vis_kw["rgbaColor"] = list(part.rgba)
     col_kw = dict(pose, collisionFramePosition=offset.tolist(), collisionFrameOrientation=_quat_xyzw(rotation))
-    vis = p.createVisualShape(p.GEOM_MESH, fileName=str(part.path), **vis_kw)
-    if mass == 0 and np.ptp(part.vertices_faces()[0][:, 2]) == 0:
-        # A flat ground: Bullet's exact plane, since 200 m triangles make resting bodies jitter.
-        col = p.createCollisionShape(p.GEOM_PLANE, planeNormal=[0, 0, 1], physicsClientId=client,
-                                     collisionFramePosition=[0, 0, float(part.vertices_faces()[0][0, 2])])
-    else:
-        flags = p.GEOM_FORCE_CONCAVE_TRIMESH if mass == 0 else 0
-        col = p.createCollisionShape(p.GEOM_MESH, fileName=str(part.path), flags=flags, **col_kw)
+    flat_z = _flat_height(part) if mass == 0 else None
+    try:
+        vis = p.createVisualShape(p.GEOM_MESH, fileName=str(part.path), **vis_kw)
+        if flat_z is not None:
+            # A flat ground: Bullet's exact plane, since 200 m triangles make resting bodies jitter.
+            col = p.createCollisionShape(p.GEOM_PLANE, planeNormal=[0, 0, 1], collisionFramePosition=[0, 0, flat_z],
+                                         physicsClientId=client)
+        else:
+            flags = p.GEOM_FORCE_CONCAVE_TRIMESH if mass == 0 else 0
+            col = p.createCollisionShape(p.GEOM_MESH, fileName=str(part.path), flags=flags, **col_kw)
+    except p.error as e:
+        raise UserError(f"{part.path}: PyBullet could not load this mesh ({e})") from None
     if vis < 0 or col < 0:
         raise UserError(f"{part.path}: PyBullet could not load this mesh")
     body = p.createMultiBody(mass, col, vis, physicsClientId=client)
     p.changeDynamics(body, -1, collisionMargin=COLLISION_MARGIN, physicsClientId=client)
     return body
+
+
+def _flat_height(part: MeshPart) -> float | None:
+    """The height of a horizontal flat mesh (the ground), else None."""
+    z = part.vertices_faces()[0][:, 2]
+    return float(z[0]) if np.ptp(z) == 0 else None
 
 
 def _build_support(p, client: int, support: str) -> tuple[list[int], np.ndarray, np.ndarray]:
