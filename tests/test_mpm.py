@@ -130,14 +130,14 @@ def test_stiff_jelly_rests_on_dirichlet_scene_surface():
 
 def _sand_pile(friction_angle: float) -> tuple[float, float]:
     """Collapse a square sand column; return (slope angle of the pile in degrees, runout radius)."""
-    n, dx, dt = 32, 1 / 32, 5e-4
+    n, dx, dt = 32, 1 / 32, 1e-3
     floor = 4 * dx
     x = cube((0.42, 0.42, floor), (0.58, 0.58, floor + 0.3), dx / 2)
     sand = Material("sand", E=1e5, nu=0.3, density=1000.0, friction_angle=friction_angle)
     s = MPMSolver(particles(x, dx / 2), [sand],
                   [bc.BoundingBox(), bc.PlaneCollider(point=(0, 0, floor), normal=(0, 0, 1), surface="sticky")],
                   SolverOptions(n_grid=n, dt=dt, gravity=(0.0, 0.0, -G)))
-    s.step(1600)  # 0.8 s
+    s.step(800)  # 0.8 s
     assert float(s.v.norm(dim=1).max()) < 0.2
     r = (s.x[:, :2] - 0.5).norm(dim=1).double().numpy()
     h = s.x[:, 2].double().numpy() - floor

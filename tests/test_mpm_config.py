@@ -1,0 +1,177 @@
+"""Simulation config parsing, Gaussian kinematics and plastic return mappings (issue 11)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from decoupled_gaussian.errors import UserError
+from decoupled_gaussian.sh import eval_sh
+from decoupled_gaussian.simulate import boundary as bc
+from decoupled_gaussian.simulate.config import load_config, parse_config
+from decoupled_gaussian.simulate.kinematics import deform_gaussians, polar_rotation
+from decoupled_gaussian.simulate.materials import Material, lame
+from decoupled_gaussian.simulate.solver import MPMSolver, Particles, SolverOptions, simulate
+
+PHYSGAUSSIAN_STYLE = {
+    "material": "jelly", "E": 2e6, "nu": 0.4, "density": 200, "g": [0.0, 0.0, -4.0],
+    "n_grid": 50, "grid_lim": 2.0, "substep_dt": 1e-4, "frame_dt": 4e-2, "frame_num": 125,
+    "grid_v_damping_scale": 0.9999, "rpic_damping": 0.0, "opacity_threshold": 0.02,
+    "sim_area": [-1, 1, -1, 1, -1, 1],
+    "boundary_conditions": [
+        {"type": "bounding_box"},
+        {"type": "cuboid", "point": [1, 1, 1], "size": [0.1, 0.1, 0.1], "velocity": [0, 0, 0],
+         "start_time": 0, "end_time": 1e3},
+        {"type": "particle_impulse", "force": [0, 0, 1], "point": [1, 1, 1], "size": [1, 1, 1], "num_dt": 10,
+         "start_time": 0},
+        {"type": "enforce_particle_translation", "point": [1, 1, 1], "size": [0.1, 0.1, 0.1],
+         "velocity": [0, 0, 1], "start_time": 0, "end_time": 0.1},
+        {"type": "enforce_particle_velocity_rotation", "point": [1, 1, 1], "normal": [0, 0, 1],
+         "half_height_and_radius": [0.1, 0.2], "rotation_scale": 1.0, "translation_scale": 0.0,
+         "start_time": 0, "end_time": 1},
+        {"type": "surface_collider", "point": [1, 1, 0.3], "normal": [0, 0, 1], "surface": "sticky",
+         "friction": 0.0, "start_time": 0, "end_time": 1e3},
+        {"type": "release_particles_sequentially", "normal": [0, 0, 1], "start_position": 0.5,
+         "end_position": 1.5, "num_layers": 10, "start_time": 0, "end_time": 1},
+        {"type": "object_impulse", "force": [1, 0, 0], "num_dt": 5, "start_time": 0.1},
+        {"type": "enforce_scene_translation", "velocity": [0.1, 0, 0], "start_time": 0, "end_time": 0.5},
+        {"type": "tear_object", "point": [1, 1, 1], "normal": [1, 0, 0], "width": 0.02, "start_time": 0.2},
+    ],
+    "default_camera_index": 0, "init_azimuthm": 30, "init_elevation": 10, "init_radius": 3,
+    "move_camera": True, "delta_a": 1, "delta_e": 0, "delta_r": 0,
+}
+
+
+def test_physgaussian_config_is_accepted(tmp_path):
+    path = tmp_path / "sim.json"
+    path.write_text(json.dumps(PHYSGAUSSIAN_STYLE))
+    cfg = load_config(path)
+    assert cfg.materials[0].model == "fixed_corotated" and cfg.materials[0].E == 2e6
+    assert cfg.options.n_grid == 50 and cfg.options.grid_lim == 2.0 and cfg.options.gravity == (0.0, 0.0, -4.0)
+    assert cfg.frame_num == 125 and cfg.camera.move_camera and cfg.camera.init_azimuthm == 30
+    kinds = [type(b) for b in cfg.boundary_conditions]
+    assert kinds == [bc.BoundingBox, bc.Cuboid, bc.ParticleImpulse, bc.EnforceParticleTranslation,
+                     bc.EnforceParticleRotation, bc.PlaneCollider, bc.ReleaseParticlesSequentially,
+                     bc.ObjectImpulse, bc.TearObject]
+    assert cfg.scene_translation.velocity == (0.1, 0.0, 0.0)
+    scene = cfg.grid_conditions_with_scene(torch.zeros(4, 3))[-1]
+    assert isinstance(scene, bc.SceneDirichlet) and scene.end_time == 0.5
+
+
+def test_per_object_materials_and_melting():
+    d = {"material": "jelly", "E": 1e5, "nu": 0.3, "density": 500,
+         "materials": [{}, {"material": "plasticine", "yield_stress": 2e3,
+                            "melting": {"start_time": 0.5, "end_time": 1.0, "E_end": 1e4, "yield_stress_end": 10}}]}
+    cfg = parse_config(d)
+    a, b = cfg.materials
+    assert a.model == "fixed_corotated" and b.model == "von_mises"
+    assert b.E == 1e5 and b.density == 500 and b.melting.E_end == 1e4  # inherited, then overridden
+
+
+@pytest.mark.parametrize("patch, key", [
+    ({"E_modulus": 1}, "E_modulus"),
+    ({"nu": 0.5}, "nu"),
+    ({"nu": -0.1}, "nu"),
+    ({"E": 0}, "E"),
+    ({"density": "heavy"}, "density"),
+    ({"material": "lava"}, "material"),
+    ({"n_grid": 4}, "n_grid"),
+    ({"frame_dt": 1.5e-4}, "frame_dt"),
+    ({"g": [0, -9.8]}, "g"),
+    ({"boundary_conditions": [{"type": "surface_collider", "point": [0, 0, 0]}]}, "normal"),
+    ({"boundary_conditions": [{"type": "bounding_box", "colour": 1}]}, "colour"),
+    ({"boundary_conditions": [{"type": "vortex"}]}, "type"),
+    ({"boundary_conditions": [{"type": "particle_impulse", "force": [0, 0, 1], "point": [1, 1, 1],
+                               "size": [1, 1, 1], "num_dt": 0}]}, "num_dt"),
+    ({"materials": [{"nu": 0.7}]}, "materials[0].nu"),
+])
+def test_bad_config_names_the_key(patch, key):
+    with pytest.raises(UserError, match=key.replace("[", r"\[").replace("]", r"\]")):
+        parse_config({**PHYSGAUSSIAN_STYLE, **patch})
+
+
+def test_config_file_errors_name_the_file(tmp_path):
+    with pytest.raises(UserError, match="not found"):
+        load_config(tmp_path / "missing.json")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{nope")
+    with pytest.raises(UserError, match="bad.json"):
+        load_config(bad)
+
+
+def test_kinematics_covariance_and_sh_follow_f():
+    gen = torch.Generator().manual_seed(0)
+    n = 32
+    A = torch.randn(n, 3, 3, generator=gen, dtype=torch.float64)
+    Q, _ = torch.linalg.qr(A)
+    Q = Q * torch.det(Q)[:, None, None]  # proper rotations
+    S = torch.eye(3, dtype=torch.float64) + 0.2 * torch.diag_embed(torch.rand(n, 3, generator=gen, dtype=torch.float64))
+    F = (Q @ S).float()  # polar decomposition F = R S with R = Q
+    L = torch.randn(n, 3, 3, generator=gen)
+    cov0 = L @ L.transpose(1, 2) + 0.1 * torch.eye(3)
+    sh0 = torch.randn(n, 16, 3, generator=gen)
+    x = torch.rand(n, 3, generator=gen)
+    means, cov, sh = deform_gaussians(x, F, cov0, sh0)
+    torch.testing.assert_close(polar_rotation(F), Q.float(), atol=1e-5, rtol=0)
+    torch.testing.assert_close(cov, F @ cov0 @ F.transpose(1, 2))
+    assert torch.equal(means, x)
+    d = torch.nn.functional.normalize(torch.randn(n, 3, generator=gen), dim=1)
+    # The rotated SH seen from the rotated direction equals the original SH from the original direction.
+    rd = (Q.float() @ d[:, :, None])[:, :, 0]
+    torch.testing.assert_close(eval_sh(sh, rd), eval_sh(sh0, d), atol=1e-4, rtol=1e-4)
+
+
+def _stress_after_projection(material: Material, F: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    x = torch.full((F.shape[0], 3), 0.5)
+    s = MPMSolver(Particles(x=x, vol=torch.full((F.shape[0],), 1e-6), F=F), [material], [],
+                  SolverOptions(n_grid=16, dt=1e-6))
+    return s.in_input_order(s.tau).double(), s.in_input_order(s.F).double()
+
+
+def test_von_mises_return_mapping_caps_deviatoric_stress_at_yield():
+    gen = torch.Generator().manual_seed(2)
+    F = torch.eye(3) + 0.3 * torch.randn(64, 3, 3, generator=gen)
+    F = F * torch.sign(torch.det(F))[:, None, None]
+    mat = Material("metal", E=1e6, nu=0.3, density=1000.0, yield_stress=5e3)
+    tau, Fp = _stress_after_projection(mat, F)
+    dev = tau - tau.diagonal(dim1=1, dim2=2).mean(1)[:, None, None] * torch.eye(3, dtype=torch.float64)
+    np.testing.assert_allclose(dev.norm(dim=(1, 2)).numpy(), 5e3, rtol=1e-3)  # strained far beyond yield
+    # Volume is untouched by von Mises plasticity.
+    np.testing.assert_allclose(torch.det(Fp).numpy(), torch.det(F.double()).numpy(), rtol=1e-4)
+
+
+def test_drucker_prager_return_mapping_lies_in_the_cone():
+    gen = torch.Generator().manual_seed(3)
+    F = torch.eye(3) + 0.2 * torch.randn(64, 3, 3, generator=gen)
+    F = F * torch.sign(torch.det(F))[:, None, None]
+    mat = Material("sand", E=1e5, nu=0.3, density=1000.0, friction_angle=30.0)
+    _, Fp = _stress_after_projection(mat, F)
+    sig = torch.linalg.svdvals(Fp)
+    eps = torch.log(sig)
+    tr = eps.sum(1)
+    dev = (eps - tr[:, None] / 3).norm(dim=1)
+    mu, lam = lame(mat.E, mat.nu)
+    s = np.sin(np.radians(30.0))
+    alpha = np.sqrt(2 / 3) * 2 * s / (3 - s)
+    expanding = tr >= 0
+    assert expanding.any() and (~expanding).any()
+    assert torch.allclose(sig[expanding], torch.ones_like(sig[expanding]), atol=1e-4)  # stress-free when pulled apart
+    yield_fn = dev + (3 * lam + 2 * mu) / (2 * mu) * tr * alpha
+    assert (yield_fn[~expanding] < 1e-4).all()
+
+
+def test_simulate_reports_frames_and_enforced_translation_moves_object():
+    x = 0.45 + 0.1 * torch.rand(300, 3, generator=torch.Generator().manual_seed(4))
+    p = Particles(x=x, vol=torch.full((300,), 1e-6 / 3))
+    u = (0.5, 0.0, 0.0)
+    bcs = [bc.EnforceParticleTranslation(point=(0.5, 0.5, 0.5), size=(1, 1, 1), velocity=u, start_time=0.0, end_time=1.0)]
+    seen = []
+    solver = simulate(p, [Material("jelly", E=1e4, nu=0.3, density=100.0)], bcs,
+                      SolverOptions(n_grid=16, dt=1e-3, gravity=(0.0, 0.0, 0.0)), frame_dt=0.01, frame_num=4,
+                      on_frame=lambda f: seen.append((f.index, round(f.time, 6), float(f.solver.x[:, 0].mean()))))
+    assert [s[:2] for s in seen] == [(0, 0.0), (1, 0.01), (2, 0.02), (3, 0.03), (4, 0.04)]
+    np.testing.assert_allclose(seen[-1][2] - seen[0][2], 0.5 * 0.04, rtol=1e-3)
+    assert solver.substep == 40
