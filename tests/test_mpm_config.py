@@ -175,3 +175,26 @@ def test_simulate_reports_frames_and_enforced_translation_moves_object():
     assert [s[:2] for s in seen] == [(0, 0.0), (1, 0.01), (2, 0.02), (3, 0.03), (4, 0.04)]
     np.testing.assert_allclose(seen[-1][2] - seen[0][2], 0.5 * 0.04, rtol=1e-3)
     assert solver.substep == 40
+
+
+def test_sim_space_aligns_gravity_and_fits_the_object_with_fall_space():
+    from decoupled_gaussian.simulate.checks import check_inside_grid
+    from decoupled_gaussian.simulate.setup import derive_sim_space
+
+    gen = torch.Generator().manual_seed(5)
+    up = torch.tensor([0.3, -0.5, 0.8])
+    pts = torch.randn(500, 3, generator=gen) * torch.tensor([0.2, 0.1, 0.3]) + torch.tensor([2.0, -1.0, 0.5])
+    space = derive_sim_space(pts, up, grid_lim=1.0, n_grid=32, padding=3)
+    sim = space.to_sim(pts)
+    check_inside_grid(sim, 32, 1 / 32, 3)  # raises if any point is outside the walls
+    # Up maps to +z: heights along the world normal become sim z (up to the common scale).
+    h_world = pts @ torch.nn.functional.normalize(up, dim=0)
+    torch.testing.assert_close(sim[:, 2] - sim[:, 2].mean(), space.scale * (h_world - h_world.mean()), atol=1e-5, rtol=0)
+    # There is room below the object to fall into (at least one object height).
+    assert float(sim[:, 2].min()) - 4 / 32 >= 0.99 * float(sim[:, 2].max() - sim[:, 2].min())
+    torch.testing.assert_close(space.to_world(sim), pts, atol=1e-5, rtol=0)
+    L = torch.randn(500, 3, 3, generator=gen)
+    cov = L @ L.transpose(1, 2)
+    torch.testing.assert_close(space.covariance_to_world(space.covariance_to_sim(cov)), cov, atol=1e-4, rtol=1e-4)
+    sh = torch.randn(500, 9, 3, generator=gen)
+    torch.testing.assert_close(space.sh_to_world(space.sh_to_sim(sh)), sh, atol=1e-4, rtol=1e-4)

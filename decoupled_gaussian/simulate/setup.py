@@ -1,0 +1,95 @@
+"""Automatic set-up of the simulation space (paper §4.3): gravity alignment and the sim area.
+
+The solver works in a normalised box [0, grid_lim]³ with gravity along −z. The
+support plane's normal (segment stage, RANSAC) gives "up"; the rotation taking
+it to +z is applied to means and covariances, and to SH through Wigner-D
+(``decoupled_gaussian.sh.rotate_sh``). The sim area is the object's bounding
+box in that frame, grown by a margin and extended downwards by the space the
+object can fall into, scaled to fit inside the grid's walls. Every output is
+mapped back to the world frame by the inverse transform.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from decoupled_gaussian.errors import UserError
+from decoupled_gaussian.sh import rotate_sh
+
+
+def rotation_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:  # [3], [3] -> [3, 3]
+    """The smallest rotation taking unit direction a to b (Rodrigues), float64."""
+    a = torch.nn.functional.normalize(a.double(), dim=0)
+    b = torch.nn.functional.normalize(b.double(), dim=0)
+    v, c = torch.linalg.cross(a, b), torch.dot(a, b)
+    if c < -1 + 1e-12:  # opposite: half turn about any axis perpendicular to a
+        axis = torch.linalg.cross(a, torch.eye(3, dtype=a.dtype)[int(torch.argmin(a.abs()))])
+        axis = torch.nn.functional.normalize(axis, dim=0)
+        return 2 * torch.outer(axis, axis) - torch.eye(3, dtype=a.dtype)
+    K = torch.tensor([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]], dtype=a.dtype)
+    return torch.eye(3, dtype=a.dtype) + K + K @ K / (1 + c)
+
+
+@dataclass
+class SimSpace:
+    """x_sim = scale · R (x_world − origin) + offset; R takes the world's up direction to +z."""
+
+    R: torch.Tensor  # [3, 3]
+    origin: torch.Tensor  # [3] world point
+    scale: float
+    offset: torch.Tensor  # [3] where origin lands in simulation space
+
+    def to_sim(self, x: torch.Tensor) -> torch.Tensor:  # [N, 3]
+        R, o, off = (t.to(x) for t in (self.R, self.origin, self.offset))
+        return self.scale * (x - o) @ R.T + off
+
+    def to_world(self, x: torch.Tensor) -> torch.Tensor:  # [N, 3]
+        R, o, off = (t.to(x) for t in (self.R, self.origin, self.offset))
+        return (x - off) @ R / self.scale + o
+
+    def covariance_to_sim(self, cov: torch.Tensor) -> torch.Tensor:  # [N, 3, 3]
+        R = self.R.to(cov)
+        return self.scale**2 * R @ cov @ R.T
+
+    def covariance_to_world(self, cov: torch.Tensor) -> torch.Tensor:
+        R = self.R.to(cov)
+        return R.T @ cov @ R / self.scale**2
+
+    def sh_to_sim(self, sh: torch.Tensor) -> torch.Tensor:  # [N, K, 3]
+        return rotate_sh(sh, self.R.to(sh))
+
+    def sh_to_world(self, sh: torch.Tensor) -> torch.Tensor:
+        return rotate_sh(sh, self.R.T.to(sh))
+
+    def length_to_sim(self, length: float) -> float:
+        return self.scale * length
+
+
+def derive_sim_space(object_points: torch.Tensor, up: torch.Tensor, grid_lim: float, n_grid: int,
+                     padding: int = 3, margin: float = 0.25, fall_depth: float = 1.0) -> SimSpace:
+    """Fit the object, grown by `margin` (fraction of its size) and `fall_depth` (object heights below it), in the grid.
+
+    object_points: [N, 3] world positions (Gaussians and interior points); up: [3] support normal.
+    """
+    if object_points.shape[0] == 0:
+        raise UserError("simulate: the object has no points to build the simulation area from")
+    if not torch.isfinite(up).all() or up.norm() == 0:
+        raise UserError("simulate: the support plane normal (up direction) must be a finite non-zero vector")
+    R = rotation_between(up, torch.tensor([0.0, 0.0, 1.0]))
+    p = object_points.double() @ R.T
+    lo, hi = p.min(0).values, p.max(0).values
+    size = (hi - lo).clamp_min(1e-9)
+    grow = margin * size.max()
+    area_lo = lo - grow
+    area_hi = hi + grow
+    area_lo[2] = lo[2] - fall_depth * size[2] - grow
+    dx = grid_lim / n_grid
+    room = grid_lim - 2 * (padding + 1) * dx
+    scale = float(room / (area_hi - area_lo).max())
+    centre = 0.5 * (area_lo + area_hi)
+    offset = torch.full((3,), grid_lim / 2, dtype=torch.float64)
+    offset[2] = (padding + 1) * dx + scale * (centre[2] - area_lo[2])
+    origin = R.T @ centre
+    return SimSpace(R=R.float(), origin=origin.float(), scale=scale, offset=offset.float())
