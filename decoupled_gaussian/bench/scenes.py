@@ -17,7 +17,6 @@ surface that touched the support.
 """
 from __future__ import annotations
 
-import json
 import math
 import shutil
 import xml.etree.ElementTree as ET
@@ -537,25 +536,25 @@ def write_mesh_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
         PlyData([PlyElement.describe(v, "vertex"), PlyElement.describe(fc, "face")]).write(f)
 
 
-def _write_views(root: Path, cams: list[Camera], renders: list[tuple], labels: dict[int, int] | None,
-                 background: tuple[int, int, int] | None) -> list[Camera]:
-    """Write images/, depth/ (and masks/ when ``labels`` maps body id -> label) under ``root``."""
-    out = []
+def _write_view_set(root: Path, cams: list[Camera], renders: list[tuple], labels: dict[int, int] | None,
+                    background: tuple[int, int, int] | None, meta: dict, points=None, colors=None) -> None:
+    """One dataset under ``root``: images/, depth/, masks/ (when ``labels`` maps body id -> label), dataset.json."""
+    written = []
     for cam, (rgb, depth, seg) in zip(cams, renders):
         if background is not None:
             rgb = rgb.copy()
             rgb[seg < 0] = background
-        cam.image_path = root / "images" / f"{cam.name}.png"
+        cam = replace(cam, image_path=root / "images" / f"{cam.name}.png",
+                      mask_path=None if labels is None else root / "masks" / f"{cam.name}.png")
         _write_png(cam.image_path, rgb)
         _write_npy(root / "depth" / f"{cam.name}.npy", depth)
         if labels is not None:
             mask = np.zeros(seg.shape, np.uint8)
             for body, label in labels.items():
                 mask[seg == body] = label
-            cam.mask_path = root / "masks" / f"{cam.name}.png"
             _write_png(cam.mask_path, mask)
-        out.append(cam)
-    return out
+        written.append(cam)
+    write_dataset(root, written, points, colors, {**meta, "depth": "depth/{name}.npy"})
 
 
 def points_from_depth(cams: list[Camera], images: list[np.ndarray], depths: list[np.ndarray], max_points: int,
@@ -631,16 +630,11 @@ def make_scene(out_dir: str | Path, config: SceneConfig | None = None, overwrite
         rng = np.random.default_rng(config.seed + 1)
         points, colors = points_from_depth(train, [r[0] for r in renders], [r[1] for r in renders],
                                            config.max_points, target, 2.0 * distance, rng)
-        train = _write_views(out_dir, train, renders, labels, None)
-        write_dataset(out_dir, train, points, colors, {"benchmark_scene": meta, "depth": "depth/{name}.npy"})
-        scene_cams = ring_cameras(target, distance, *training_poses(config.views), config.resolution, config.fov_deg)
-        scene_cams = _write_views(out_dir / "gt_scene", scene_cams, scene_renders, None, None)
-        write_dataset(out_dir / "gt_scene", scene_cams, meta={"ground_truth": "scene without objects",
-                                                              "depth": "depth/{name}.npy"})
-        novel = _write_views(out_dir / "gt_object", novel, object_renders, labels, OBJECT_BACKGROUND)
-        write_dataset(out_dir / "gt_object", novel, meta={"ground_truth": "objects alone",
-                                                          "background_rgb": list(OBJECT_BACKGROUND),
-                                                          "depth": "depth/{name}.npy"})
+        _write_view_set(out_dir, train, renders, labels, None, {"benchmark_scene": meta}, points, colors)
+        _write_view_set(out_dir / "gt_scene", train, scene_renders, None, None,
+                        {"ground_truth": "the training views without the objects"})
+        _write_view_set(out_dir / "gt_object", novel, object_renders, labels, OBJECT_BACKGROUND,
+                        {"ground_truth": "the objects alone", "background_rgb": list(OBJECT_BACKGROUND)})
         geo = out_dir / "gt_geometry"
         for i, o in enumerate(objects):
             write_mesh_ply(geo / f"object_{i}.ply", o.world_vertices, o.faces)
