@@ -198,3 +198,95 @@ def test_sim_space_aligns_gravity_and_fits_the_object_with_fall_space():
     torch.testing.assert_close(space.covariance_to_world(space.covariance_to_sim(cov)), cov, atol=1e-4, rtol=1e-4)
     sh = torch.randn(500, 9, 3, generator=gen)
     torch.testing.assert_close(space.sh_to_world(space.sh_to_sim(sh)), sh, atol=1e-4, rtol=1e-4)
+
+
+def _block(lo, hi, h):
+    axes = [torch.arange(a + h / 2, b, h) for a, b in zip(lo, hi)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+def test_fracture_damage_removes_stress_beyond_the_threshold():
+    F = torch.diag_embed(torch.tensor([[1.3, 1.0, 1.0], [1.05, 1.0, 1.0]]))
+    mat = Material("jelly", E=1e5, nu=0.3, density=100.0, fracture_stretch=1.1, fracture_softening=0.1)
+    tau, _ = _stress_after_projection(mat, F)
+    assert tau[0].abs().max() == 0  # fully damaged: no stress
+    intact, _ = _stress_after_projection(Material("jelly", E=1e5, nu=0.3, density=100.0), F[1:])
+    torch.testing.assert_close(tau[1], intact[0])
+
+
+def test_melting_lowers_the_yield_stress_over_time():
+    n = 27
+    F = torch.diag(torch.tensor([1.04, 1 / 1.04, 1.0])).expand(n, 3, 3).contiguous()
+    dt = 1e-6
+    mat = Material("plasticine", E=1e6, nu=0.3, density=1000.0, yield_stress=1e6,
+                   melting=bc_melting(start_time=0.0, end_time=2 * dt, E_end=1e6, yield_stress_end=2e3))
+    x = 0.5 + 0.01 * _block((0, 0, 0), (1, 1, 1), 1 / 3)
+    s = MPMSolver(Particles(x=x, vol=torch.full((n,), 1e-7), F=F), [mat], [], SolverOptions(n_grid=16, dt=dt,
+                                                                                            gravity=(0.0, 0.0, 0.0)))
+
+    def dev_norm():
+        tau = s.tau.double()
+        return (tau - tau.diagonal(dim1=1, dim2=2).mean(1)[:, None, None] * torch.eye(3, dtype=torch.float64)).norm(dim=(1, 2))
+
+    assert float(dev_norm().min()) > 2e4  # elastic at t = 0 (yield 1e6 not reached)
+    s.step(4)
+    np.testing.assert_allclose(dev_norm().numpy(), 2e3, rtol=1e-2)  # molten: capped at the final yield stress
+
+
+def bc_melting(**kw):
+    from decoupled_gaussian.simulate.materials import Melting
+
+    return Melting(**kw)
+
+
+def _bar_with_pulled_ends(tear: bool) -> float:
+    dx = 1 / 32
+    x = _block((0.3, 0.45, 0.45), (0.7, 0.55, 0.55), dx / 2)
+    bcs = [bc.EnforceParticleTranslation(point=(0.3, 0.5, 0.5), size=(0.03, 1, 1), velocity=(-0.5, 0, 0)),
+           bc.EnforceParticleTranslation(point=(0.7, 0.5, 0.5), size=(0.03, 1, 1), velocity=(0.5, 0, 0))]
+    if tear:
+        bcs.append(bc.TearObject(point=(0.5, 0.5, 0.5), normal=(1, 0, 0), width=2 * dx))
+    s = MPMSolver(Particles(x=x, vol=torch.full((x.shape[0],), (dx / 2) ** 3)),
+                  [Material("jelly", E=1e4, nu=0.3, density=100.0)], bcs,
+                  SolverOptions(n_grid=32, dt=5e-4, gravity=(0.0, 0.0, 0.0)))
+    near_cut = (x[:, 0] > 0.5 + 1.5 * dx) & (x[:, 0] < 0.6)
+    s.step(100)
+    return float(s.in_input_order(s.v)[near_cut, 0].mean())
+
+
+def test_tear_object_severs_the_material():
+    # Torn, the right half is a free piece that moves with its pulled end; intact, the bar stretches.
+    torn, intact = _bar_with_pulled_ends(True), _bar_with_pulled_ends(False)
+    assert torn > 0.4
+    assert intact < 0.3
+
+
+def test_enforced_rotation_spins_particles_about_the_axis():
+    x = _block((0.4, 0.4, 0.45), (0.6, 0.6, 0.55), 1 / 64)
+    omega = 2.0
+    spin = bc.EnforceParticleRotation(point=(0.5, 0.5, 0.5), normal=(0, 0, 1), half_height_and_radius=(0.1, 0.2),
+                                      rotation_scale=omega)
+    s = MPMSolver(Particles(x=x, vol=torch.full((x.shape[0],), (1 / 64) ** 3)),
+                  [Material("jelly", E=1e4, nu=0.3, density=100.0)], [spin],
+                  SolverOptions(n_grid=32, dt=5e-4, gravity=(0.0, 0.0, 0.0)))
+    s.step(20)
+    r = s.x - torch.tensor([0.5, 0.5, 0.5])
+    expected = omega * torch.linalg.cross(torch.tensor([0.0, 0.0, 1.0]).expand_as(r), r)
+    assert float((s.v - expected).norm(dim=1).max()) < 0.05 * omega * 0.14
+
+
+def test_release_particles_sequentially_holds_then_drops_layers():
+    x = _block((0.4, 0.4, 0.4), (0.6, 0.6, 0.6), 1 / 64)
+    rel = bc.ReleaseParticlesSequentially(normal=(0, 0, -1), start_position=-0.6, end_position=-0.4, num_layers=2,
+                                          start_time=0.0, end_time=0.1)
+    s = MPMSolver(Particles(x=x, vol=torch.full((x.shape[0],), (1 / 64) ** 3)),
+                  [Material("jelly", E=1e4, nu=0.3, density=100.0)], [rel],
+                  SolverOptions(n_grid=32, dt=5e-4))
+    top = x[:, 2] > 0.5  # first layer along -z: released at t = 0.05
+    z0 = x[:, 2]
+    s.step(80)  # t = 0.04: everything still held
+    assert float((s.in_input_order(s.x)[:, 2] - z0).abs().max()) == 0
+    s.step(40)  # t = 0.06: the top layer is free, the bottom one still held (the solver re-sorted at substep 100)
+    z = s.in_input_order(s.x)[:, 2]
+    assert float((z[top] - z0[top]).min()) < -1e-4
+    assert float((z[~top] - z0[~top]).abs().max()) == 0
