@@ -77,6 +77,7 @@ def _run_demo(args) -> int:
 
 # Stage modules that register their own subcommands via ``add_parser(subparsers)``.
 SUBCOMMAND_MODULES: list[str] = [
+    "decoupled_gaussian.prepare.cli",
     "decoupled_gaussian.bench.scene_cli",
 ]
 

@@ -32,13 +32,38 @@ def warn(message: str) -> None:
 
 def track(items: Iterable[T], description: str, total: int | None = None) -> Iterator[T]:
     """Iterate with a progress bar (elapsed, remaining), unless quiet."""
-    if _state["quiet"]:
-        yield from items
-        return
-    columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TimeElapsedColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=console, transient=False) as bar:
-        task = bar.add_task(description, total=total if total is not None else (len(items) if hasattr(items, "__len__") else None))
+    if total is None and hasattr(items, "__len__"):
+        total = len(items)
+    with Bar(total, description) as bar:
         for item in items:
             yield item
-            bar.advance(task)
+            bar.update()
+
+
+class Bar:
+    """A progress bar whose text can change as it runs (loss, PSNR, counts); silent when quiet.
+
+    Use as a context manager: ``with Bar(total, "prepare") as bar: bar.update(info="loss 0.1")``.
+    """
+
+    def __init__(self, total: int, description: str, completed: int = 0):
+        self.total, self.description, self.completed = total, description, completed
+        self._progress = None
+
+    def __enter__(self) -> "Bar":
+        if not _state["quiet"]:
+            columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                       TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[info]}"))
+            self._progress = Progress(*columns, console=console)
+            self._progress.__enter__()
+            self._task = self._progress.add_task(self.description, total=self.total, completed=self.completed, info="")
+        return self
+
+    def update(self, advance: int = 1, info: str | None = None) -> None:
+        if self._progress is not None:
+            kwargs = {} if info is None else {"info": info}
+            self._progress.update(self._task, advance=advance, **kwargs)
+
+    def __exit__(self, *exc) -> None:
+        if self._progress is not None:
+            self._progress.__exit__(*exc)

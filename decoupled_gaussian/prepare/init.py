@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 
 from ..cameras import Camera
 from ..errors import UserError
-from ..gaussians import GaussianCloud
+from ..gaussians import GaussianCloud, rotmat_to_quat
 from ..sh import num_coeffs, rgb_to_sh0
 
 
@@ -23,8 +23,26 @@ def knn_scales(points: np.ndarray, k: int = 3) -> np.ndarray:
     return np.maximum(rms, max(1e-7, 1e-3 * float(np.median(rms))))
 
 
-def cloud_from_points(points: np.ndarray, colors: np.ndarray, sh_degree: int = 3, opacity: float = 0.1) -> GaussianCloud:
-    """Isotropic Gaussians at ``points [M,3]`` with ``colors [M,3]`` (uint8 or [0,1] floats)."""
+def local_frames(points: np.ndarray, k: int = 12) -> np.ndarray:
+    """Per-point rotation ``[M, 3, 3]`` whose last column is the local PCA normal of its ``k`` neighbours."""
+    tree = cKDTree(points)
+    _, idx = tree.query(points, k=min(k, len(points)))
+    nb = points[idx] - points[idx].mean(1, keepdims=True)
+    _, vecs = np.linalg.eigh(np.einsum("mki,mkj->mij", nb, nb))  # ascending eigenvalues
+    frames = vecs[:, :, ::-1].copy()  # columns: largest, middle, smallest (normal)
+    frames[np.linalg.det(frames) < 0, :, 0] *= -1
+    return frames
+
+
+def cloud_from_points(points: np.ndarray, colors: np.ndarray, sh_degree: int = 3, opacity: float = 0.1,
+                      flat: bool = False) -> GaussianCloud:
+    """Gaussians at ``points [M,3]`` with ``colors [M,3]`` (uint8 or [0,1] floats).
+
+    Isotropic, as 3DGS, or with ``flat`` discs in the plane of the local PCA
+    of the points (thickness 1/10 of the radius): the flattening loss of the
+    planar stage then starts from surface-aligned Gaussians instead of having
+    to shrink and rotate isotropic ones, which short runs cannot afford.
+    """
     if len(points) < 4:
         raise UserError(f"initialisation needs at least 4 points, got {len(points)}")
     pts = torch.as_tensor(np.asarray(points, np.float32))
@@ -34,9 +52,13 @@ def cloud_from_points(points: np.ndarray, colors: np.ndarray, sh_degree: int = 3
     m = len(pts)
     sh = torch.zeros((m, num_coeffs(sh_degree), 3))
     sh[:, 0] = rgb_to_sh0(rgb)
-    quats = torch.zeros((m, 4))
-    quats[:, 0] = 1
     log_s = torch.log(torch.as_tensor(knn_scales(points), dtype=torch.float32))[:, None].repeat(1, 3)
+    if flat:
+        quats = rotmat_to_quat(torch.from_numpy(local_frames(np.asarray(points, np.float64)))).float()
+        log_s[:, 2] += float(np.log(0.1))
+    else:
+        quats = torch.zeros((m, 4))
+        quats[:, 0] = 1
     logit = float(np.log(opacity / (1 - opacity)))
     return GaussianCloud(pts, quats, log_s, torch.full((m,), logit), sh)
 

@@ -1,0 +1,88 @@
+"""``dgs prepare`` and ``dgs import-ply``."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from .. import log
+from ..errors import UserError
+from .train import PrepareConfig
+
+
+def _config_from_args(args) -> PrepareConfig:
+    config = PrepareConfig()
+    if args.config is not None:
+        try:
+            config = PrepareConfig.from_json(json.loads(Path(args.config).read_text()))
+        except (OSError, json.JSONDecodeError) as e:
+            raise UserError(f"{args.config}: cannot read the prepare config ({e})") from None
+    for name in ("iterations", "resolution_scale", "seed", "init"):
+        value = getattr(args, name, None)
+        if value is not None:
+            setattr(config, name, value)
+    if getattr(args, "no_planar", False):
+        config.planar = False
+    return config
+
+
+def _common(p) -> None:
+    p.add_argument("--downscale", type=int, default=1, help="dataset downscale factor N (reads images_N/)")
+    p.add_argument("--resolution-scale", type=float, help="train at this fraction of the images' resolution")
+    p.add_argument("--seed", type=int, help="random seed (default 0)")
+    p.add_argument("--config", type=Path, help="a JSON PrepareConfig (as saved in report.json) to replay")
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "prepare",
+        help="train planar 3D Gaussians on a dataset (paper §4.1.1)",
+        description="Train a 3DGS scene whose Gaussians lie flat on the surfaces (PGSR-style flattening and "
+        "depth-normal losses, exposure compensation, 3DGS densification). Writes WORKSPACE/gaussians/scene.ply "
+        "(INRIA layout + normals) and the held-out PSNR/SSIM to WORKSPACE/report.json. Ctrl-C saves a checkpoint.",
+        epilog="example:\n  dgs prepare out/duck out/duck_ws --iterations 3000",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("dataset", type=Path, help="dataset folder (dataset.json, transforms.json or COLMAP)")
+    p.add_argument("workspace", type=Path, help="output workspace folder")
+    p.add_argument("--iterations", type=int, help="optimisation steps (default 3000)")
+    p.add_argument("--init", choices=["points", "random"], help="initial Gaussians: dataset points (default) or random")
+    p.add_argument("--no-planar", action="store_true", help="plain 3DGS: no flattening or depth-normal losses")
+    p.add_argument("--resume", action="store_true", help="continue from WORKSPACE/prepare/checkpoint.pt")
+    _common(p)
+    p.set_defaults(func=_run_prepare)
+
+    q = sub.add_parser(
+        "import-ply",
+        help="set up a prepared workspace from an existing 3DGS PLY",
+        description="Use a 3DGS PLY trained elsewhere as the prepared scene of a workspace, optionally "
+        "fine-tuning it with the planar losses so that restoration gets flat Gaussians and normals.",
+        epilog="example:\n  dgs import-ply point_cloud.ply my_capture out/ws --flatten-iterations 500",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    q.add_argument("ply", type=Path, help="a 3DGS PLY in the INRIA layout")
+    q.add_argument("dataset", type=Path, help="the dataset it was trained on")
+    q.add_argument("workspace", type=Path, help="output workspace folder")
+    q.add_argument("--flatten-iterations", type=int, default=0, help="planar fine-tuning steps (default 0)")
+    _common(q)
+    q.set_defaults(func=_run_import)
+
+
+def _print(result) -> None:
+    m = result.metrics
+    psnr = "n/a" if m["heldout_psnr"] is None else f"{m['heldout_psnr']:.2f} dB"
+    log.info(f"wrote {result.scene_ply}: {m['gaussians']} Gaussians, held-out PSNR {psnr}")
+
+
+def _run_prepare(args) -> int:
+    from .stage import prepare
+
+    _print(prepare(args.dataset, args.workspace, _config_from_args(args), args.downscale, args.resume))
+    return 0
+
+
+def _run_import(args) -> int:
+    from .stage import import_ply
+
+    _print(import_ply(args.ply, args.dataset, args.workspace, _config_from_args(args), args.downscale, args.flatten_iterations))
+    return 0

@@ -1,0 +1,342 @@
+"""Planar-based Gaussian training (paper §4.1.1): 3DGS with PGSR's flattening and depth-normal losses.
+
+Restoration needs Gaussians lying flat on the surfaces: screened Poisson uses
+their centres and shortest-axis normals, TSDF fusion their unbiased depth. So
+on top of the 3DGS photometric loss we penalise the smallest scale
+(λ_flat·‖min(s)‖₁) and tie the rendered normal map to the normals of the
+unbiased depth map (PGSR's single-view term, down-weighted at image edges), and
+learn a per-image affine exposure so lighting changes do not bend geometry.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .. import log
+from ..cameras import Camera
+from ..errors import UserError
+from ..gaussians import GaussianCloud
+from ..io.dataset import Dataset
+from ..io.images import load_image
+from ..render.helpers import render_planar, sh_colors, camera_tensors
+from ..render.losses import photometric_loss, psnr, ssim
+from .densify import DensifyConfig, DensifyStrategy
+from .init import cloud_from_points, random_points_in_frusta
+
+_PARAM_NAMES = ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "sh_rest")
+
+
+@dataclass
+class PrepareConfig:
+    """Everything that shapes a prepare run; saved in report.json so a run can be replayed."""
+
+    iterations: int = 3000
+    """Optimisation steps (one training view each)."""
+    seed: int = 0
+    """Seeds the view order, random init and densification sampling."""
+    resolution_scale: float = 1.0
+    """Train at this fraction of the dataset's resolution."""
+    init: str = "points"
+    """'points' (dataset point cloud / COLMAP points3D) or 'random' (uniform in the camera frusta's box)."""
+    random_init_count: int = 20_000
+    """Number of Gaussians for random init."""
+    sh_degree: int = 3
+    """Final SH degree; training starts at 0 and adds one every `sh_up_every` steps."""
+    sh_up_every: int | None = None
+    """Steps per SH degree increase (default: iterations/30, as 3DGS's 1000 of 30k)."""
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Colour behind all Gaussians."""
+    lambda_dssim: float = 0.2
+    """Weight of D-SSIM in the photometric loss (1-λ)L1 + λ(1-SSIM)."""
+    lr_means: float = 1.6e-4
+    """Initial position learning rate, times the scene extent (3DGS)."""
+    lr_means_final: float = 1.6e-6
+    """Final position learning rate (exponential decay), times the scene extent."""
+    lr_sh_dc: float = 0.0025
+    lr_sh_rest: float = 0.0025 / 20
+    lr_opacity: float = 0.05
+    lr_scales: float = 0.005
+    lr_quats: float = 0.001
+    planar: bool = True
+    """Enable the planar losses (flattening and depth-normal); --no-planar is plain 3DGS."""
+    lambda_flat: float = 100.0
+    """Weight of mean(min scale) (PGSR's scale loss weight)."""
+    flat_from: int = 0
+    """First step of the flattening loss."""
+    lambda_normal: float = 0.015
+    """Weight of the single-view depth-normal consistency (PGSR)."""
+    normal_from_fraction: float = 7000 / 30000
+    """The depth-normal loss starts at this fraction of the run (PGSR: 7k of 30k)."""
+    exposure: bool = True
+    """Learn a per-image affine colour transform (applied to training renders only)."""
+    lr_exposure: float = 0.001
+    lambda_exposure: float = 0.01
+    """Weight of the regulariser pulling each exposure transform towards identity."""
+    test_every: int = 8
+    """Hold out views with index % test_every == 0 (Mip-NeRF 360 convention)."""
+    densify: DensifyConfig = field(default_factory=DensifyConfig)
+    """Densification hyperparameters at the 30k-step reference schedule; scaled to `iterations`."""
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict) -> "PrepareConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise UserError(f"prepare config: unknown key(s) {', '.join(sorted(unknown))}")
+        data = dict(data)
+        if "densify" in data:
+            dk = {f.name for f in fields(DensifyConfig)}
+            bad = set(data["densify"]) - dk
+            if bad:
+                raise UserError(f"prepare config: unknown key(s) densify.{', densify.'.join(sorted(bad))}")
+            data["densify"] = DensifyConfig(**data["densify"])
+        if "background" in data:
+            data["background"] = tuple(data["background"])
+        return cls(**data)
+
+
+def split_views(cameras: list[Camera], test_every: int) -> tuple[list[int], list[int]]:
+    """(train indices, held-out indices): every ``test_every``-th view is held out."""
+    if len(cameras) < 2 or test_every <= 0:
+        return list(range(len(cameras))), []
+    test = [i for i in range(len(cameras)) if i % test_every == 0]
+    return [i for i in range(len(cameras)) if i % test_every != 0], test
+
+
+def scene_extent(cameras: list[Camera]) -> float:
+    """3DGS's 'cameras extent': 1.1 × the largest distance of a camera centre from their mean."""
+    centres = np.stack([c.center for c in cameras])
+    radius = float(np.linalg.norm(centres - centres.mean(0), axis=1).max())
+    return 1.1 * (radius if radius > 0 else 1.0)
+
+
+def initial_cloud(dataset: Dataset, config: PrepareConfig) -> GaussianCloud:
+    if config.init == "points":
+        if dataset.points is None:
+            raise UserError(f"{dataset.root}: the dataset has no initial point cloud; use --init random")
+        return cloud_from_points(dataset.points, dataset.point_colors, config.sh_degree, flat=config.planar)
+    if config.init == "random":
+        pts = random_points_in_frusta(dataset.cameras, config.random_init_count, config.seed)
+        rng = np.random.default_rng(config.seed)
+        return cloud_from_points(pts, rng.uniform(0, 255, (len(pts), 3)), config.sh_degree)
+    raise UserError(f"--init must be 'points' or 'random', got '{config.init}'")
+
+
+def depth_normals(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Camera-frame normals ``[H, W, 3]`` of the surface given by a depth map ``[H, W, 1]``.
+
+    Back-projects every pixel centre and crosses the central differences to its
+    neighbours; the sign faces the camera, as the rendered normals do. Border
+    pixels get zero normals.
+    """
+    h, w = depth.shape[:2]
+    v, u = torch.meshgrid(torch.arange(h, device=depth.device), torch.arange(w, device=depth.device), indexing="ij")
+    pix = torch.stack([u + 0.5, v + 0.5, torch.ones_like(u, dtype=torch.float32)], -1).float()
+    points = (pix @ torch.linalg.inv(K).T) * depth
+    dx = points[1:-1, 2:] - points[1:-1, :-2]
+    dy = points[2:, 1:-1] - points[:-2, 1:-1]
+    n = torch.nn.functional.normalize(torch.cross(dy, dx, dim=-1), dim=-1)
+    return torch.nn.functional.pad(n.permute(2, 0, 1), (1, 1, 1, 1)).permute(1, 2, 0)
+
+
+def edge_weight(image: torch.Tensor) -> torch.Tensor:
+    """PGSR's (1 − ∇I)² weight ``[H, W]``: trust the depth-normal term away from image edges."""
+    gray = image.mean(-1)
+    gx = torch.zeros_like(gray)
+    gy = torch.zeros_like(gray)
+    gx[:, 1:-1] = (gray[:, 2:] - gray[:, :-2]).abs() / 2
+    gy[1:-1] = (gray[2:] - gray[:-2]).abs() / 2
+    grad = (gx + gy).clamp(0, 1)
+    grad = grad / grad.max().clamp_min(1e-8)
+    return (1 - grad) ** 2
+
+
+class Trainer:
+    """Owns the parameters, optimisers, densification state and schedule of one prepare run."""
+
+    def __init__(self, cloud: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor],
+                 config: PrepareConfig, densify: bool = True):
+        self.config = config
+        self.cameras = cameras
+        self.images = images
+        self.extent = scene_extent(cameras)
+        sh = cloud.sh
+        self.params = {
+            "means": cloud.means, "quats": cloud.quats, "log_scales": cloud.log_scales,
+            "opacity_logits": cloud.opacity_logits, "sh_dc": sh[:, :1], "sh_rest": sh[:, 1:],
+        }
+        self.params = {k: torch.nn.Parameter(v.detach().float().clone().contiguous()) for k, v in self.params.items()}
+        lrs = {"means": config.lr_means * self.extent, "quats": config.lr_quats, "log_scales": config.lr_scales,
+               "opacity_logits": config.lr_opacity, "sh_dc": config.lr_sh_dc, "sh_rest": config.lr_sh_rest}
+        self.optimizer = torch.optim.Adam([{"params": [self.params[k]], "name": k, "lr": lrs[k]} for k in _PARAM_NAMES], eps=1e-15)
+        self.exposure = torch.nn.Parameter(torch.eye(3, 4).repeat(len(cameras), 1, 1))
+        self.exposure_opt = torch.optim.Adam([self.exposure], lr=config.lr_exposure)
+        self.densify_config = config.densify.for_iterations(config.iterations)
+        self.strategy = DensifyStrategy(self.densify_config, self.extent, config.seed) if densify else None
+        self.densify_state = self.strategy.init_state(cloud.means.shape[0]) if densify else None
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.order: list[int] = []
+        self.step = 0
+        self.background = torch.tensor(config.background, dtype=torch.float32)
+
+    @property
+    def sh_degree(self) -> int:
+        every = self.config.sh_up_every or max(1, self.config.iterations // 30)
+        return min(self.config.sh_degree, self.step // every)
+
+    def cloud(self) -> GaussianCloud:
+        p = {k: v.detach() for k, v in self.params.items()}
+        return GaussianCloud(p["means"], p["quats"], p["log_scales"], p["opacity_logits"], torch.cat([p["sh_dc"], p["sh_rest"]], 1))
+
+    def render(self, camera: Camera, degree: int | None = None):
+        p = self.params
+        sh = torch.cat([p["sh_dc"], p["sh_rest"]], 1)
+        viewmat = camera_tensors(camera)[0]
+        colors = sh_colors(p["means"], sh, viewmat, degree)
+        return render_planar(p["means"], p["quats"], torch.exp(p["log_scales"]), torch.sigmoid(p["opacity_logits"]),
+                             colors, camera, self.background)
+
+    def _lr_schedule(self) -> None:
+        c = self.config
+        t = min(1.0, self.step / max(1, c.iterations))
+        lr = math.exp((1 - t) * math.log(c.lr_means * self.extent) + t * math.log(c.lr_means_final * self.extent))
+        for g in self.optimizer.param_groups:
+            if g["name"] == "means":
+                g["lr"] = lr
+
+    def next_view(self) -> int:
+        if not self.order:
+            self.order = torch.randperm(len(self.cameras), generator=self.generator).tolist()
+        return self.order.pop()
+
+    def train_step(self) -> dict:
+        """One optimisation step on one view; returns its loss terms."""
+        c = self.config
+        self.step += 1
+        self._lr_schedule()
+        i = self.next_view()
+        cam, target = self.cameras[i], self.images[i]
+        out = self.render(cam, self.sh_degree)
+        image = out.image
+        if c.exposure:
+            a = self.exposure[i]
+            image = image @ a[:, :3].T + a[:, 3]
+        loss = photometric_loss(image, target, c.lambda_dssim)
+        terms = {"photo": float(loss.detach())}
+        if c.exposure:
+            reg = c.lambda_exposure * ((self.exposure[i] - torch.eye(3, 4)) ** 2).sum()
+            loss = loss + reg
+        if c.planar and self.step >= c.flat_from:
+            flat = c.lambda_flat * torch.exp(self.params["log_scales"]).min(dim=-1).values.mean()
+            loss = loss + flat
+            terms["flat"] = float(flat.detach())
+        if c.planar and self.step >= int(c.normal_from_fraction * c.iterations):
+            K = torch.as_tensor(cam.K, dtype=torch.float32)
+            n_depth = depth_normals(out.depth, K)
+            n_render = torch.nn.functional.normalize(out.normal, dim=-1)
+            valid = (out.depth[..., 0] > 0) & (n_depth.abs().sum(-1) > 0)
+            w = edge_weight(target) * valid
+            normal = c.lambda_normal * (w * (n_depth - n_render).abs().sum(-1)).sum() / valid.sum().clamp_min(1)
+            loss = loss + normal
+            terms["normal"] = float(normal.detach())
+        loss.backward()
+        if self.strategy is not None:
+            means2d = out.meta["means2d"]
+            grad = means2d.grad if means2d.grad is not None else torch.zeros_like(means2d)
+            self.densify_state = self.strategy.step_post_backward(
+                self.params, self.optimizer, self.densify_state, self.step, grad, out.meta["radii"], cam.width, cam.height)
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        if c.exposure:
+            self.exposure_opt.step()
+            self.exposure_opt.zero_grad(set_to_none=True)
+        with torch.no_grad():
+            self.params["quats"].div_(self.params["quats"].norm(dim=-1, keepdim=True).clamp_min(1e-12))
+        terms["psnr"] = psnr(image.detach().clamp(0, 1), target)
+        terms["loss"] = float(loss.detach())
+        return terms
+
+    def state_dict(self) -> dict:
+        return {
+            "step": self.step, "params": {k: v.detach() for k, v in self.params.items()},
+            "optimizer": self.optimizer.state_dict(), "exposure": self.exposure.detach(),
+            "exposure_opt": self.exposure_opt.state_dict(), "densify_state": self.densify_state,
+            "generator": self.generator.get_state(), "order": list(self.order),
+            "split_generator": self.strategy.generator.get_state() if self.strategy else None,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.step = state["step"]
+        self.params = {k: torch.nn.Parameter(v.clone()) for k, v in state["params"].items()}
+        for g in self.optimizer.param_groups:
+            g["params"] = [self.params[g["name"]]]
+        self.optimizer.load_state_dict(state["optimizer"])
+        with torch.no_grad():
+            self.exposure.copy_(state["exposure"])
+        self.exposure_opt.load_state_dict(state["exposure_opt"])
+        self.densify_state = state["densify_state"]
+        self.generator.set_state(state["generator"])
+        self.order = list(state["order"])
+        if self.strategy is not None and state["split_generator"] is not None:
+            self.strategy.generator.set_state(state["split_generator"])
+
+
+@torch.no_grad()
+def evaluate(cloud: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor], background: torch.Tensor) -> dict:
+    """Mean PSNR/SSIM of plain renders (no exposure transform) against ``images``."""
+    if not cameras:
+        return {"psnr": None, "ssim": None, "views": 0}
+    ps, ss = [], []
+    colors_cache = None
+    for cam, target in zip(cameras, images):
+        viewmat = camera_tensors(cam)[0]
+        colors_cache = sh_colors(cloud.means, cloud.sh, viewmat)
+        out = render_planar(cloud.means, cloud.quats, cloud.scales, cloud.opacities, colors_cache, cam, background)
+        img = out.image.clamp(0, 1)
+        ps.append(psnr(img, target))
+        ss.append(float(ssim(img, target)))
+    return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), "views": len(cameras)}
+
+
+def load_images(cameras: list[Camera]) -> list[torch.Tensor]:
+    return [torch.from_numpy(load_image(c)) for c in log.track(cameras, "loading images")]
+
+
+def scaled_cameras(dataset: Dataset, scale: float) -> list[Camera]:
+    if not 0 < scale <= 1:
+        raise UserError(f"--resolution-scale must be in (0, 1], got {scale}")
+    return [c.scaled(scale) if scale != 1 else c for c in dataset.cameras]
+
+
+def run_training(trainer: Trainer, checkpoint: Path | None, description: str = "prepare") -> dict:
+    """Run the remaining steps with a progress bar; Ctrl-C saves ``checkpoint`` and re-raises."""
+    c = trainer.config
+    t0 = time.time()
+    with log.Bar(c.iterations, description, completed=trainer.step) as bar:
+        try:
+            while trainer.step < c.iterations:
+                terms = trainer.train_step()
+                if trainer.step % 10 == 0 or trainer.step == c.iterations:
+                    bar.update(10 if trainer.step % 10 == 0 else trainer.step % 10,
+                               info=f"loss {terms['loss']:.4f}  PSNR {terms['psnr']:.2f}  N {trainer.params['means'].shape[0]}")
+        except KeyboardInterrupt:
+            if checkpoint is not None:
+                save_checkpoint(checkpoint, trainer)
+                log.console.print(f"interrupted at step {trainer.step}; checkpoint saved to {checkpoint} (rerun with --resume)")
+            raise
+    return {"train_s": time.time() - t0}
+
+
+def save_checkpoint(path: Path, trainer: Trainer) -> None:
+    from ..workspace import atomic_write
+
+    with atomic_write(path) as f:
+        torch.save(trainer.state_dict(), f)
