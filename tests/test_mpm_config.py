@@ -290,3 +290,32 @@ def test_release_particles_sequentially_holds_then_drops_layers():
     z = s.in_input_order(s.x)[:, 2]
     assert float((z[top] - z0[top]).min()) < -1e-4
     assert float((z[~top] - z0[~top]).abs().max()) == 0
+
+
+def test_deformed_cloud_round_trips_through_world_and_rotates_with_f():
+    from decoupled_gaussian.gaussians import GaussianCloud
+    from decoupled_gaussian.simulate.kinematics import deformed_cloud
+    from decoupled_gaussian.simulate.setup import build_particles, derive_sim_space
+
+    gen = torch.Generator().manual_seed(6)
+    n = 50
+    q = torch.randn(n, 4, generator=gen)
+    cloud = GaussianCloud(torch.randn(n, 3, generator=gen), q, torch.randn(n, 3, generator=gen) * 0.1 - 3,
+                          torch.randn(n, generator=gen), torch.randn(n, 9, 3, generator=gen))
+    space = derive_sim_space(cloud.means, torch.tensor([0.0, 1.0, 0.2]), grid_lim=1.0, n_grid=32)
+    sim = space.cloud_to_sim(cloud)
+    torch.testing.assert_close(sim.means, space.to_sim(cloud.means), atol=1e-5, rtol=0)
+    interior = sim.means[:10] * 0.99 + 0.005
+    p = build_particles(sim.means, interior, 1 / 32)
+    assert p.x.shape[0] == n + 10 and (p.vol > 0).all()  # Gaussians first, then interior
+    torch.testing.assert_close(p.x[:n], sim.means)
+    # A rigid rotation F = R about the origin: Gaussians rotate with it (covariance and SH).
+    R = polar_rotation(torch.randn(1, 3, 3, generator=gen))[0]
+    moved = deformed_cloud(sim, sim.means @ R.T, R.expand(n, 3, 3))
+    expect = sim.transform(R)
+    torch.testing.assert_close(moved.covariances, expect.covariances, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(moved.sh, expect.sh, atol=1e-4, rtol=1e-4)
+    back = space.cloud_to_world(sim)
+    torch.testing.assert_close(back.means, cloud.means, atol=1e-4, rtol=0)
+    torch.testing.assert_close(back.covariances, cloud.covariances, atol=1e-6, rtol=1e-3)
+    torch.testing.assert_close(back.sh, cloud.sh, atol=1e-4, rtol=1e-4)

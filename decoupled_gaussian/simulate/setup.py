@@ -16,7 +16,9 @@ from dataclasses import dataclass
 import torch
 
 from decoupled_gaussian.errors import UserError
+from decoupled_gaussian.gaussians import GaussianCloud
 from decoupled_gaussian.sh import rotate_sh
+from decoupled_gaussian.simulate.solver import Particles, estimate_particle_volumes
 
 
 def rotation_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:  # [3], [3] -> [3, 3]
@@ -66,6 +68,14 @@ class SimSpace:
     def length_to_sim(self, length: float) -> float:
         return self.scale * length
 
+    def cloud_to_sim(self, cloud: GaussianCloud) -> GaussianCloud:
+        R, o, off = self.R.to(cloud.means), self.origin.to(cloud.means), self.offset.to(cloud.means)
+        return cloud.transform(R, off - self.scale * (R @ o), self.scale)
+
+    def cloud_to_world(self, cloud: GaussianCloud) -> GaussianCloud:
+        R, o, off = self.R.to(cloud.means), self.origin.to(cloud.means), self.offset.to(cloud.means)
+        return cloud.transform(R.T, o - (R.T @ off) / self.scale, 1.0 / self.scale)
+
 
 def derive_sim_space(object_points: torch.Tensor, up: torch.Tensor, grid_lim: float, n_grid: int,
                      padding: int = 3, margin: float = 0.25, fall_depth: float = 1.0) -> SimSpace:
@@ -93,3 +103,14 @@ def derive_sim_space(object_points: torch.Tensor, up: torch.Tensor, grid_lim: fl
     offset[2] = (padding + 1) * dx + scale * (centre[2] - area_lo[2])
     origin = R.T @ centre
     return SimSpace(R=R.float(), origin=origin.float(), scale=scale, offset=offset.float())
+
+
+def build_particles(gaussians_sim: torch.Tensor, interior_sim: torch.Tensor | None, dx: float,
+                    material: torch.Tensor | None = None, object_id: torch.Tensor | None = None) -> Particles:
+    """Particles = the object's Gaussian centres first, then its dense interior points (§4.2.1, §4.3).
+
+    Interior points simulate but do not render: the caller renders the first
+    len(gaussians_sim) particles. Volumes split each occupied cell among its particles.
+    """
+    x = gaussians_sim if interior_sim is None else torch.cat([gaussians_sim, interior_sim.to(gaussians_sim)])
+    return Particles(x=x, vol=estimate_particle_volumes(x, dx), material=material, object_id=object_id)
