@@ -21,11 +21,19 @@ The dense float64 twin lives in :mod:`.reference`; tests hold the two together.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 
 import torch
 import warp as wp
 
 from .reference import ALPHA_MAX, ALPHA_MIN, LOW_PASS, T_MIN, TILE_SIZE
+
+# Pairs are binned into 8x8 blocks, each a quarter of a 16x16 tile: a Gaussian enters a
+# block only if its tile rectangle (the 3DGS rule) holds the block *and* its α ≥ 1/255
+# ellipse reaches a pixel centre there. Pixels it leaves out would skip it anyway
+# (α < 1/255), so the output is that of 16x16 tiles, with far fewer pairs per pixel.
+BLOCK_SIZE = 8
+BLOCKS_PER_TILE = TILE_SIZE // BLOCK_SIZE
 
 wp.set_module_options({"enable_backward": False})  # gradients are hand-written below
 
@@ -51,6 +59,8 @@ class ViewParams:
     far: float
     tiles_x: int
     tiles_y: int
+    blocks_x: int
+    blocks_y: int
 
 
 @wp.func
@@ -100,7 +110,8 @@ def project_kernel(
     view: ViewParams,
     means2d: wp.array(dtype=wp.vec2),
     splats: wp.array(dtype=vec8),
-    depths: wp.array(dtype=float),
+    depth_keys: wp.array(dtype=float),  # [2N] radix-sort buffer: depths, then scratch
+    order: wp.array(dtype=wp.int32),  # [2N] radix-sort buffer: Gaussian ids, then scratch
     radii: wp.array(dtype=wp.int32),
     rects: wp.array(dtype=wp.vec4i),
     counts: wp.array(dtype=wp.int32),
@@ -108,7 +119,8 @@ def project_kernel(
     i = wp.tid()
     p = view.rot * means[i] + view.trans
     z = p[2]
-    depths[i] = z
+    depth_keys[i] = z
+    order[i] = i
     radii[i] = 0
     counts[i] = 0
     means2d[i] = wp.vec2(0.0)
@@ -136,49 +148,67 @@ def project_kernel(
         return
     o = opacities[i]
     # power above log(255·o) means α < 1/255: lets the pixel loop skip exp() for most pairs
-    splats[i] = vec8(mx, my, c / det, -b / det, a / det, o, z, wp.log(255.0 * o))
+    max_power = wp.log(255.0 * o)
+    splats[i] = vec8(mx, my, c / det, -b / det, a / det, o, z, max_power)
     radii[i] = int(r)
-    rects[i] = wp.vec4i(x0, y0, x1, y1)
-    counts[i] = (x1 - x0) * (y1 - y0)
+    if max_power < 0.0:
+        return
+    # bounding box of the α ≥ 1/255 ellipse dᵀΣ⁻¹d ≤ 2·max_power, padded against rounding
+    ex = wp.sqrt(2.0 * max_power * a) + 0.01
+    ey = wp.sqrt(2.0 * max_power * c) + 0.01
+    bpt = float(BLOCKS_PER_TILE)
+    bx0 = int(wp.max(wp.floor(wp.ceil(mx - ex - 0.5) / float(BLOCK_SIZE)), float(x0) * bpt))
+    bx1 = int(wp.min(wp.floor(wp.floor(mx + ex - 0.5) / float(BLOCK_SIZE)) + 1.0, wp.min(float(x1) * bpt, float(view.blocks_x))))
+    by0 = int(wp.max(wp.floor(wp.ceil(my - ey - 0.5) / float(BLOCK_SIZE)), float(y0) * bpt))
+    by1 = int(wp.min(wp.floor(wp.floor(my + ey - 0.5) / float(BLOCK_SIZE)) + 1.0, wp.min(float(y1) * bpt, float(view.blocks_y))))
+    if bx1 <= bx0 or by1 <= by0:
+        return
+    rects[i] = wp.vec4i(bx0, by0, bx1, by1)
+    counts[i] = (bx1 - bx0) * (by1 - by0)
+
+
+@wp.kernel
+def gather_counts_kernel(order: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
+    j = wp.tid()
+    out[j] = counts[order[j]]
 
 
 @wp.kernel
 def emit_kernel(
+    order: wp.array(dtype=wp.int32),  # Gaussians front to back
     counts: wp.array(dtype=wp.int32),
-    offsets: wp.array(dtype=wp.int32),  # inclusive cumulative sum of counts
+    offsets: wp.array(dtype=wp.int32),  # inclusive cumulative sum of counts[order]
     rects: wp.array(dtype=wp.vec4i),
-    depth_bits: wp.array(dtype=wp.int32),  # float32 depths viewed as int32: order-preserving for z > 0
-    tiles_x: int,
-    keys: wp.array(dtype=wp.int64),
+    blocks_x: int,
+    keys: wp.array(dtype=wp.int32),
     ids: wp.array(dtype=wp.int32),
 ):
-    i = wp.tid()
+    j = wp.tid()
+    i = order[j]
     n = counts[i]
     if n == 0:
         return
-    k = offsets[i] - n
+    k = offsets[j] - n
     r = rects[i]
-    zb = wp.int64(depth_bits[i])
-    for ty in range(r[1], r[3]):
-        for tx in range(r[0], r[2]):
-            keys[k] = (wp.int64(ty * tiles_x + tx) << wp.int64(32)) | zb
+    for by in range(r[1], r[3]):
+        for bx in range(r[0], r[2]):
+            keys[k] = by * blocks_x + bx
             ids[k] = i
             k += 1
 
 
 @wp.kernel
-def tile_ranges_kernel(keys: wp.array(dtype=wp.int64), ranges: wp.array2d(dtype=wp.int32)):
+def block_ranges_kernel(keys: wp.array(dtype=wp.int32), count: int, ranges: wp.array2d(dtype=wp.int32)):
     i = wp.tid()
-    n = keys.shape[0]
-    tile = int(keys[i] >> wp.int64(32))
+    block = keys[i]
     if i == 0:
-        ranges[tile, 0] = i
-    elif int(keys[i - 1] >> wp.int64(32)) != tile:
-        ranges[tile, 0] = i
-    if i == n - 1:
-        ranges[tile, 1] = i + 1
-    elif int(keys[i + 1] >> wp.int64(32)) != tile:
-        ranges[tile, 1] = i + 1
+        ranges[block, 0] = i
+    elif keys[i - 1] != block:
+        ranges[block, 0] = i
+    if i == count - 1:
+        ranges[block, 1] = i + 1
+    elif keys[i + 1] != block:
+        ranges[block, 1] = i + 1
 
 
 @wp.func
@@ -196,7 +226,7 @@ def raster_forward_kernel(
     colors: wp.array2d(dtype=float),
     background: wp.array(dtype=float),
     width: int,
-    tiles_x: int,
+    blocks_x: int,
     image: wp.array2d(dtype=float),  # [H*W, C]
     alpha: wp.array(dtype=float),
     depth: wp.array(dtype=float),
@@ -207,9 +237,9 @@ def raster_forward_kernel(
     pix = wp.tid()
     v = pix // width
     u = pix - v * width
-    tile = (v // TILE_SIZE) * tiles_x + u // TILE_SIZE
-    start = ranges[tile, 0]
-    end = ranges[tile, 1]
+    block = (v // BLOCK_SIZE) * blocks_x + u // BLOCK_SIZE
+    start = ranges[block, 0]
+    end = ranges[block, 1]
     px = float(u) + 0.5
     py = float(v) + 0.5
     nc = colors.shape[1]
@@ -255,7 +285,7 @@ def raster_backward_kernel(
     colors: wp.array2d(dtype=float),
     background: wp.array(dtype=float),
     width: int,
-    tiles_x: int,
+    blocks_x: int,
     final_t: wp.array(dtype=float),
     last_ids: wp.array(dtype=wp.int32),
     grad_image: wp.array2d(dtype=float),
@@ -271,8 +301,8 @@ def raster_backward_kernel(
     pix = wp.tid()
     v = pix // width
     u = pix - v * width
-    tile = (v // TILE_SIZE) * tiles_x + u // TILE_SIZE
-    start = ranges[tile, 0]
+    block = (v // BLOCK_SIZE) * blocks_x + u // BLOCK_SIZE
+    start = ranges[block, 0]
     last = last_ids[pix]
     px = float(u) + 0.5
     py = float(v) + 0.5
@@ -408,6 +438,7 @@ def _view_params(viewmat: torch.Tensor, K: torch.Tensor, width: int, height: int
     p.lim_y_neg, p.lim_y_pos = cy / fy + 0.3 * tan_y, (height - cy) / fy + 0.3 * tan_y
     p.near, p.far = float(near), float(far)
     p.tiles_x, p.tiles_y = math.ceil(width / TILE_SIZE), math.ceil(height / TILE_SIZE)
+    p.blocks_x, p.blocks_y = math.ceil(width / BLOCK_SIZE), math.ceil(height / BLOCK_SIZE)
     return p
 
 
@@ -415,17 +446,29 @@ def _w(t: torch.Tensor, dtype=None):
     return wp.from_torch(t, dtype=dtype) if dtype is not None else wp.from_torch(t)
 
 
-def _launcher(tensor: torch.Tensor):
-    """``launch(kernel, dim, inputs)`` on the tensor's device, in torch's current CUDA
-    stream there so Warp and torch work on the shared buffers in order."""
+def _cotangent(grad: torch.Tensor | None, shape: tuple, like: torch.Tensor) -> torch.Tensor:
+    """An output's gradient as a (possibly strided, never copied when avoidable) view."""
+    if grad is None:
+        return torch.zeros((), dtype=torch.float32, device=like.device).expand(shape)
+    return grad.float().reshape(shape)
+
+
+@contextmanager
+def _warp_on(tensor: torch.Tensor):
+    """Yield ``launch(kernel, dim, inputs)`` for the tensor's device; on CUDA, Warp's work
+    (launches and radix sorts) goes to torch's current stream, so both see buffers in order."""
     wp.init()  # idempotent; Warp needs it before device queries
     device = wp.device_from_torch(tensor.device)
-    stream = wp.stream_from_torch(torch.cuda.current_stream(tensor.device)) if tensor.is_cuda else None
 
     def launch(kernel, dim: int, inputs: list) -> None:
-        wp.launch(kernel, dim=dim, inputs=inputs, device=device, stream=stream)
+        wp.launch(kernel, dim=dim, inputs=inputs, device=device)
 
-    return launch
+    if tensor.is_cuda:
+        with wp.ScopedDevice(device), wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(tensor.device))):
+            yield launch
+    else:
+        with wp.ScopedDevice(device):
+            yield launch
 
 
 class _RasterizeFunction(torch.autograd.Function):
@@ -433,70 +476,83 @@ class _RasterizeFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means, quats, scales, opacities, colors, means2d, background, view, width, height):
-        launch = _launcher(means)
-        n, nc, npix = means.shape[0], colors.shape[1], width * height
-        f32, i32 = dict(dtype=torch.float32, device=means.device), dict(dtype=torch.int32, device=means.device)
-        splats = torch.empty(n, 8, **f32)
-        depths = torch.empty(n, **f32)
-        radii = torch.empty(n, **i32)
-        rects = torch.empty(n, 4, **i32)
-        counts = torch.empty(n, **i32)
-        launch(project_kernel, n, [
-            _w(means, wp.vec3), _w(quats, wp.vec4), _w(scales, wp.vec3), _w(opacities), view,
-            _w(means2d, wp.vec2), _w(splats, vec8), _w(depths), _w(radii), _w(rects, wp.vec4i), _w(counts)])
-        offsets = torch.cumsum(counts, 0, dtype=torch.int32)
-        total = int(offsets[-1]) if n else 0
-        ranges = torch.zeros(view.tiles_x * view.tiles_y, 2, **i32)
-        keys = torch.empty(total, dtype=torch.int64, device=means.device)
-        ids = torch.empty(total, **i32)
-        if total:
-            launch(emit_kernel, n, [
-                _w(counts), _w(offsets), _w(rects, wp.vec4i), _w(depths.view(torch.int32)), view.tiles_x,
-                _w(keys), _w(ids)])
-            keys, order = torch.sort(keys)
-            ids = ids[order]
-            launch(tile_ranges_kernel, total, [_w(keys), _w(ranges)])
-        image = torch.empty(npix, nc, **f32)
-        alpha = torch.empty(npix, **f32)
-        depth = torch.empty(npix, **f32)
-        final_t = torch.empty(npix, **f32)
-        last_ids = torch.empty(npix, **i32)
-        n_touched = torch.empty(npix, **i32)
-        launch(raster_forward_kernel, npix, [
-            _w(ranges), _w(ids), _w(splats, vec8), _w(colors), _w(background), width, view.tiles_x,
-            _w(image), _w(alpha), _w(depth), _w(final_t), _w(last_ids), _w(n_touched)])
-        ctx.view, ctx.width = view, width
-        ctx.save_for_backward(means, quats, scales, colors, background, splats, radii, ranges, ids, final_t, last_ids)
-        ctx.mark_non_differentiable(radii, n_touched)
-        shape = (height, width)
-        return image.view(*shape, nc), alpha.view(*shape, 1), depth.view(*shape, 1), radii, n_touched.view(shape)
+        with _warp_on(means) as launch:
+            n, nc, npix = means.shape[0], colors.shape[1], width * height
+            f32, i32 = dict(dtype=torch.float32, device=means.device), dict(dtype=torch.int32, device=means.device)
+            # torch only allocates here: fills, gathers and scans are Warp's, which keeps
+            # the glue free of torch's thread-pool wake-ups on a busy CPU
+            splats = torch.empty(n, 8, **f32)
+            depth_keys = torch.empty(2 * n, **f32)
+            order = torch.empty(2 * n, **i32)
+            radii = torch.empty(n, **i32)
+            rects = torch.empty(n, 4, **i32)
+            counts = torch.empty(n, **i32)
+            launch(project_kernel, n, [
+                _w(means, wp.vec3), _w(quats, wp.vec4), _w(scales, wp.vec3), _w(opacities), view,
+                _w(means2d, wp.vec2), _w(splats, vec8), _w(depth_keys), _w(order), _w(radii), _w(rects, wp.vec4i),
+                _w(counts)])
+            # sort by (block, depth): radix-sort Gaussians by depth, emit their blocks in that
+            # order, then a stable radix sort on the block id alone (Warp's sorts take 2x buffers)
+            wp.utils.radix_sort_pairs(_w(depth_keys), _w(order), n)
+            order = order[:n]
+            sorted_counts = torch.empty(n, **i32)
+            offsets = torch.empty(n, **i32)
+            launch(gather_counts_kernel, n, [_w(order), _w(counts), _w(sorted_counts)])
+            if n:
+                wp.utils.array_scan(_w(sorted_counts), _w(offsets), inclusive=True)
+            total = int(offsets[-1]) if n else 0
+            n_blocks = view.blocks_x * view.blocks_y
+            ranges = torch.empty(n_blocks, 2, **i32)
+            _w(ranges).zero_()
+            keys = torch.empty(2 * total, **i32)
+            ids = torch.empty(2 * total, **i32)
+            if total:
+                launch(emit_kernel, n, [
+                    _w(order), _w(counts), _w(offsets), _w(rects, wp.vec4i), view.blocks_x, _w(keys), _w(ids)])
+                wp.utils.radix_sort_pairs(_w(keys), _w(ids), total, end_bit=max(1, (n_blocks - 1).bit_length()))
+                launch(block_ranges_kernel, total, [_w(keys), total, _w(ranges)])
+            image = torch.empty(npix, nc, **f32)
+            alpha = torch.empty(npix, **f32)
+            depth = torch.empty(npix, **f32)
+            final_t = torch.empty(npix, **f32)
+            last_ids = torch.empty(npix, **i32)
+            n_touched = torch.empty(npix, **i32)
+            launch(raster_forward_kernel, npix, [
+                _w(ranges), _w(ids), _w(splats, vec8), _w(colors), _w(background), width, view.blocks_x,
+                _w(image), _w(alpha), _w(depth), _w(final_t), _w(last_ids), _w(n_touched)])
+            ctx.view, ctx.width = view, width
+            ctx.set_materialize_grads(False)  # unused outputs read as stride-0 zeros below
+            ctx.save_for_backward(means, quats, scales, colors, background, splats, radii, ranges, ids, final_t, last_ids)
+            ctx.mark_non_differentiable(radii, n_touched)
+            shape = (height, width)
+            return image.view(*shape, nc), alpha.view(*shape, 1), depth.view(*shape, 1), radii, n_touched.view(shape)
 
     @staticmethod
     def backward(ctx, g_image, g_alpha, g_depth, _g_radii, _g_touched):
         means, quats, scales, colors, background, splats, radii, ranges, ids, final_t, last_ids = ctx.saved_tensors
         view, width = ctx.view, ctx.width
-        launch = _launcher(means)
-        n, nc, npix = means.shape[0], colors.shape[1], final_t.shape[0]
-        f32 = dict(dtype=torch.float32, device=means.device)
-        g_means2d = torch.zeros(n, 2, **f32)
-        g_conics = torch.zeros(n, 3, **f32)
-        g_opacities = torch.zeros(n, **f32)
-        g_colors = torch.zeros(n, nc, **f32)
-        g_z = torch.zeros(n, **f32)
-        rest = torch.empty(npix, nc, **f32)
-        launch(raster_backward_kernel, npix, [
-            _w(ranges), _w(ids), _w(splats, vec8), _w(colors), _w(background), width, view.tiles_x,
-            _w(final_t), _w(last_ids), _w(g_image.reshape(npix, nc).contiguous()),
-            _w(g_alpha.reshape(npix).contiguous()), _w(g_depth.reshape(npix).contiguous()), _w(rest),
-            _w(g_means2d, wp.vec2), _w(g_conics, wp.vec3), _w(g_opacities), _w(g_colors), _w(g_z)])
-        g_means = torch.empty(n, 3, **f32)
-        g_quats = torch.empty(n, 4, **f32)
-        g_scales = torch.empty(n, 3, **f32)
-        launch(project_backward_kernel, n, [
-            _w(means, wp.vec3), _w(quats, wp.vec4), _w(scales, wp.vec3), view, _w(radii), _w(splats, vec8),
-            _w(g_means2d, wp.vec2), _w(g_conics, wp.vec3), _w(g_z), _w(g_means, wp.vec3), _w(g_quats, wp.vec4),
-            _w(g_scales, wp.vec3)])
-        return g_means, g_quats, g_scales, g_opacities, g_colors, g_means2d, None, None, None, None
+        with _warp_on(means) as launch:
+            n, nc, npix = means.shape[0], colors.shape[1], final_t.shape[0]
+            f32 = dict(dtype=torch.float32, device=means.device)
+            g_means2d, g_conics, g_opacities, g_colors, g_z = (
+                torch.empty(shape, **f32) for shape in ((n, 2), (n, 3), (n,), (n, nc), (n,))
+            )
+            for t in (g_means2d, g_conics, g_opacities, g_colors, g_z):
+                _w(t).zero_()
+            rest = torch.empty(npix, nc, **f32)
+            launch(raster_backward_kernel, npix, [
+                _w(ranges), _w(ids), _w(splats, vec8), _w(colors), _w(background), width, view.blocks_x,
+                _w(final_t), _w(last_ids), _w(_cotangent(g_image, (npix, nc), means)),
+                _w(_cotangent(g_alpha, (npix,), means)), _w(_cotangent(g_depth, (npix,), means)), _w(rest),
+                _w(g_means2d, wp.vec2), _w(g_conics, wp.vec3), _w(g_opacities), _w(g_colors), _w(g_z)])
+            g_means = torch.empty(n, 3, **f32)
+            g_quats = torch.empty(n, 4, **f32)
+            g_scales = torch.empty(n, 3, **f32)
+            launch(project_backward_kernel, n, [
+                _w(means, wp.vec3), _w(quats, wp.vec4), _w(scales, wp.vec3), view, _w(radii), _w(splats, vec8),
+                _w(g_means2d, wp.vec2), _w(g_conics, wp.vec3), _w(g_z), _w(g_means, wp.vec3), _w(g_quats, wp.vec4),
+                _w(g_scales, wp.vec3)])
+            return g_means, g_quats, g_scales, g_opacities, g_colors, g_means2d, None, None, None, None
 
 
 def _check(name: str, t: torch.Tensor, shape: tuple, device: torch.device) -> torch.Tensor:
