@@ -18,6 +18,7 @@ setup: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_render.py
+	$(PY) benchmarks/bench_mpm.py
 
 $(STAMP): pyproject.toml scripts/ensure_system_deps.sh
 	sh scripts/ensure_system_deps.sh
