@@ -319,3 +319,17 @@ def test_deformed_cloud_round_trips_through_world_and_rotates_with_f():
     torch.testing.assert_close(back.means, cloud.means, atol=1e-4, rtol=0)
     torch.testing.assert_close(back.covariances, cloud.covariances, atol=1e-6, rtol=1e-3)
     torch.testing.assert_close(back.sh, cloud.sh, atol=1e-4, rtol=1e-4)
+
+
+def test_simulate_config_runs_a_parsed_config_with_scene_nodes():
+    from decoupled_gaussian.simulate.config import simulate_config
+
+    cfg = parse_config({"material": "jelly", "E": 1e4, "nu": 0.3, "density": 200, "n_grid": 16, "substep_dt": 1e-3,
+                        "frame_dt": 0.01, "frame_num": 3, "g": [0, 0, -9.8],
+                        "boundary_conditions": [{"type": "bounding_box"}]})
+    x = _block((0.4, 0.4, 0.35), (0.6, 0.6, 0.5), 1 / 32)
+    floor = _block((0.2, 0.2, 0.3), (0.8, 0.8, 0.32), 1 / 32)
+    frames = []
+    s = simulate_config(Particles(x=x, vol=torch.full((x.shape[0],), (1 / 32) ** 3)), cfg, scene_points=floor,
+                        on_frame=lambda f: frames.append(f.index))
+    assert frames == [0, 1, 2, 3] and int(s.scene_mask.sum()) > 0

@@ -21,6 +21,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import torch
 
@@ -28,7 +29,7 @@ from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.simulate import boundary as bcm
 from decoupled_gaussian.simulate.checks import CFL_SAFETY
 from decoupled_gaussian.simulate.materials import Material, Melting
-from decoupled_gaussian.simulate.solver import SolverOptions
+from decoupled_gaussian.simulate.solver import FrameState, MPMSolver, Particles, SolverOptions, simulate
 
 
 @dataclass
@@ -283,3 +284,10 @@ def load_config(path: str | Path) -> SimConfig:
     except json.JSONDecodeError as e:
         raise UserError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
     return parse_config(d, where=str(path))
+
+
+def simulate_config(particles: Particles, cfg: SimConfig, scene_points: torch.Tensor | None = None,
+                    on_frame: Callable[[FrameState], None] | None = None, device: str = "cpu") -> MPMSolver:
+    """Run a parsed config on particles in simulation space; scene points (sim space) become Dirichlet nodes."""
+    return simulate(particles, cfg.materials, cfg.grid_conditions_with_scene(scene_points), cfg.options,
+                    cfg.frame_dt, cfg.frame_num, on_frame=on_frame, device=device)

@@ -97,7 +97,7 @@ class Material:
     friction_angle: float = 30.0
     """Drucker–Prager friction angle [degrees]."""
     cohesion: float = 0.0
-    """Drucker–Prager cohesion as a tolerated positive volumetric log strain."""
+    """Drucker–Prager cohesion: the log strain per axis the grains tolerate in expansion (0 = dry sand)."""
     viscosity: float = 0.0
     """Viscoplastic relaxation time scale η [Pa·s]; 0 is rate-independent von Mises."""
     snow_compression: float = 2.5e-2

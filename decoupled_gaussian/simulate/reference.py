@@ -78,7 +78,7 @@ def substep(x, v, C, F, vol, density, mu, lam, n_grid, dx, dt, gravity, padding=
             gv[fix] -= vn[fix][:, None] * nrm
     for a in range(3):
         low = (node[..., a] < padding) & (gv[..., a] < 0)
-        high = (node[..., a] > n_grid - padding) & (gv[..., a] > 0)
+        high = (node[..., a] >= n_grid - padding) & (gv[..., a] > 0)
         if sticky:
             gv[low | high] = 0
         else:

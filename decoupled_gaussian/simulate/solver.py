@@ -209,7 +209,7 @@ def grid_update(
         hi = prm.n - prm.padding
         idx = wp.vec3i(i, j, k)
         for a in range(3):
-            if (idx[a] < lo and v[a] < 0.0) or (idx[a] > hi and v[a] > 0.0):
+            if (idx[a] < lo and v[a] < 0.0) or (idx[a] >= hi and v[a] > 0.0):
                 if prm.bbox == 2:
                     v = wp.vec3(0.0)
                 else:
