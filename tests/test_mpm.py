@@ -38,17 +38,22 @@ def random_rotations(n: int, gen: torch.Generator) -> torch.Tensor:
     ], 1).reshape(n, 3, 3)
 
 
-@pytest.mark.parametrize("model", ["fixed_corotated", "stvk", "neo_hookean"])
-def test_warp_matches_numpy_reference(model):
-    """20 substeps of a deformed, spinning cube with gravity and walls: positions agree to 1e-5."""
+@pytest.mark.parametrize("model, surface", [("fixed_corotated", None), ("stvk", None), ("neo_hookean", None),
+                                            ("fixed_corotated", "slip"), ("fixed_corotated", "sticky"),
+                                            ("fixed_corotated", "separate")])
+def test_warp_matches_numpy_reference(model, surface):
+    """20 substeps of a deformed, spinning cube with gravity, walls (and a tilted collider): positions agree to 1e-5."""
     n, dx, dt = 16, 1 / 16, 2e-4
     gen = torch.Generator().manual_seed(0)
     x = cube((0.35, 0.35, 0.3), (0.65, 0.6, 0.6), dx / 2)
     F0 = torch.eye(3) + 0.03 * torch.randn(x.shape[0], 3, 3, generator=gen)
     v0 = torch.cross(torch.tensor([0.0, 0.0, 3.0]).expand_as(x), x - 0.5, dim=1) + 0.2 * torch.randn(x.shape, generator=gen)
+    v0[:, 2] -= 2.0 if surface else 0.0  # drive the cube into the collider
     mat = Material(model, E=5e4, nu=0.3, density=300.0)
     opt = SolverOptions(n_grid=n, dt=dt, gravity=(0.0, 0.0, -G))
-    s = MPMSolver(particles(x, dx / 2, v=v0, F=F0), [mat], [bc.BoundingBox(padding=3)], opt)
+    planes = [((0.5, 0.5, 0.27), (0.2, 0.1, 1.0), surface)] if surface else []
+    bcs = [bc.BoundingBox(padding=3)] + [bc.PlaneCollider(point=p, normal=nrm, surface=srf) for p, nrm, srf in planes]
+    s = MPMSolver(particles(x, dx / 2, v=v0, F=F0), [mat], bcs, opt)
     s.step(20)
     mu, lam = lame(mat.E, mat.nu)
     rx, rv = x.double().numpy(), v0.double().numpy()
@@ -56,10 +61,13 @@ def test_warp_matches_numpy_reference(model):
     vol = np.full(x.shape[0], (dx / 2) ** 3)
     for _ in range(20):
         rx, rv, rC, rF = reference.substep(rx, rv, rC, rF, vol, mat.density, mu, lam, n, dx, dt, (0, 0, -G),
-                                           padding=3, model=model)
+                                           padding=3, model=model, planes=planes)
     assert np.abs(rx - rx.mean(0)).max() > 0.1  # the test exercises a real deformation, not a tiny cube
     np.testing.assert_allclose(s.in_input_order(s.x).double().numpy(), rx, atol=1e-5, rtol=0)
     np.testing.assert_allclose(s.in_input_order(s.F).double().numpy(), rF, atol=1e-4, rtol=0)
+    if surface:  # the collider really acted: the cube was slowed compared with no collider
+        free = x.double().numpy()[:, 2].mean() + dt * 20 * (v0[:, 2].double().mean().item() - 10.5 * G * dt)
+        assert rx[:, 2].mean() > free + 1e-4
 
 
 def test_elastic_stress_matches_reference_and_vanishes_under_rotation():

@@ -52,7 +52,11 @@ class SceneDirichlet:
 
 @dataclass
 class PlaneCollider:
-    """Half space behind the plane through `point` with outward `normal` (surface_collider)."""
+    """Half space behind the plane through `point` with outward `normal` (surface_collider).
+
+    sticky: nodes behind it stop; slip: their normal velocity is removed; separate:
+    only velocity into the plane is removed. Friction (Coulomb) slows the tangential part.
+    """
 
     point: tuple[float, float, float]
     normal: tuple[float, float, float]

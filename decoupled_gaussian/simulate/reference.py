@@ -45,7 +45,7 @@ def bspline(fx: np.ndarray) -> np.ndarray:  # [N,3] -> [N,3 offsets,3 axes]
 
 def substep(x, v, C, F, vol, density, mu, lam, n_grid, dx, dt, gravity, padding=3, sticky=False,
             model="fixed_corotated", planes=()):
-    """One MLS-MPM substep; returns new (x, v, C, F). planes: [(point, normal, 'sticky'|'slip')]."""
+    """One MLS-MPM substep; returns new (x, v, C, F). planes: [(point, normal, 'sticky'|'slip'|'separate')]."""
     mass = vol * density
     grid_mv = np.zeros((n_grid, n_grid, n_grid, 3))
     grid_m = np.zeros((n_grid, n_grid, n_grid))
@@ -72,9 +72,9 @@ def substep(x, v, C, F, vol, density, mu, lam, n_grid, dx, dt, gravity, padding=
         behind = ((node * dx - np.asarray(point)) @ nrm) < 0
         if surface == "sticky":
             gv[behind] = 0
-        else:
+        else:  # slip: no normal velocity at all; separate: may leave, may not enter
             vn = gv @ nrm
-            fix = behind & (vn < 0)
+            fix = behind & ((vn < 0) | (surface == "slip"))
             gv[fix] -= vn[fix][:, None] * nrm
     for a in range(3):
         low = (node[..., a] < padding) & (gv[..., a] < 0)

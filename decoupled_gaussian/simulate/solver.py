@@ -350,6 +350,12 @@ class MPMSolver:
         for bc in self.boundary_conditions:
             if not isinstance(bc, bcm.GRID_TYPES + bcm.PARTICLE_TYPES + (bcm.ReleaseParticlesSequentially,)):
                 raise UserError(f"boundary_conditions: unsupported condition {type(bc).__name__}")
+        for single in (bcm.BoundingBox, bcm.SceneDirichlet):
+            if sum(isinstance(bc, single) for bc in self.boundary_conditions) > 1:
+                raise UserError(f"boundary_conditions: at most one {single.__name__}")
+        if particles.x.dim() != 2 or particles.x.shape[1] != 3 or particles.vol.shape != (n_p,):
+            raise UserError(f"particles: need x [N, 3] and vol [N], got {tuple(particles.x.shape)} and "
+                            f"{tuple(particles.vol.shape)}")
         self.x = particles.x.to(**f32).contiguous().clone()
         self.vol = particles.vol.to(**f32).contiguous().clone()
         self.mat = self._ints(particles.material, n_p, dev)
