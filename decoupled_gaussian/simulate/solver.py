@@ -335,10 +335,12 @@ class MPMSolver:
                  options: SolverOptions, device: str = "cpu"):
         wp.init()  # idempotent; from_torch needs the runtime
         self.options, self.device, self.materials = options, device, list(materials)
+        dev = torch.device(device)
+        # On CUDA, Warp kernels run on torch's stream so they are ordered with the torch ops between them.
+        self._stream = wp.stream_from_torch(torch.cuda.current_stream(dev)) if dev.type == "cuda" else None
         self.boundary_conditions = list(boundary_conditions)
         self.time, self.substep = 0.0, 0
         o = options
-        dev = torch.device(device)
         f32 = dict(dtype=torch.float32, device=dev)
         n_p = particles.x.shape[0]
         if n_p == 0:
@@ -400,8 +402,8 @@ class MPMSolver:
             self.scene_mask = torch.zeros(n, n, n, dtype=torch.uint8, device=dev)
             pts = scene.points.to(**f32).contiguous()
             check_finite("scene points", pts)
-            wp.launch(mark_scene_nodes, dim=pts.shape[0], inputs=[_wp(pts, wp.vec3), 1.0 / o.dx, n,
-                                                                  _wp(self.scene_mask, wp.uint8)], device=device)
+            self._launch(mark_scene_nodes, dim=pts.shape[0], inputs=[_wp(pts, wp.vec3), 1.0 / o.dx, n,
+                                                                  _wp(self.scene_mask, wp.uint8)])
 
         self._materials_wp = wp.array([m.to_struct() for m in self.materials], dtype=MaterialParams, device=device)
         gconds = bcm.grid_condition_structs(self.boundary_conditions, o.dt)
@@ -430,8 +432,11 @@ class MPMSolver:
         self.order = torch.arange(n_p, device=dev)
         self._sort()
         R0 = self.rotations().contiguous()
-        wp.launch(init_stress, dim=n_p, inputs=[self._materials_wp, self._wmat, o.dt, _wp(R0, wp.mat33), self._wF, self._wtau,
-                                                self._wq, self._wplastic, self._wdamage], device=device)
+        self._launch(init_stress, dim=n_p, inputs=[self._materials_wp, self._wmat, o.dt, _wp(R0, wp.mat33), self._wF, self._wtau,
+                                                self._wq, self._wplastic, self._wdamage])
+
+    def _launch(self, kernel, dim: int, inputs: list) -> None:
+        wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=self._stream)
 
     @staticmethod
     def _ints(t: torch.Tensor | None, n: int, dev: torch.device) -> torch.Tensor:
@@ -456,28 +461,26 @@ class MPMSolver:
 
     def step(self, n_substeps: int = 1) -> None:
         """Advance by n substeps; raises SimulationError naming the first substep that went wrong."""
-        o, dev = self.options, self.device
+        o = self.options
         n_p = self.x.shape[0]
         g2p_prm = G2PParams()
         g2p_prm.inv_dx, g2p_prm.dt, g2p_prm.n, g2p_prm.rpic = 1.0 / o.dx, o.dt, o.n_grid, o.rpic_damping
         for _ in range(n_substeps):
             t = self.time
             if any(t0 <= t < t1 for t0, t1 in self._pwindows):
-                wp.launch(bcm.apply_particle_conditions, dim=n_p,
-                          inputs=[self._pconds, t, o.dt, self._wx, self._wv, self._wmass, self._wobj, self._wdamage],
-                          device=dev)
-            wp.launch(p2g, dim=n_p, inputs=[self._wx, self._wv, self._wC, self._wtau, self._wmass, self._wvol,
-                                            1.0 / o.dx, o.dt, o.n_grid, self._wgrid, self._wflags, self._werr],
-                      device=dev)
+                self._launch(bcm.apply_particle_conditions, n_p,
+                             [self._pconds, t, o.dt, self._wx, self._wv, self._wmass, self._wobj, self._wdamage])
+            self._launch(p2g, n_p, [self._wx, self._wv, self._wC, self._wtau, self._wmass, self._wvol,
+                                    1.0 / o.dx, o.dt, o.n_grid, self._wgrid, self._wflags, self._werr])
             active = torch.nonzero(self.flags.view(-1)).view(-1)
-            wp.launch(grid_update, dim=active.shape[0] * 64,
-                      inputs=[_wp(active.to(torch.int32), wp.int32), self._grid_params(), self._wgrid, self._wscene,
-                              self._gconds, self._wgrid_v], device=dev)
+            self._launch(grid_update, active.shape[0] * 64,
+                         [_wp(active.to(torch.int32), wp.int32), self._grid_params(), self._wgrid, self._wscene,
+                          self._gconds, self._wgrid_v])
             self.flags.view(-1)[active] = 0
             g2p_prm.t, g2p_prm.t_next = t, t + o.dt
-            wp.launch(g2p, dim=n_p, inputs=[g2p_prm, self._wgrid_v, self._materials_wp, self._wmat, self._whold,
-                                            self._wx, self._wv, self._wC, self._wF, self._wtau, self._wq,
-                                            self._wplastic, self._wdamage, self._werr], device=dev)
+            self._launch(g2p, n_p, [g2p_prm, self._wgrid_v, self._materials_wp, self._wmat, self._whold,
+                                    self._wx, self._wv, self._wC, self._wF, self._wtau, self._wq,
+                                    self._wplastic, self._wdamage, self._werr])
             self.substep += 1
             self.time = self.substep * o.dt
             if o.sort_every and self.substep % o.sort_every == 0:
