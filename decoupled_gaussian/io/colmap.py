@@ -7,7 +7,7 @@ import numpy as np
 
 from ..cameras import Camera
 from ..errors import UserError
-from .dataset import Dataset
+from .dataset import Dataset, check_images_found
 
 # COLMAP camera models we can represent: (fx, fy, cx, cy, k1, k2, p1, p2) from params.
 _MODELS = {
@@ -55,11 +55,7 @@ def read_colmap(root: Path, model: Path, downscale: int = 1, skip_missing: bool 
         c = Camera(Path(im.name).stem, fx, fy, cx, cy, int(cam.width), int(cam.height), w2c,
                    image_path=path, distortion=tuple(dist))
         cams.append(c.scaled(1.0 / downscale) if downscale > 1 else c)
-    if missing and not skip_missing:
-        shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
-        raise UserError(f"{model}: {len(missing)} image file(s) missing: {shown} (use --skip-missing to drop them)")
-    if not cams:
-        raise UserError(f"{model}: no registered image with an image file")
+    check_images_found(model, cams, missing, skip_missing)
     pts = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float32).reshape(-1, 3)
     cols = np.array([p.color for p in rec.points3D.values()], dtype=np.uint8).reshape(-1, 3)
     return Dataset(root, cams, pts if len(pts) else None, cols if len(pts) else None,

@@ -43,6 +43,15 @@ class Dataset:
         return bool(self.cameras) and all(c.mask_path is not None for c in self.cameras)
 
 
+def check_images_found(source: Path, cameras: list[Camera], missing: list[str], skip_missing: bool) -> None:
+    """Fail listing the missing image files (unless ``skip_missing``), or when no camera is left."""
+    if missing and not skip_missing:
+        shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        raise UserError(f"{source}: {len(missing)} image file(s) missing: {shown} (use --skip-missing to drop those views)")
+    if not cameras:
+        raise UserError(f"{source}: no view has an image file")
+
+
 def write_points_ply(path: Path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
     """A plain coloured point cloud PLY (binary little-endian), written atomically."""
     from plyfile import PlyData, PlyElement

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..cameras import Camera, camera_from_opengl_c2w
 from ..errors import UserError
-from .dataset import Dataset
+from .dataset import Dataset, check_images_found
 
 _DISTORTION_KEYS = ("k1", "k2", "p1", "p2", "k3")
 _SUPPORTED_MODELS = {None, "OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"}
@@ -97,11 +97,7 @@ def read_transforms(path: str | Path, downscale: int = 1, skip_missing: bool = F
         cam = camera_from_opengl_c2w(Path(fr["file_path"]).stem, c2w, image_path=image, mask_path=mask, **intr)
         cam.distortion = dist
         cams.append(cam.scaled(1.0 / downscale) if downscale > 1 else cam)
-    if missing and not skip_missing:
-        shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
-        raise UserError(f"{path}: {len(missing)} image file(s) missing: {shown} (use --skip-missing to drop those frames)")
-    if not cams:
-        raise UserError(f"{path}: no frame has an image file")
+    check_images_found(path, cams, missing, skip_missing)
     pts = cols = None
     ply = data.get("ply_file_path")
     if ply and (root / ply).exists():

@@ -1,0 +1,84 @@
+"""Acceptance figures of the prepare stage (issue 5), written as JSON.
+
+Duck-on-table benchmark scene: held-out PSNR, median |unbiased depth − GT
+depth| over object and support pixels (as a fraction of the scene extent),
+the fraction of flat Gaussians (min/max scale < 0.1), and the same model
+trained with --no-planar. Optionally the real fox capture.
+
+    .venv/bin/python benchmarks/bench_prepare.py --iterations 3000 [--fox --fox-iterations 3000]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from decoupled_gaussian.bench.scenes import SceneConfig, make_scene
+from decoupled_gaussian.io.dataset import load_dataset
+from decoupled_gaussian.io.ply import read_ply
+from decoupled_gaussian.prepare.stage import prepare
+from decoupled_gaussian.prepare.train import PrepareConfig, scene_extent
+from decoupled_gaussian.render.helpers import render_planar
+
+
+def depth_error(scene_dir: Path, ply: Path) -> dict:
+    """Median depth error on pixels showing the object (mask > 0) or the support surface."""
+    ds = load_dataset(scene_dir)
+    meta = json.loads((scene_dir / "gt_geometry" / "meta.json").read_text())
+    p0, n = np.array(meta["support"]["plane_point"]), np.array(meta["support"]["plane_normal"])
+    lo, hi = np.array(meta["objects"][0]["bbox_min"]), np.array(meta["objects"][0]["bbox_max"])
+    centre, size = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    cloud = read_ply(ply)
+    errs = []
+    import cv2
+
+    for i, cam in enumerate(ds.cameras):
+        gt = np.load(scene_dir / "depth" / f"{cam.name}.npy")
+        mask = cv2.imread(str(cam.mask_path), cv2.IMREAD_UNCHANGED) > 0
+        v, u = np.mgrid[0 : cam.height, 0 : cam.width]
+        rays = np.stack([(u + 0.5 - cam.cx) / cam.fx, (v + 0.5 - cam.cy) / cam.fy, np.ones_like(u, float)], -1)
+        pts = (rays * gt[..., None]) @ cam.world_to_camera[:3, :3] + cam.center  # camera -> world
+        on_support = (np.abs((pts - p0) @ n) < 2e-3) & (np.linalg.norm(pts - centre, axis=-1) < 1.5 * size)
+        sel = (gt > 0) & (mask | on_support)
+        with torch.no_grad():
+            out = render_planar(cloud.means, cloud.quats, cloud.scales, cloud.opacities, torch.zeros(len(cloud), 1), cam)
+        errs.append(np.abs(out.depth[..., 0].numpy() - gt)[sel])
+    e = np.concatenate(errs)
+    extent = scene_extent(ds.cameras)
+    return {"median_depth_error": float(np.median(e)), "scene_extent": extent,
+            "median_depth_error_fraction": float(np.median(e) / extent), "pixels": int(e.size)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_prepare.json"))
+    ap.add_argument("--work", type=Path, default=Path("out/bench_prepare"))
+    ap.add_argument("--iterations", type=int, default=3000)
+    ap.add_argument("--fox", action="store_true")
+    ap.add_argument("--fox-iterations", type=int, default=3000)
+    ap.add_argument("--skip-duck", action="store_true")
+    args = ap.parse_args()
+    results = {"machine_note": "2-core CPU, possibly shared", "iterations": args.iterations}
+    if not args.skip_duck:
+        scene = make_scene(args.work / "duck_table", SceneConfig(objects=("duck",), support="table", views=48, resolution=128, seed=0), overwrite=True)
+        for name, planar in (("planar", True), ("no_planar", False)):
+            t = time.time()
+            res = prepare(scene, args.work / f"ws_{name}", PrepareConfig(iterations=args.iterations, planar=planar))
+            results[name] = {**res.metrics, "wall_s": time.time() - t, **depth_error(scene, res.scene_ply)}
+            print(name, json.dumps(results[name], indent=1), flush=True)
+    if args.fox:
+        fox = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "fox"
+        t = time.time()
+        res = prepare(fox, args.work / "ws_fox", PrepareConfig(iterations=args.fox_iterations, init="random"), downscale=4)
+        results["fox"] = {**res.metrics, "wall_s": time.time() - t, "iterations": args.fox_iterations}
+        print("fox", json.dumps(results["fox"], indent=1), flush=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()
