@@ -333,3 +333,18 @@ def test_simulate_config_runs_a_parsed_config_with_scene_nodes():
     s = simulate_config(Particles(x=x, vol=torch.full((x.shape[0],), (1 / 32) ** 3)), cfg, scene_points=floor,
                         on_frame=lambda f: frames.append(f.index))
     assert frames == [0, 1, 2, 3] and int(s.scene_mask.sum()) > 0
+
+
+def test_each_object_takes_its_own_material_block():
+    from decoupled_gaussian.simulate.config import simulate_config
+
+    cfg = parse_config({"E": 1e4, "nu": 0.3, "n_grid": 16, "substep_dt": 1e-3, "frame_dt": 1e-3, "frame_num": 1,
+                        "g": [0, 0, 0], "materials": [{"density": 100}, {"density": 400}]})
+    x = torch.cat([_block((0.3, 0.4, 0.4), (0.4, 0.5, 0.5), 1 / 32), _block((0.6, 0.4, 0.4), (0.7, 0.5, 0.5), 1 / 32)])
+    obj = torch.cat([torch.zeros(27), torch.ones(27)]).int()
+    vol = torch.full((54,), 1e-5)
+    s = simulate_config(Particles(x=x, vol=vol, object_id=obj), cfg)
+    mass = s.in_input_order(s.mass)
+    assert torch.allclose(mass[:27], torch.tensor(1e-3)) and torch.allclose(mass[27:], torch.tensor(4e-3))
+    with pytest.raises(UserError, match="object ids"):
+        simulate_config(Particles(x=x, vol=vol), cfg)

@@ -288,6 +288,16 @@ def load_config(path: str | Path) -> SimConfig:
 
 def simulate_config(particles: Particles, cfg: SimConfig, scene_points: torch.Tensor | None = None,
                     on_frame: Callable[[FrameState], None] | None = None, device: str = "cpu") -> MPMSolver:
-    """Run a parsed config on particles in simulation space; scene points (sim space) become Dirichlet nodes."""
+    """Run a parsed config on particles in simulation space; scene points (sim space) become Dirichlet nodes.
+
+    With several material blocks and no per-particle material ids, object k takes block k.
+    """
+    if particles.material is None and len(cfg.materials) > 1:
+        if particles.object_id is None:
+            raise UserError("materials: several material blocks need particles with object ids (one block per object)")
+        n_obj = int(particles.object_id.max()) + 1
+        if n_obj > len(cfg.materials):
+            raise UserError(f"materials: {len(cfg.materials)} blocks for {n_obj} objects; give one block per object")
+        particles = dataclasses.replace(particles, material=particles.object_id)
     return simulate(particles, cfg.materials, cfg.grid_conditions_with_scene(scene_points), cfg.options,
                     cfg.frame_dt, cfg.frame_num, on_frame=on_frame, device=device)
