@@ -79,6 +79,7 @@ def _run_demo(args) -> int:
 SUBCOMMAND_MODULES: list[str] = [
     "decoupled_gaussian.prepare.cli",
     "decoupled_gaussian.bench.scene_cli",
+    "decoupled_gaussian.segment.cli",
 ]
 
 

@@ -1,0 +1,358 @@
+"""Where the multi-view 2D label maps come from, behind one small protocol.
+
+The paper trains its affinity features on SAM2 labels (§4.1.2). SAM2 needs
+weights a user must bring, so the default for a real capture is SAM-free:
+
+* :class:`MaskDir`: label-map PNGs per view (the benchmark scenes ship them);
+* :class:`ClickGrabCut`: GrabCut in the clicked view, seeded by the click and
+  the rendered depth/normal discontinuities, lifted to the Gaussians by
+  visibility voting, rendered into every view and refined there by GrabCut
+  seeded with the rendered mask; two rounds;
+* :class:`Sam2Video`: SAM2's video predictor prompted by the clicks (optional).
+
+Every source returns one ``[H, W]`` int64 map per camera: 0 background,
+1..C-1 objects, ``IGNORE`` (-1) for pixels that supervise nothing.
+"""
+from __future__ import annotations
+
+import json
+import tempfile
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from .. import log
+from ..cameras import Camera
+from ..errors import UserError
+from ..gaussians import GaussianCloud
+from ..io.images import load_mask
+from ..render.helpers import render_planar
+from .config import SegmentConfig
+from .features import IGNORE
+from .select import Click
+
+MARKER = "masks.json"  # written next to our own masks
+MASK_SUFFIXES = (".png", ".PNG", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg")
+
+
+@dataclass
+class SegmentInputs:
+    """What a label source may look at: the prepared Gaussians, the cameras and their images."""
+
+    cloud: GaussianCloud
+    cameras: list[Camera]
+    images: list[torch.Tensor]  # [H, W, 3] float in [0, 1]
+    config: SegmentConfig
+
+
+class LabelSource(Protocol):
+    """Anything that turns a scene into per-view label maps."""
+
+    name: str
+
+    def label_maps(self, inputs: SegmentInputs) -> list[np.ndarray]:
+        ...
+
+
+def contiguous_labels(maps: list[np.ndarray]) -> list[np.ndarray]:
+    """Renumber the values used across ``maps`` to 0..C-1 (0 stays background; 0/255 masks become 0/1)."""
+    values = np.unique(np.concatenate([np.unique(m[m != IGNORE]) for m in maps]))
+    values = values[values != 0]
+    lut = {int(v): i + 1 for i, v in enumerate(values)}
+    out = []
+    for m in maps:
+        r = np.zeros_like(m)
+        r[m == IGNORE] = IGNORE
+        for v, i in lut.items():
+            r[m == v] = i
+        out.append(r)
+    return out
+
+
+@dataclass
+class MaskDir:
+    """Label-map images in a folder, matched to a view by its image's file stem or its camera name."""
+
+    root: Path
+    name: str = "masks"
+    missing: list[str] = field(default_factory=list)
+
+    def undistorted(self) -> bool:
+        """Masks this package wrote are already in the undistorted camera frame (``masks.json`` says so)."""
+        marker = self.root / MARKER
+        return marker.exists() and bool(json.loads(marker.read_text()).get("undistorted", False))
+
+    def find(self, cam: Camera) -> Path | None:
+        stems = ([Path(cam.image_path).stem] if cam.image_path is not None else []) + [cam.name]
+        for stem in stems:
+            for suffix in MASK_SUFFIXES:
+                if (self.root / f"{stem}{suffix}").exists():
+                    return self.root / f"{stem}{suffix}"
+        return None
+
+    def label_maps(self, inputs: SegmentInputs) -> list[np.ndarray]:
+        if not self.root.is_dir():
+            raise UserError(f"--masks {self.root}: not a folder")
+        maps, self.missing = [], []
+        undistorted = self.undistorted()
+        for cam in inputs.cameras:
+            path = self.find(cam)
+            if path is None:
+                self.missing.append(cam.name)
+                maps.append(np.full((cam.height, cam.width), IGNORE, np.int64))
+            else:
+                maps.append(load_mask(replace(cam, mask_path=path, distortion=None if undistorted else cam.distortion)))
+        if len(self.missing) == len(inputs.cameras):
+            raise UserError(f"--masks {self.root}: no mask file for any view (looked for <image stem>.png "
+                            f"or <camera name>.png, e.g. {inputs.cameras[0].name}.png)")
+        if self.missing:
+            log.warn(f"--masks {self.root}: {len(self.missing)} views have no mask and supervise nothing")
+        return contiguous_labels(maps)
+
+
+# ---------------------------------------------------------------- click + GrabCut
+
+
+def _disc(shape: tuple[int, int], x: float, y: float, r: int) -> np.ndarray:
+    v, u = np.mgrid[0 : shape[0], 0 : shape[1]]
+    return (u + 0.5 - x) ** 2 + (v + 0.5 - y) ** 2 <= max(r, 0.5) ** 2
+
+
+def discontinuities(depth: np.ndarray, normal: np.ndarray, alpha: np.ndarray, rel_depth: float = 0.03,
+                    angle_deg: float = 35.0) -> np.ndarray:
+    """``[H, W]`` bool: pixels next to a depth jump (relative), a normal crease, or the edge of coverage."""
+    d = np.where(alpha > 0.5, depth, 0.0)
+    n = normal / np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-9)
+    cos_max = np.cos(np.radians(angle_deg))
+    edges = alpha <= 0.5
+    for axis in (0, 1):
+        a, b = [slice(None)] * 2, [slice(None)] * 2
+        a[axis], b[axis] = slice(0, -1), slice(1, None)
+        da, db = d[tuple(a)], d[tuple(b)]
+        jump = np.abs(da - db) > rel_depth * np.maximum(np.minimum(da, db), 1e-9)
+        crease = (n[tuple(a)] * n[tuple(b)]).sum(-1) < cos_max
+        e = jump | crease
+        edges[tuple(a)] |= e
+        edges[tuple(b)] |= e
+    return edges
+
+
+def click_seed(shape: tuple[int, int], edges: np.ndarray, clicks: list[Click], negatives: list[Click],
+               radius: int, max_fraction: float = 0.25) -> np.ndarray:
+    """GrabCut trimap of the clicked view: the region reached from the clicks without crossing a
+    discontinuity is probable foreground (a window round the clicks if that region floods the image),
+    the clicks are certain foreground, negative clicks and the image border certain background."""
+    import cv2
+
+    gc = np.full(shape, cv2.GC_PR_BGD, np.uint8)
+    free = (~edges).astype(np.uint8)
+    region = np.zeros(shape, bool)
+    for c in clicks:
+        x, y = c.pixel()
+        if free[y, x]:
+            _, labels = cv2.connectedComponents(free, connectivity=4)
+            region |= labels == labels[y, x]
+    if region.sum() > max_fraction * region.size or region.sum() == 0:
+        window = max(4, int(0.1 * min(shape)))
+        region = np.zeros(shape, bool)
+        for c in clicks:
+            region |= _disc(shape, c.x, c.y, window)
+    gc[region] = cv2.GC_PR_FGD
+    gc[[0, -1], :] = cv2.GC_BGD
+    gc[:, [0, -1]] = cv2.GC_BGD
+    for c in clicks:
+        gc[_disc(shape, c.x, c.y, radius)] = cv2.GC_FGD
+    for c in negatives:
+        gc[_disc(shape, c.x, c.y, radius)] = cv2.GC_BGD
+    return gc
+
+
+def mask_seed(rendered: np.ndarray, inner: int = 2, band: int = 6) -> np.ndarray:
+    """GrabCut trimap around a rendered mask: its eroded core certain, its rim and a band outside uncertain."""
+    import cv2
+
+    m = rendered.astype(np.uint8)
+    core = cv2.erode(m, np.ones((2 * inner + 1,) * 2, np.uint8)) > 0
+    outer = cv2.dilate(m, np.ones((2 * band + 1,) * 2, np.uint8)) > 0
+    gc = np.full(m.shape, cv2.GC_BGD, np.uint8)
+    gc[outer] = cv2.GC_PR_BGD
+    gc[rendered] = cv2.GC_PR_FGD
+    gc[core] = cv2.GC_FGD
+    return gc
+
+
+def grabcut(image: np.ndarray, seed: np.ndarray, iterations: int, seed_rng: int = 0) -> np.ndarray:
+    """Foreground ``[H, W]`` bool of OpenCV GrabCut from a trimap; the components touching a certain or
+    probable foreground seed pixel only. A trimap without foreground gives an empty mask."""
+    import cv2
+
+    fg_seed = (seed == cv2.GC_FGD) | (seed == cv2.GC_PR_FGD)
+    if not fg_seed.any():
+        return np.zeros(seed.shape, bool)
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    mask = seed.copy()
+    cv2.setRNGSeed(seed_rng)
+    img8 = (np.clip(image, 0, 1) * 255).round().astype(np.uint8)[..., ::-1].copy()
+    try:
+        cv2.grabCut(img8, mask, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+    except cv2.error:  # a trimap without any background sample: keep the seed as it is
+        return fg_seed
+    fg = (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
+    n, labels = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8)
+    touching = np.unique(labels[fg & ((seed == cv2.GC_FGD) | (seed == cv2.GC_PR_FGD))])
+    return np.isin(labels, touching[touching > 0])
+
+
+def lift_masks(cloud: GaussianCloud, cameras: list[Camera], masks: dict[int, np.ndarray],
+               depths: dict[int, np.ndarray], rel_tol: float = 0.03) -> torch.Tensor:
+    """``[N]`` float object vote: among the views in ``masks`` where a Gaussian's centre is visible (its
+    camera z within ``rel_tol`` of the rendered depth at its pixel), the fraction whose mask holds it."""
+    means = cloud.means.detach().cpu().numpy().astype(np.float64)
+    inside = np.zeros(len(means))
+    seen = np.zeros(len(means))
+    for i, mask in masks.items():
+        cam = cameras[i]
+        uv, z = cam.project(means)
+        with np.errstate(invalid="ignore"):
+            u, v = np.floor(uv[:, 0]), np.floor(uv[:, 1])
+            ok = (z > 0) & (u >= 0) & (v >= 0) & (u < cam.width) & (v < cam.height)
+        ui, vi = u[ok].astype(int), v[ok].astype(int)
+        d = depths[i][vi, ui]
+        visible = np.zeros(len(means), bool)
+        visible[np.nonzero(ok)[0]] = (d > 0) & (z[ok] <= d * (1 + rel_tol))
+        seen += visible
+        hit = np.zeros(len(means), bool)
+        hit[np.nonzero(ok)[0]] = mask[vi, ui]
+        inside += visible & hit
+    return torch.as_tensor(np.where(seen > 0, inside / np.maximum(seen, 1), 0.0), dtype=torch.float32)
+
+
+@dataclass
+class _ViewRender:
+    mask: np.ndarray  # [H, W] bool: rendered object label ≥ 0.5
+    depth: np.ndarray  # [H, W] expected depth (0 where uncovered)
+    normal: np.ndarray  # [H, W, 3]
+    alpha: np.ndarray  # [H, W]
+
+
+def render_labels(cloud: GaussianCloud, labels: torch.Tensor, cam: Camera) -> _ViewRender:
+    """The α-blended object label, depth, normal and alpha of one view, in one rasterizer pass."""
+    with torch.no_grad():
+        out = render_planar(cloud.means, cloud.quats, cloud.scales, cloud.opacities,
+                            labels[:, None].to(cloud.means), cam)
+    alpha = out.alpha[..., 0].cpu().numpy()
+    depth = (out.meta["depth"][..., 0] / out.alpha[..., 0].clamp_min(1e-6)).cpu().numpy()
+    return _ViewRender(out.image[..., 0].cpu().numpy() >= 0.5, np.where(alpha > 0.5, depth, 0.0),
+                       out.normal.cpu().numpy(), alpha)
+
+
+@dataclass
+class ClickGrabCut:
+    """SAM-free masks from clicks (positive and negative), written to ``out_dir`` for the user to edit."""
+
+    clicks: list[Click]
+    negatives: list[Click] = field(default_factory=list)
+    out_dir: Path | None = None
+    name: str = "click-grabcut"
+
+    def label_maps(self, inputs: SegmentInputs) -> list[np.ndarray]:
+        cfg, cams, cloud = inputs.config, inputs.cameras, inputs.cloud
+        views = sorted({c.view for c in self.clicks})
+        zeros = torch.zeros(len(cloud))
+        renders = {i: render_labels(cloud, zeros, cams[i]) for i in views}
+        masks = {}
+        for i in views:
+            r = renders[i]
+            edges = discontinuities(r.depth, r.normal, r.alpha)
+            seed = click_seed(r.alpha.shape, edges, [c for c in self.clicks if c.view == i],
+                              [c for c in self.negatives if c.view == i], cfg.click_radius)
+            masks[i] = grabcut(inputs.images[i].cpu().numpy(), seed, cfg.grabcut_iterations, cfg.seed)
+        depths = {i: renders[i].depth for i in views}
+        for _ in log.track(range(cfg.grabcut_rounds), "click masks"):
+            votes = lift_masks(cloud, cams, masks, depths)
+            masks, depths = {}, {}
+            for i, cam in enumerate(cams):
+                r = render_labels(cloud, (votes >= 0.5).float(), cam)
+                depths[i] = r.depth
+                seed = mask_seed(r.mask)
+                for c in self.clicks:
+                    if c.view == i:
+                        seed[_disc(seed.shape, c.x, c.y, cfg.click_radius)] = 1  # cv2.GC_FGD
+                for c in self.negatives:
+                    if c.view == i:
+                        seed[_disc(seed.shape, c.x, c.y, cfg.click_radius)] = 0  # cv2.GC_BGD
+                masks[i] = grabcut(inputs.images[i].cpu().numpy(), seed, cfg.grabcut_iterations, cfg.seed)
+        maps = [masks[i].astype(np.int64) for i in range(len(cams))]
+        if self.out_dir is not None:
+            write_masks(self.out_dir, cams, [m > 0 for m in maps])
+        return maps
+
+
+def write_masks(folder: Path, cameras: list[Camera], masks: list[np.ndarray]) -> None:
+    """Binary masks as 0/255 PNGs named by camera (what ``--masks`` reads back)."""
+    import cv2
+
+    from ..workspace import atomic_path, write_json
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for cam, m in zip(cameras, masks):
+        with atomic_path(folder / f"{cam.name}.png") as tmp:
+            cv2.imwrite(str(tmp), m.astype(np.uint8) * 255)
+    write_json(folder / MARKER, {"undistorted": True, "resolution": [[c.width, c.height] for c in cameras[:1]][0],
+                                 "values": "0 background, 255 object"})
+
+
+# ---------------------------------------------------------------- SAM2 (optional)
+
+
+@dataclass
+class Sam2Video:
+    """SAM2's video predictor over the views in order, prompted by the clicks; needs ``sam2`` and weights."""
+
+    checkpoint: Path | None
+    config_name: str
+    clicks: list[Click]
+    negatives: list[Click] = field(default_factory=list)
+    device: str = "cpu"
+    name: str = "sam2"
+
+    def build(self):
+        try:
+            from sam2.build_sam import build_sam2_video_predictor
+        except ImportError:
+            raise UserError("--sam2-checkpoint needs the 'sam2' package (pip install sam2); "
+                            "without it use --click (GrabCut) or --masks") from None
+        if self.checkpoint is not None and not Path(self.checkpoint).is_file():
+            raise UserError(f"--sam2-checkpoint {self.checkpoint}: file not found")
+        try:
+            return build_sam2_video_predictor(self.config_name, None if self.checkpoint is None else str(self.checkpoint),
+                                              device=self.device)
+        except Exception as e:  # Hydra raises its own types for an unknown config name
+            raise UserError(f"--sam2-config {self.config_name}: SAM2 could not build it ({type(e).__name__}: {e})") from None
+
+    def label_maps(self, inputs: SegmentInputs, predictor=None) -> list[np.ndarray]:
+        import cv2
+
+        predictor = predictor if predictor is not None else self.build()
+        cams = inputs.cameras
+        with tempfile.TemporaryDirectory(prefix="dgs_sam2_") as frames:
+            for i, img in enumerate(inputs.images):
+                cv2.imwrite(str(Path(frames) / f"{i:05d}.jpg"),
+                            (img.cpu().numpy()[..., ::-1].clip(0, 1) * 255).round().astype(np.uint8))
+            with torch.inference_mode():
+                state = predictor.init_state(video_path=frames)
+                for c in self.clicks + self.negatives:
+                    predictor.add_new_points_or_box(inference_state=state, frame_idx=c.view, obj_id=1,
+                                                    points=np.array([[c.x, c.y]], np.float32),
+                                                    labels=np.array([int(c in self.clicks)], np.int32))
+                maps: dict[int, np.ndarray] = {}
+                start = min(c.view for c in self.clicks)
+                for reverse in (False, True):
+                    for idx, _, logits in predictor.propagate_in_video(state, start_frame_idx=start, reverse=reverse):
+                        m = (logits[0, 0] > 0).cpu().numpy()
+                        maps[int(idx)] = cv2.resize(m.astype(np.uint8), (cams[idx].width, cams[idx].height),
+                                                    interpolation=cv2.INTER_NEAREST).astype(np.int64)
+        return [maps.get(i, np.full((c.height, c.width), IGNORE, np.int64)) for i, c in enumerate(cams)]

@@ -1,0 +1,123 @@
+"""Click → object Gaussians (paper §4.2, first paragraph).
+
+The object O is the set of Gaussians whose affinity feature points the same
+way as the α-blended feature ξ(p) under the user's click p (cosine ≥ τ) and,
+when a class head exists, falls in the same class. A statistical outlier
+removal on the selected centres then drops the residual floaters the paper
+removes with KNN. The same function serves the CLI and an interactive viewer.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..cameras import Camera
+from ..errors import UserError
+from ..gaussians import GaussianCloud
+from .config import SegmentConfig
+from .features import AffinityModel, render_features
+
+_CLICK = re.compile(r"^\s*([^:]+):\s*(-?[\d.]+)\s*,\s*(-?[\d.]+)\s*$")
+
+
+@dataclass(frozen=True)
+class Click:
+    """A pixel ``(x, y)`` (column, row; pixel centres at +0.5) in view ``view`` (index into the cameras)."""
+
+    view: int
+    x: float
+    y: float
+
+    def pixel(self) -> tuple[int, int]:
+        return int(np.floor(self.x)), int(np.floor(self.y))
+
+
+def parse_click(text: str, cameras: list[Camera], flag: str = "--click") -> Click:
+    """``"V:X,Y"`` with V a view index or camera name; raises :class:`UserError` naming ``flag``."""
+    m = _CLICK.match(text)
+    if m is None:
+        raise UserError(f"{flag} {text!r}: expected VIEW:X,Y (e.g. 0:64,80)")
+    view, x, y = m.group(1).strip(), float(m.group(2)), float(m.group(3))
+    names = [c.name for c in cameras]
+    if view in names:
+        index = names.index(view)
+    elif view.isdigit() and int(view) < len(cameras):
+        index = int(view)
+    else:
+        raise UserError(f"{flag} {text!r}: no view '{view}' (indices 0..{len(cameras) - 1} or a camera name)")
+    cam = cameras[index]
+    if not (0 <= x < cam.width and 0 <= y < cam.height):
+        raise UserError(f"{flag} {text!r}: pixel outside the {cam.width}x{cam.height} image of view {index}")
+    return Click(index, x, y)
+
+
+@dataclass
+class Selection:
+    """Which Gaussians are the object, and what the selection saw on the way."""
+
+    mask: torch.Tensor  # [N] bool, after outlier removal
+    matched: int  # Gaussians passing the similarity (and class) test
+    outliers: int  # of those, removed as outliers
+    query_class: int | None  # class of the clicked feature, None without a head
+
+
+def clicked_feature(cloud: GaussianCloud, features: torch.Tensor, cameras: list[Camera], click: Click) -> torch.Tensor:
+    """The α-blended feature ξ(p) at the click, divided by α(p) so it is a convex mix of the Gaussians' ones."""
+    with torch.no_grad():
+        image, alpha = render_features(cloud, features, cameras[click.view])
+    x, y = click.pixel()
+    a = float(alpha[y, x, 0])
+    if a < 0.5:
+        raise UserError(f"click {click.view}:{click.x:g},{click.y:g} hits no surface (accumulated opacity {a:.2f})")
+    return image[y, x] / a
+
+
+def similarity_mask(features: torch.Tensor, query: torch.Tensor, tau: float) -> torch.Tensor:
+    """``[N]`` bool: cos(ξ_g, query) ≥ τ."""
+    return torch.nn.functional.cosine_similarity(features, query[None], dim=-1) >= tau
+
+
+def remove_outliers(means: torch.Tensor, keep: torch.Tensor, k: int, std_ratio: float) -> torch.Tensor:
+    """``keep`` minus the statistical outliers (Open3D) among the kept centres."""
+    import open3d as o3d
+
+    idx = torch.nonzero(keep).flatten()
+    if len(idx) <= k:
+        return keep.clone()
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(means[idx].detach().cpu().double().numpy()))
+    _, inliers = pcd.remove_statistical_outlier(nb_neighbors=k, std_ratio=std_ratio)
+    out = torch.zeros_like(keep)
+    out[idx[torch.as_tensor(np.asarray(inliers, dtype=np.int64), device=idx.device)]] = True
+    return out
+
+
+def select_object(cloud: GaussianCloud, model: AffinityModel | torch.Tensor, cameras: list[Camera],
+                  clicks: list[Click], config: SegmentConfig, negative: list[Click] = ()) -> Selection:
+    """Object Gaussians picked by ``clicks`` (union) minus those closer to a ``negative`` click's feature.
+
+    ``model`` is an :class:`AffinityModel` (similarity + class test) or bare
+    features ``[N, D]`` (similarity only).
+    """
+    if not clicks:
+        raise UserError("select the object with at least one click")
+    head = model if isinstance(model, AffinityModel) else None
+    feats = head.features if head is not None else model
+    pos = [clicked_feature(cloud, feats, cameras, c) for c in clicks]
+    classes = {int(head.classify(q)) for q in pos} if head is not None else set()
+    if len(classes) > 1:
+        raise UserError(f"the clicks fall in different classes {sorted(classes)}; click one object")
+    cos = lambda q: torch.nn.functional.cosine_similarity(feats, q[None], dim=-1)  # noqa: E731
+    best_pos = torch.stack([cos(q) for q in pos]).max(0).values
+    keep = best_pos >= config.tau
+    if head is not None:
+        keep &= head.classify(feats) == next(iter(classes))
+    for c in negative:
+        keep &= cos(clicked_feature(cloud, feats, cameras, c)) < best_pos
+    matched = int(keep.sum())
+    if matched == 0:
+        raise UserError(f"no Gaussian matches the click (tau {config.tau}); lower tau or click elsewhere")
+    final = remove_outliers(cloud.means, keep, config.outlier_k, config.outlier_std_ratio)
+    return Selection(final, matched, matched - int(final.sum()), next(iter(classes)) if classes else None)

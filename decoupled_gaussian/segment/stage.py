@@ -1,0 +1,183 @@
+"""The segment stage as one function: a prepared workspace in, object O and scene S out (paper §4.1.2, §4.2).
+
+Workspace files written under ``segment/``: ``features.ply`` (every Gaussian
+with its affinity feature as ``affinity_0..31``), ``object.ply`` and
+``scene.ply`` (the selection and its complement, features included),
+``head.json`` (the class head ζ), ``masks/<view>.png`` (projected object
+masks M_O^proj, 0/255), ``support.json`` (plane, gravity, object box), and
+``click_masks/`` when the labels came from clicks; plus a ``segment`` entry
+in ``report.json``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .. import log
+from ..cameras import Camera
+from ..errors import UserError
+from ..gaussians import GaussianCloud
+from ..io.ply import read_ply, write_ply
+from ..prepare.stage import SCENE_PLY, open_workspace_dataset
+from ..prepare.train import load_images, scaled_cameras, scene_extent, split_views
+from ..render.helpers import camera_tensors
+from ..render.rasterize import rasterize
+from ..workspace import Workspace, write_json
+from .config import SegmentConfig
+from .features import IGNORE, smooth_features, train_affinity
+from .masks import LabelSource, SegmentInputs, write_masks
+from .select import Click, Selection, select_object
+from .support import SupportPlane, fit_support_plane
+
+OUT = "segment"
+
+
+@dataclass
+class SegmentResult:
+    object_ply: Path
+    scene_ply: Path
+    support: SupportPlane
+    selection: Selection
+    clicks: list[Click]
+    metrics: dict
+
+
+def auto_click(labels: list[np.ndarray], views: list[int]) -> Click:
+    """Without a click, the most interior pixel of the largest object label in the first view showing one."""
+    import cv2
+
+    for i in views:
+        lab = labels[i]
+        objects, counts = np.unique(lab[lab > 0], return_counts=True)
+        if len(objects):
+            inside = (lab == objects[counts.argmax()]).astype(np.uint8)
+            dist = cv2.distanceTransform(np.pad(inside, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+            y, x = np.unravel_index(int(dist.argmax()), dist.shape)
+            return Click(i, x + 0.5, y + 0.5)
+    raise UserError("the label maps show no object in any training view; pass --click VIEW:X,Y")
+
+
+def projected_mask(obj: GaussianCloud, cam: Camera, threshold: float) -> np.ndarray:
+    """M_O^proj of one view: accumulated opacity of the object Gaussians alone > ``threshold``."""
+    viewmat, K, w, h = camera_tensors(cam, obj.device)
+    with torch.no_grad():
+        _, alpha, _ = rasterize(obj.means, obj.quats, obj.scales, obj.opacities,
+                                torch.ones(len(obj), 1, device=obj.device), viewmat, K, w, h)
+    return alpha[..., 0].cpu().numpy() > threshold
+
+
+def iou(a: np.ndarray, b: np.ndarray, valid: np.ndarray | None = None) -> float:
+    if valid is not None:
+        a, b = a[valid], b[valid]
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 1.0
+
+
+def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, clicks: list[Click] | None = None,
+            negatives: list[Click] = (), up: np.ndarray | None = None, device: str = "cpu",
+            cameras: list[Camera] | None = None) -> SegmentResult:
+    """Split a prepared workspace into object and scene Gaussians and find the support plane.
+
+    ``clicks`` pick the object (an interior pixel of the label maps' largest
+    object when omitted); ``cameras`` may be given when the caller already
+    loaded them from the workspace (clicks index into them).
+    """
+    config.validate()
+    t0 = time.time()
+    ws = Workspace(workspace)
+    scene_path = ws.path(*SCENE_PLY)
+    if not scene_path.exists():
+        raise UserError(f"{scene_path}: not found; run dgs prepare on this workspace first")
+    if cameras is None:
+        cameras = workspace_cameras(ws)
+    images = load_images(cameras)
+    cloud = read_ply(scene_path).to(device)
+    cloud.extras.pop("affinity", None)
+    torch.manual_seed(config.seed)
+    timings = {"load_s": time.time() - t0}
+
+    t = time.time()
+    labels = source.label_maps(SegmentInputs(cloud, cameras, images, config))
+    timings["labels_s"] = time.time() - t
+    train, test = split_views(cameras, config.test_every)
+    t = time.time()
+    model = train_affinity(cloud, [cameras[i] for i in train], [labels[i] for i in train], config)
+    model.features = smooth_features(cloud.means, model.features, config.smooth_k)
+    timings["features_s"] = time.time() - t
+
+    t = time.time()
+    clicks = list(clicks) if clicks else [auto_click(labels, train)]
+    sel = select_object(cloud, model, cameras, clicks, config, list(negatives))
+    cloud.extras["affinity"] = model.features
+    obj, scene = cloud.subset(sel.mask), cloud.subset(~sel.mask)
+    timings["select_s"] = time.time() - t
+
+    t = time.time()
+    out = ws.path(OUT)
+    write_ply(out / "features.ply", cloud)
+    write_ply(out / "object.ply", obj)
+    write_ply(out / "scene.ply", scene)
+    write_json(out / "head.json", model.head_json())
+    masks = [projected_mask(obj, cam, config.mask_threshold) for cam in log.track(cameras, "projected masks")]
+    write_masks(out / "masks", cameras, masks)
+    timings["write_s"] = time.time() - t
+
+    t = time.time()
+    support = fit_scene_support(obj, scene, cameras, config, up)
+    obj_pts = obj.means.detach().cpu().numpy().astype(np.float64)
+    on_plane = float((np.abs(support.distance(obj_pts)) <= support.threshold).mean())
+    height = float((obj_pts @ -support.gravity).max() - (obj_pts @ -support.gravity).min())
+    write_json(out / "support.json", {
+        "plane": {"normal": support.normal.tolist(), "offset": support.offset},
+        "gravity": support.gravity.tolist(), "gravity_source": support.gravity_source,
+        "object_bbox": {"min": obj_pts.min(0).tolist(), "max": obj_pts.max(0).tolist()},
+        "object_height_along_gravity": height, "object_fraction_on_plane": on_plane,
+        "ransac": {"inliers": int(len(support.inliers)), "candidates": support.candidates,
+                   "threshold": support.threshold},
+    })
+    timings["support_s"] = time.time() - t
+
+    q = sel.query_class
+    label_iou = {name: _mean_iou(masks, labels, q, idx) for name, idx in (("train", train), ("heldout", test))}
+    metrics = {
+        "label_source": source.name, "gaussians": len(cloud), "object_gaussians": len(obj),
+        "matched_gaussians": sel.matched, "outliers_removed": sel.outliers, "query_class": q,
+        "classes": model.num_classes, "final_feature_loss": model.final_loss,
+        "mask_iou_vs_labels_train": label_iou["train"], "mask_iou_vs_labels_heldout": label_iou["heldout"],
+        "plane_normal": support.normal.tolist(), "gravity": support.gravity.tolist(),
+        "plane_inliers": int(len(support.inliers)), "object_fraction_on_plane": on_plane,
+        "clicks": [[c.view, c.x, c.y] for c in clicks], "negative_clicks": [[c.view, c.x, c.y] for c in negatives],
+        "outputs": {name: str(out / name) for name in ("object.ply", "scene.ply", "features.ply", "head.json",
+                                                         "masks", "support.json")},
+    }
+    timings["total_s"] = time.time() - t0
+    ws.append_report("segment", config.to_json(), timings, metrics)
+    return SegmentResult(out / "object.ply", out / "scene.ply", support, sel, clicks, metrics)
+
+
+def workspace_cameras(ws: Workspace) -> list[Camera]:
+    """The cameras of a prepared workspace at its training resolution (what clicks refer to)."""
+    dataset, scale = open_workspace_dataset(ws)
+    return scaled_cameras(dataset, scale)
+
+
+def fit_scene_support(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], config: SegmentConfig,
+                      up: np.ndarray | None) -> SupportPlane:
+    """The RANSAC contact plane among the visible scene Gaussians near the object."""
+    solid = (scene.opacities >= config.min_plane_opacity).cpu().numpy()
+    scene_pts = scene.means.detach().cpu().numpy().astype(np.float64)[solid]
+    centres = np.stack([c.center for c in cameras])
+    return fit_support_plane(scene_pts, obj.means.detach().cpu().numpy().astype(np.float64), centres,
+                             scene_extent(cameras), config, up)
+
+
+def _mean_iou(masks: list[np.ndarray], labels: list[np.ndarray], cls: int | None, views: list[int]) -> float | None:
+    """Mean IoU of projected masks against the source's label maps (its own labels, not ground truth)."""
+    if cls is None or not views:
+        return None
+    scores = [iou(masks[i], labels[i] == cls, labels[i] != IGNORE) for i in views if (labels[i] != IGNORE).any()]
+    return float(np.mean(scores)) if scores else None

@@ -1,0 +1,79 @@
+"""The surface the object rests on, and gravity (paper §4.3: RANSAC plane → z-axis alignment).
+
+Open3D's RANSAC ``segment_plane`` runs on the scene Gaussians near the object
+(within ``footprint_scale`` × its radius of its centre), so the plane found is
+the contact surface, not the largest wall in the capture. Gravity is along the
+plane normal, pointing from the side the cameras are on into the surface; a
+wall-mounted object needs ``--up`` instead, since its wall is not the floor.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import UserError
+from .config import SegmentConfig
+
+
+@dataclass
+class SupportPlane:
+    """Plane nᵀx + d = 0 (n unit, cameras on the side nᵀx + d > 0), gravity, and the fit's evidence."""
+
+    normal: np.ndarray  # [3]
+    offset: float  # d
+    gravity: np.ndarray  # [3] unit
+    gravity_source: str  # "plane" or "--up"
+    inliers: np.ndarray  # indices into the scene points given to the fit
+    candidates: int  # scene points near the object that the fit saw
+    threshold: float  # RANSAC inlier distance used (world units)
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Signed distances ``[M]`` of ``points [M, 3]``, positive on the cameras' side."""
+        return points @ self.normal + self.offset
+
+    def to_json(self) -> dict:
+        return {"normal": self.normal.tolist(), "offset": self.offset, "gravity": self.gravity.tolist(),
+                "gravity_source": self.gravity_source, "inliers": int(len(self.inliers)),
+                "candidates": self.candidates, "ransac_threshold": self.threshold}
+
+
+def parse_up(text: str) -> np.ndarray:
+    """``"x,y,z"`` → unit vector; raises :class:`UserError` naming ``--up``."""
+    try:
+        v = np.array([float(s) for s in text.split(",")], dtype=np.float64)
+    except ValueError:
+        v = np.zeros(0)
+    if v.shape != (3,) or not np.isfinite(v).all() or np.linalg.norm(v) < 1e-12:
+        raise UserError(f"--up {text!r}: expected three numbers x,y,z, not all zero")
+    return v / np.linalg.norm(v)
+
+
+def fit_support_plane(scene_points: np.ndarray, object_points: np.ndarray, camera_centres: np.ndarray,
+                      extent: float, config: SegmentConfig, up: np.ndarray | None = None) -> SupportPlane:
+    """RANSAC plane of ``scene_points [M, 3]`` around ``object_points [K, 3]``; ``extent`` sets the scale.
+
+    The object's radius is the 95th percentile of its centres' distances from
+    their median, so a few stray Gaussians do not inflate the search region.
+    """
+    import open3d as o3d
+
+    if len(object_points) == 0:
+        raise UserError("the selection is empty: no object to find a support for")
+    centre = np.median(object_points, axis=0)
+    radius = float(np.percentile(np.linalg.norm(object_points - centre, axis=1), 95))
+    near = np.nonzero(np.linalg.norm(scene_points - centre, axis=1) <= config.footprint_scale * max(radius, 1e-9))[0]
+    if len(near) < 10:
+        raise UserError(f"only {len(near)} scene Gaussians within {config.footprint_scale}x the object's radius: "
+                        "no support surface to fit (raise footprint_scale)")
+    o3d.utility.random.seed(config.seed)
+    threshold = config.ransac_distance * extent
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene_points[near].astype(np.float64)))
+    model, inl = pcd.segment_plane(distance_threshold=threshold, ransac_n=3, num_iterations=config.ransac_iterations)
+    normal, offset = np.asarray(model[:3], dtype=np.float64), float(model[3])
+    norm = np.linalg.norm(normal)
+    normal, offset = normal / norm, offset / norm
+    if np.median(camera_centres @ normal + offset) < 0:
+        normal, offset = -normal, -offset
+    gravity, source = (-normal, "plane") if up is None else (-np.asarray(up, dtype=np.float64), "--up")
+    return SupportPlane(normal, offset, gravity, source, near[np.asarray(inl, dtype=np.int64)], len(near), threshold)

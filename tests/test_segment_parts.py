@@ -1,0 +1,235 @@
+"""Unit tests of the segment stage's pieces on hand-made inputs with known answers."""
+import math
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from decoupled_gaussian.cameras import Camera, look_at
+from decoupled_gaussian.errors import UserError
+from decoupled_gaussian.gaussians import GaussianCloud
+from decoupled_gaussian.segment.config import SegmentConfig
+from decoupled_gaussian.segment.features import IGNORE, AffinityModel, smooth_features
+from decoupled_gaussian.segment.masks import MaskDir, SegmentInputs, contiguous_labels, grabcut, mask_seed, write_masks
+from decoupled_gaussian.segment.select import Click, parse_click, remove_outliers, select_object
+from decoupled_gaussian.segment.support import fit_support_plane, parse_up
+
+
+def _camera(name="000", res=32, eye=(0.0, 0.0, 3.0)):
+    f = 0.5 * res / math.tan(math.radians(25))
+    return Camera(name, f, f, res / 2, res / 2, res, res, look_at(eye, [0, 0, 0], [0, 1, 0]))
+
+
+# ---------------------------------------------------------------- label maps
+
+
+def test_contiguous_labels_renumbers_and_keeps_background_and_ignore():
+    a = np.array([[0, 255], [255, IGNORE]])
+    b = np.array([[7, 0], [0, 255]])
+    ra, rb = contiguous_labels([a, b])
+    np.testing.assert_array_equal(ra, [[0, 2], [2, IGNORE]])
+    np.testing.assert_array_equal(rb, [[1, 0], [0, 2]])
+
+
+def test_mask_dir_matches_views_by_image_stem_or_camera_name(tmp_path):
+    cams = [_camera("a"), _camera("b"), _camera("c")]
+    cams[0].image_path = tmp_path / "imgs" / "frame_0.jpg"
+    masks = tmp_path / "m"
+    masks.mkdir()
+    m = np.zeros((32, 32), np.uint8)
+    m[4:10, 5:20] = 255
+    cv2.imwrite(str(masks / "frame_0.png"), m)  # by image stem
+    cv2.imwrite(str(masks / "b.png"), 255 - m)  # by camera name; view c has none
+    src = MaskDir(masks)
+    maps = src.label_maps(SegmentInputs(None, cams, [], SegmentConfig()))
+    np.testing.assert_array_equal(maps[0], (m > 0).astype(np.int64))
+    np.testing.assert_array_equal(maps[1], (m == 0).astype(np.int64))
+    assert (maps[2] == IGNORE).all() and src.missing == ["c"]
+
+
+def test_mask_dir_without_any_file_names_the_flag(tmp_path):
+    (tmp_path / "m").mkdir()
+    with pytest.raises(UserError, match="--masks .*no mask file"):
+        MaskDir(tmp_path / "m").label_maps(SegmentInputs(None, [_camera()], [], SegmentConfig()))
+    with pytest.raises(UserError, match="not a folder"):
+        MaskDir(tmp_path / "nope").label_maps(SegmentInputs(None, [_camera()], [], SegmentConfig()))
+
+
+def test_written_masks_read_back_without_undistorting_again(tmp_path):
+    cam = _camera()
+    cam.distortion = (0.3, 0.0, 0.0, 0.0)  # strong: undistorting twice would move the edges
+    m = np.zeros((32, 32), bool)
+    m[3:29, 2:12] = True
+    write_masks(tmp_path / "out", [cam], [m])
+    back = MaskDir(tmp_path / "out").label_maps(SegmentInputs(None, [cam], [], SegmentConfig()))[0]
+    np.testing.assert_array_equal(back, m.astype(np.int64))
+
+
+def test_grabcut_recovers_a_colour_disc_from_a_rough_seed():
+    h = w = 48
+    v, u = np.mgrid[0:h, 0:w]
+    truth = (u - 24) ** 2 + (v - 20) ** 2 < 10 ** 2
+    rng = np.random.default_rng(0)
+    img = np.where(truth[..., None], [0.2, 0.8, 0.3], [0.6, 0.4, 0.2]) + rng.normal(0, 0.03, (h, w, 3))
+    rough = (u - 26) ** 2 + (v - 21) ** 2 < 8 ** 2  # shifted and too small
+    got = grabcut(img, mask_seed(rough, inner=2, band=6), 5)
+    iou = (got & truth).sum() / (got | truth).sum()
+    assert iou > 0.9
+
+
+# ---------------------------------------------------------------- clicks and selection
+
+
+def test_parse_click_accepts_index_or_name_and_rejects_bad_input():
+    cams = [_camera("left"), _camera("right")]
+    assert parse_click("1:3.5,7", cams) == Click(1, 3.5, 7.0)
+    assert parse_click("left:0,0", cams).view == 0
+    for bad, msg in (("1-3,4", "expected VIEW:X,Y"), ("5:1,1", "no view '5'"), ("0:40,1", "outside")):
+        with pytest.raises(UserError, match=msg):
+            parse_click(bad, cams)
+    with pytest.raises(UserError, match="--click-negative"):
+        parse_click("x", cams, "--click-negative")
+
+
+def _two_blob_cloud(n=200, seed=0):
+    """Blob A at x=-0.5 and blob B at x=+0.5 (small isotropic Gaussians), features e0 vs e1 plus noise."""
+    g = torch.Generator().manual_seed(seed)
+    a = torch.randn(n, 3, generator=g) * 0.08 + torch.tensor([-0.5, 0.0, 0.0])
+    b = torch.randn(n, 3, generator=g) * 0.08 + torch.tensor([0.5, 0.0, 0.0])
+    means = torch.cat([a, b])
+    cloud = GaussianCloud(means, torch.tensor([[1.0, 0, 0, 0]]).expand(2 * n, 4).clone(),
+                          torch.full((2 * n, 3), math.log(0.05)), torch.full((2 * n,), 4.0),
+                          torch.zeros(2 * n, 1, 3))
+    feats = torch.zeros(2 * n, 4)
+    feats[:n, 0], feats[n:, 1] = 1.0, 1.0
+    feats += 0.05 * torch.randn(2 * n, 4, generator=g)
+    return cloud, feats
+
+
+def _pixel_of(cam, point):
+    uv, _ = cam.project(np.asarray([point], dtype=np.float64))
+    return float(uv[0, 0]), float(uv[0, 1])
+
+
+def test_click_selects_exactly_the_blob_under_it():
+    cloud, feats = _two_blob_cloud()
+    cam = _camera()
+    cfg = SegmentConfig(tau=0.8, outlier_k=8, outlier_std_ratio=3.0)
+    x, y = _pixel_of(cam, [0.5, 0, 0])
+    sel = select_object(cloud, feats, [cam], [Click(0, x, y)], cfg)
+    truth = torch.arange(len(cloud)) >= len(cloud) // 2
+    assert (sel.mask & ~truth).sum() == 0
+    assert (sel.mask & truth).sum() >= 0.95 * truth.sum()
+
+
+def test_class_head_vetoes_similar_features_of_another_class():
+    cloud, feats = _two_blob_cloud()
+    feats[:, 2] = 3.0  # both blobs now point the same way (cos > 0.9 everywhere)
+    cam = _camera()
+    n = len(cloud) // 2
+    # ζ separates the blobs on channels 0/1 although cosine no longer can.
+    model = AffinityModel(feats, torch.tensor([[5.0, -5, 0, 0], [-5.0, 5, 0, 0]]), torch.zeros(2))
+    x, y = _pixel_of(cam, [-0.5, 0, 0])
+    cfg = SegmentConfig(tau=0.8)
+    assert select_object(cloud, feats, [cam], [Click(0, x, y)], cfg).mask[n:].sum() > 0.9 * n  # cosine alone fails
+    sel = select_object(cloud, model, [cam], [Click(0, x, y)], cfg)
+    assert sel.query_class == 0 and sel.mask[n:].sum() == 0 and sel.mask[:n].sum() > 0.9 * n
+
+
+def test_negative_click_removes_the_gaussians_that_look_like_it():
+    cloud, feats = _two_blob_cloud()
+    feats[:, 2] = 3.0
+    cam = _camera()
+    n = len(cloud) // 2
+    xa, ya = _pixel_of(cam, [-0.5, 0, 0])
+    xb, yb = _pixel_of(cam, [0.5, 0, 0])
+    sel = select_object(cloud, feats, [cam], [Click(0, xa, ya)], SegmentConfig(tau=0.8), [Click(0, xb, yb)])
+    assert sel.mask[n:].sum() == 0 and sel.mask[:n].sum() > 0.9 * n
+
+
+def test_click_on_empty_space_is_a_user_error():
+    cloud, feats = _two_blob_cloud()
+    with pytest.raises(UserError, match="hits no surface"):
+        select_object(cloud, feats, [_camera()], [Click(0, 1.0, 1.0)], SegmentConfig())
+
+
+def test_outlier_removal_drops_far_strays_and_keeps_the_blob():
+    g = torch.Generator().manual_seed(1)
+    blob = torch.randn(300, 3, generator=g) * 0.05
+    strays = torch.tensor([[1.0, 0, 0], [0, -1.2, 0.3], [0.8, 0.8, 0.8]])
+    means = torch.cat([blob, strays])
+    kept = remove_outliers(means, torch.ones(len(means), dtype=torch.bool), k=16, std_ratio=2.0)
+    assert not kept[300:].any()
+    assert kept[:300].float().mean() > 0.95
+
+
+def test_smoothing_is_the_knn_mean_and_fixes_a_lone_flipped_feature():
+    g = torch.Generator().manual_seed(2)
+    means = torch.rand(60, 3, generator=g)
+    feats = torch.randn(60, 5, generator=g)
+    k = 6
+    d = torch.cdist(means, means)
+    ref = feats[d.argsort(dim=1)[:, :k]].mean(1)  # brute-force reference
+    torch.testing.assert_close(smooth_features(means, feats, k), ref)
+    grid = torch.stack(torch.meshgrid(*[torch.arange(5.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    f = torch.tensor([[1.0, 0.0]]).repeat(len(grid), 1)
+    f[62] = torch.tensor([-1.0, 0.0])  # an interior Gaussian mislabelled
+    assert smooth_features(grid, f, 7)[62, 0] > 0.5
+
+
+# ---------------------------------------------------------------- support plane
+
+
+def _plane_scene(normal, rng, n=3000, noise=0.002):
+    """Points on the plane through the origin with ``normal``, a blob on it, and a wall far away."""
+    normal = np.asarray(normal, float) / np.linalg.norm(normal)
+    t1 = np.cross(normal, [0.3, 0.5, 0.8])
+    t1 /= np.linalg.norm(t1)
+    t2 = np.cross(normal, t1)
+    uv = rng.uniform(-1.5, 1.5, (n, 2))
+    plane = uv[:, :1] * t1 + uv[:, 1:] * t2 + rng.normal(0, noise, (n, 1)) * normal
+    blob = 0.2 * normal + rng.normal(0, 0.07, (400, 3))
+    wall = 1.4 * t1 + rng.uniform(-1.5, 1.5, (n, 1)) * t2 + rng.uniform(0, 2, (n, 1)) * normal  # big, but far
+    cams = np.stack([2.5 * normal + 2 * np.cos(a) * t1 + 2 * np.sin(a) * t2 for a in np.linspace(0, 6, 8)])
+    return normal, np.concatenate([plane, wall]), blob, cams
+
+
+def test_ransac_finds_the_contact_plane_not_the_bigger_wall():
+    rng = np.random.default_rng(0)
+    normal, scene, blob, cams = _plane_scene([0.2, -0.3, 1.0], rng)
+    sp = fit_support_plane(scene, blob, cams, extent=3.0, config=SegmentConfig(ransac_distance=0.005))
+    assert math.degrees(math.acos(min(1.0, float(sp.normal @ normal)))) < 0.5
+    assert abs(sp.offset) < 0.01
+    np.testing.assert_allclose(sp.gravity, -sp.normal)  # gravity points from the cameras into the support
+    assert sp.gravity_source == "plane" and (sp.distance(cams) > 0).all()
+    assert (np.abs(sp.distance(scene[sp.inliers])) <= sp.threshold + 1e-9).all()
+
+
+def test_up_overrides_gravity_and_bad_up_is_rejected():
+    rng = np.random.default_rng(1)
+    _, scene, blob, cams = _plane_scene([1.0, 0.0, 0.0], rng)  # a wall-mounted object
+    up = parse_up("0,0,2")
+    np.testing.assert_allclose(up, [0, 0, 1])
+    sp = fit_support_plane(scene, blob, cams, 3.0, SegmentConfig(), up)
+    np.testing.assert_allclose(sp.gravity, [0, 0, -1])
+    assert sp.gravity_source == "--up" and abs(sp.normal[0]) > 0.999
+    for bad in ("0,0", "a,b,c", "0,0,0"):
+        with pytest.raises(UserError, match="--up"):
+            parse_up(bad)
+
+
+def test_no_scene_near_the_object_is_a_user_error():
+    blob = np.random.default_rng(2).normal(0, 0.05, (100, 3))
+    far = blob + 10.0
+    with pytest.raises(UserError, match="no support surface"):
+        fit_support_plane(far, blob, np.ones((2, 3)), 1.0, SegmentConfig())
+
+
+def test_config_round_trip_and_unknown_keys():
+    cfg = SegmentConfig(tau=0.7)
+    assert SegmentConfig.from_json(cfg.to_json()) == cfg
+    with pytest.raises(UserError, match="unknown key.*taux"):
+        SegmentConfig.from_json({"taux": 1})
+    with pytest.raises(UserError, match="tau"):
+        SegmentConfig(tau=2.0).validate()
