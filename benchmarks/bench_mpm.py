@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import time
@@ -53,13 +54,16 @@ def main() -> None:
     wp.config.quiet = True
     wp.init()
     results = []
+    load_before = os.getloadavg()
     for n_grid in (int(g) for g in args.grids.split(",")):
         for n in (int(s) for s in args.sizes.split(",")):
             r = time_case(n, n_grid, args.device)
-            print(f"N={n:>7} n_grid={n_grid:>4}: {r['ms_per_substep_median']:.1f} ms/substep", flush=True)
+            print(f"N={n:>7} n_grid={n_grid:>4}: {r['ms_per_substep_median']:.1f} ms/substep "
+                  f"(min {r['ms_min']:.1f})", flush=True)
             results.append(r)
     out = {"benchmark": "mpm_substep", "device": args.device, "machine": platform.processor() or platform.machine(),
-           "torch_threads": torch.get_num_threads(), "warp": wp.__version__,
+           "torch_threads": torch.get_num_threads(), "warp": wp.__version__, "cpu_count": os.cpu_count(),
+           "load_average_before_after": [load_before[0], os.getloadavg()[0]],
            "peer_reference_ms": {"100k_128": 124.5, "100k_64": 86.6, "20k_64": 20.3},
            "target_ms_100k_128": 60.0, "results": results}
     path = Path(args.out)
