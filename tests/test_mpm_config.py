@@ -348,3 +348,37 @@ def test_each_object_takes_its_own_material_block():
     assert torch.allclose(mass[:27], torch.tensor(1e-3)) and torch.allclose(mass[27:], torch.tensor(4e-3))
     with pytest.raises(UserError, match="object ids"):
         simulate_config(Particles(x=x, vol=vol), cfg)
+
+
+def test_snow_clamps_stretches_and_hardens_under_compression():
+    from decoupled_gaussian.simulate import reference
+
+    F = torch.diag(torch.tensor([0.9, 1.0, 1.01]))[None]
+    mat = Material("snow", E=1e5, nu=0.2, density=400.0, snow_compression=0.025, snow_stretch=0.0075,
+                   snow_hardening=10.0)
+    tau, Fp = _stress_after_projection(mat, F)
+    np.testing.assert_allclose(torch.linalg.svdvals(Fp[0]).sort().values.numpy(), [0.975, 1.0, 1.0075], rtol=1e-5)
+    Jp = 0.9 * 1.01 / (0.975 * 1.0075)  # the volume change the clamp made plastic
+    h = np.exp(10.0 * (1 - Jp))
+    mu, lam = lame(1e5, 0.2)
+    expected = reference.kirchhoff("fixed_corotated", Fp.numpy(), mu * h, lam * h)
+    np.testing.assert_allclose(tau.numpy(), expected, rtol=1e-3, atol=1e-3 * mu)
+
+
+def test_viscoplastic_foam_relaxes_part_of_the_way_to_yield():
+    F = torch.diag(torch.tensor([1.05, 1 / 1.05, 1.0]))[None]
+    E, nu, y = 1e5, 0.3, 500.0
+    mu, _ = lame(E, nu)
+
+    def deviatoric_norm(mat: Material, dt: float) -> float:
+        s = MPMSolver(Particles(x=torch.full((1, 3), 0.5), vol=torch.full((1,), 1e-6), F=F), [mat], [],
+                      SolverOptions(n_grid=16, dt=dt))
+        t = s.tau[0].double()
+        return float((t - t.trace() / 3 * torch.eye(3, dtype=t.dtype)).norm())
+
+    dt = 1e-4
+    elastic = 2 * mu * np.log(1.05) * np.sqrt(2.0)  # 2μ |dev Hencky strain| of diag(ln 1.05, -ln 1.05, 0)
+    np.testing.assert_allclose(deviatoric_norm(Material("metal", E=E, nu=nu, yield_stress=y), dt), y, rtol=1e-3)
+    # η = 2μΔt makes the viscoplastic return go half way from the trial stress to the yield surface.
+    foam = Material("foam", E=E, nu=nu, yield_stress=y, viscosity=2 * mu * dt)
+    np.testing.assert_allclose(deviatoric_norm(foam, dt), 0.5 * (elastic + y), rtol=1e-3)

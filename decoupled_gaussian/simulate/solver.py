@@ -6,15 +6,17 @@ One substep reads in the order of the algorithm:
 2. P2G: mass, APIC momentum and the stress term −Δt·V·(4/Δx²)·τ scattered with
    quadratic B-splines (MLS-MPM, Hu et al. 2018 eq. 16–17);
 3. grid update on the touched blocks only: v = mv/m + Δt g, damping, scene
-   Dirichlet nodes, colliders, cuboids and the bounding box;
+   Dirichlet nodes, colliders, cuboids and the bounding box; the momentum
+   grid is zeroed as it is read, so it is clear for the next P2G;
 4. G2P: v, APIC C, x += Δt v, F ← (I + Δt C) F, then in the same pass the
-   return mapping and the Kirchhoff stress of the next substep;
-5. clear the touched grid blocks.
+   return mapping and the Kirchhoff stress of the next substep.
 
 Speed: the stress is computed in G2P where F is already in registers (no
 separate stress pass), the fixed-corotated rotation is a polar decomposition
-warm-started from the last substep (no SVD), and only 4³-node blocks that a
-particle touched are updated and cleared, not the whole n_grid³ grid.
+warm-started from the last substep (no SVD), only the 4³-node blocks that a
+particle touched are updated and cleared, not the whole n_grid³ grid, and the
+particles are kept sorted by grid block so the transfers walk memory in order
+(``in_input_order`` maps results back to the caller's order).
 """
 
 from __future__ import annotations
