@@ -242,7 +242,7 @@ def test_unstable_time_step_is_refused_with_largest_stable_dt():
     x = cube((0.3, 0.3, 0.3), (0.7, 0.7, 0.7), 0.05)
     opt = SolverOptions(n_grid=128, dt=1e-4)
     mu, lam = lame(2e6, 0.3)
-    limit = 0.5 * (1 / 128) * math.sqrt(200.0 / (lam + 2 * mu))
+    limit = 0.8 * (1 / 128) * math.sqrt(200.0 / (lam + 2 * mu))
     with pytest.raises(UserError, match="substep_dt") as e:
         MPMSolver(particles(x, 0.05), [mat], [bc.BoundingBox()], opt)
     assert f"{limit:.3g}" in str(e.value)
