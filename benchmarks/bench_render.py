@@ -63,6 +63,7 @@ def bench_cell(n: int, res: int, channels: int, repeats: int, device: str, seed:
     params, viewmat, K = random_scene(n, channels, res, seed, device)
     leaves = [p.clone().requires_grad_() for p in params]
     cot = torch.randn(res, res, channels, generator=torch.Generator().manual_seed(seed + 1)).to(device)
+    ones = torch.ones(res, res, 1, device=device)
 
     def forward():
         with torch.no_grad():
@@ -70,7 +71,7 @@ def bench_cell(n: int, res: int, channels: int, repeats: int, device: str, seed:
 
     def forward_backward():
         image, alpha, _ = rasterize(*leaves, viewmat, K, res, res)
-        ((image * cot).sum() + alpha.sum()).backward()
+        torch.autograd.backward([image, alpha], [cot, ones])  # cotangents given: no loss ops timed
         for p in leaves:
             p.grad = None
 

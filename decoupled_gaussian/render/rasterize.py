@@ -7,7 +7,9 @@ One code path for device "cpu" and "cuda". Semantics are those of the original
   2D covariance diagonal, culling outside ``(near, far)``, radius
   ``ceil(3·sqrt(λ_max))``; a Gaussian reaches every pixel of the 16x16 tiles its
   radius square touches.
-* Pairs sorted by (tile, depth) with one ``torch.sort`` of int64 keys.
+* Pairs sorted by (block, depth) with Warp radix sorts, where 8x8 blocks refine
+  the 16x16 tiles without changing which Gaussian reaches which pixel (see
+  ``BLOCK_SIZE``); this keeps each pixel's list short on a single CPU thread.
 * Front-to-back compositing at pixel centres ``(u+0.5, v+0.5)``:
   ``α = min(0.99, o·exp(-power))``, skip ``α < 1/255``, and stop before the
   Gaussian that would take transmittance below 1e-4.
@@ -291,7 +293,6 @@ def raster_backward_kernel(
     grad_image: wp.array2d(dtype=float),
     grad_alpha: wp.array(dtype=float),
     grad_depth: wp.array(dtype=float),
-    rest: wp.array2d(dtype=float),  # scratch [H*W, C]: colour of everything behind the current Gaussian
     grad_means2d: wp.array(dtype=wp.vec2),
     grad_conics: wp.array(dtype=wp.vec3),
     grad_opacities: wp.array(dtype=float),
@@ -307,13 +308,15 @@ def raster_backward_kernel(
     px = float(u) + 0.5
     py = float(v) + 0.5
     nc = colors.shape[1]
-    for c in range(nc):
-        rest[pix, c] = background[c]
-    rest_alpha = float(0.0)
-    rest_depth = float(0.0)
     g_alpha = grad_alpha[pix]
     g_depth = grad_depth[pix]
     t = final_t[pix]
+    # behind = Σ_{j>i} w_j (q_j·g) + T_final (bg·g), one scalar for all channels: then
+    # ∂L/∂α_i = T_i (q_i·g) − behind / (1 − α_i), with q = (colour, 1, z) and g = ∂L/∂(image, alpha, depth)
+    behind = float(0.0)
+    for c in range(nc):
+        behind += background[c] * grad_image[pix, c]
+    behind *= t
     for k in range(last - start + 1):
         i = last - k
         g = ids[i]
@@ -326,24 +329,18 @@ def raster_backward_kernel(
         a = wp.min(ALPHA_MAX, raw)
         if a < ALPHA_MIN:
             continue
-        t = t / (1.0 - a)  # transmittance in front of Gaussian i
+        one_minus = 1.0 - a
+        t = t / one_minus  # transmittance in front of Gaussian i
         w = a * t
-        # ∂pixel/∂α_i = T_i (q_i − rest_i): rest is what the pixel shows behind Gaussian i
-        g_a = float(0.0)
+        z = s[6]
+        q_dot_g = g_alpha + z * g_depth
         for c in range(nc):
             gc = grad_image[pix, c]
-            col = colors[g, c]
-            r = rest[pix, c]
+            q_dot_g += colors[g, c] * gc
             wp.atomic_add(grad_colors, g, c, w * gc)
-            g_a += (col - r) * gc
-            rest[pix, c] = a * col + (1.0 - a) * r
-        g_a += (1.0 - rest_alpha) * g_alpha
-        rest_alpha = a + (1.0 - a) * rest_alpha
-        z = s[6]
         wp.atomic_add(grad_z, g, w * g_depth)
-        g_a += (z - rest_depth) * g_depth
-        rest_depth = a * z + (1.0 - a) * rest_depth
-        g_a *= t
+        g_a = t * q_dot_g - behind / one_minus
+        behind += w * q_dot_g
         if raw < ALPHA_MAX:  # the 0.99 clamp has zero gradient
             wp.atomic_add(grad_opacities, g, gauss * g_a)
             g_p = -a * g_a  # ∂L/∂power
@@ -539,11 +536,10 @@ class _RasterizeFunction(torch.autograd.Function):
             )
             for t in (g_means2d, g_conics, g_opacities, g_colors, g_z):
                 _w(t).zero_()
-            rest = torch.empty(npix, nc, **f32)
             launch(raster_backward_kernel, npix, [
                 _w(ranges), _w(ids), _w(splats, vec8), _w(colors), _w(background), width, view.blocks_x,
                 _w(final_t), _w(last_ids), _w(_cotangent(g_image, (npix, nc), means)),
-                _w(_cotangent(g_alpha, (npix,), means)), _w(_cotangent(g_depth, (npix,), means)), _w(rest),
+                _w(_cotangent(g_alpha, (npix,), means)), _w(_cotangent(g_depth, (npix,), means)),
                 _w(g_means2d, wp.vec2), _w(g_conics, wp.vec3), _w(g_opacities), _w(g_colors), _w(g_z)])
             g_means = torch.empty(n, 3, **f32)
             g_quats = torch.empty(n, 4, **f32)
