@@ -250,6 +250,19 @@ def test_unstable_time_step_is_refused_with_largest_stable_dt():
     assert stable_dt(Material("jelly", E=2e5, nu=0.3, density=200.0), 1 / 128) >= 1e-4  # the benchmark case runs
 
 
+def test_largest_accepted_time_step_stays_stable():
+    """At the largest Δt the check lets through, a stiff jelly that hits the floor stays bounded."""
+    mat = Material("jelly", E=2e6, nu=0.3, density=200.0)
+    dx = 1 / 32
+    x = cube((0.4, 0.4, 0.125), (0.6, 0.6, 0.325), dx / 2)
+    F0 = torch.eye(3) + 0.02 * torch.randn(x.shape[0], 3, 3, generator=torch.Generator().manual_seed(3))
+    dt = stable_dt(mat, dx)
+    s = MPMSolver(particles(x, dx / 2, F=F0), [mat], [bc.BoundingBox()], SolverOptions(n_grid=32, dt=dt))
+    s.step(int(0.07 / dt))  # lands on the wall (nodes below z = 3 cells) after ~0.05 s
+    assert float(s.x[:, 2].min()) < 0.125 - 0.01  # it moved down onto the floor
+    assert float(s.v.norm(dim=1).max()) < 3.0  # no blow-up (it only ever fell at ~1 m/s)
+
+
 def test_run_stops_at_first_bad_substep_naming_it():
     """Forcing past the CFL check, the divergence is caught at a named substep, not a crash."""
     mat = Material("jelly", E=2e6, nu=0.3, density=200.0)
