@@ -233,3 +233,45 @@ def test_config_round_trip_and_unknown_keys():
         SegmentConfig.from_json({"taux": 1})
     with pytest.raises(UserError, match="tau"):
         SegmentConfig(tau=2.0).validate()
+
+
+def test_click_seed_floods_up_to_the_depth_edge_of_the_clicked_box():
+    import cv2 as _cv2
+
+    from decoupled_gaussian.segment.masks import click_seed, discontinuities
+
+    h = w = 40
+    depth = np.full((h, w), 3.0)
+    depth[10:22, 12:26] = 2.0  # a box in front of a wall
+    normal = np.zeros((h, w, 3))
+    normal[..., 2] = -1.0
+    edges = discontinuities(depth, normal, np.ones((h, w)))
+    seed = click_seed((h, w), edges, [Click(0, 18.5, 15.5)], [Click(0, 30.5, 30.5)], radius=1)
+    prob_fg = (seed == _cv2.GC_PR_FGD) | (seed == _cv2.GC_FGD)
+    box = np.zeros((h, w), bool)
+    box[10:22, 12:26] = True
+    assert not (prob_fg & ~box).any()  # never past the depth edge
+    assert prob_fg[11:21, 13:25].all()  # the whole box inside its one-pixel edge ring
+    assert seed[30, 30] == _cv2.GC_BGD and seed[15, 18] == _cv2.GC_FGD
+
+
+def test_lift_votes_only_for_the_visible_gaussian_on_a_ray():
+    from decoupled_gaussian.segment.masks import lift_masks, render_labels
+
+    cam = _camera(res=32)
+    # A front sheet at z=0.5 covering the centre, and one Gaussian right behind it at z=-0.5.
+    u = torch.linspace(-0.3, 0.3, 7)
+    gx, gy = torch.meshgrid(u, u, indexing="ij")
+    front = torch.stack([gx.flatten(), gy.flatten(), torch.full((49,), 0.5)], -1)
+    means = torch.cat([front, torch.tensor([[0.0, 0.0, -0.5]])])
+    n = len(means)
+    cloud = GaussianCloud(means, torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1), torch.log(torch.tensor([[0.06, 0.06, 0.001]])).repeat(n, 1),
+                          torch.full((n,), 5.0), torch.zeros(n, 1, 3))
+    depth = render_labels(cloud, torch.zeros(n), cam).depth
+    votes = lift_masks(cloud, [cam], {0: np.ones((32, 32), bool)}, {0: depth})
+    assert (votes[:49] == 1).all() and votes[49] == 0
+    half = np.zeros((32, 32), bool)
+    half[:, :16] = True  # left half of the image: x < 0 in this camera
+    votes = lift_masks(cloud, [cam], {0: half}, {0: depth})
+    uv, _ = cam.project(front.numpy().astype(np.float64))
+    np.testing.assert_array_equal(votes[:49].numpy() == 1, uv[:, 0] < 16)

@@ -70,7 +70,7 @@ def _check_labels(cameras: list[Camera], labels: list[np.ndarray]) -> int:
                             f"the camera is {cam.width}x{cam.height}")
         top = max(top, int(lab.max(initial=0)))
     if top < 1:
-        raise UserError("the label maps hold a single class: nothing to separate")
+        raise UserError("the label maps of the training views hold a single class: nothing to separate")
     return top + 1
 
 
@@ -78,6 +78,8 @@ def train_affinity(cloud: GaussianCloud, cameras: list[Camera], labels: list[np.
                    config: SegmentConfig) -> AffinityModel:
     """Fit ξ_g and ζ to the label maps (``[H, W]`` ints, ``IGNORE`` = unsupervised) with the geometry frozen."""
     num_classes = _check_labels(cameras, labels)
+    supervised = [i for i, lab in enumerate(labels) if (lab != IGNORE).any()]
+    cameras, labels = [cameras[i] for i in supervised], [labels[i] for i in supervised]
     device = cloud.device
     gen = torch.Generator().manual_seed(config.seed)
     feats = (0.1 * torch.randn(len(cloud), config.feature_dim, generator=gen)).to(device).requires_grad_(True)

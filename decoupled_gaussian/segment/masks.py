@@ -163,11 +163,17 @@ def click_seed(shape: tuple[int, int], edges: np.ndarray, clicks: list[Click], n
     gc[region] = cv2.GC_PR_FGD
     gc[[0, -1], :] = cv2.GC_BGD
     gc[:, [0, -1]] = cv2.GC_BGD
-    for c in clicks:
-        gc[_disc(shape, c.x, c.y, radius)] = cv2.GC_FGD
-    for c in negatives:
-        gc[_disc(shape, c.x, c.y, radius)] = cv2.GC_BGD
-    return gc
+    return mark_clicks(gc, clicks, negatives, radius)
+
+
+def mark_clicks(seed: np.ndarray, clicks: list[Click], negatives: list[Click], radius: int) -> np.ndarray:
+    """The trimap with discs round the clicks set to certain foreground, round negative clicks to background."""
+    import cv2
+
+    for group, value in ((clicks, cv2.GC_FGD), (negatives, cv2.GC_BGD)):
+        for c in group:
+            seed[_disc(seed.shape, c.x, c.y, radius)] = value
+    return seed
 
 
 def mask_seed(rendered: np.ndarray, inner: int = 2, band: int = 6) -> np.ndarray:
@@ -277,13 +283,8 @@ class ClickGrabCut:
             for i, cam in enumerate(cams):
                 r = render_labels(cloud, (votes >= 0.5).float(), cam)
                 depths[i] = r.depth
-                seed = mask_seed(r.mask)
-                for c in self.clicks:
-                    if c.view == i:
-                        seed[_disc(seed.shape, c.x, c.y, cfg.click_radius)] = 1  # cv2.GC_FGD
-                for c in self.negatives:
-                    if c.view == i:
-                        seed[_disc(seed.shape, c.x, c.y, cfg.click_radius)] = 0  # cv2.GC_BGD
+                seed = mark_clicks(mask_seed(r.mask), [c for c in self.clicks if c.view == i],
+                                   [c for c in self.negatives if c.view == i], cfg.click_radius)
                 masks[i] = grabcut(inputs.images[i].cpu().numpy(), seed, cfg.grabcut_iterations, cfg.seed)
         maps = [masks[i].astype(np.int64) for i in range(len(cams))]
         if self.out_dir is not None:
