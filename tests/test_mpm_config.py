@@ -87,6 +87,9 @@ def test_per_object_materials_and_melting():
     ({"boundary_conditions": [{"type": "particle_impulse", "force": [0, 0, 1], "point": [1, 1, 1],
                                "size": [1, 1, 1], "num_dt": 0}]}, "num_dt"),
     ({"materials": [{"nu": 0.7}]}, "materials[0].nu"),
+    ({"boundary_conditions": [{"type": "tear_object", "point": [1, 1, 1], "normal": [1, 0, 0], "width": 0}]}, "width"),
+    ({"boundary_conditions": [{"type": "release_particles_sequentially", "normal": [0, 0, 1], "start_position": 1,
+                               "end_position": 1, "num_layers": 2, "start_time": 0, "end_time": 1}]}, "end_position"),
 ])
 def test_bad_config_names_the_key(patch, key):
     with pytest.raises(UserError, match=key.replace("[", r"\[").replace("]", r"\]")):

@@ -202,6 +202,10 @@ def _boundary_condition(where: str, d: dict):
         raise UserError(f"{where}.size must be >= 0")
     if "start_time" in kw and "end_time" in kw and kw["end_time"] < kw["start_time"]:
         raise UserError(f"{where}.end_time must be >= start_time")
+    if kind == "release_particles_sequentially" and kw["end_position"] == kw["start_position"]:
+        raise UserError(f"{where}.end_position must differ from start_position")
+    if kind == "tear_object" and not kw["width"] > 0:
+        raise UserError(f"{where}.width must be > 0")
     return cls(**kw)
 
 
