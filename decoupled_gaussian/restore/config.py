@@ -1,0 +1,131 @@
+"""The decouple stage's settings in one typed config, saved in report.json (paper §4.2, suppl. B)."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+from ..errors import UserError
+
+
+@dataclass
+class DecoupleConfig:
+    """Every threshold of object–scene restoration; defaults are the paper's where it gives one."""
+
+    # --- proxy points P_O (§4.2.2)
+    tsdf_resolution: int = 128
+    """TSDF voxels along the side of the cube around the object's bounding box (voxel = side / this)."""
+    tsdf_box_pad: float = 0.15
+    """The TSDF cube is the object's bounding box enlarged by this fraction of its longest side."""
+    tsdf_trunc_voxels: float = 4.0
+    """TSDF truncation distance in voxels."""
+    mask_threshold: float = 0.5
+    """Accumulated object opacity above which a pixel is in the projected mask M_O^proj."""
+
+    # --- joint Poisson fields W (§4.2.1, suppl. "Joint Poisson Fields")
+    poisson_depth: int = 7
+    """Octree depth of screened Poisson reconstruction; its canonical grids are 2^depth cells a side (128³)."""
+    scene_grid_scale: float = 1.5
+    """W_S is a cube around the object's box, this times its longest side: the scene near the object."""
+    scene_input_scale: float = 3.0
+    """Scene Gaussians within the object's box scaled by this feed Poisson for S (its open borders stay
+    outside W_S); a whole captured room is not reconstructed."""
+    object_grid_pad: float = 0.1
+    """W_O is the cube around P_O enlarged by this fraction of its longest side."""
+    band_cells: float = 1.0
+    """Thickness in cells of the surface band 0.5 < X < 0.6; sets the logistic width of X (see poisson.py)."""
+    band_low: float = 0.5
+    """Lower bound of the scene surface band (suppl. step 1)."""
+    band_high: float = 0.6
+    """Upper bound of the scene surface band (suppl. step 1)."""
+    curvature_tau: float = 0.1
+    """τ: mean-curvature difference (1/cell) beyond which an intersecting scene surface cell is carved (step 3)."""
+    conflict_iterations: int = 10
+    """Repetitions of suppl. steps 1–3."""
+    carved_value: float = 0.49
+    """Value written into a field cell that is carved or discarded (suppl. steps 3 and 5)."""
+
+    # --- scene patch M_S and Mesh2Gaussians (§4.2.1 (3), suppl. Mesh2Gaussians)
+    patch_crop_scale: float = 1.2
+    """M_S is the scene surface inside the bounding box of P_O scaled by this."""
+    remesh_edge_cells: float = 1.0
+    """Target edge length of the isotropic remeshing, in W_S cells."""
+    remesh_iterations: int = 5
+    """pymeshlab isotropic explicit remeshing iterations."""
+    flat_scale: float = 1e-8
+    """s1 of Mesh2Gaussians along the face normal (ε of the supplement); our rasterizer takes it as is."""
+
+    # --- object Gaussians and UNCE carving (§4.2.3)
+    object_opacity: float = 0.1
+    """Initial opacity σ of the isometric object Gaussians."""
+    color_neighbours: int = 15
+    """Proxy points blended into an interior point's colour."""
+    object_iterations: int = 3000
+    """Fine-tuning steps of the object's opacity and SH (one training view each)."""
+    unce_weight: float = 1e-4
+    """Weight of UNCE, summed over the pixels of a view, against the mean L1/SSIM terms."""
+    prune_opacity: float = 0.05
+    """Object Gaussians with σ ≤ this are removed ..."""
+    prune_every: int = 100
+    """... every this many steps."""
+    lambda_dssim: float = 0.2
+    """Weight of D-SSIM in (1−λ)L1 + λ(1−SSIM)."""
+    lr_opacity: float = 0.05
+    """Adam learning rate of opacity logits (object and scene patch)."""
+    lr_sh_dc: float = 0.0025
+    """Adam learning rate of the SH DC coefficients."""
+    lr_sh_rest: float = 0.0025 / 20
+    """Adam learning rate of the higher SH bands."""
+    sh_degree: int = 3
+    """SH degree of the restored Gaussians; bands above 0 start at zero."""
+
+    # --- scene texture (§4.2.4)
+    scene_iterations: int = 1000
+    """Fine-tuning steps of the patch Gaussians' opacity and SH."""
+    inpaint_dilation: int = 21
+    """Side of the square kernel that dilates M_O^GT before inpainting."""
+    inpainter: str = "telea"
+    """'telea' (OpenCV) or 'lama' (needs lama_checkpoint)."""
+    lama_checkpoint: str | None = None
+    """Path of a big-lama TorchScript file, for inpainter 'lama'."""
+    inpaint_radius: int = 5
+    """Neighbourhood radius of OpenCV's Telea inpainting."""
+
+    # --- ablations (§5.3)
+    proxy: bool = True
+    """False (--no-proxy): Poisson for O on the object Gaussian centres instead of P_O."""
+    joint: bool = True
+    """False (--no-joint): independent fields, no conflict resolution."""
+    dense: bool = True
+    """False (--no-dense): no interior points."""
+    unce: bool = True
+    """False (--no-unce): carve nothing (no UNCE term, no pruning)."""
+
+    seed: int = 0
+    """Seeds view order and random backgrounds."""
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict) -> "DecoupleConfig":
+        unknown = set(data) - {f.name for f in fields(cls)}
+        if unknown:
+            raise UserError(f"decouple config: unknown key(s) {', '.join(sorted(unknown))}")
+        return cls(**data)
+
+    def validate(self) -> None:
+        if not 3 <= self.poisson_depth <= 10:
+            raise UserError(f"decouple config: poisson_depth must be in 3..10, got {self.poisson_depth}")
+        if not 0.5 <= self.band_low < self.band_high < 1.0:
+            raise UserError("decouple config: need 0.5 <= band_low < band_high < 1")
+        if self.scene_input_scale < self.scene_grid_scale:
+            raise UserError("decouple config: scene_input_scale must be at least scene_grid_scale")
+        for name in ("tsdf_resolution", "color_neighbours", "prune_every", "inpaint_dilation"):
+            if getattr(self, name) < 1:
+                raise UserError(f"decouple config: {name} must be at least 1, got {getattr(self, name)}")
+        for name in ("object_iterations", "scene_iterations", "conflict_iterations"):
+            if getattr(self, name) < 0:
+                raise UserError(f"decouple config: {name} must be ≥ 0, got {getattr(self, name)}")
+        if self.inpainter not in ("telea", "lama"):
+            raise UserError(f"--inpainter must be 'telea' or 'lama', got '{self.inpainter}'")
+        if self.inpainter == "lama" and not self.lama_checkpoint:
+            raise UserError("--inpainter lama needs --lama-checkpoint PATH (big-lama TorchScript file)")
