@@ -59,6 +59,7 @@ def test_cli_with_masks_selects_the_sphere_and_its_support(scene):
     assert precision > 0.93 and recall > 0.95
     masks = [cv2.imread(str(out / "masks" / f"{c.name}.png"), cv2.IMREAD_UNCHANGED) > 0 for c in scene.cameras]
     assert np.mean([_iou(m, g) for m, g in zip(masks, _gt_masks(scene))]) > 0.9
+    assert cv2.imread(str(out / "contact_sheet.png")).shape == (2 * 64, 4 * 64, 3)
     support = json.loads((out / "support.json").read_text())
     assert math.degrees(math.acos(abs(support["plane"]["normal"][2]))) < 1.0
     assert support["gravity"][2] < -0.999 and support["gravity_source"] == "plane"

@@ -124,6 +124,7 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     write_json(out / "head.json", model.head_json())
     masks = [projected_mask(obj, cam, config.mask_threshold) for cam in log.track(cameras, "projected masks")]
     write_masks(out / "masks", cameras, masks)
+    write_contact_sheet(out / "contact_sheet.png", images, masks)
     timings["write_s"] = time.time() - t
 
     t = time.time()
@@ -152,11 +153,38 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
         "plane_inliers": int(len(support.inliers)), "object_fraction_on_plane": on_plane,
         "clicks": [[c.view, c.x, c.y] for c in clicks], "negative_clicks": [[c.view, c.x, c.y] for c in negatives],
         "outputs": {name: str(out / name) for name in ("object.ply", "scene.ply", "features.ply", "head.json",
-                                                         "masks", "support.json")},
+                                                         "masks", "support.json", "contact_sheet.png")},
     }
     timings["total_s"] = time.time() - t0
     ws.append_report("segment", config.to_json(), timings, metrics)
     return SegmentResult(out / "object.ply", out / "scene.ply", support, sel, clicks, metrics)
+
+
+def write_contact_sheet(path: Path, images: list[torch.Tensor], masks: list[np.ndarray], views: int = 8,
+                        columns: int = 4) -> None:
+    """Up to ``views`` evenly spaced views with the projected mask tinted red and outlined, for a quick look."""
+    import cv2
+
+    from ..workspace import atomic_path
+
+    pick = np.unique(np.linspace(0, len(images) - 1, min(views, len(images))).round().astype(int))
+    tiles = []
+    for i in pick:
+        img = (images[i].cpu().numpy().clip(0, 1) * 255).astype(np.uint8)[..., ::-1].copy()
+        m = masks[i].astype(np.uint8)
+        img[m > 0] = (0.5 * img[m > 0] + 0.5 * np.array([0, 0, 255])).astype(np.uint8)
+        contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(img, contours, -1, (255, 255, 0), 1)
+        cv2.putText(img, str(i), (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+        tiles.append(img)
+    h, w = tiles[0].shape[:2]
+    rows = -(-len(tiles) // columns)
+    sheet = np.zeros((rows * h, min(columns, len(tiles)) * w, 3), np.uint8)
+    for k, tile in enumerate(tiles):
+        r, c = divmod(k, columns)
+        sheet[r * h : (r + 1) * h, c * w : (c + 1) * w] = cv2.resize(tile, (w, h))
+    with atomic_path(path) as tmp:
+        cv2.imwrite(str(tmp), sheet)
 
 
 def workspace_cameras(ws: Workspace) -> list[Camera]:
