@@ -170,6 +170,17 @@ def project_kernel(
 
 
 @wp.kernel
+def copy_channels_kernel(src: wp.array2d(dtype=float), dst: wp.array2d(dtype=float)):
+    """dst[i, c] = src[i, c], zero where dst is wider: pads to and from groups of four."""
+    i = wp.tid()
+    n = wp.min(src.shape[1], dst.shape[1])
+    for c in range(n):
+        dst[i, c] = src[i, c]
+    for c in range(n, dst.shape[1]):
+        dst[i, c] = 0.0
+
+
+@wp.kernel
 def gather_counts_kernel(order: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
     j = wp.tid()
     out[j] = counts[order[j]]
@@ -225,10 +236,11 @@ def raster_forward_kernel(
     ranges: wp.array2d(dtype=wp.int32),
     ids: wp.array(dtype=wp.int32),
     splats: wp.array(dtype=vec8),
-    colors: wp.array2d(dtype=float),
-    background: wp.array(dtype=float),
+    colors: wp.array2d(dtype=wp.vec4),  # [N, C4]: channels in groups of four (zero-padded)
+    background: wp.array(dtype=wp.vec4),  # [C4]
     width: int,
     blocks_x: int,
+    image4: wp.array2d(dtype=wp.vec4),  # [H*W, C4] scratch accumulator
     image: wp.array2d(dtype=float),  # [H*W, C]
     alpha: wp.array(dtype=float),
     depth: wp.array(dtype=float),
@@ -246,7 +258,7 @@ def raster_forward_kernel(
     py = float(v) + 0.5
     nc = colors.shape[1]
     for c in range(nc):
-        image[pix, c] = 0.0
+        image4[pix, c] = wp.vec4(0.0)
     t = float(1.0)
     d = float(0.0)
     last = start - 1
@@ -265,13 +277,15 @@ def raster_forward_kernel(
             break
         w = a * t
         for c in range(nc):
-            image[pix, c] += w * colors[g, c]
+            image4[pix, c] += w * colors[g, c]
         d += w * s[6]
         t = t_next
         last = i
         n += 1
     for c in range(nc):
-        image[pix, c] += t * background[c]
+        image4[pix, c] += t * background[c]
+    for c in range(image.shape[1]):
+        image[pix, c] = image4[pix, c // 4][c % 4]
     alpha[pix] = 1.0 - t
     depth[pix] = d
     final_t[pix] = t
@@ -284,19 +298,20 @@ def raster_backward_kernel(
     ranges: wp.array2d(dtype=wp.int32),
     ids: wp.array(dtype=wp.int32),
     splats: wp.array(dtype=vec8),
-    colors: wp.array2d(dtype=float),
-    background: wp.array(dtype=float),
+    colors: wp.array2d(dtype=wp.vec4),
+    background: wp.array(dtype=wp.vec4),
     width: int,
     blocks_x: int,
     final_t: wp.array(dtype=float),
     last_ids: wp.array(dtype=wp.int32),
-    grad_image: wp.array2d(dtype=float),
+    grad_image: wp.array2d(dtype=float),  # [H*W, C], any strides
+    grad4: wp.array2d(dtype=wp.vec4),  # [H*W, C4] scratch: grad_image in groups of four
     grad_alpha: wp.array(dtype=float),
     grad_depth: wp.array(dtype=float),
     grad_means2d: wp.array(dtype=wp.vec2),
     grad_conics: wp.array(dtype=wp.vec3),
     grad_opacities: wp.array(dtype=float),
-    grad_colors: wp.array2d(dtype=float),
+    grad_colors: wp.array2d(dtype=wp.vec4),
     grad_z: wp.array(dtype=float),
 ):
     pix = wp.tid()
@@ -314,8 +329,14 @@ def raster_backward_kernel(
     # behind = Σ_{j>i} w_j (q_j·g) + T_final (bg·g), one scalar for all channels: then
     # ∂L/∂α_i = T_i (q_i·g) − behind / (1 − α_i), with q = (colour, 1, z) and g = ∂L/∂(image, alpha, depth)
     behind = float(0.0)
+    nch = grad_image.shape[1]
     for c in range(nc):
-        behind += background[c] * grad_image[pix, c]
+        q = wp.vec4(0.0)
+        for j in range(4):
+            if 4 * c + j < nch:
+                q[j] = grad_image[pix, 4 * c + j]
+        grad4[pix, c] = q
+        behind += wp.dot(background[c], q)
     behind *= t
     for k in range(last - start + 1):
         i = last - k
@@ -335,8 +356,8 @@ def raster_backward_kernel(
         z = s[6]
         q_dot_g = g_alpha + z * g_depth
         for c in range(nc):
-            gc = grad_image[pix, c]
-            q_dot_g += colors[g, c] * gc
+            gc = grad4[pix, c]
+            q_dot_g += wp.dot(colors[g, c], gc)
             wp.atomic_add(grad_colors, g, c, w * gc)
         wp.atomic_add(grad_z, g, w * g_depth)
         g_a = t * q_dot_g - behind / one_minus
@@ -443,6 +464,31 @@ def _w(t: torch.Tensor, dtype=None):
     return wp.from_torch(t, dtype=dtype) if dtype is not None else wp.from_torch(t)
 
 
+def _w4(t: torch.Tensor):
+    """[rows, 4·G] float32 (contiguous) as a Warp [rows, G] array of vec4."""
+    return wp.from_torch(t.view(t.shape[0], t.shape[1] // 4, 4), dtype=wp.vec4)
+
+
+def _grouped(launch, t: torch.Tensor, groups: int) -> torch.Tensor:
+    """[rows, C] → [rows, 4·groups], zero-padded, so channel loops run four at a time."""
+    if t.shape[1] == 4 * groups and t.is_contiguous():
+        return t
+    out = torch.empty(t.shape[0], 4 * groups, dtype=torch.float32, device=t.device)
+    if out.numel():
+        launch(copy_channels_kernel, out.shape[0], [_w(t), _w(out)])
+    return out
+
+
+def _ungrouped(launch, t: torch.Tensor, channels: int) -> torch.Tensor:
+    """Inverse of :func:`_grouped`: the first ``channels`` columns, contiguous."""
+    if t.shape[1] == channels:
+        return t
+    out = torch.empty(t.shape[0], channels, dtype=torch.float32, device=t.device)
+    if out.numel():
+        launch(copy_channels_kernel, out.shape[0], [_w(t), _w(out)])
+    return out
+
+
 def _cotangent(grad: torch.Tensor | None, shape: tuple, like: torch.Tensor) -> torch.Tensor:
     """An output's gradient as a (possibly strided, never copied when avoidable) view."""
     if grad is None:
@@ -457,7 +503,7 @@ def _warp_on(tensor: torch.Tensor):
     wp.init()  # idempotent; Warp needs it before device queries
     device = wp.device_from_torch(tensor.device)
 
-    def launch(kernel, dim: int, inputs: list) -> None:
+    def launch(kernel, dim, inputs: list) -> None:
         wp.launch(kernel, dim=dim, inputs=inputs, device=device)
 
     if tensor.is_cuda:
@@ -508,6 +554,10 @@ class _RasterizeFunction(torch.autograd.Function):
                     _w(order), _w(counts), _w(offsets), _w(rects, wp.vec4i), view.blocks_x, _w(keys), _w(ids)])
                 wp.utils.radix_sort_pairs(_w(keys), _w(ids), total, end_bit=max(1, (n_blocks - 1).bit_length()))
                 launch(block_ranges_kernel, total, [_w(keys), total, _w(ranges)])
+            groups = (nc + 3) // 4
+            colors4 = _grouped(launch, colors, groups)
+            background4 = _grouped(launch, background[None], groups)
+            image4 = torch.empty(npix, 4 * groups, **f32)
             image = torch.empty(npix, nc, **f32)
             alpha = torch.empty(npix, **f32)
             depth = torch.empty(npix, **f32)
@@ -515,32 +565,34 @@ class _RasterizeFunction(torch.autograd.Function):
             last_ids = torch.empty(npix, **i32)
             n_touched = torch.empty(npix, **i32)
             launch(raster_forward_kernel, npix, [
-                _w(ranges), _w(ids), _w(splats, vec8), _w(colors), _w(background), width, view.blocks_x,
-                _w(image), _w(alpha), _w(depth), _w(final_t), _w(last_ids), _w(n_touched)])
-            ctx.view, ctx.width = view, width
+                _w(ranges), _w(ids), _w(splats, vec8), _w4(colors4), _w4(background4)[0], width, view.blocks_x,
+                _w4(image4), _w(image), _w(alpha), _w(depth), _w(final_t), _w(last_ids), _w(n_touched)])
+            ctx.view, ctx.width, ctx.channels = view, width, nc
             ctx.set_materialize_grads(False)  # unused outputs read as stride-0 zeros below
-            ctx.save_for_backward(means, quats, scales, colors, background, splats, radii, ranges, ids, final_t, last_ids)
+            ctx.save_for_backward(means, quats, scales, colors4, background4, splats, radii, ranges, ids, final_t, last_ids)
             ctx.mark_non_differentiable(radii, n_touched)
             shape = (height, width)
             return image.view(*shape, nc), alpha.view(*shape, 1), depth.view(*shape, 1), radii, n_touched.view(shape)
 
     @staticmethod
     def backward(ctx, g_image, g_alpha, g_depth, _g_radii, _g_touched):
-        means, quats, scales, colors, background, splats, radii, ranges, ids, final_t, last_ids = ctx.saved_tensors
-        view, width = ctx.view, ctx.width
+        means, quats, scales, colors4, background4, splats, radii, ranges, ids, final_t, last_ids = ctx.saved_tensors
+        view, width, nc = ctx.view, ctx.width, ctx.channels
         with _warp_on(means) as launch:
-            n, nc, npix = means.shape[0], colors.shape[1], final_t.shape[0]
+            n, npix, groups = means.shape[0], final_t.shape[0], colors4.shape[1] // 4
             f32 = dict(dtype=torch.float32, device=means.device)
-            g_means2d, g_conics, g_opacities, g_colors, g_z = (
-                torch.empty(shape, **f32) for shape in ((n, 2), (n, 3), (n,), (n, nc), (n,))
+            g_means2d, g_conics, g_opacities, g_colors4, g_z = (
+                torch.empty(shape, **f32) for shape in ((n, 2), (n, 3), (n,), (n, 4 * groups), (n,))
             )
-            for t in (g_means2d, g_conics, g_opacities, g_colors, g_z):
+            for t in (g_means2d, g_conics, g_opacities, g_colors4, g_z):
                 _w(t).zero_()
+            grad4 = torch.empty(npix, 4 * groups, **f32)
             launch(raster_backward_kernel, npix, [
-                _w(ranges), _w(ids), _w(splats, vec8), _w(colors), _w(background), width, view.blocks_x,
-                _w(final_t), _w(last_ids), _w(_cotangent(g_image, (npix, nc), means)),
+                _w(ranges), _w(ids), _w(splats, vec8), _w4(colors4), _w4(background4)[0], width, view.blocks_x,
+                _w(final_t), _w(last_ids), _w(_cotangent(g_image, (npix, nc), means)), _w4(grad4),
                 _w(_cotangent(g_alpha, (npix,), means)), _w(_cotangent(g_depth, (npix,), means)),
-                _w(g_means2d, wp.vec2), _w(g_conics, wp.vec3), _w(g_opacities), _w(g_colors), _w(g_z)])
+                _w(g_means2d, wp.vec2), _w(g_conics, wp.vec3), _w(g_opacities), _w4(g_colors4), _w(g_z)])
+            g_colors = _ungrouped(launch, g_colors4, nc)
             g_means = torch.empty(n, 3, **f32)
             g_quats = torch.empty(n, 4, **f32)
             g_scales = torch.empty(n, 3, **f32)
