@@ -80,6 +80,7 @@ SUBCOMMAND_MODULES: list[str] = [
     "decoupled_gaussian.prepare.cli",
     "decoupled_gaussian.bench.scene_cli",
     "decoupled_gaussian.segment.cli",
+    "decoupled_gaussian.simulate.cli",
 ]
 
 

@@ -1,0 +1,448 @@
+"""The simulate stage: restored object(s) in the restored scene → frames, MP4 and per-frame PLYs (paper §4.3).
+
+Three ways in, one run:
+
+- a workspace: the restore stage's object, its dense interior points and the
+  restored scene, with gravity from the segment stage's support plane;
+- bring-your-own PLYs (``--object`` repeatable, ``--scene``), e.g. the
+  official DecoupledGaussian releases; gravity is the config's ``g``;
+- cross-scene insertion (``--into``): the object(s) moved into another scene,
+  resting on that scene's support plane found by RANSAC (the paper's
+  TRUCK-in-BICYCLE case).
+
+Every object joins one grid (so objects collide), the scene's Gaussians become
+Dirichlet nodes, and the object Gaussians follow their particles (centre,
+Σ = FΣ₀Fᵀ, SH rotated by F's polar rotation). Outputs are in the input's world
+frame: ``simulation.mp4``, ``contact_sheet.png``, ``frames/frame_NNNN.ply``
+(INRIA layout, ``frame_0000`` = initial state) and ``simulation.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from decoupled_gaussian import log
+from decoupled_gaussian.cameras import Camera
+from decoupled_gaussian.errors import UserError
+from decoupled_gaussian.gaussians import GaussianCloud
+from decoupled_gaussian.io.ply import read_ply, write_ply
+from decoupled_gaussian.simulate.boundary import BoundingBox
+from decoupled_gaussian.simulate.config import SimConfig, simulate_config
+from decoupled_gaussian.simulate.kinematics import deformed_cloud
+from decoupled_gaussian.simulate.setup import SimSpace, build_particles, derive_sim_space, rotation_between
+from decoupled_gaussian.simulate.solver import FrameState
+from decoupled_gaussian.simulate.video import (
+    RenderOptions,
+    VideoWriter,
+    contact_sheet,
+    orbit_cameras,
+    plain,
+    render_frame,
+    sheet_indices,
+    write_png,
+)
+from decoupled_gaussian.workspace import Workspace, write_json
+
+RESTORED = {
+    "object": ("restore", "object.ply"),
+    "interior": ("restore", "object_interior.npy"),
+    "scene": ("restore", "scene.ply"),
+    "support": ("segment", "support.json"),
+}
+"""Workspace files this stage reads (written by the restore and segment stages)."""
+OUT = "simulate"
+VIDEO, SHEET, SUMMARY, FRAMES = "simulation.mp4", "contact_sheet.png", "simulation.json", "frames"
+
+
+@dataclass
+class SimObject:
+    """One object to simulate, in world coordinates."""
+
+    cloud: GaussianCloud  # rendered Gaussians
+    interior: torch.Tensor | None = None  # [M, 3] dense interior points: simulated, not rendered
+    name: str = "object"
+
+
+@dataclass
+class SimInputs:
+    """Everything a run needs besides the config, in the input's world frame."""
+
+    objects: list[SimObject]
+    scene: GaussianCloud | None
+    up: np.ndarray  # [3] unit; gravity acts along −up
+    cameras: list[Camera] = field(default_factory=list)
+    plane: tuple[np.ndarray, float] | None = None  # support plane nᵀx + d = 0, n = up side, when known
+
+
+@dataclass
+class Placement:
+    """Where an inserted object goes in the target scene (world units of the target)."""
+
+    position: tuple[float, float, float]
+    """Target of the object's base point (centre of its footprint, at its lowest point along up)."""
+    yaw_deg: float = 0.0
+    """Turn about the target's up direction."""
+    scale: float = 1.0
+    rest_on_plane: bool = True
+    """Move the base along the plane normal onto the target's support plane (else keep the given height)."""
+
+
+@dataclass
+class SimulateResult:
+    out_dir: Path
+    video: Path
+    contact_sheet: Path
+    frame_plys: list[Path]
+    n_frames: int
+    metrics: dict
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def _require(path: Path, what: str) -> Path:
+    if not path.is_file():
+        raise UserError(f"{path}: not found ({what})")
+    return path
+
+
+def read_support(path: Path) -> tuple[np.ndarray, float, np.ndarray]:
+    """(plane normal, offset, gravity) from the segment stage's support.json."""
+    try:
+        d = json.loads(_require(path, "run dgs segment on this workspace first").read_text())
+        n, off, g = np.asarray(d["plane"]["normal"], float), float(d["plane"]["offset"]), np.asarray(d["gravity"], float)
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise UserError(f"{path}: not a support.json of the segment stage ({e})") from None
+    if n.shape != (3,) or g.shape != (3,) or not np.linalg.norm(g) > 0:
+        raise UserError(f"{path}: plane.normal and gravity must be non-zero 3-vectors")
+    return n / np.linalg.norm(n), off / np.linalg.norm(n), g / np.linalg.norm(g)
+
+
+def read_interior(path: Path) -> torch.Tensor:
+    try:
+        pts = np.load(path)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{path}: cannot read interior points ({e})") from None
+    if pts.ndim != 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
+        raise UserError(f"{path}: interior points must be a finite [M, 3] array, got shape {pts.shape}")
+    return torch.from_numpy(pts.astype(np.float32))
+
+
+def workspace_inputs(workspace: str | Path) -> SimInputs:
+    """The restored object, its interior, the restored scene, gravity and cameras of a workspace."""
+    from decoupled_gaussian.segment.stage import workspace_cameras
+
+    ws = Workspace(workspace)
+    obj = read_ply(_require(ws.path(*RESTORED["object"]), "run dgs decouple on this workspace first"))
+    scene = read_ply(_require(ws.path(*RESTORED["scene"]), "run dgs decouple on this workspace first"))
+    normal, offset, gravity = read_support(ws.path(*RESTORED["support"]))
+    interior_path = ws.path(*RESTORED["interior"])
+    interior = None
+    if interior_path.is_file():
+        interior = read_interior(interior_path)
+    else:
+        log.info(f"{interior_path} not found (restore ran with --no-dense): simulating the object's Gaussians alone")
+    return SimInputs([SimObject(obj, interior, "object")], scene, -gravity, workspace_cameras(ws),
+                     plane=(normal, offset))
+
+
+def up_from_gravity(g: tuple[float, float, float]) -> np.ndarray:
+    """−g/|g|, or +z when gravity is off (bring-your-own PLYs have no support plane)."""
+    g = np.asarray(g, dtype=np.float64)
+    return -g / np.linalg.norm(g) if np.linalg.norm(g) > 0 else np.array([0.0, 0.0, 1.0])
+
+
+def ply_inputs(object_paths: list[Path], scene_path: Path | None, up: np.ndarray,
+               interior_paths: list[Path] = ()) -> SimInputs:
+    """Bring-your-own PLYs: objects (with optional interior .npy files, one per object) and a scene."""
+    if not object_paths:
+        raise UserError("--object: give at least one object PLY")
+    if interior_paths and len(interior_paths) != len(object_paths):
+        raise UserError(f"--interior: {len(interior_paths)} files for {len(object_paths)} --object PLYs; give one per object")
+    objects = []
+    for i, p in enumerate(object_paths):
+        interior = read_interior(_require(Path(interior_paths[i]), "--interior")) if interior_paths else None
+        objects.append(SimObject(read_ply(_require(Path(p), "--object")), interior, Path(p).stem))
+    scene = read_ply(_require(Path(scene_path), "--scene")) if scene_path is not None else None
+    return SimInputs(objects, scene, np.asarray(up, dtype=np.float64))
+
+
+# --------------------------------------------------------------------------- insertion
+
+
+def _object_points(objects: list[SimObject]) -> torch.Tensor:  # [N, 3] every Gaussian centre and interior point
+    return torch.cat([o.cloud.means.detach().float().cpu() for o in objects]
+                     + [o.interior.float().cpu() for o in objects if o.interior is not None])
+
+
+def base_point(points: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """The centroid moved down along up to the lowest point: where the object touches a floor below it.
+
+    The centroid (not a bounding box) keeps it independent of the yaw.
+    """
+    c = points.mean(0)
+    return c + (float((points @ up).min()) - float(c @ up)) * up
+
+
+def placement_transform(points: np.ndarray, src_up: np.ndarray, plane: tuple[np.ndarray, float],
+                        placement: Placement) -> tuple[np.ndarray, np.ndarray, float]:
+    """(R, t, s) with x ↦ s R x + t: source up onto the plane normal, yaw about it, base onto the pose."""
+    n, d = plane
+    if not placement.scale > 0 or not math.isfinite(placement.scale):
+        raise UserError(f"--object-scale = {placement.scale} must be > 0")
+    R_up = rotation_between(torch.tensor(src_up), torch.tensor(n)).numpy()
+    a = math.radians(placement.yaw_deg)
+    K = np.array([[0, -n[2], n[1]], [n[2], 0, -n[0]], [-n[1], n[0], 0]])
+    R = (np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K) @ R_up
+    s = placement.scale
+    base = base_point(s * points @ R.T, n)
+    target = np.asarray(placement.position, dtype=np.float64)
+    height = float(target @ n + d)
+    if placement.rest_on_plane:
+        target = target - height * n
+    elif height < 0:
+        raise UserError(f"--object-pose {tuple(placement.position)} is {-height:.3g} below the target's support plane; "
+                        "raise its height or let it rest on the plane")
+    return R, target - base, s
+
+
+def insert_objects(objects: list[SimObject], src_up: np.ndarray, plane: tuple[np.ndarray, float],
+                   placement: Placement) -> list[SimObject]:
+    """The objects moved as one rigid group (their relative layout kept); SH rotate with them."""
+    pts = _object_points(objects).double().numpy()
+    R, t, s = placement_transform(pts, src_up, plane, placement)
+    Rt, tt = torch.tensor(R, dtype=torch.float32), torch.tensor(t, dtype=torch.float32)
+    out = []
+    for o in objects:
+        interior = None if o.interior is None else (s * o.interior.double() @ torch.tensor(R).T + torch.tensor(t)).float()
+        out.append(SimObject(o.cloud.transform(Rt, tt, s), interior, o.name))
+    return out
+
+
+def target_scene(into: Path, near: np.ndarray, up_guess: np.ndarray, seed: int = 0
+                 ) -> tuple[GaussianCloud, tuple[np.ndarray, float], list[Camera]]:
+    """The scene to insert into, its support plane and cameras: a workspace (support.json) or a PLY (RANSAC).
+
+    For a PLY the plane is fit by RANSAC among the scene Gaussians around `near` (the placed object's points,
+    first moved along `up_guess` to the height of the scene beneath them, so a pose in the air still finds
+    the surface under it); its normal is oriented to the `up_guess` side.
+    """
+    into = Path(into)
+    if into.is_dir():
+        inputs = workspace_inputs(into)
+        return inputs.scene, inputs.plane, inputs.cameras
+    from decoupled_gaussian.segment.config import SegmentConfig
+    from decoupled_gaussian.segment.support import fit_support_plane
+
+    scene = read_ply(_require(into, "--into: a workspace folder or a scene PLY"))
+    pts = scene.means.detach().double().cpu().numpy()
+    cfg = SegmentConfig(seed=seed)
+    solid = scene.opacities.detach().cpu().numpy() >= cfg.min_plane_opacity
+    extent = float(np.linalg.norm(pts.max(0) - pts.min(0)))
+    centre = near.mean(0)
+    radius = max(float(np.linalg.norm(near - centre, axis=1).max()), 1e-9)
+    flat = pts - np.outer(pts @ up_guess - centre @ up_guess, up_guess)  # scene points moved to the object's height
+    beneath = solid & (np.linalg.norm(flat - centre, axis=1) <= cfg.footprint_scale * radius)
+    if not beneath.any():
+        raise UserError(f"--object-pose: no scene Gaussians of {into} lie under the object (within "
+                        f"{cfg.footprint_scale}x its radius along the up direction)")
+    near = near + (float(np.median(pts[beneath] @ up_guess)) - float((near @ up_guess).min())) * up_guess
+    above = near.mean(0) + extent * up_guess  # a viewpoint on the 'up' side orients the normal
+    plane = fit_support_plane(pts[solid], near, above[None], extent, cfg)
+    return scene, (plane.normal, plane.offset), []
+
+
+# --------------------------------------------------------------------------- the run
+
+
+def _sim_area_space(cfg: SimConfig, pts: torch.Tensor, up: np.ndarray, padding: int, fall_depth: float) -> SimSpace:
+    """The world→grid map: the config's sim_area fitted into the grid, or the derived area (§4.3)."""
+    o = cfg.options
+    up_t = torch.tensor(up, dtype=torch.float32)
+    if cfg.sim_area is None:
+        return derive_sim_space(pts, up_t, o.grid_lim, o.n_grid, padding=padding, fall_depth=fall_depth)
+    lo, hi = torch.tensor(cfg.sim_area[0::2]), torch.tensor(cfg.sim_area[1::2])
+    outside = ((pts < lo) | (pts > hi)).any(dim=1)
+    if outside.any():
+        bmin = ", ".join(f"{v:.3g}" for v in pts.min(0).values.tolist())
+        bmax = ", ".join(f"{v:.3g}" for v in pts.max(0).values.tolist())
+        raise UserError(f"sim_area = {cfg.sim_area} does not contain the object: {int(outside.sum())} of {len(pts)} "
+                        f"points lie outside (object bbox [{bmin}] to [{bmax}]); enlarge sim_area or remove it")
+    corners = torch.stack(torch.meshgrid(*[torch.stack([lo[i], hi[i]]) for i in range(3)], indexing="ij"), -1)
+    return derive_sim_space(corners.reshape(-1, 3), up_t, o.grid_lim, o.n_grid, padding=padding, margin=0.0,
+                            fall_depth=0.0)
+
+
+def _frame_cloud(cloud0_sim: GaussianCloud, solver, space: SimSpace) -> GaussianCloud:
+    """The rendered Gaussians at the solver's current state, in world coordinates."""
+    n = len(cloud0_sim)
+    x = solver.in_input_order(solver.x)[:n]
+    F = solver.in_input_order(solver.F)[:n]
+    return space.cloud_to_world(deformed_cloud(cloud0_sim, x.to(cloud0_sim.means), F.to(cloud0_sim.means)))
+
+
+def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOptions | None = None,
+        device: str = "cpu", fall_depth: float = 1.0) -> SimulateResult:
+    """Simulate the inputs with a parsed config and write the video, the contact sheet and frame PLYs."""
+    render = render or RenderOptions()
+    render.validate()
+    if not fall_depth >= 0:
+        raise UserError(f"--fall-depth = {fall_depth} must be >= 0")
+    t0 = time.time()
+    out_dir = Path(out_dir)
+    up = np.asarray(inputs.up, dtype=np.float64)
+    up = up / np.linalg.norm(up)
+    thr = cfg.opacity_threshold
+    objects, clouds, interiors, ids_g, ids_i = [], [], [], [], []
+    for k, o in enumerate(inputs.objects):
+        keep = o.cloud.opacities.detach() > thr
+        if not keep.any():
+            raise UserError(f"opacity_threshold = {thr}: object {o.name!r} has no Gaussian above it")
+        c = plain(o.cloud.subset(keep)).detach().to("cpu")
+        clouds.append(c)
+        ids_g.append(torch.full((len(c),), k, dtype=torch.int32))
+        if o.interior is not None and len(o.interior):
+            interiors.append(o.interior.float().cpu())
+            ids_i.append(torch.full((len(o.interior),), k, dtype=torch.int32))
+        objects.append(o.name)
+    cloud0 = GaussianCloud.concat(clouds)
+    interior = torch.cat(interiors) if interiors else None
+    pts = cloud0.means if interior is None else torch.cat([cloud0.means, interior])
+
+    bbox = next((bc for bc in cfg.boundary_conditions if isinstance(bc, BoundingBox)), None)
+    padding = max(bbox.padding if bbox else 3, 2)
+    space = _sim_area_space(cfg, pts, up, padding, fall_depth)
+    g = float(np.linalg.norm(cfg.options.gravity))
+    cfg = dataclasses.replace(cfg, options=dataclasses.replace(cfg.options, gravity=(0.0, 0.0, -g)))
+    o = cfg.options
+
+    cloud0_sim = space.cloud_to_sim(cloud0)
+    particles = build_particles(cloud0_sim.means, None if interior is None else space.to_sim(interior), o.dx,
+                                object_id=torch.cat(ids_g + ids_i))
+    scene_sim = None
+    scene = None if inputs.scene is None else plain(inputs.scene).detach().to("cpu")
+    if scene is not None:
+        s = space.to_sim(scene.means[scene.opacities > thr])
+        inside = ((s >= 0) & (s <= o.grid_lim)).all(dim=1)
+        if cfg.sim_area is not None:
+            lo, hi = torch.tensor(cfg.sim_area[0::2]), torch.tensor(cfg.sim_area[1::2])
+            w = scene.means[scene.opacities > thr]
+            inside &= ((w >= lo) & (w <= hi)).all(dim=1)
+        scene_sim = s[inside]
+
+    n_frames = cfg.frame_num + 1
+    centre = cloud0.means.mean(0).double().numpy()
+    reference = None
+    if inputs.cameras:
+        idx = cfg.camera.default_camera_index
+        if idx >= len(inputs.cameras):
+            raise UserError(f"default_camera_index = {idx} but there are {len(inputs.cameras)} cameras")
+        reference = inputs.cameras[max(idx, 0)]
+    radius = (np.linalg.norm(reference.center - centre) if reference is not None
+              else 3.0 * float((pts.max(0).values - pts.min(0).values).norm()))
+    cameras = orbit_cameras(cfg.camera, n_frames, centre, up, radius, reference, render)
+    bg = tuple(float(c) for c in render.background)
+    picks = set(sheet_indices(n_frames, render.contact_frames))
+    sheet, plys, com = {}, [], []
+    frames_dir = out_dir / FRAMES
+    timings = {"setup_s": time.time() - t0, "simulate_s": 0.0, "render_s": 0.0}
+    mass_w = None
+
+    with VideoWriter(out_dir / VIDEO, fps=1.0 / cfg.frame_dt) as video, log.Bar(n_frames, "simulate") as bar:
+        last = [time.time()]
+
+        def on_frame(state: FrameState) -> None:
+            nonlocal mass_w
+            t = time.time()
+            timings["simulate_s"] += t - last[0]
+            world = _frame_cloud(cloud0_sim, state.solver, space)
+            if mass_w is None:
+                mass_w = state.solver.in_input_order(state.solver.mass).double().cpu()
+            x_all = space.to_world(state.solver.in_input_order(state.solver.x).double().cpu())
+            com.append((mass_w[:, None] * x_all).sum(0) / mass_w.sum())
+            full = world if scene is None else GaussianCloud.concat([scene, world])
+            img = render_frame(full.to(device) if device != "cpu" else full, cameras[state.index], bg)
+            video.append(img)
+            if state.index in picks:
+                sheet[state.index] = img
+            if render.ply_every and state.index % render.ply_every == 0:
+                plys.append(frames_dir / f"frame_{state.index:04d}.ply")
+                write_ply(plys[-1], world)
+            bar.update(info=f"t = {state.time:.3f} s")
+            last[0] = time.time()
+            timings["render_s"] += last[0] - t
+
+        simulate_config(particles, cfg, scene_points=scene_sim, on_frame=on_frame, device=device)
+
+    keys = sorted(sheet)
+    write_png(out_dir / SHEET, contact_sheet([sheet[k] for k in keys], [f"frame {k}" for k in keys]))
+    com_t = torch.stack(com).numpy()
+    metrics = {
+        "frames": n_frames, "frame_dt": cfg.frame_dt, "substep_dt": o.dt, "n_grid": o.n_grid,
+        "objects": objects, "particles": int(particles.x.shape[0]), "rendered_gaussians": len(cloud0),
+        "interior_points": 0 if interior is None else int(interior.shape[0]),
+        "scene_dirichlet_points": 0 if scene_sim is None else int(scene_sim.shape[0]),
+        "world_to_sim": {"R": space.R.tolist(), "origin": space.origin.tolist(), "scale": space.scale,
+                         "offset": space.offset.tolist()},
+        "centre_of_mass_start": com_t[0].tolist(), "centre_of_mass_end": com_t[-1].tolist(),
+        "centre_of_mass_drop_along_gravity": float((com_t[0] - com_t[-1]) @ up),
+    }
+    if inputs.plane is not None:
+        n, d = inputs.plane
+        metrics["centre_of_mass_height_above_support"] = [float(com_t[0] @ n + d), float(com_t[-1] @ n + d)]
+    timings["total_s"] = time.time() - t0
+    write_json(out_dir / SUMMARY, {"metrics": metrics, "timings": timings,
+                                   "outputs": {"video": VIDEO, "contact_sheet": SHEET,
+                                               "frames": [p.name for p in plys]}})
+    return SimulateResult(out_dir, out_dir / VIDEO, out_dir / SHEET, plys, n_frames, {**metrics, "timings": timings})
+
+
+def simulate_stage(cfg: SimConfig, out: str | Path | None = None, workspace: str | Path | None = None,
+                   objects: list[Path] = (), scene: Path | None = None, interiors: list[Path] = (),
+                   into: Path | None = None, placement: Placement | None = None,
+                   render: RenderOptions | None = None, device: str = "cpu", fall_depth: float = 1.0,
+                   seed: int = 0, config_json: dict | None = None) -> SimulateResult:
+    """The whole stage as the CLI sees it: pick the inputs, insert if asked, run, report.
+
+    Outputs go to ``out``, or to WORKSPACE/simulate when a workspace is given without ``out``.
+    """
+    torch.manual_seed(seed)
+    if (workspace is None) == (not objects):
+        raise UserError("give either a WORKSPACE or --object PLYs (not both)")
+    if workspace is not None and (scene is not None or interiors):
+        raise UserError("--scene and --interior go with --object PLYs, not with a WORKSPACE")
+    if workspace is not None:
+        inputs = workspace_inputs(workspace)
+    else:
+        inputs = ply_inputs(list(objects), scene, up_from_gravity(cfg.options.gravity), list(interiors))
+    if into is not None:
+        if placement is None:
+            raise UserError("--into needs --object-pose x,y,z[,yaw_deg]")
+        up_guess = up_from_gravity(cfg.options.gravity)
+        src = _object_points(inputs.objects).double().numpy()
+        # Neighbourhood for the target's RANSAC: the objects placed at the pose with the guessed up.
+        R, t, s = placement_transform(src, inputs.up, (up_guess, -float(np.asarray(placement.position) @ up_guess)),
+                                      dataclasses.replace(placement, rest_on_plane=True))
+        tscene, plane, cams = target_scene(Path(into), s * src @ R.T + t, up_guess, seed)
+        placed = insert_objects(inputs.objects, inputs.up, plane, placement)
+        inputs = SimInputs(placed, tscene, plane[0], cams, plane)
+    elif placement is not None:
+        raise UserError("--object-pose and --object-scale go with --into")
+    if out is None:
+        if workspace is None:
+            raise UserError("--out DIR is needed without a WORKSPACE")
+        out = Workspace(workspace).path(OUT)
+    result = run(inputs, cfg, out, render, device, fall_depth)
+    if workspace is not None:
+        t = result.metrics["timings"]
+        Workspace(workspace).append_report(OUT, config_json or {}, t,
+                                           {k: v for k, v in result.metrics.items() if k != "timings"})
+    return result

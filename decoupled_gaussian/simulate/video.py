@@ -1,0 +1,179 @@
+"""Rendering a simulation: the orbiting camera of the config, frames over the restored scene, MP4 and PLYs.
+
+The camera follows PhysGaussian's config keys (``init_azimuthm``,
+``init_elevation``, ``init_radius``, ``move_camera``, ``delta_a/e/r``): it
+orbits a target point about the world's up direction, azimuth 0 being the
+side of the reference camera (``default_camera_index``) when one exists.
+Frames are written with imageio-ffmpeg to a temp file renamed on success, so
+an interrupted run never leaves a truncated MP4.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from decoupled_gaussian.cameras import Camera, look_at
+from decoupled_gaussian.errors import UserError
+from decoupled_gaussian.gaussians import GaussianCloud
+from decoupled_gaussian.render.helpers import render_sh
+from decoupled_gaussian.simulate.config import CameraConfig
+from decoupled_gaussian.workspace import atomic_path
+
+MAX_ELEVATION = 89.0
+"""Elevations are clamped here: straight above the target the orbit has no defined 'up' on screen."""
+
+
+@dataclass
+class RenderOptions:
+    """How frames are rendered; None sizes come from the reference camera (or 320×240 without one)."""
+
+    width: int | None = None
+    height: int | None = None
+    fov_deg: float = 50.0
+    """Horizontal field of view when there is no reference camera."""
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    ply_every: int = 0
+    """Write frames/frame_NNNN.ply every K frames (0 = none)."""
+    contact_frames: int = 8
+    """Frames on the contact sheet."""
+
+    def validate(self) -> None:
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, int) and 8 <= v <= 8192):
+                raise UserError(f"--{name} = {v!r} must be an integer in [8, 8192]")
+        if not 1.0 <= self.fov_deg <= 170.0:
+            raise UserError(f"--fov = {self.fov_deg} must be in [1, 170] degrees")
+        if self.ply_every < 0:
+            raise UserError(f"--ply-every = {self.ply_every} must be >= 0")
+        if len(self.background) != 3 or not all(0.0 <= c <= 1.0 for c in self.background):
+            raise UserError(f"--background = {self.background} must be three numbers in [0, 1]")
+
+
+def horizontal_axis(up: np.ndarray, toward: np.ndarray | None = None) -> np.ndarray:
+    """A unit vector ⟂ up: `toward` projected onto the horizontal plane, else the world axis least along up."""
+    up = up / np.linalg.norm(up)
+    for v in ([] if toward is None else [np.asarray(toward, dtype=np.float64)]) + [np.eye(3)[int(np.argmin(np.abs(up)))]]:
+        h = v - (v @ up) * up
+        if np.linalg.norm(h) > 1e-6 * max(np.linalg.norm(v), 1e-12):
+            return h / np.linalg.norm(h)
+    raise AssertionError("unreachable: some world axis is not parallel to up")
+
+
+def orbit_cameras(cam: CameraConfig, n_frames: int, target: np.ndarray, up: np.ndarray, radius: float,
+                  reference: Camera | None, options: RenderOptions) -> list[Camera]:
+    """One camera per frame (frame 0 = the initial state).
+
+    With a reference camera and neither ``move_camera`` nor ``init_radius``
+    set, every frame uses the reference pose itself (PhysGaussian renders the
+    dataset camera then). Otherwise the camera sits at azimuth a, elevation e
+    (degrees) and distance r from ``target``; ``radius`` is r when
+    ``init_radius`` is 0. Intrinsics come from the reference camera (scaled to
+    the render size) or from ``options.fov_deg``.
+    """
+    up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+    target = np.asarray(target, dtype=np.float64)
+    w, h, fx, fy, cx, cy = _intrinsics(reference, options)
+    if reference is not None and not cam.move_camera and cam.init_radius == 0:
+        w2c = reference.world_to_camera
+        return [Camera(f"frame_{f:04d}", fx, fy, cx, cy, w, h, w2c) for f in range(n_frames)]
+    e1 = horizontal_axis(up, None if reference is None else reference.center - target)
+    e2 = np.cross(up, e1)
+    out = []
+    for f in range(n_frames):
+        k = f if cam.move_camera else 0
+        a = math.radians(cam.init_azimuthm + k * cam.delta_a)
+        e = math.radians(max(-MAX_ELEVATION, min(MAX_ELEVATION, cam.init_elevation + k * cam.delta_e)))
+        r = (cam.init_radius if cam.init_radius > 0 else radius) + k * cam.delta_r
+        if not r > 0:
+            raise UserError(f"camera radius {r:.3g} at frame {f} must be > 0 (check init_radius and delta_r)")
+        eye = target + r * (math.cos(e) * (math.cos(a) * e1 + math.sin(a) * e2) + math.sin(e) * up)
+        out.append(Camera(f"frame_{f:04d}", fx, fy, cx, cy, w, h, look_at(eye, target, up)))
+    return out
+
+
+def _intrinsics(reference: Camera | None, options: RenderOptions) -> tuple[int, int, float, float, float, float]:
+    if reference is None:
+        w, h = options.width or 320, options.height or 240
+        fx = 0.5 * w / math.tan(math.radians(options.fov_deg) / 2)
+        return w, h, fx, fx, w / 2, h / 2
+    w = options.width or int(reference.width)
+    s = w / reference.width
+    h = options.height or int(round(reference.height * s))
+    return w, h, reference.fx * s, reference.fy * (h / reference.height), reference.cx * s, reference.cy * (h / reference.height)
+
+
+def plain(cloud: GaussianCloud) -> GaussianCloud:
+    """The cloud without extra channels (features, labels): what is rendered and written per frame."""
+    return GaussianCloud(cloud.means, cloud.quats, cloud.log_scales, cloud.opacity_logits, cloud.sh)
+
+
+def render_frame(cloud: GaussianCloud, camera: Camera, background: tuple[float, float, float]) -> np.ndarray:
+    """uint8 [H, W, 3] image of the cloud (object and scene in one pass, so occlusion is exact)."""
+    bg = torch.tensor(background, dtype=torch.float32, device=cloud.device)
+    with torch.no_grad():
+        img, _, _ = render_sh(cloud.means, cloud.quats, cloud.scales, cloud.opacities, cloud.sh, camera, background=bg)
+    return (img.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
+
+
+class VideoWriter:
+    """MP4 (H.264, yuv420p) through imageio-ffmpeg, written to a temp name and renamed on close."""
+
+    def __init__(self, path: Path, fps: float):
+        try:
+            import imageio.v2 as imageio
+            import imageio_ffmpeg  # noqa: F401  (the backend; fail here with its name, not inside imageio)
+        except ImportError as e:
+            raise UserError(f"writing the MP4 needs imageio and imageio-ffmpeg ({e}); pip install imageio-ffmpeg") from None
+        self._imageio, self.path, self.fps = imageio, Path(path), fps
+        self.frames = 0
+
+    def __enter__(self) -> "VideoWriter":
+        self._atomic = atomic_path(self.path)
+        tmp = self._atomic.__enter__()
+        self._writer = self._imageio.get_writer(tmp, format="FFMPEG", fps=self.fps, codec="libx264", quality=8,
+                                                pixelformat="yuv420p", macro_block_size=1, ffmpeg_log_level="error")
+        return self
+
+    def append(self, frame: np.ndarray) -> None:
+        """Add an [H, W, 3] uint8 frame; odd sizes are padded by one edge row/column (yuv420p needs even)."""
+        h, w = frame.shape[:2]
+        frame = np.pad(frame, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+        self._writer.append_data(frame)
+        self.frames += 1
+
+    def __exit__(self, *exc) -> None:
+        self._writer.close()
+        self._atomic.__exit__(*exc)
+
+
+def contact_sheet(frames: list[np.ndarray], labels: list[str], columns: int = 4) -> np.ndarray:
+    """Frames tiled left to right, top to bottom, each labelled in its corner (uint8 [H', W', 3])."""
+    import cv2
+
+    h, w = frames[0].shape[:2]
+    rows = -(-len(frames) // columns)
+    sheet = np.zeros((rows * h, min(columns, len(frames)) * w, 3), np.uint8)
+    for k, (img, text) in enumerate(zip(frames, labels)):
+        tile = np.ascontiguousarray(img)
+        cv2.putText(tile, text, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+        r, c = divmod(k, columns)
+        sheet[r * h:(r + 1) * h, c * w:(c + 1) * w] = tile
+    return sheet
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    import imageio.v2 as imageio
+
+    with atomic_path(path) as tmp:
+        imageio.imwrite(tmp, image)
+
+
+def sheet_indices(n_frames: int, count: int) -> list[int]:
+    """`count` frame indices spread evenly over [0, n_frames), first and last included."""
+    return sorted(set(np.linspace(0, n_frames - 1, min(count, n_frames)).round().astype(int).tolist()))

@@ -1,0 +1,196 @@
+"""The simulate stage end to end (issue 11): BYO PLYs → MP4 + frame PLYs, cross-scene insertion, user errors."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from decoupled_gaussian.cli import main
+from decoupled_gaussian.errors import UserError
+from decoupled_gaussian.gaussians import GaussianCloud
+from decoupled_gaussian.io.ply import read_ply, write_ply
+from decoupled_gaussian.sh import eval_sh
+from decoupled_gaussian.simulate.config import parse_config
+from decoupled_gaussian.simulate.stage import Placement, SimObject, insert_objects, simulate_stage
+from decoupled_gaussian.simulate.video import RenderOptions
+
+G = 9.8
+
+
+def lattice(lo, hi, h) -> torch.Tensor:  # [N, 3] points on a lattice filling the box [lo, hi]
+    axes = [torch.arange(a + h / 2, b, h) for a, b in zip(lo, hi)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).float()
+
+
+def cloud_at(means: torch.Tensor, seed: int, degree: int = 1, log_scale: float = -4.0) -> GaussianCloud:
+    gen = torch.Generator().manual_seed(seed)
+    n = means.shape[0]
+    return GaussianCloud(means, torch.randn(n, 4, generator=gen), torch.full((n, 3), log_scale) + 0.1 * torch.randn(n, 3, generator=gen),
+                         torch.full((n,), 3.0), 0.3 * torch.randn(n, (degree + 1) ** 2, 3, generator=gen))
+
+
+def base_config(**kw) -> dict:
+    cfg = {"material": "jelly", "E": 2e4, "nu": 0.3, "density": 200, "n_grid": 16, "substep_dt": 1e-3,
+           "frame_dt": 0.01, "frame_num": 3, "init_azimuthm": 30, "init_elevation": 20}
+    cfg.update(kw)
+    return cfg
+
+
+def test_byo_plys_write_mp4_and_frame_plys_that_round_trip_and_fall_along_g(tmp_path):
+    """World y is up here (g = [0, -9.8, 0]): the object falls along −y by the discrete ½gt² (world units)."""
+    import imageio.v2 as imageio
+
+    obj = cloud_at(lattice((-0.1, 0.0, -0.1), (0.1, 0.2, 0.1), 0.04), seed=1)
+    floor = cloud_at(lattice((-0.4, -0.2, -0.4), (0.4, -0.18, 0.4), 0.02), seed=2, degree=0, log_scale=-4.5)
+    write_ply(tmp_path / "obj.ply", obj)
+    write_ply(tmp_path / "scene.ply", floor)
+    cfg_path = tmp_path / "sim.json"
+    cfg_path.write_text(json.dumps(base_config(g=[0, -G, 0])))
+    out = tmp_path / "out"
+    rc = main(["--quiet", "simulate", "--object", str(tmp_path / "obj.ply"), "--scene", str(tmp_path / "scene.ply"),
+               "--config", str(cfg_path), "--out", str(out), "--ply-every", "1", "--width", "32", "--height", "32"])
+    assert rc == 0
+    reader = imageio.get_reader(out / "simulation.mp4")
+    frames = [f for f in reader]
+    assert len(frames) == 4 and frames[0].shape == (32, 32, 3)
+    assert max(f.astype(float).std() for f in frames) > 1.0  # something is drawn, not a blank frame
+
+    plys = sorted((out / "frames").glob("frame_*.ply"))
+    assert [p.name for p in plys] == [f"frame_{i:04d}.ply" for i in range(4)]
+    first, last = read_ply(plys[0]), read_ply(plys[-1])
+    torch.testing.assert_close(first.means, obj.means, atol=1e-5, rtol=0)
+    torch.testing.assert_close(first.covariances, obj.covariances, atol=1e-7, rtol=1e-3)
+    torch.testing.assert_close(first.sh, obj.sh, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(first.opacities, obj.opacities)
+
+    summary = json.loads((out / "simulation.json").read_text())
+    scale, n = summary["metrics"]["world_to_sim"]["scale"], 30  # 3 frames × 10 substeps
+    drop = G * 1e-3**2 * n * (n + 1) / 2 / scale  # symplectic Euler: v_k = k g Δt, x_n = g Δt² n(n+1)/2
+    shift = (last.means - first.means).double()
+    np.testing.assert_allclose(shift[:, 1].numpy(), -drop, rtol=1e-3)
+    assert float(shift[:, [0, 2]].abs().max()) < 1e-3 * drop
+    torch.testing.assert_close(last.covariances, obj.covariances, atol=1e-7, rtol=1e-3)  # free fall: F = I
+
+
+def _marker_object() -> GaussianCloud:
+    """A small body with a base at the origin, a top (0, 0, h) and a nose along +x (source up is +z)."""
+    pts = torch.cat([lattice((-0.05, -0.05, 0.0), (0.05, 0.05, 0.1), 0.025), torch.tensor([[0.12, 0.0, 0.05]])])
+    return cloud_at(pts, seed=3, degree=2)
+
+
+def _tilted_plane(normal: np.ndarray, d: float, seed: int) -> GaussianCloud:
+    n = normal / np.linalg.norm(normal)
+    e1 = np.cross(n, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    uv = np.stack(np.meshgrid(np.linspace(-0.6, 0.6, 40), np.linspace(-0.6, 0.6, 40)), -1).reshape(-1, 2)
+    pts = uv[:, :1] * e1 + uv[:, 1:] * e2 - d * n
+    return cloud_at(torch.tensor(pts, dtype=torch.float32), seed=seed, degree=0, log_scale=-4.0)
+
+
+def test_inserted_object_rests_on_target_plane_at_the_pose_with_yaw_and_rotated_sh(tmp_path):
+    n = np.array([0.2, -0.1, 1.0])
+    n /= np.linalg.norm(n)
+    d = -0.3  # plane nᵀx + d = 0
+    obj = _marker_object()
+    pose = np.array([0.1, 0.05, 0.9])  # above the plane: it is moved down onto it
+    placed = {yaw: insert_objects([SimObject(obj)], np.array([0.0, 0.0, 1.0]), (n, d), Placement(tuple(pose), yaw, 1.5))
+              for yaw in (0.0, 90.0)}
+    for yaw, (o,) in placed.items():
+        h = o.cloud.means.double().numpy() @ n + d
+        assert h.min() == pytest.approx(0.0, abs=1e-5)  # resting on the plane, nothing below it
+        c = o.cloud.means.double().numpy().mean(0)
+        foot = c - (c @ n + d) * n  # the centroid's footprint on the plane
+        np.testing.assert_allclose(foot, pose - (pose @ n + d) * n, atol=1e-5)  # the pose, projected on the plane
+        pd = torch.cdist(o.cloud.means.double(), o.cloud.means.double())
+        torch.testing.assert_close(pd, 1.5 * torch.cdist(obj.means.double(), obj.means.double()), atol=1e-5, rtol=0)
+        top = o.cloud.means[h.argmax()].double().numpy()  # the source's top corner (max z), now highest along n
+        lowest = o.cloud.means[h.argmin()].double().numpy()
+        src_h = obj.means[:, 2].max() - obj.means[:, 2].min()
+        assert (top - lowest) @ n == pytest.approx(1.5 * float(src_h), abs=1e-5)  # upright: source z is now n
+    nose = {yaw: o.cloud.means[-1].double().numpy() - o.cloud.means[:-1].double().numpy().mean(0)
+            for yaw, (o,) in placed.items()}
+    np.testing.assert_allclose(nose[90.0], np.cross(n, nose[0.0]), atol=1e-5)  # yaw turns about the plane normal
+    # SH rotate with the object: the colour seen along R·d equals the source colour seen along d.
+    (o,) = placed[0.0]
+    src = obj.means[-1] - obj.means[:-1].mean(0)
+    R = torch.tensor(np.stack([nose[0.0] / 1.5, np.cross(n, nose[0.0] / 1.5), n]).T) @ torch.tensor(
+        np.stack([src.double().numpy(), np.cross([0, 0, 1.0], src.double().numpy()), [0, 0, 1.0]]).T).inverse()
+    dirs = torch.nn.functional.normalize(torch.randn(len(obj), 3, generator=torch.Generator().manual_seed(0)), dim=1)
+    torch.testing.assert_close(eval_sh(o.cloud.sh, (dirs.double() @ R.T).float()), eval_sh(obj.sh, dirs), atol=1e-4, rtol=1e-4)
+
+    # Through the CLI path: RANSAC finds the plane of the target PLY and frame_0000 is the placed object.
+    write_ply(tmp_path / "obj.ply", obj)
+    write_ply(tmp_path / "target.ply", _tilted_plane(n, d, seed=4))
+    cfg = parse_config(base_config(frame_num=1, g=[0, 0, -G]))
+    res = simulate_stage(cfg, out=tmp_path / "ins", objects=[tmp_path / "obj.ply"], into=tmp_path / "target.ply",
+                         placement=Placement(tuple(pose), 0.0, 1.5),
+                         render=RenderOptions(width=32, height=32, ply_every=1))
+    start = read_ply(res.frame_plys[0])
+    torch.testing.assert_close(start.means, placed[0.0][0].cloud.means, atol=2e-3, rtol=0)  # RANSAC plane ≈ exact
+    h = start.means.double().numpy() @ n + d
+    assert h.min() > -2e-3  # starts above (on) the target plane
+
+
+def test_requested_height_below_the_plane_is_refused():
+    with pytest.raises(UserError, match="below the target's support plane"):
+        insert_objects([SimObject(_marker_object())], np.array([0.0, 0.0, 1.0]), (np.array([0.0, 0.0, 1.0]), 0.0),
+                       Placement((0.0, 0.0, -0.5), rest_on_plane=False))
+
+
+def test_user_errors_name_the_key_or_flag(tmp_path, capsys):
+    obj = cloud_at(lattice((-0.1, -0.1, 0.0), (0.1, 0.1, 0.2), 0.05), seed=5)
+    write_ply(tmp_path / "obj.ply", obj)
+    args = ["simulate", "--object", str(tmp_path / "obj.ply"), "--out", str(tmp_path / "o"), "--config"]
+    for patch, key in [({"Young": 1e4}, "'Young'"), ({"nu": 0.5}, "nu"), ({"E": -1.0}, "E"),
+                       ({"boundary_conditions": [{"type": "bounding_box", "sticky": 1}]}, "'sticky'")]:
+        (tmp_path / "bad.json").write_text(json.dumps(base_config(**patch)))
+        assert main(args + [str(tmp_path / "bad.json")]) == 2
+        err = capsys.readouterr().err
+        assert key in err and "bad.json" in err
+    # A sim area that does not contain the object.
+    cfg = parse_config(base_config(sim_area=[-1, 1, -1, 1, 0.1, 1]))
+    with pytest.raises(UserError, match=r"sim_area .* does not contain the object"):
+        simulate_stage(cfg, out=tmp_path / "o", objects=[tmp_path / "obj.ply"])
+    with pytest.raises(UserError, match="--object-pose"):
+        simulate_stage(parse_config(base_config()), out=tmp_path / "o", objects=[tmp_path / "obj.ply"],
+                       into=tmp_path / "obj.ply")
+    (tmp_path / "ok.json").write_text(json.dumps(base_config()))
+    assert main(["simulate", "--object", str(tmp_path / "missing.ply"), "--out", str(tmp_path / "o"),
+                 "--config", str(tmp_path / "ok.json")]) == 2
+    assert "missing.ply" in capsys.readouterr().err
+
+
+def test_sim_area_maps_into_the_grid_and_two_objects_share_it(tmp_path):
+    """Two --object PLYs on one grid, each with its own material block; an explicit sim_area sets the scale."""
+    a = cloud_at(lattice((-0.3, -0.1, 0.0), (-0.1, 0.1, 0.2), 0.05), seed=6)
+    b = cloud_at(lattice((0.1, -0.1, 0.0), (0.3, 0.1, 0.2), 0.05), seed=7)
+    write_ply(tmp_path / "a.ply", a)
+    write_ply(tmp_path / "b.ply", b)
+    cfg = parse_config(base_config(frame_num=1, g=[0, 0, -G], sim_area=[-0.5, 0.5, -0.5, 0.5, -0.3, 0.7],
+                                   materials=[{"density": 100}, {"density": 400}]))
+    res = simulate_stage(cfg, out=tmp_path / "o", objects=[tmp_path / "a.ply", tmp_path / "b.ply"],
+                         render=RenderOptions(width=32, height=32, ply_every=1))
+    m = res.metrics
+    assert m["objects"] == ["a", "b"] and m["rendered_gaussians"] == len(a) + len(b)
+    # The 1 m sim area fills the grid inside the walls: 16 cells minus 2·(3+1) → scale 0.5 sim units per metre.
+    assert m["world_to_sim"]["scale"] == pytest.approx(0.5, rel=1e-6)
+    assert len(read_ply(res.frame_plys[-1])) == len(a) + len(b)
+    # Object k takes material block k: the centre of mass weights each object's volumes by its own density.
+    from decoupled_gaussian.simulate.setup import SimSpace
+    from decoupled_gaussian.simulate.solver import estimate_particle_volumes
+
+    w2s = {k: torch.tensor(v) if isinstance(v, list) else v for k, v in m["world_to_sim"].items()}
+    space = SimSpace(**w2s)
+    both = torch.cat([a.means, b.means])
+    vol = estimate_particle_volumes(space.to_sim(both), 1 / 16).double()
+    mass = vol * torch.cat([torch.full((len(a),), 100.0), torch.full((len(b),), 400.0)]).double()
+    expect = (mass[:, None] * both.double()).sum(0) / mass.sum()
+    np.testing.assert_allclose(m["centre_of_mass_start"], expect.numpy(), atol=1e-5)
+    swapped = (mass.flip(0)[:, None] * both.double()).sum(0) / mass.sum()
+    assert abs(float(swapped[0] - expect[0])) > 0.05  # the check can tell the blocks apart
+    assert math.isfinite(m["centre_of_mass_drop_along_gravity"])
