@@ -81,6 +81,7 @@ SUBCOMMAND_MODULES: list[str] = [
     "decoupled_gaussian.bench.scene_cli",
     "decoupled_gaussian.segment.cli",
     "decoupled_gaussian.simulate.cli",
+    "decoupled_gaussian.restore.cli",
 ]
 
 

@@ -23,11 +23,15 @@ class DecoupleConfig:
     # --- joint Poisson fields W (§4.2.1, suppl. "Joint Poisson Fields")
     poisson_depth: int = 7
     """Octree depth of screened Poisson reconstruction; its canonical grids are 2^depth cells a side (128³)."""
+    poisson_threads: int = 1
+    """Threads of Open3D's Poisson solver; more than the free cores makes it many times slower."""
     scene_grid_scale: float = 1.5
     """W_S is a cube around the object's box, this times its longest side: the scene near the object."""
     scene_input_scale: float = 3.0
     """Scene Gaussians within the object's box scaled by this feed Poisson for S (its open borders stay
     outside W_S); a whole captured room is not reconstructed."""
+    min_scene_opacity: float = 0.1
+    """Scene Gaussians fainter than this (floaters) do not feed Poisson for S."""
     object_grid_pad: float = 0.1
     """W_O is the cube around P_O enlarged by this fraction of its longest side."""
     band_cells: float = 1.0

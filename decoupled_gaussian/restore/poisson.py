@@ -69,8 +69,12 @@ class Grid:
         return {"origin": self.origin.tolist(), "cell": self.cell, "size": self.size}
 
 
-def poisson_mesh(points: np.ndarray, normals: np.ndarray, depth: int):
-    """Screened Poisson surface (legacy Open3D mesh) of oriented points (Kazhdan & Hoppe 2013)."""
+def poisson_mesh(points: np.ndarray, normals: np.ndarray, depth: int, threads: int = 1):
+    """Screened Poisson surface (legacy Open3D mesh) of oriented points (Kazhdan & Hoppe 2013).
+
+    ``threads`` beyond the free cores slows Open3D's solver down many times (its
+    threads spin), so the default is one.
+    """
     import open3d as o3d
 
     if len(points) < 10:
@@ -78,7 +82,7 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, depth: int):
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
     pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth)
+        mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth, n_threads=threads)
     mesh.compute_triangle_normals()
     return mesh
 

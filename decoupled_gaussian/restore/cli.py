@@ -1,0 +1,84 @@
+"""``dgs decouple``: restore a closed object and a hole-free scene from a segmented workspace (paper §4.2)."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from ..errors import UserError
+from .config import DecoupleConfig
+
+EPILOG = """examples:
+  dgs decouple out/duck_ws --masks out/duck/masks          # object masks M_O^GT from label maps
+  dgs decouple out/duck_ws --object-iterations 500 --no-unce
+  dgs decouple out/ws --inpainter lama --lama-checkpoint big-lama.pt
+"""
+
+# flag -> DecoupleConfig field for the numeric overrides
+_OVERRIDES = {
+    "object_iterations": "object_iterations", "scene_iterations": "scene_iterations",
+    "poisson_depth": "poisson_depth", "tsdf_resolution": "tsdf_resolution", "seed": "seed",
+}
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "decouple",
+        help="restore the object and the scene after separation (proxy points, joint Poisson fields, UNCE)",
+        description="Proxy points by TSDF fusion of unbiased depth, joint Poisson fields for scene and object "
+        "with the scene winning conflicts, dense interior points, a scene patch of flattened Gaussians, "
+        "object Gaussians carved by UNCE, and the patch texture fitted to inpainted views (paper §4.2). "
+        "Reads WORKSPACE/segment/ and writes WORKSPACE/restore/{object.ply, object_interior.npy, scene.ply} "
+        "with the intermediate meshes and a report.json entry.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("workspace", type=Path, help="a segmented workspace (dgs segment)")
+    p.add_argument("--masks", type=Path, metavar="DIR",
+                   help="object masks M_O^GT as label maps per view (default: segment's click masks, else the "
+                   "dataset's masks)")
+    p.add_argument("--object-iterations", type=int, help="object opacity/SH fine-tuning steps (default 3000)")
+    p.add_argument("--scene-iterations", type=int, help="scene patch texture fine-tuning steps (default 1000)")
+    p.add_argument("--poisson-depth", type=int, help="screened Poisson octree depth (default 7: 128³)")
+    p.add_argument("--tsdf-resolution", type=int, help="TSDF voxels along the object's cube (default 128)")
+    p.add_argument("--inpainter", choices=("telea", "lama"), help="2D inpainting (default telea)")
+    p.add_argument("--lama-checkpoint", type=Path, metavar="PATH", help="big-lama TorchScript weights for --inpainter lama")
+    p.add_argument("--no-proxy", action="store_true", help="ablation: Poisson on object Gaussian centres, not P_O")
+    p.add_argument("--no-joint", action="store_true", help="ablation: independent Poisson fields, no conflicts resolved")
+    p.add_argument("--no-dense", action="store_true", help="ablation: no dense interior points")
+    p.add_argument("--no-unce", action="store_true", help="ablation: no UNCE carving and no opacity pruning")
+    p.add_argument("--seed", type=int, help="random seed (default 0)")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    p.add_argument("--config", type=Path, help="a JSON DecoupleConfig (as saved in report.json) to replay")
+    p.set_defaults(func=_run)
+
+
+def config_from_args(args) -> DecoupleConfig:
+    config = DecoupleConfig()
+    if args.config is not None:
+        try:
+            data = json.loads(Path(args.config).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise UserError(f"{args.config}: cannot read the decouple config ({e})") from None
+        data = {k: v for k, v in data.items() if k not in ("test_every", "device")}
+        config = DecoupleConfig.from_json(data)
+    for flag, name in _OVERRIDES.items():
+        if getattr(args, flag) is not None:
+            setattr(config, name, getattr(args, flag))
+    if args.inpainter is not None:
+        config.inpainter = args.inpainter
+    if args.lama_checkpoint is not None:
+        config.lama_checkpoint = str(args.lama_checkpoint)
+        if args.inpainter is None:
+            config.inpainter = "lama"
+    for name in ("proxy", "joint", "dense", "unce"):
+        if getattr(args, f"no_{name}"):
+            setattr(config, name, False)
+    return config
+
+
+def _run(args) -> int:
+    from .stage import decouple_workspace
+
+    decouple_workspace(args.workspace, config_from_args(args), args.masks, args.device)
+    return 0

@@ -1,0 +1,176 @@
+"""Object–scene restoration as one library function on typed values (paper §4.2).
+
+``decouple(obj, scene, cameras, images, object_masks, config)`` runs, in order:
+proxy points P_O (§4.2.2), the joint Poisson fields W_S, W_O and their conflict
+resolution (§4.2.1, suppl.), the dense interior P_O, the scene patch M_S as
+flattened Gaussians (suppl. Mesh2Gaussians), G_O carved by UNCE (§4.2.3), and
+the patch texture from inpainted views (§4.2.4). The workspace wrapper is
+:mod:`.stage`.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .. import log
+from ..cameras import Camera
+from ..errors import UserError
+from ..gaussians import GaussianCloud
+from .config import DecoupleConfig
+from .inpaint import Inpainter, make_inpainter
+from .mesh2gaussians import crop_faces, isotropic_remesh, mesh_to_gaussians
+from .object import carve_with_unce, isometric_gaussians
+from .poisson import (ConflictReport, Grid, indicator_field, interior_points, map_field, marching_cubes, poisson_mesh,
+                      resolve_conflicts)
+from .proxy import LayoutView, ProxyPoints, centre_points, object_box, proxy_points
+from .scene_texture import fine_tune_patch, inpaint_views, texture_from_nearest
+from .texture import bare
+
+
+@dataclass
+class Meshes:
+    """Intermediate surfaces for inspection, as (vertices [V, 3], faces [F, 3]) in world coordinates."""
+
+    scene_poisson: tuple[np.ndarray, np.ndarray]
+    object_poisson: tuple[np.ndarray, np.ndarray]
+    patch: tuple[np.ndarray, np.ndarray]
+
+
+@dataclass
+class DecoupleResult:
+    object: GaussianCloud  # G_O after carving; extras['interior'] marks the dense interior
+    interior: np.ndarray  # [M, 3] dense interior points that survived carving (for simulation)
+    patch: GaussianCloud  # G_S: flattened patch Gaussians, textured
+    scene: GaussianCloud  # raw S + patch
+    proxy: ProxyPoints
+    meshes: Meshes
+    scene_grid: Grid
+    object_grid: Grid
+    conflicts: ConflictReport | None
+    fields: dict[str, np.ndarray]  # 'scene' X_S and 'object_in_scene' X_O^S on scene_grid, after resolution
+    timings: dict = field(default_factory=dict)
+    metrics: dict = field(default_factory=dict)
+
+
+def scene_normals(scene: GaussianCloud, cameras: list[Camera]) -> torch.Tensor:
+    """View-voted normals of the scene Gaussians (suppl. "Normals Disambiguities"), from the PLY when present."""
+    if "normals" in scene.extras:
+        return scene.extras["normals"]
+    from ..prepare.normals import voted_normals
+
+    return voted_normals(scene, cameras)
+
+
+def _in_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, scale: float) -> np.ndarray:
+    c, half = (lo + hi) / 2, scale * float((hi - lo).max()) / 2
+    return (np.abs(points - c) <= half).all(1)
+
+
+def scene_patch(x_s: np.ndarray, grid: Grid, lo: np.ndarray, hi: np.ndarray, config: DecoupleConfig):
+    """M_S: marching cubes of X_S, isotropic remeshing, cropped by box [lo, hi] scaled by ``patch_crop_scale``.
+
+    The remeshing runs on the cut with a margin of half the box again, not on the
+    whole grid's surface, which gives the same faces inside the box for less work.
+    """
+    verts, faces = marching_cubes(x_s, grid)
+    c, half = (lo + hi) / 2, (hi - lo) / 2 * config.patch_crop_scale
+    verts, faces = crop_faces(verts, faces, c - 1.5 * half - grid.cell, c + 1.5 * half + grid.cell)
+    if len(faces) == 0:
+        raise UserError("the scene surface does not pass under the object; nothing to patch")
+    verts, faces = isotropic_remesh(verts, faces, config.remesh_edge_cells * grid.cell, config.remesh_iterations)
+    return crop_faces(verts, faces, c - half, c + half)
+
+
+def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor],
+             object_masks: list[np.ndarray], config: DecoupleConfig, views: list[LayoutView] | None = None,
+             inpainter: Inpainter | None = None) -> DecoupleResult:
+    """Restore a closed, filled object and a hole-free scene from the segmented O and S (paper §4.2).
+
+    ``cameras``/``images`` are the training views, ``object_masks`` M_O^GT per view
+    (``[H, W]`` bool), ``views`` optional pre-rendered layout views (M_O^proj, D).
+    """
+    config.validate()
+    if not (len(cameras) == len(images) == len(object_masks)):
+        raise UserError("decouple: cameras, images and object masks must have one entry per view")
+    torch.manual_seed(config.seed)
+    obj, scene = obj.detach(), scene.detach()
+    timings: dict[str, float] = {}
+    t0 = time.time()
+
+    def lap(name: str) -> None:
+        nonlocal t0
+        timings[f"{name}_s"] = time.time() - t0
+        t0 = time.time()
+
+    # (1) proxy points P_O (§4.2.2)
+    if config.proxy:
+        proxy = proxy_points(obj, scene, cameras, config, views)
+    else:
+        proxy = centre_points(obj, scene_normals(obj, cameras))
+    lap("proxy")
+
+    # (2) Poisson fields in their own canonical grids (§4.2.1 (1))
+    n = 2 ** config.poisson_depth
+    lo, hi = object_box(obj)
+    s_pts = scene.means.cpu().numpy().astype(np.float64)
+    s_sel = _in_box(s_pts, lo, hi, config.scene_input_scale) & (scene.opacities.cpu().numpy() >= config.min_scene_opacity)
+    if s_sel.sum() < 10:
+        raise UserError("fewer than 10 visible scene Gaussians around the object: nothing to rebuild the scene from")
+    log.info(f"Poisson: scene from {int(s_sel.sum())} Gaussians, object from {len(proxy.points)} points")
+    mesh_s = poisson_mesh(s_pts[s_sel], scene_normals(scene, cameras).cpu().numpy()[s_sel], config.poisson_depth,
+                          config.poisson_threads)
+    grid_s = Grid.around(lo, hi, n, config.scene_grid_scale)
+    x_s = indicator_field(mesh_s, grid_s, config.band_cells, config.band_high)
+    lap("poisson_scene")
+    mesh_o = poisson_mesh(proxy.points, proxy.normals, config.poisson_depth, config.poisson_threads)
+    grid_o = Grid.around(proxy.points.min(0), proxy.points.max(0), n, 1 + 2 * config.object_grid_pad)
+    x_o = indicator_field(mesh_o, grid_o, config.band_cells, config.band_high)
+    lap("poisson_object")
+
+    # (2') X_O → X_O^S and conflicts, the scene wins (§4.2.1 (2), suppl. steps 1–5)
+    x_os = map_field(x_o, grid_o, grid_s)
+    conflicts = None
+    if config.joint:
+        x_s, x_os, conflicts = resolve_conflicts(x_s, x_os, config.curvature_tau, config.conflict_iterations,
+                                                 (config.band_low, config.band_high), config.carved_value)
+    lap("conflicts")
+
+    # (3) dense interior points, (4) scene patch and its flattened Gaussians
+    dense = interior_points(x_os, grid_s) if config.dense else np.zeros((0, 3), np.float32)
+    both = np.concatenate([proxy.points, dense]) if len(dense) else proxy.points
+    pv, pf = scene_patch(x_s, grid_s, both.min(0), both.max(0), config)
+    patch = texture_from_nearest(mesh_to_gaussians(pv, pf, config.flat_scale, config.sh_degree), scene)
+    lap("patch")
+
+    # (5) object Gaussians carved by UNCE (§4.2.3)
+    g_o = isometric_gaussians(proxy.points, proxy.colors, dense, grid_s.cell, config)
+    masks_t = [torch.from_numpy(np.asarray(m, bool)) for m in object_masks]
+    carved = carve_with_unce(g_o, cameras, images, masks_t, config)
+    lap("object_carving")
+
+    # (6) scene texture from inpainted views (§4.2.4)
+    inpainter = inpainter or make_inpainter(config.inpainter, config.lama_checkpoint, config.inpaint_radius)
+    targets = inpaint_views(images, [np.asarray(m, bool) for m in object_masks], inpainter, config.inpaint_dilation)
+    lap("inpainting")
+    patch = fine_tune_patch(patch, scene, cameras, targets, config)
+    lap("scene_texture")
+
+    restored = GaussianCloud.concat([bare(scene), bare(patch)])
+    interior = carved.cloud.means[carved.cloud.extras["interior"] > 0.5].cpu().numpy()
+    meshes = Meshes((np.asarray(mesh_s.vertices), np.asarray(mesh_s.triangles)),
+                    (np.asarray(mesh_o.vertices), np.asarray(mesh_o.triangles)), (pv, pf))
+    metrics = {
+        "proxy_points": len(proxy.points), "proxy_fused_points": proxy.fused,
+        "scene_poisson_inputs": int(s_sel.sum()), "dense_points": len(dense),
+        "object_gaussians_initial": len(g_o), "object_gaussians": len(carved.cloud), "pruned": carved.pruned,
+        "interior_points_kept": len(interior), "patch_gaussians": len(patch), "patch_faces": len(pf),
+        "scene_gaussians": len(restored), "grid_cell_scene": grid_s.cell, "grid_cell_object": grid_o.cell,
+        "isometric_scale": float(carved.cloud.scales[0, 0]) if len(carved.cloud) else None,
+        "carving_final_psnr": carved.final_psnr,
+        "conflicts": conflicts.to_json() if conflicts else None,
+    }
+    return DecoupleResult(carved.cloud, interior, patch, restored, proxy, meshes, grid_s, grid_o, conflicts,
+                          {"scene": x_s, "object_in_scene": x_os}, timings, metrics)

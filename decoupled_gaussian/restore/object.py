@@ -1,0 +1,114 @@
+"""Object Gaussians G_O and multi-view carving with UNCE (paper §4.2.3).
+
+G_O are isometric Gaussians at P_O (proxy points) ∪ P_O (dense interior):
+σ = 0.1, s = c·(3/4π)^(1/3) with c the Poisson grid cell (the radius of a ball
+of the cell's volume, as PhysGaussian fills particles). Proxy points take the
+TSDF colour; interior points a Gaussian-weighted blend of their 15 nearest
+proxy points (bandwidth: the mean distance to those 15). Higher SH bands start
+at zero.
+
+Fine-tuning changes opacity and SH only, on training images masked by M_O^GT:
+each step draws a view with a non-empty mask and a random background colour,
+which replaces the image outside the mask and is the render's background.
+The loss is (1−λ)L1 + λ(1−SSIM) + w·Σ_p UNCE(p), with
+UNCE(p) = −(1 − M_O^GT(p))·log(1 − 1_O(p)) and 1_O the accumulated opacity:
+it penalises only opacity where the mask says "not the object", so it carves
+the Poisson expansion that no view sees. UNCE is summed over the pixels of
+the view (the photometric terms are means), so w = 1e-4 carries weight at
+any resolution. Every 100 steps Gaussians with σ ≤ 0.05 are removed.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from .. import log
+from ..cameras import Camera
+from ..gaussians import GaussianCloud
+from ..render.helpers import render_sh
+from ..render.losses import photometric_loss, psnr
+from ..sh import num_coeffs, rgb_to_sh0
+from .config import DecoupleConfig
+from .texture import TextureParams
+
+
+def isometric_scale(cell: float) -> float:
+    """s = c·(3/4π)^(1/3)."""
+    return cell * (3 / (4 * math.pi)) ** (1 / 3)
+
+
+def blend_colors(queries: np.ndarray, points: np.ndarray, colors: np.ndarray, k: int) -> np.ndarray:
+    """Gaussian-weighted mean ``[M, 3]`` of the colours of each query's ``k`` nearest ``points``."""
+    k = min(k, len(points))
+    d, j = cKDTree(points).query(queries, k=k)
+    d, j = d.reshape(len(queries), k), j.reshape(len(queries), k)
+    h = np.maximum(d.mean(1, keepdims=True), 1e-12)
+    w = np.exp(-0.5 * (d / h) ** 2)
+    return (w[..., None] * colors[j]).sum(1) / w.sum(1, keepdims=True)
+
+
+def isometric_gaussians(surface: np.ndarray, surface_colors: np.ndarray, interior: np.ndarray, cell: float,
+                        config: DecoupleConfig) -> GaussianCloud:
+    """G_O before carving; ``extras['interior']`` is 1 for the dense interior points."""
+    inner_colors = (blend_colors(interior, surface, surface_colors, config.color_neighbours)
+                    if len(interior) else np.zeros((0, 3)))
+    pts = np.concatenate([surface, interior]).astype(np.float32)
+    rgb = torch.as_tensor(np.concatenate([surface_colors, inner_colors]), dtype=torch.float32).clamp(0, 1)
+    n = len(pts)
+    sh = torch.zeros(n, num_coeffs(config.sh_degree), 3)
+    sh[:, 0] = rgb_to_sh0(rgb)
+    quats = torch.zeros(n, 4)
+    quats[:, 0] = 1
+    logit = math.log(config.object_opacity / (1 - config.object_opacity))
+    flag = torch.cat([torch.zeros(len(surface)), torch.ones(len(interior))])
+    return GaussianCloud(torch.from_numpy(pts), quats, torch.full((n, 3), math.log(isometric_scale(cell))),
+                         torch.full((n,), logit), sh, {"interior": flag})
+
+
+def unce(alpha: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Σ_p −(1 − M(p))·log(1 − 1_O(p)) of accumulated opacity ``alpha [H, W]`` and mask ``[H, W]`` in {0, 1}."""
+    return -((1 - mask) * torch.log((1 - alpha).clamp_min(1e-6))).sum()
+
+
+@dataclass
+class CarveResult:
+    cloud: GaussianCloud
+    pruned: int
+    steps: int
+    final_psnr: float | None
+
+
+def carve_with_unce(cloud: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor], masks: list[torch.Tensor],
+                    config: DecoupleConfig, iterations: int | None = None, unce_weight: float | None = None) -> CarveResult:
+    """Fine-tune G_O's opacity and SH on mask-cut views with UNCE (module doc); --no-unce: no UNCE, no pruning."""
+    iterations = config.object_iterations if iterations is None else iterations
+    w = (config.unce_weight if config.unce else 0.0) if unce_weight is None else unce_weight
+    valid = [i for i, m in enumerate(masks) if bool(m.any())]
+    if not valid or iterations == 0:
+        return CarveResult(cloud, 0, 0, None)
+    tex = TextureParams(cloud, config)
+    gen = torch.Generator().manual_seed(config.seed)
+    pruned, last = 0, None
+    with log.Bar(iterations, "object carving (UNCE)") as bar:
+        for step in range(1, iterations + 1):
+            i = valid[int(torch.randint(len(valid), (1,), generator=gen))]
+            bg = torch.rand(3, generator=gen)
+            m = masks[i].float()[..., None]
+            target = images[i] * m + bg * (1 - m)
+            c = tex.cloud()
+            img, alpha, _ = render_sh(c.means, c.quats, c.scales, c.opacities, c.sh, cameras[i], background=bg)
+            loss = photometric_loss(img, target, config.lambda_dssim)
+            if w:
+                loss = loss + w * unce(alpha[..., 0], m[..., 0])
+            tex.step(loss)
+            if config.unce and step % config.prune_every == 0:
+                with torch.no_grad():
+                    pruned += tex.prune(torch.sigmoid(tex.params["opacity_logits"]) <= config.prune_opacity)
+            if step % 10 == 0 or step == iterations:
+                last = psnr(img.detach().clamp(0, 1), target)
+                bar.update(10 if step % 10 == 0 else step % 10, info=f"PSNR {last:.2f}  N {len(tex)}")
+    return CarveResult(tex.cloud().detach(), pruned, iterations, last)

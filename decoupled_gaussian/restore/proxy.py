@@ -1,0 +1,124 @@
+"""Proxy points P_O by TSDF fusion of unbiased depth (paper §4.2.2).
+
+Gaussian centres sit off the surface they render (α-blending), so the object
+surface is taken from what the views see: the whole layout O ∪ S is rendered
+(RGB and the PGSR unbiased depth D of eq. 2) in every training view, the depth
+is kept only inside the projected object mask M_O^proj, and Open3D's TSDF
+fusion over a cube around the object's box integrates it. The fused points
+near the mask's border belong to the scene (boundary smearing); each point
+inherits the label of its nearest raw Gaussian and only those nearest to an
+object Gaussian stay.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from .. import log
+from ..cameras import Camera
+from ..errors import UserError
+from ..gaussians import GaussianCloud
+from ..render.helpers import camera_tensors, render_planar, sh_colors
+from ..render.rasterize import rasterize
+from .config import DecoupleConfig
+from .texture import bare
+
+
+@dataclass
+class ProxyPoints:
+    points: np.ndarray  # [M, 3]
+    normals: np.ndarray  # [M, 3] outward (TSDF gradient)
+    colors: np.ndarray  # [M, 3] in [0, 1]
+    fused: int  # points out of the TSDF before the label filter
+
+
+@dataclass
+class LayoutView:
+    """One training view of the whole layout: colour, unbiased depth, projected object mask."""
+
+    rgb: np.ndarray  # [H, W, 3] float32 in [0, 1]
+    depth: np.ndarray  # [H, W] float32 camera z, 0 where undefined
+    object_mask: np.ndarray  # [H, W] bool, M_O^proj
+
+
+@torch.no_grad()
+def render_layout(obj: GaussianCloud, scene: GaussianCloud, cam: Camera, threshold: float) -> LayoutView:
+    """RGB and unbiased depth of O ∪ S, and M_O^proj (the other Gaussians at zero opacity) for one view."""
+    both = GaussianCloud.concat([bare(obj), bare(scene)])
+    viewmat, K, w, h = camera_tensors(cam, both.device)
+    out = render_planar(both.means, both.quats, both.scales, both.opacities,
+                        sh_colors(both.means, both.sh, viewmat), cam)
+    _, alpha, _ = rasterize(obj.means, obj.quats, obj.scales, obj.opacities,
+                            torch.ones(len(obj), 1, device=obj.device), viewmat, K, w, h)
+    return LayoutView(out.image.clamp(0, 1).cpu().numpy(), out.depth[..., 0].cpu().numpy(),
+                      alpha[..., 0].cpu().numpy() > threshold)
+
+
+
+def object_box(obj: GaussianCloud, quantile: float = 0.005) -> tuple[np.ndarray, np.ndarray]:
+    """The object's box from its centres' 0.5 and 99.5 percentiles (a few strays do not inflate it)."""
+    p = obj.means.detach().cpu().numpy().astype(np.float64)
+    return np.quantile(p, quantile, axis=0), np.quantile(p, 1 - quantile, axis=0)
+
+
+def fuse_tsdf(views: list[LayoutView], cameras: list[Camera], lo: np.ndarray, hi: np.ndarray,
+              config: DecoupleConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points, normals and colours of Open3D's uniform TSDF over the cube around box [lo, hi]."""
+    import open3d as o3d
+
+    side = float((hi - lo).max()) * (1 + 2 * config.tsdf_box_pad)
+    voxel = side / config.tsdf_resolution
+    origin = (lo + hi) / 2 - side / 2
+    volume = o3d.pipelines.integration.UniformTSDFVolume(
+        length=side, resolution=config.tsdf_resolution, sdf_trunc=config.tsdf_trunc_voxels * voxel,
+        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8, origin=origin.reshape(3, 1))
+    for view, cam in log.track(list(zip(views, cameras)), "TSDF fusion"):
+        depth = np.where(view.object_mask, view.depth, 0.0).astype(np.float32)
+        if not (depth > 0).any():
+            continue
+        color = o3d.geometry.Image(np.ascontiguousarray((view.rgb * 255).round().astype(np.uint8)))
+        rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+            color, o3d.geometry.Image(depth), depth_scale=1.0, depth_trunc=1e9, convert_rgb_to_intensity=False)
+        # Open3D puts pixel (u, v) at u, v; ours are at u + 0.5, v + 0.5
+        intr = o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, cam.fx, cam.fy, cam.cx - 0.5, cam.cy - 0.5)
+        volume.integrate(rgbd, intr, np.asarray(cam.world_to_camera, np.float64))
+    pcd = volume.extract_point_cloud()
+    if len(pcd.points) == 0:
+        raise UserError("TSDF fusion of the object's depth found no surface; are the projected object masks empty?")
+    return np.asarray(pcd.points), np.asarray(pcd.normals), np.asarray(pcd.colors)
+
+
+def keep_object_points(points: np.ndarray, obj: GaussianCloud, scene: GaussianCloud) -> np.ndarray:
+    """``[M]`` bool: the point's nearest raw Gaussian (of O ∪ S) is an object Gaussian."""
+    o = obj.means.detach().cpu().numpy()
+    s = scene.means.detach().cpu().numpy()
+    _, j = cKDTree(np.concatenate([o, s])).query(points)
+    return j < len(o)
+
+
+def proxy_points(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], config: DecoupleConfig,
+                 views: list[LayoutView] | None = None) -> ProxyPoints:
+    """P_O (§4.2.2): TSDF fusion of D ∘ M_O^proj, then the nearest-Gaussian label filter."""
+    if views is None:
+        views = [render_layout(obj, scene, c, config.mask_threshold) for c in log.track(cameras, "rendering layout")]
+    lo, hi = object_box(obj)
+    pts, nrm, col = fuse_tsdf(views, cameras, lo, hi, config)
+    keep = keep_object_points(pts, obj, scene)
+    if keep.sum() < 10:
+        raise UserError(f"only {int(keep.sum())} fused points lie nearest to object Gaussians; the segmentation "
+                        "or the projected masks look wrong")
+    return ProxyPoints(pts[keep].astype(np.float32), nrm[keep].astype(np.float32), col[keep].astype(np.float32),
+                       len(pts))
+
+
+def centre_points(obj: GaussianCloud, normals: torch.Tensor) -> ProxyPoints:
+    """The --no-proxy ablation: object Gaussian centres, their voted normals and DC colours."""
+    from ..sh import C0
+
+    rgb = (obj.sh[:, 0].detach() * C0 + 0.5).clamp(0, 1).cpu().numpy()
+    p = obj.means.detach().cpu().numpy()
+    return ProxyPoints(p.astype(np.float32), normals.detach().cpu().numpy().astype(np.float32),
+                       rgb.astype(np.float32), len(p))

@@ -1,0 +1,86 @@
+"""Scene texture (paper §4.2.4): the patch Gaussians learn the inpainted views inside the dilated masks.
+
+The patch G_S starts with the opacity and SH of the nearest raw scene
+Gaussian. Every training view is inpainted inside M_O^GT dilated by 21×21;
+then only the patch's opacity and SH are fine-tuned, with raw S rendered
+alongside and fixed, against those images inside the dilated masks (outside
+them the render is replaced by the target, so those pixels carry no loss).
+The restored scene is raw S plus the patch.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from .. import log
+from ..cameras import Camera
+from ..gaussians import GaussianCloud
+from ..render.helpers import render_sh
+from ..render.losses import photometric_loss
+from .config import DecoupleConfig
+from .inpaint import Inpainter, dilate_mask
+from .texture import TextureParams, bare
+
+
+def texture_from_nearest(patch: GaussianCloud, scene: GaussianCloud) -> GaussianCloud:
+    """The patch with opacity and SH of each Gaussian's nearest raw scene Gaussian (degrees padded)."""
+    _, j = cKDTree(scene.means.detach().cpu().numpy()).query(patch.means.detach().cpu().numpy())
+    j = torch.as_tensor(j)
+    k = patch.sh.shape[1]
+    sh = torch.zeros_like(patch.sh)
+    src = scene.sh.detach()[j]
+    sh[:, : min(k, src.shape[1])] = src[:, :k]
+    return GaussianCloud(patch.means, patch.quats, patch.log_scales, scene.opacity_logits.detach()[j].clone(), sh,
+                         dict(patch.extras))
+
+
+@dataclass
+class InpaintedViews:
+    images: list[torch.Tensor]  # [H, W, 3] inpainted targets
+    masks: list[torch.Tensor]  # [H, W] bool, dilated M_O^GT
+
+
+def inpaint_views(images: list[torch.Tensor], object_masks: list[np.ndarray], inpainter: Inpainter,
+                  dilation: int) -> InpaintedViews:
+    out_img, out_mask = [], []
+    for img, m in log.track(list(zip(images, object_masks)), f"inpainting ({inpainter.name})"):
+        d = dilate_mask(m, dilation) if m.any() else np.zeros_like(m, bool)
+        filled = inpainter.inpaint(img.numpy(), d) if d.any() else img.numpy()
+        out_img.append(torch.from_numpy(np.ascontiguousarray(filled, np.float32)))
+        out_mask.append(torch.from_numpy(d))
+    return InpaintedViews(out_img, out_mask)
+
+
+def fine_tune_patch(patch: GaussianCloud, fixed: GaussianCloud | None, cameras: list[Camera], views: InpaintedViews,
+                    config: DecoupleConfig, iterations: int | None = None,
+                    background: torch.Tensor | None = None, description: str = "scene texture") -> GaussianCloud:
+    """Opacity and SH of ``patch`` fitted to the inpainted views inside the dilated masks, ``fixed`` rendered too.
+
+    With ``fixed=None`` and the raw scene as ``patch`` this is the inpainting-only
+    baseline (no patch geometry) that the benchmark compares against.
+    """
+    iterations = config.scene_iterations if iterations is None else iterations
+    valid = [i for i, m in enumerate(views.masks) if bool(m.any())]
+    if not valid or iterations == 0:
+        return patch
+    bg = torch.zeros(3) if background is None else background
+    tex = TextureParams(patch, config)
+    gen = torch.Generator().manual_seed(config.seed + 1)
+    with log.Bar(iterations, description) as bar:
+        for step in range(1, iterations + 1):
+            i = valid[int(torch.randint(len(valid), (1,), generator=gen))]
+            c = tex.cloud()
+            if fixed is not None:
+                c = GaussianCloud.concat([bare(fixed), bare(c)])
+            img, _, _ = render_sh(c.means, c.quats, c.scales, c.opacities, c.sh, cameras[i], background=bg)
+            m = views.masks[i].float()[..., None]
+            target = views.images[i]
+            loss = photometric_loss(img * m + target * (1 - m), target, config.lambda_dssim)
+            tex.step(loss)
+            if step % 10 == 0 or step == iterations:
+                bar.update(10 if step % 10 == 0 else step % 10, info=f"loss {float(loss.detach()):.4f}")
+    return tex.cloud().detach()
+

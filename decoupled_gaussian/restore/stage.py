@@ -1,0 +1,158 @@
+"""``decouple`` on a segmented workspace: read the segment outputs, restore, write ``restore/``.
+
+Reads (written by :mod:`..segment.stage`): ``segment/object.ply``,
+``segment/scene.ply``, ``segment/masks/<camera>.png`` (M_O^proj). The object
+masks M_O^GT come from ``masks_dir`` when given (label maps, e.g. the
+benchmark's ``masks/`` or SAM2's), else ``segment/click_masks/`` when segment
+made them from clicks, else the dataset's own per-view masks. In a label map
+the object is the label that overlaps M_O^proj most over all views.
+
+Writes under ``restore/``: ``object.ply`` (G_O, INRIA layout, extra field
+``interior``), ``object_interior.npy`` (dense interior points for simulation),
+``scene.ply`` (raw S + patch), ``patch.ply``, ``proxy_points.ply``, the meshes
+``scene_poisson.ply``, ``object_poisson.ply``, ``scene_patch.ply``, and a
+``decouple`` entry in ``report.json`` with config, timings per step and counts.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .. import log
+from ..cameras import Camera
+from ..errors import UserError
+from ..io.dataset import write_points_ply
+from ..io.images import load_mask
+from ..io.ply import read_ply, write_ply
+from ..prepare.train import load_images, split_views
+from ..workspace import Workspace, atomic_path
+from .config import DecoupleConfig
+from .decouple import DecoupleResult, decouple
+
+SEGMENT_DIR = "segment"
+SEGMENT_FILES = {"object": "object.ply", "scene": "scene.ply", "projected_masks": "masks"}
+OUT = "restore"
+
+
+@dataclass
+class DecoupleStageResult:
+    out_dir: Path
+    result: DecoupleResult
+    mask_source: str
+
+
+def _read_png_masks(folder: Path, cameras: list[Camera]) -> list[np.ndarray | None]:
+    from ..segment.masks import MaskDir
+
+    md = MaskDir(folder)
+    undistorted = md.undistorted()
+    out = []
+    for cam in cameras:
+        path = md.find(cam)
+        out.append(None if path is None else
+                   load_mask(replace(cam, mask_path=path, distortion=None if undistorted else cam.distortion)))
+    return out
+
+
+def object_label(label_maps: list[np.ndarray | None], projected: list[np.ndarray]) -> int:
+    """The non-zero label with the largest IoU against M_O^proj, pooled over the views."""
+    inter: dict[int, int] = {}
+    union: dict[int, int] = {}
+    for lab, proj in zip(label_maps, projected):
+        if lab is None:
+            continue
+        for v in np.unique(lab[lab > 0]):
+            m = lab == v
+            inter[int(v)] = inter.get(int(v), 0) + int((m & proj).sum())
+            union[int(v)] = union.get(int(v), 0) + int((m | proj).sum())
+    if not inter:
+        raise UserError("the object mask files hold no non-zero label in any view")
+    return max(inter, key=lambda v: inter[v] / max(union[v], 1))
+
+
+def gt_object_masks(ws: Workspace, cameras: list[Camera], projected: list[np.ndarray],
+                    masks_dir: Path | None) -> tuple[list[np.ndarray], str]:
+    """M_O^GT per view (empty where a view has no mask: those views are skipped) and where they came from."""
+    if masks_dir is not None:
+        if not Path(masks_dir).is_dir():
+            raise UserError(f"--masks {masks_dir}: not a folder")
+        maps, source = _read_png_masks(Path(masks_dir), cameras), str(masks_dir)
+    elif ws.path(SEGMENT_DIR, "click_masks").is_dir():
+        folder = ws.path(SEGMENT_DIR, "click_masks")
+        maps, source = _read_png_masks(folder, cameras), str(folder)
+    elif any(c.mask_path is not None for c in cameras):
+        maps = [load_mask(c) if c.mask_path is not None else None for c in cameras]
+        source = "dataset masks"
+    else:
+        raise UserError("no object masks M_O^GT: pass --masks DIR (label maps per view, <image stem>.png)")
+    if all(m is None for m in maps):
+        raise UserError(f"{source}: no mask file for any training view")
+    label = object_label(maps, projected)
+    return [np.zeros((c.height, c.width), bool) if m is None else m == label for m, c in zip(maps, cameras)], source
+
+
+def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
+                                     o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
+    with atomic_path(path) as tmp:
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh):
+            raise UserError(f"{path}: could not write the mesh")
+
+
+def decouple_workspace(workspace: str | Path, config: DecoupleConfig, masks_dir: Path | None = None,
+                       device: str = "cpu", test_every: int = 8) -> DecoupleStageResult:
+    """Run :func:`decouple` on a segmented workspace's training views and write ``restore/``."""
+    from ..segment.stage import workspace_cameras
+
+    config.validate()
+    t0 = time.time()
+    ws = Workspace(workspace)
+    seg = ws.path(SEGMENT_DIR)
+    for key in ("object", "scene"):
+        if not (seg / SEGMENT_FILES[key]).exists():
+            raise UserError(f"{seg / SEGMENT_FILES[key]}: not found; run dgs segment on this workspace first")
+    cameras = workspace_cameras(ws)
+    train, _ = split_views(cameras, test_every)
+    cameras = [cameras[i] for i in train]
+    obj = read_ply(seg / SEGMENT_FILES["object"]).to(device)
+    scene = read_ply(seg / SEGMENT_FILES["scene"]).to(device)
+    for c in (obj, scene):
+        c.extras.pop("affinity", None)
+    images = load_images(cameras)
+    proj_maps = _read_png_masks(seg / SEGMENT_FILES["projected_masks"], cameras)
+    if any(m is None for m in proj_maps):
+        raise UserError(f"{seg / SEGMENT_FILES['projected_masks']}: projected masks missing for some views; "
+                        "rerun dgs segment")
+    projected = [m > 0 for m in proj_maps]
+    masks, source = gt_object_masks(ws, cameras, projected, masks_dir)
+    load_s = time.time() - t0
+
+    result = decouple(obj, scene, cameras, images, masks, config)
+
+    t = time.time()
+    out = ws.path(OUT)
+    write_ply(out / "object.ply", result.object)
+    with atomic_path(out / "object_interior.npy") as tmp:
+        np.save(tmp, result.interior.astype(np.float32))
+    write_ply(out / "scene.ply", result.scene)
+    write_ply(out / "patch.ply", result.patch)
+    write_points_ply(out / "proxy_points.ply", result.proxy.points, (result.proxy.colors * 255).round().astype(np.uint8))
+    for name, (v, f) in (("scene_poisson.ply", result.meshes.scene_poisson),
+                         ("object_poisson.ply", result.meshes.object_poisson),
+                         ("scene_patch.ply", result.meshes.patch)):
+        write_mesh(out / name, v, f)
+    timings = {"load_s": load_s, **result.timings, "write_s": time.time() - t, "total_s": time.time() - t0}
+    metrics = {**result.metrics, "mask_source": source, "training_views": len(cameras),
+               "outputs": {k: str(out / k) for k in ("object.ply", "object_interior.npy", "scene.ply", "patch.ply",
+                                                     "proxy_points.ply", "scene_poisson.ply", "object_poisson.ply",
+                                                     "scene_patch.ply")}}
+    ws.append_report("decouple", {**config.to_json(), "test_every": test_every, "device": device}, timings, metrics)
+    log.info(f"decouple: object {len(result.object)} Gaussians ({len(result.interior)} interior), "
+             f"scene patch {len(result.patch)} Gaussians -> {out} in {timings['total_s']:.1f} s")
+    return DecoupleStageResult(out, result, source)
