@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import math
 import platform
 import statistics
@@ -45,18 +46,21 @@ def random_scene(n: int, channels: int, res: int, seed: int, device: str):
     return params, viewmat.to(device), K.to(device)
 
 
-def median_ms(fn, repeats: int, device: str) -> float:
+def median_ms(fn, repeats: int, device: str) -> tuple[float, float]:
+    """Median wall-clock and process-CPU milliseconds. On a CPU shared with other jobs
+    the CPU time is the steadier number: Warp's CPU kernels use one thread."""
     fn()  # warm-up (and kernel compile on the first cell)
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
         if device == "cuda":
             torch.cuda.synchronize()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         if device == "cuda":
             torch.cuda.synchronize()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
+        wall.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
+    return round(statistics.median(wall), 2), round(statistics.median(cpu), 2)
 
 
 def bench_cell(n: int, res: int, channels: int, repeats: int, device: str, seed: int = 0) -> dict:
@@ -77,10 +81,13 @@ def bench_cell(n: int, res: int, channels: int, repeats: int, device: str, seed:
 
     with torch.no_grad():
         _, _, meta = rasterize(*params, viewmat, K, res, res)
+    fwd, fwd_cpu = median_ms(forward, repeats, device)
+    both, both_cpu = median_ms(forward_backward, repeats, device)
     return {
         "N": n, "res": res, "C": channels,
-        "forward_ms": round(median_ms(forward, repeats, device), 2),
-        "forward_backward_ms": round(median_ms(forward_backward, repeats, device), 2),
+        "forward_ms": fwd, "forward_backward_ms": both,
+        "forward_cpu_ms": fwd_cpu, "forward_backward_cpu_ms": both_cpu,
+        "load_average_1min": round(os.getloadavg()[0], 2),
         "mean_gaussians_per_pixel": round(float(meta["n_touched"].float().mean()), 2),
         "anchor_ms": ANCHOR.get((n, res, channels)),
     }
@@ -105,6 +112,7 @@ def main() -> None:
         "device": args.device,
         "torch_threads": torch.get_num_threads(),
         "machine": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
         "scene": "unit cube, distance 2.5, 60° FOV, log-scales U[log .005, log .02], opacities U[.1, .9]",
         "timing": f"median of {args.repeats} after one warm-up",
         "rows": rows,

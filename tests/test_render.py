@@ -293,3 +293,16 @@ def test_unbiased_depth_of_oblique_plane_matches_ray_plane_intersection():
     n_unit = out.normal / out.normal.norm(dim=-1, keepdim=True)
     torch.testing.assert_close(n_unit[covered].double(), normal.expand(int(covered.sum()), 3), atol=1e-4, rtol=0)
     assert out.image.shape == (height, width, 3) and out.distance.shape == (height, width, 1)
+
+
+@pytest.mark.parametrize("n", [0, 3])
+def test_empty_or_fully_culled_scene_renders_background(n):
+    K = torch.tensor([[20.0, 0, 8], [0, 20, 8], [0, 0, 1]])
+    means = torch.tensor([[0.0, 0.0, -1.0]]).repeat(n, 1)  # all behind the camera
+    leaves = [means, torch.randn(n, 4), torch.full((n, 3), 0.1), torch.full((n,), 0.5), torch.rand(n, 2)]
+    leaves = [t.requires_grad_() for t in leaves]
+    bg = torch.tensor([0.25, 0.75])
+    image, alpha, meta = rasterize(*leaves, torch.eye(4), K, 20, 12, bg)
+    assert torch.equal(image, bg.expand(12, 20, 2)) and (alpha == 0).all() and (meta["n_touched"] == 0).all()
+    image.sum().backward()
+    assert all(t.grad is not None and (t.grad == 0).all() for t in leaves)
