@@ -114,10 +114,18 @@ def test_sam2_without_the_package_or_file_names_them(tmp_path, monkeypatch):
             raise ImportError(name)
         return real_import(name, *args, **kwargs)
 
-    monkeypatch.setattr(builtins, "__import__", no_sam2)
-    with pytest.raises(UserError, match="'sam2' package"):
-        Sam2Video(tmp_path / "w.pt", "cfg", [Click(0, 1, 1)]).build()
-    monkeypatch.setattr(builtins, "__import__", real_import)
+    with monkeypatch.context() as m:
+        m.setattr(builtins, "__import__", no_sam2)
+        with pytest.raises(UserError, match=r"w\.pt: file not found; .*'sam2' package"):
+            Sam2Video(tmp_path / "w.pt", "cfg", [Click(0, 1, 1)]).build()
+
+
+def test_sam2_tiny_random_model_runs_the_protocol(scene):
+    """A randomly initialised SAM2 (no weights exist here) must still give one map per view of the right size."""
     pytest.importorskip("sam2")
-    with pytest.raises(UserError, match="w.pt: file not found"):
-        Sam2Video(tmp_path / "w.pt", "cfg", [Click(0, 1, 1)]).build()
+    x, y = click_on_object(scene.cameras[0])
+    source = Sam2Video(None, "configs/sam2.1/sam2.1_hiera_t.yaml", [Click(0, x, y)])
+    cams = scene.cameras[:3]
+    maps = source.label_maps(SegmentInputs(scene.cloud, cams, load_images(cams), SegmentConfig()))
+    assert len(maps) == 3 and all(m.shape == (c.height, c.width) for m, c in zip(maps, cams))
+    assert all(set(np.unique(m)) <= {0, 1} for m in maps)

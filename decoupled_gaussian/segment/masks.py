@@ -321,13 +321,16 @@ class Sam2Video:
     name: str = "sam2"
 
     def build(self):
+        """The predictor; ``checkpoint=None`` builds a randomly initialised model (tests only)."""
+        problems = []
+        if self.checkpoint is not None and not Path(self.checkpoint).is_file():
+            problems.append(f"--sam2-checkpoint {self.checkpoint}: file not found")
         try:
             from sam2.build_sam import build_sam2_video_predictor
         except ImportError:
-            raise UserError("--sam2-checkpoint needs the 'sam2' package (pip install sam2); "
-                            "without it use --click (GrabCut) or --masks") from None
-        if self.checkpoint is not None and not Path(self.checkpoint).is_file():
-            raise UserError(f"--sam2-checkpoint {self.checkpoint}: file not found")
+            problems.append("SAM2 needs the 'sam2' package (pip install sam2)")
+        if problems:
+            raise UserError("; ".join(problems) + "; without SAM2 use --click (GrabCut) or --masks")
         try:
             return build_sam2_video_predictor(self.config_name, None if self.checkpoint is None else str(self.checkpoint),
                                               device=self.device)
