@@ -17,7 +17,10 @@ One code path for device "cpu" and "cuda". Semantics are those of the original
   division as in 3DGS) inside one ``torch.autograd.Function``.
 
 Any number of channels C is blended in the same pass, which is how RGB,
-normals, distances and 32-d affinity features share one rasterizer.
+normals, distances and 32-d affinity features share one rasterizer; the
+kernels walk the channels four at a time (``vec4``, zero-padded). The backward
+needs one scalar per pixel for all channels: with g = ∂L/∂pixel,
+∂L/∂α_i = T_i (q_i·g) − (Σ_{j>i} w_j q_j·g + T_final bg·g) / (1 − α_i).
 The dense float64 twin lives in :mod:`.reference`; tests hold the two together.
 """
 from __future__ import annotations
