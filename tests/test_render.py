@@ -173,10 +173,12 @@ def _smooth_scene(dtype):
 def test_reference_gradients_match_finite_differences_float64():
     params, view, K = _smooth_scene(torch.float64)
     inputs = tuple(params[k].clone().requires_grad_() for k in NAMES)
+    g = torch.Generator().manual_seed(3)
+    cot = [torch.randn(16, 16, c, generator=g, dtype=torch.float64) for c in (2, 1, 1)]
 
-    def fn(*x):
+    def fn(*x):  # one random projection of every output: FD of each input entry, one backward
         image, alpha, meta = ref.rasterize(*x, view, K, 16, 16)
-        return image, alpha, meta["depth"]
+        return sum((o * c).sum() for o, c in zip((image, alpha, meta["depth"]), cot))
 
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
 
