@@ -656,7 +656,7 @@ def rasterize(
     background = _check("background", background, (colors.shape[1],), device).detach()
     view = _view_params(viewmat, K, int(width), int(height), near, far)
     needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (means, quats, scales, opacities, colors))
-    means2d = torch.zeros(n, 2, dtype=torch.float32, device=device, requires_grad=needs_grad)
+    means2d = torch.empty(n, 2, dtype=torch.float32, device=device, requires_grad=needs_grad)  # filled by projection
     image, alpha, depth, radii, n_touched = _RasterizeFunction.apply(
         means, quats, scales, opacities, colors, means2d, background, view, int(width), int(height)
     )
