@@ -74,7 +74,7 @@ def plane(cells: int = 40, half: float = 1.0, hole: float = 0.0) -> GaussianClou
     return flat_cloud(p, np.tile([0, 0, 1.0], (len(p), 1)), rgb, 0.8 * 2 * half / cells)
 
 
-def ball(n: int = 900, cap_z: float = 0.06) -> GaussianCloud:
+def ball(n: int = 1600, cap_z: float = 0.06) -> GaussianCloud:
     i = np.arange(n) + 0.5
     phi = np.arccos(1 - 2 * i / n)
     theta = math.pi * (1 + 5**0.5) * i
@@ -82,7 +82,7 @@ def ball(n: int = 900, cap_z: float = 0.06) -> GaussianCloud:
     p = d * RADIUS + [0, 0, RADIUS]
     keep = p[:, 2] > cap_z
     rgb = 0.5 + 0.4 * np.c_[np.sign(d[:, 0]), -np.sign(d[:, 0]), 0 * d[:, 0]]
-    return flat_cloud(p[keep], d[keep], rgb[keep], 1.6 * RADIUS * math.sqrt(4 * math.pi / n))
+    return flat_cloud(p[keep], d[keep], rgb[keep], 0.9 * RADIUS * math.sqrt(4 * math.pi / n))
 
 
 def _render(c: GaussianCloud, cam: Camera, colors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

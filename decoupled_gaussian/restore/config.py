@@ -17,6 +17,8 @@ class DecoupleConfig:
     """The TSDF cube is the object's bounding box enlarged by this fraction of its longest side."""
     tsdf_trunc_voxels: float = 4.0
     """TSDF truncation distance in voxels."""
+    proxy_max_voxels: float = 3.0
+    """A fused point farther than this many voxels from every object Gaussian is dropped (silhouette smear)."""
     mask_threshold: float = 0.5
     """Accumulated object opacity above which a pixel is in the projected mask M_O^proj."""
 
@@ -25,6 +27,8 @@ class DecoupleConfig:
     """Octree depth of screened Poisson reconstruction; its canonical grids are 2^depth cells a side (128³)."""
     poisson_threads: int = 1
     """Threads of Open3D's Poisson solver; more than the free cores makes it many times slower."""
+    min_component_fraction: float = 0.01
+    """Poisson mesh pieces with fewer triangles than this fraction of the largest are dropped (stray blobs)."""
     scene_grid_scale: float = 1.5
     """W_S is a cube around the object's box, this times its longest side: the scene near the object."""
     scene_input_scale: float = 3.0

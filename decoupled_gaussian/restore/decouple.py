@@ -23,7 +23,7 @@ from .config import DecoupleConfig
 from .inpaint import Inpainter, make_inpainter
 from .mesh2gaussians import crop_faces, isotropic_remesh, mesh_to_gaussians
 from .object import carve_with_unce, isometric_gaussians
-from .poisson import (ConflictReport, Grid, indicator_field, interior_points, map_field, marching_cubes, poisson_mesh,
+from .poisson import (ConflictReport, Grid, drop_small_components, indicator_field, interior_points, map_field, marching_cubes, poisson_mesh,
                       resolve_conflicts)
 from .proxy import LayoutView, ProxyPoints, centre_points, object_box, proxy_points
 from .scene_texture import fine_tune_patch, inpaint_views, texture_from_nearest
@@ -120,12 +120,14 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     if s_sel.sum() < 10:
         raise UserError("fewer than 10 visible scene Gaussians around the object: nothing to rebuild the scene from")
     log.info(f"Poisson: scene from {int(s_sel.sum())} Gaussians, object from {len(proxy.points)} points")
-    mesh_s = poisson_mesh(s_pts[s_sel], scene_normals(scene, cameras).cpu().numpy()[s_sel], config.poisson_depth,
-                          config.poisson_threads)
+    s_nrm = scene_normals(scene, cameras).cpu().numpy()[s_sel]
+    mesh_s = drop_small_components(poisson_mesh(s_pts[s_sel], s_nrm, config.poisson_depth, config.poisson_threads),
+                                   config.min_component_fraction)
     grid_s = Grid.around(lo, hi, n, config.scene_grid_scale)
     x_s = indicator_field(mesh_s, grid_s, config.band_cells, config.band_high)
     lap("poisson_scene")
-    mesh_o = poisson_mesh(proxy.points, proxy.normals, config.poisson_depth, config.poisson_threads)
+    mesh_o = drop_small_components(poisson_mesh(proxy.points, proxy.normals, config.poisson_depth,
+                                                config.poisson_threads), config.min_component_fraction)
     grid_o = Grid.around(proxy.points.min(0), proxy.points.max(0), n, 1 + 2 * config.object_grid_pad)
     x_o = indicator_field(mesh_o, grid_o, config.band_cells, config.band_high)
     lap("poisson_object")

@@ -83,8 +83,26 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, depth: int, threads: i
     pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth, n_threads=threads)
-    mesh.compute_triangle_normals()
     return mesh
+
+
+def drop_small_components(mesh, min_fraction: float = 0.01):
+    """The mesh without connected pieces smaller than ``min_fraction`` of its largest (in triangles).
+
+    Poisson closes every stray input point into a little blob; their normals
+    would flip the sign of the field around them (PGSR's mesh clean-up also
+    keeps only the large clusters).
+    """
+    import copy
+
+    clusters, counts, _ = mesh.cluster_connected_triangles()
+    clusters, counts = np.asarray(clusters), np.asarray(counts)
+    if len(counts) <= 1:
+        return mesh
+    out = copy.deepcopy(mesh)
+    out.remove_triangles_by_mask(counts[clusters] < min_fraction * counts.max())
+    out.remove_unreferenced_vertices()
+    return out
 
 
 def logistic_width(band_cells: float, band_high: float = 0.6) -> float:

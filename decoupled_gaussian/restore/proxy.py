@@ -91,12 +91,17 @@ def fuse_tsdf(views: list[LayoutView], cameras: list[Camera], lo: np.ndarray, hi
     return np.asarray(pcd.points), np.asarray(pcd.normals), np.asarray(pcd.colors)
 
 
-def keep_object_points(points: np.ndarray, obj: GaussianCloud, scene: GaussianCloud) -> np.ndarray:
-    """``[M]`` bool: the point's nearest raw Gaussian (of O ∪ S) is an object Gaussian."""
+def keep_object_points(points: np.ndarray, obj: GaussianCloud, scene: GaussianCloud, max_distance: float) -> np.ndarray:
+    """``[M]`` bool: the point's nearest raw Gaussian (of O ∪ S) is an object Gaussian, within ``max_distance``.
+
+    The distance bound is our post-processing (the paper defers to PGSR's): a
+    silhouette pixel whose depth blends the object's rim with the background
+    fuses into a floating point beside the object, nearer to it than to the scene.
+    """
     o = obj.means.detach().cpu().numpy()
     s = scene.means.detach().cpu().numpy()
-    _, j = cKDTree(np.concatenate([o, s])).query(points)
-    return j < len(o)
+    d, j = cKDTree(np.concatenate([o, s])).query(points)
+    return (j < len(o)) & (d <= max_distance)
 
 
 def proxy_points(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], config: DecoupleConfig,
@@ -106,7 +111,8 @@ def proxy_points(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera]
         views = [render_layout(obj, scene, c, config.mask_threshold) for c in log.track(cameras, "rendering layout")]
     lo, hi = object_box(obj)
     pts, nrm, col = fuse_tsdf(views, cameras, lo, hi, config)
-    keep = keep_object_points(pts, obj, scene)
+    voxel = float((hi - lo).max()) * (1 + 2 * config.tsdf_box_pad) / config.tsdf_resolution
+    keep = keep_object_points(pts, obj, scene, config.proxy_max_voxels * voxel)
     if keep.sum() < 10:
         raise UserError(f"only {int(keep.sum())} fused points lie nearest to object Gaussians; the segmentation "
                         "or the projected masks look wrong")

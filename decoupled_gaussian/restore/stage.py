@@ -32,6 +32,7 @@ from ..prepare.train import load_images, split_views
 from ..workspace import Workspace, atomic_path
 from .config import DecoupleConfig
 from .decouple import DecoupleResult, decouple
+from .inpaint import make_inpainter
 
 SEGMENT_DIR = "segment"
 SEGMENT_FILES = {"object": "object.ply", "scene": "scene.ply", "projected_masks": "masks"}
@@ -111,6 +112,7 @@ def decouple_workspace(workspace: str | Path, config: DecoupleConfig, masks_dir:
     from ..segment.stage import workspace_cameras
 
     config.validate()
+    inpainter = make_inpainter(config.inpainter, config.lama_checkpoint, config.inpaint_radius, device)  # fail early
     t0 = time.time()
     ws = Workspace(workspace)
     seg = ws.path(SEGMENT_DIR)
@@ -133,7 +135,7 @@ def decouple_workspace(workspace: str | Path, config: DecoupleConfig, masks_dir:
     masks, source = gt_object_masks(ws, cameras, projected, masks_dir)
     load_s = time.time() - t0
 
-    result = decouple(obj, scene, cameras, images, masks, config)
+    result = decouple(obj, scene, cameras, images, masks, config, inpainter=inpainter)
 
     t = time.time()
     out = ws.path(OUT)
