@@ -57,22 +57,65 @@ def _run_info(args) -> int:
 def _add_demo(sub) -> None:
     p = sub.add_parser(
         "demo",
-        help="run the whole pipeline on the built-in duck-on-a-table scene (not built yet)",
-        description="Generate the default scene, prepare, segment from a click, decouple, simulate, render. "
-        "Not built yet: the stages it chains are still being implemented.",
+        help="run the whole pipeline on the built-in duck-on-a-table scene",
+        description="Generate the default scene (a duck resting on a table, PyBullet), then prepare, segment "
+        "from one click on the duck, decouple, and simulate the duck knocked off the table with an orbiting "
+        "camera. Writes OUT/demo.mp4, OUT/contact_sheet.png and OUT/report.json; finished stages are reused "
+        "on a rerun (--force redoes them).",
         epilog="example:\n  dgs demo out/demo",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("out", nargs="?", type=Path, default=Path("out/demo"), help="output folder")
+    p.add_argument("out", nargs="?", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
+    p.add_argument("--force", action="store_true", help="redo finished stages")
+    p.add_argument("--tiny", action="store_true", help="a seconds-scale smoke run (tiny images, few iterations)")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
     p.set_defaults(func=_run_demo)
+
+    r = sub.add_parser(
+        "run",
+        help="the whole pipeline on your capture, from one click",
+        description="prepare → segment (GrabCut from your click, SAM-free) → decouple → simulate on a dataset "
+        "(COLMAP, transforms.json or our dataset.json), with the sim area and gravity derived from the scene. "
+        "VIEW is a view index or camera name; X,Y are pixels of the training images (after --downscale). "
+        "Writes OUT/demo.mp4, OUT/contact_sheet.png, OUT/report.json and the stage outputs in OUT/workspace.",
+        epilog="example:\n  dgs run ../shared/data/fox out/fox --downscale 4 --click 0:135,200 --up 0,0,1",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    r.add_argument("dataset", type=Path, help="dataset folder or transforms.json")
+    r.add_argument("out", type=Path, help="output folder")
+    r.add_argument("--click", required=True, metavar="VIEW:X,Y", help="a pixel on the object")
+    r.add_argument("--config", type=Path, help="simulation config JSON (default: a kick off the support)")
+    r.add_argument("--up", metavar="X,Y,Z", help="world up; needed when the support is not the floor (a wall)")
+    r.add_argument("--downscale", type=int, default=1, help="dataset downscale factor N (reads images_N/)")
+    r.add_argument("--force", action="store_true", help="redo finished stages")
+    r.add_argument("--seed", type=int, default=0, help="random seed")
+    r.set_defaults(func=_run_capture)
 
 
 def _run_demo(args) -> int:
-    log.console.print(
-        "dgs demo is not built yet: it needs the prepare, segment, decouple and simulate stages, "
-        "which have not landed. See the README for what works today."
-    )
-    return 1
+    from .demo import DemoSize, format_summary, run_demo
+
+    summary = run_demo(args.out, DemoSize.tiny() if args.tiny else DemoSize(), args.force, args.seed)
+    print(format_summary(summary))
+    return 0
+
+
+def _run_capture(args) -> int:
+    from .demo import format_summary, run_capture
+    from .segment.select import parse_click
+    from .segment.stage import workspace_cameras
+    from .segment.support import parse_up
+    from .simulate.config import load_config
+
+    sim = None
+    if args.config is not None:
+        load_config(args.config)  # validate before hours of training
+        sim = json.loads(args.config.read_text())
+    up = parse_up(args.up) if args.up else None
+    summary = run_capture(args.dataset, args.out, lambda ws: parse_click(args.click, workspace_cameras(ws)),
+                          up, sim, args.downscale, force=args.force, seed=args.seed)
+    print(format_summary(summary))
+    return 0
 
 
 # Stage modules that register their own subcommands via ``add_parser(subparsers)``.

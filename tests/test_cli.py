@@ -11,16 +11,11 @@ from decoupled_gaussian.workspace import Workspace, atomic_write
 def test_every_subcommand_has_help_with_an_example(capsys):
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
-    assert {"info", "demo"} <= set(sub.choices)
+    assert {"info", "demo", "run", "prepare", "segment", "decouple", "simulate", "make-scene"} <= set(sub.choices)
     for name, p in sub.choices.items():
         text = p.format_help()
         assert "example" in text, name
         assert p.description, name
-
-
-def test_demo_says_it_is_not_built_and_fails():
-    out = subprocess.run([sys.executable, "-m", "decoupled_gaussian.cli", "demo"], capture_output=True, text=True)
-    assert out.returncode != 0 and "not built yet" in out.stderr
 
 
 def test_user_error_is_one_line_exit_2(tmp_path, capsys):

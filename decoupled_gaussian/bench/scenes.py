@@ -50,6 +50,7 @@ SUPPORT_ASSETS: dict[str, tuple[str, ...]] = {
 }
 
 GRAVITY = (0.0, 0.0, -1.0)
+SKY = (255, 255, 255)  # TinyRenderer's clear colour where no body is hit
 OBJECT_BACKGROUND = (0, 0, 0)  # gt_object background colour (3DGS renders on black by default)
 TIME_STEP = 1.0 / 240.0
 REST_SPEED = 1e-3  # m/s, of the fastest point of a body
@@ -554,7 +555,8 @@ def _write_view_set(root: Path, cams: list[Camera], renders: list[tuple], labels
                 mask[seg == body] = label
             _write_png(cam.mask_path, mask)
         written.append(cam)
-    write_dataset(root, written, points, colors, {**meta, "depth": "depth/{name}.npy"})
+    sky = [c / 255 for c in (background or SKY)]  # training uses it as the colour behind all Gaussians
+    write_dataset(root, written, points, colors, {**meta, "depth": "depth/{name}.npy", "background": sky})
 
 
 def points_from_depth(cams: list[Camera], images: list[np.ndarray], depths: list[np.ndarray], max_points: int,

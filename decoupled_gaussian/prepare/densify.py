@@ -43,14 +43,17 @@ class DensifyConfig:
     """Hard cap on the number of Gaussians (densification stops adding beyond it)."""
 
     def for_iterations(self, iterations: int) -> "DensifyConfig":
-        """The same schedule compressed to a run of ``iterations`` (the interval shrinks, never below 20)."""
+        """The same schedule compressed to a run of ``iterations`` (interval ≥ 20 steps, resets ≥ 10 intervals apart)."""
         f = iterations / _REFERENCE_ITERATIONS
+        interval = max(20, int(self.interval * f))
+        # Opacity must recover between resets: keep at least 10 densification steps between them.
+        reset = max(int(self.reset_every * f), 10 * interval) if self.reset_every else 0
         return replace(
             self,
             start_iter=max(1, int(self.start_iter * f)),
             stop_iter=int(self.stop_iter * f),
-            interval=max(20, int(self.interval * f)),
-            reset_every=int(self.reset_every * f) if self.reset_every else 0,
+            interval=interval,
+            reset_every=reset,
         )
 
 

@@ -76,6 +76,8 @@ def prepare(dataset_path: str | Path, workspace: str | Path, config: PrepareConf
     dataset = load_dataset(dataset_path, downscale)
     ws = Workspace(workspace)
     torch.manual_seed(config.seed)
+    if config.background is None:
+        config.background = tuple(float(v) for v in dataset.meta.get("background", (0.0, 0.0, 0.0)))
     cameras = scaled_cameras(dataset, config.resolution_scale)
     train, test = split_views(cameras, config.test_every)
     images = load_images(cameras)

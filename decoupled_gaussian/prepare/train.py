@@ -49,8 +49,8 @@ class PrepareConfig:
     """Final SH degree; training starts at 0 and adds one every `sh_up_every` steps."""
     sh_up_every: int | None = None
     """Steps per SH degree increase (default: iterations/30, as 3DGS's 1000 of 30k)."""
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """Colour behind all Gaussians."""
+    background: tuple[float, float, float] | None = None
+    """Colour behind all Gaussians; None takes the dataset's meta 'background' (benchmark scenes: white sky), else black."""
     lambda_dssim: float = 0.2
     """Weight of D-SSIM in the photometric loss (1-λ)L1 + λ(1-SSIM)."""
     lr_means: float = 1.6e-4
@@ -98,7 +98,7 @@ class PrepareConfig:
             if bad:
                 raise UserError(f"prepare config: unknown key(s) densify.{', densify.'.join(sorted(bad))}")
             data["densify"] = DensifyConfig(**data["densify"])
-        if "background" in data:
+        if data.get("background") is not None:
             data["background"] = tuple(data["background"])
         return cls(**data)
 
@@ -185,7 +185,8 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(config.seed)
         self.order: list[int] = []
         self.step = 0
-        self.background = torch.tensor(config.background, dtype=torch.float32)
+        self.background = torch.tensor(config.background if config.background is not None else (0.0, 0.0, 0.0),
+                                       dtype=torch.float32)
 
     @property
     def sh_degree(self) -> int:

@@ -1,0 +1,311 @@
+"""The main job end to end: ``dgs demo`` on the built-in scene, ``dgs run`` on a user's capture.
+
+Each step is one library call of a stage; a finished step (its main output
+exists) is reused on a rerun unless ``force``. The demo clicks the duck as a
+user would: at the pixel where the duck's centre projects in the first view.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from . import log
+from .cameras import Camera, look_at
+from .errors import UserError
+from .workspace import Workspace, atomic_path, write_json
+
+
+@dataclass
+class DemoSize:
+    """How big the demo runs; the defaults fit the 10-minute budget on a 2-core CPU."""
+
+    resolution: int = 64
+    """Image width and height of the generated scene."""
+    views: int = 24
+    """Training views of the generated scene."""
+    novel_views: int = 8
+    """Object ground-truth views of the generated scene."""
+    prepare_iterations: int = 1500
+    segment_iterations: int = 200
+    """Affinity feature training steps."""
+    object_iterations: int = 300
+    """Object opacity/SH fine-tuning steps of the decouple stage."""
+    scene_iterations: int = 200
+    """Scene patch texture fine-tuning steps of the decouple stage."""
+    poisson_depth: int = 7
+    tsdf_resolution: int = 96
+    n_grid: int = 48
+    """Simulation grid cells per side."""
+    frames: int = 40
+    """Simulated (and rendered) frames."""
+    video_size: int = 160
+    """Width and height of the simulation video."""
+
+    @classmethod
+    def tiny(cls) -> "DemoSize":
+        """The end-to-end test's size: every stage runs, nothing converges."""
+        return cls(resolution=40, views=10, novel_views=4, prepare_iterations=60, segment_iterations=30,
+                   object_iterations=20, scene_iterations=10, poisson_depth=5, tsdf_resolution=32,
+                   n_grid=24, frames=6, video_size=48)
+
+
+@dataclass
+class StageTimer:
+    """Runs named steps, skips finished ones, and records wall times for the summary."""
+
+    force: bool = False
+    timings: dict = field(default_factory=dict)
+
+    def step(self, name: str, done: Path, run: Callable[[], object]) -> None:
+        if done.exists() and not self.force:
+            log.info(f"[dim]{name}: reusing {done}[/dim]")
+            self.timings[name] = 0.0
+            return
+        log.info(f"[bold]{name}[/bold]")
+        t = time.time()
+        run()
+        self.timings[name] = round(time.time() - t, 2)
+
+
+def click_on_object(ws: Workspace, centre: np.ndarray):
+    """The click a user would make: the object centre's pixel in the first training view that sees it."""
+    from .segment.select import Click
+    from .segment.stage import workspace_cameras
+
+    for i, cam in enumerate(workspace_cameras(ws)):
+        uv, z = cam.project(centre[None])
+        if z[0] > 0 and 0 <= uv[0, 0] < cam.width and 0 <= uv[0, 1] < cam.height:
+            return Click(i, float(uv[0, 0]), float(uv[0, 1]))
+    raise UserError("the object's centre is not inside any training view")
+
+
+FALL_DEPTH = 6.0  # object heights of room below the duck in the sim area: the table's height and the floor
+
+
+def knock_off_config(ws: Workspace, size: DemoSize) -> dict:
+    """A jelly duck launched sideways off the table, away from the table's centre, landing on the floor.
+
+    The launch is a velocity enforced on every particle for the first 0.04 s
+    (a kick independent of the object's mass). The support plane and gravity
+    come from the segment stage; the table's centre is the centroid of the
+    scene Gaussians on the support plane.
+    """
+    grid_lim = 1.0
+    velocity = _launch_velocity(ws, size.n_grid, grid_lim)
+    centre = [grid_lim / 2] * 3
+    return {
+        "material": "jelly", "E": 2e5, "nu": 0.3, "density": 200, "grid_lim": grid_lim,
+        "n_grid": size.n_grid, "substep_dt": 2e-4, "frame_dt": 0.04, "frame_num": size.frames,
+        "boundary_conditions": [
+            {"type": "bounding_box"},
+            {"type": "enforce_particle_translation", "point": centre, "size": centre, "velocity": velocity,
+             "start_time": 0.0, "end_time": 0.04},
+        ],
+        "init_azimuthm": 30.0, "init_elevation": 25.0, "move_camera": True, "delta_a": 2.0,
+    }
+
+
+def _launch_velocity(ws: Workspace, n_grid: int, grid_lim: float, speed: float = 1.6, lift: float = 1.2) -> list[float]:
+    """Simulation-space velocity of ``speed`` m/s away from the table centre plus ``lift`` m/s up (world units)."""
+    from .io.ply import read_ply
+    from .simulate.setup import derive_sim_space
+
+    support = json.loads(ws.path("segment", "support.json").read_text())
+    up = -np.asarray(support["gravity"], float)
+    n, d = np.asarray(support["plane"]["normal"], float), float(support["plane"]["offset"])
+    scene = read_ply(ws.path("segment", "scene.ply")).means.double().numpy()
+    obj = read_ply(ws.path("restore", "object.ply")).means.double()
+    on_plane = scene[np.abs(scene @ n + d) < 0.01]
+    centre = obj.numpy().mean(0)
+    off_wall = n - (n @ up) * up  # a wall-mounted object (support not facing up) is pushed off the wall
+    away = off_wall if np.linalg.norm(off_wall) > 0.5 else centre - (on_plane.mean(0) if len(on_plane) else centre)
+    away = away - (away @ up) * up
+    if np.linalg.norm(away) < 1e-6:
+        away = np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 1.0, 0])
+    away /= np.linalg.norm(away)
+    space = derive_sim_space(obj, torch.from_numpy(up), grid_lim, n_grid, fall_depth=FALL_DEPTH)
+    v_world = torch.from_numpy(away * speed + up * lift).float()
+    return [float(x) for x in (space.R @ v_world) * space.scale]
+
+
+def _render_cloud(path: Path, cam: Camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:
+    from .io.ply import read_ply
+    from .render.helpers import render_sh
+
+    c = read_ply(path)
+    with torch.no_grad():
+        img, _, _ = render_sh(c.means, c.quats, c.scales, c.opacities, c.sh, cam,
+                              background=torch.tensor(background, dtype=torch.float32))
+    return (img.clamp(0, 1).numpy() * 255).round().astype(np.uint8)
+
+
+def write_contact_sheet(ws: Workspace, out: Path, video: Path) -> Path:
+    """Input view, selection overlay, restored scene, restored object from below, and 4 simulation frames."""
+    import cv2
+    import imageio.v2 as imageio
+
+    from .io.images import load_image
+    from .segment.stage import workspace_cameras
+
+    cams = workspace_cameras(ws)
+    cam = cams[0]
+    size = (cam.width, cam.height)
+    image = (load_image(cam) * 255).round().astype(np.uint8)
+    mask_path = sorted(ws.path("segment", "masks").glob("*.png"))[0]
+    mask = cv2.resize(cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE), size, interpolation=cv2.INTER_NEAREST) > 0
+    overlay = image.copy()
+    overlay[mask] = (0.5 * overlay[mask] + 0.5 * np.array([255, 40, 40])).astype(np.uint8)
+    scene = _render_cloud(ws.path("restore", "scene.ply"), cam)
+    obj_path = ws.path("restore", "object.ply")
+    from .io.ply import read_ply
+
+    pts = read_ply(obj_path).means.double().numpy()
+    centre, radius = pts.mean(0), float(np.linalg.norm(pts - pts.mean(0), axis=1).max())
+    support = json.loads(ws.path("segment", "support.json").read_text())
+    up = -np.asarray(support["gravity"], float)
+    side = np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 1.0, 0])
+    eye = centre - up * 2.5 * radius + side / np.linalg.norm(side) * 1.2 * radius
+    below = Camera("below", cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, look_at(eye, centre, side))
+    under = _render_cloud(obj_path, below, (0.0, 0.0, 0.0))
+    frames = [f for f in imageio.get_reader(str(video))]
+    picks = [frames[int(round(i))] for i in np.linspace(0, len(frames) - 1, 4)]
+    picks = [cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in picks]
+    tiles = [image, overlay, scene, under] + picks
+    sheet = np.concatenate([np.concatenate(tiles[:4], 1), np.concatenate(tiles[4:], 1)], 0)
+    with atomic_path(out) as tmp:
+        cv2.imwrite(str(tmp), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+    return out
+
+
+def run_pipeline(dataset: Path, ws_dir: Path, size: DemoSize, timer: StageTimer, click_for: Callable,
+                 up: np.ndarray | None = None, sim_config: dict | None = None, downscale: int = 1,
+                 seed: int = 0) -> Path:
+    """prepare → segment (from a click) → decouple → simulate on one dataset; returns the video path.
+
+    ``click_for(workspace)`` gives the click once the workspace is prepared
+    (the demo computes it, ``dgs run`` takes the user's).
+    """
+    from .prepare.stage import prepare
+    from .prepare.train import PrepareConfig
+    from .restore.config import DecoupleConfig
+    from .restore.stage import decouple_workspace
+    from .segment.config import SegmentConfig
+    from .segment.masks import ClickGrabCut
+    from .segment.stage import segment
+    from .simulate.config import parse_config
+    from .simulate.stage import simulate_stage
+    from .simulate.video import RenderOptions
+
+    ws = Workspace(ws_dir)
+    timer.step("prepare", ws.path("gaussians", "scene.ply"), lambda: prepare(
+        dataset, ws_dir, PrepareConfig(iterations=size.prepare_iterations, seed=seed), downscale=downscale))
+
+    def run_segment():
+        click = click_for(ws)
+        log.info(f"clicking view {click.view} at ({click.x:.1f}, {click.y:.1f})")
+        segment(ws_dir, ClickGrabCut([click], out_dir=ws.path("segment", "click_masks")),
+                SegmentConfig(feature_iterations=size.segment_iterations, seed=seed), clicks=[click], up=up)
+
+    timer.step("segment", ws.path("segment", "object.ply"), run_segment)
+    timer.step("decouple", ws.path("restore", "object.ply"), lambda: decouple_workspace(
+        ws_dir, DecoupleConfig(object_iterations=size.object_iterations, scene_iterations=size.scene_iterations,
+                               poisson_depth=size.poisson_depth, tsdf_resolution=size.tsdf_resolution, seed=seed)))
+    video = ws.path("simulate", "simulation.mp4")
+
+    def run_simulate():
+        cfg_json = sim_config or knock_off_config(ws, size)
+        write_json(ws.path("simulate", "sim.json"), cfg_json)
+        simulate_stage(parse_config(cfg_json, str(ws.path("simulate", "sim.json"))), workspace=ws_dir,
+                       render=RenderOptions(width=size.video_size, height=size.video_size),
+                       fall_depth=FALL_DEPTH, seed=seed, config_json=cfg_json)
+
+    timer.step("simulate", video, run_simulate)
+    return video
+
+
+def finish(out: Path, ws: Workspace, dataset: Path, video: Path, timer: StageTimer, t0: float, size: DemoSize) -> dict:
+    """Copy the video to OUT, write the contact sheet, report.json, and return the summary."""
+    import shutil
+
+    with atomic_path(out / "demo.mp4") as tmp:
+        shutil.copyfile(video, tmp)
+    sheet = write_contact_sheet(ws, out / "contact_sheet.png", video)
+    summary = demo_summary(ws, dataset, out, sheet, timer.timings, time.time() - t0, size)
+    write_json(out / "report.json", summary)
+    return summary
+
+
+def run_demo(out: str | Path, size: DemoSize | None = None, force: bool = False, seed: int = 0) -> dict:
+    """Generate the duck-on-table scene and run every stage on it; returns the printed summary."""
+    from .bench.scenes import SceneConfig, make_scene
+
+    size = size or DemoSize()
+    out = Path(out)
+    scene_dir, ws_dir = out / "scene", out / "workspace"
+    timer = StageTimer(force)
+    t0 = time.time()
+    scene_cfg = SceneConfig(objects=("duck",), support="table", views=size.views, novel_views=size.novel_views,
+                            resolution=size.resolution, seed=seed)
+    timer.step("scene", scene_dir / "dataset.json", lambda: make_scene(scene_dir, scene_cfg, overwrite=True))
+    meta = json.loads((scene_dir / "gt_geometry" / "meta.json").read_text())
+    box = meta["objects"][0]
+    centre = (np.asarray(box["bbox_min"]) + np.asarray(box["bbox_max"])) / 2
+    video = run_pipeline(scene_dir, ws_dir, size, timer, lambda ws: click_on_object(ws, centre), seed=seed)
+    return finish(out, Workspace(ws_dir), scene_dir, video, timer, t0, size)
+
+
+def run_capture(dataset: str | Path, out: str | Path, click, up: np.ndarray | None = None,
+                sim_config: dict | None = None, downscale: int = 1, size: DemoSize | None = None,
+                force: bool = False, seed: int = 0) -> dict:
+    """``dgs run``: the whole pipeline on a user's dataset from one click (``click(ws) -> Click``)."""
+    size = size or DemoSize()
+    out = Path(out)
+    timer = StageTimer(force)
+    t0 = time.time()
+    video = run_pipeline(Path(dataset), out / "workspace", size, timer, click, up, sim_config, downscale, seed)
+    return finish(out, Workspace(out / "workspace"), Path(dataset), video, timer, t0, size)
+
+
+def _last_metrics(ws: Workspace, stage: str) -> dict:
+    entries = [s for s in ws.read_report()["stages"] if s["stage"] == stage]
+    return entries[-1]["metrics"] if entries else {}
+
+
+def demo_summary(ws: Workspace, scene_dir: Path, out: Path, sheet: Path, timings: dict, wall: float,
+                 size: DemoSize) -> dict:
+    prep = _last_metrics(ws, "prepare")
+    seg = _last_metrics(ws, "segment")
+    dec = _last_metrics(ws, "decouple")
+    return {
+        "wall_s": round(wall, 1),
+        "stage_s": timings,
+        "size": asdict(size),
+        "heldout_psnr": prep.get("heldout_psnr"),
+        "segment": {k: v for k, v in seg.items() if isinstance(v, (int, float, str)) or v is None},
+        "decouple": {k: v for k, v in dec.items() if isinstance(v, (int, float, str)) or v is None},
+        "files": {
+            "video": str(out / "demo.mp4"), "contact_sheet": str(sheet), "report": str(out / "report.json"),
+            "scene": str(scene_dir), "workspace": str(ws.root),
+            "restored_object": str(ws.path("restore", "object.ply")),
+            "restored_scene": str(ws.path("restore", "scene.ply")),
+        },
+    }
+
+
+def format_summary(s: dict) -> str:
+    lines = [f"demo finished in {s['wall_s']:.0f} s"]
+    lines += [f"  {name:<9} {t:7.1f} s" for name, t in s["stage_s"].items()]
+    if s["heldout_psnr"] is not None:
+        lines.append(f"  held-out PSNR (prepare): {s['heldout_psnr']:.2f} dB")
+    for key in ("segment", "decouple"):
+        if s[key]:
+            shown = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in list(s[key].items())[:8])
+            lines.append(f"  {key}: {shown}")
+    lines += [f"  {k}: {v}" for k, v in s["files"].items()]
+    return "\n".join(lines)

@@ -1,0 +1,28 @@
+"""`dgs demo` end to end at a tiny size: every stage runs and every output exists."""
+import json
+
+import imageio.v2 as imageio
+
+from decoupled_gaussian.cli import main
+from decoupled_gaussian.demo import DemoSize
+
+
+def test_tiny_demo_writes_every_output_and_reuses_stages(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["--quiet", "demo", str(out), "--tiny"]) == 0
+    printed = capsys.readouterr().out
+    assert "demo finished" in printed and "held-out PSNR" in printed
+    for name in ("demo.mp4", "contact_sheet.png", "report.json"):
+        assert (out / name).stat().st_size > 0, name
+    frames = list(imageio.get_reader(str(out / "demo.mp4")))
+    assert len(frames) == DemoSize.tiny().frames + 1  # frame 0 is the initial state
+    report = json.loads((out / "report.json").read_text())
+    assert set(report["stage_s"]) == {"scene", "prepare", "segment", "decouple", "simulate"}
+    ws = out / "workspace"
+    for f in ("gaussians/scene.ply", "segment/object.ply", "segment/support.json", "restore/object.ply",
+              "restore/object_interior.npy", "restore/scene.ply"):
+        assert (ws / f).exists(), f
+    # a rerun reuses every finished stage
+    assert main(["--quiet", "demo", str(out), "--tiny"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert all(t == 0.0 for t in report["stage_s"].values())
