@@ -194,3 +194,95 @@ def test_sim_area_maps_into_the_grid_and_two_objects_share_it(tmp_path):
     swapped = (mass.flip(0)[:, None] * both.double()).sum(0) / mass.sum()
     assert abs(float(swapped[0] - expect[0])) > 0.05  # the check can tell the blocks apart
     assert math.isfinite(m["centre_of_mass_drop_along_gravity"])
+
+
+def _workspace(tmp_path, n: np.ndarray, d: float):
+    """A workspace as restore + segment leave it: object, interior, scene on a tilted plane, support.json, cameras."""
+    import imageio.v2 as imageio
+
+    from decoupled_gaussian.cameras import Camera, look_at
+    from decoupled_gaussian.io.dataset import write_dataset
+    from decoupled_gaussian.prepare.stage import write_workspace_info
+    from decoupled_gaussian.simulate.setup import rotation_between
+    from decoupled_gaussian.workspace import Workspace, write_json
+
+    R = rotation_between(torch.tensor([0.0, 0.0, 1.0]), torch.tensor(n)).float()
+    lift = torch.tensor(-d * n, dtype=torch.float32)  # a point on the plane
+    # Object 0.08 above the plane (object-local z up), so it falls along −n before it lands.
+    obj = cloud_at(lattice((-0.1, -0.1, 0.08), (0.1, 0.1, 0.28), 0.05), seed=8).transform(R, lift)
+    interior = (lattice((-0.075, -0.075, 0.105), (0.075, 0.075, 0.255), 0.05) @ R.T + lift).numpy()
+    scene = _tilted_plane(n, d, seed=9)
+    root = tmp_path / "data"
+    (root / "images").mkdir(parents=True)
+    cams = []
+    for i, eye in enumerate([np.array([1.5, 0.3, 1.4]), np.array([-1.2, 1.0, 1.2])]):
+        imageio.imwrite(root / "images" / f"{i}.png", np.zeros((40, 48, 3), np.uint8))
+        cams.append(Camera(f"{i}", 50.0, 50.0, 24.0, 20.0, 48, 40, look_at(eye, lift.numpy(), n),
+                           image_path=root / "images" / f"{i}.png"))
+    write_dataset(root, cams)
+    ws = Workspace(tmp_path / "ws")
+    write_workspace_info(ws, root, 1, 1.0)
+    write_ply(ws.path("restore", "object.ply"), obj)
+    write_ply(ws.path("restore", "scene.ply"), scene)
+    np.save(ws.path("restore", "object_interior.npy"), interior)
+    write_json(ws.path("segment", "support.json"), {"plane": {"normal": n.tolist(), "offset": d},
+                                                   "gravity": (-n).tolist(), "object_bbox": {}})
+    return ws, obj, interior, scene, cams
+
+
+def test_workspace_run_uses_support_gravity_interior_points_and_reference_camera(tmp_path):
+    import imageio.v2 as imageio
+
+    from decoupled_gaussian.simulate.video import plain, render_frame
+
+    n = np.array([0.3, 0.2, 1.0])
+    n /= np.linalg.norm(n)
+    ws, obj, interior, scene, cams = _workspace(tmp_path, n, d=-0.2)
+    cfg_path = tmp_path / "sim.json"
+    cfg_path.write_text(json.dumps(base_config(default_camera_index=1, g=[0, 0, -G])))
+    assert main(["--quiet", "simulate", str(ws.root), "--config", str(cfg_path), "--ply-every", "3"]) == 0
+    out = ws.path("simulate")
+    summary = json.loads((out / "simulation.json").read_text())["metrics"]
+    assert summary["interior_points"] == len(interior) and summary["particles"] == len(obj) + len(interior)
+    assert summary["scene_dirichlet_points"] > 0
+    # Gravity comes from support.json (the tilted plane's normal), not from the config's g = −z.
+    com0, com1 = np.array(summary["centre_of_mass_start"]), np.array(summary["centre_of_mass_end"])
+    move = com1 - com0
+    assert move @ -n / np.linalg.norm(move) > 0.999
+    h0, h1 = summary["centre_of_mass_height_above_support"]
+    assert h0 - h1 == pytest.approx(float(move @ -n), rel=1e-5)
+    report = json.loads(ws.report_path.read_text())["stages"][-1]
+    assert report["stage"] == "simulate" and report["config"]["default_camera_index"] == 1
+    assert [p.name for p in sorted((out / "frames").glob("*.ply"))] == ["frame_0000.ply", "frame_0003.ply"]
+    # No move_camera and no init_radius: every frame is the reference camera's view (camera 1 of the dataset).
+    frame0 = imageio.get_reader(out / "simulation.mp4").get_data(0).astype(float)
+    expect = render_frame(GaussianCloud.concat([plain(scene), plain(obj)]), cams[1], (0.0, 0.0, 0.0)).astype(float)
+    other = render_frame(GaussianCloud.concat([plain(scene), plain(obj)]), cams[0], (0.0, 0.0, 0.0)).astype(float)
+    assert np.abs(frame0 - expect).mean() < 0.5 * np.abs(frame0 - other).mean()
+    assert np.abs(frame0 - expect).mean() < 6.0  # H.264 at quality 8 on a 48×40 frame
+
+
+def test_resting_object_touches_the_scene_surface_and_an_impulse_lifts_it_off(tmp_path):
+    """Scene Dirichlet contact starts at the real surface: a resting cube neither floats nor is glued to it."""
+    obj = cloud_at(lattice((-0.1, -0.1, 0.0), (0.1, 0.1, 0.2), 0.025), seed=10)
+    floor = cloud_at(lattice((-0.4, -0.4, -0.01), (0.4, 0.4, 0.0), 0.01), seed=11, degree=0)  # top at z = −0.005
+    write_ply(tmp_path / "obj.ply", obj)
+    write_ply(tmp_path / "floor.ply", floor)
+    area = [-0.4, 0.4, -0.4, 0.4, -0.2, 0.6]  # 0.8 m over 24 − 2·4 = 16 cells: one cell is 0.05 m
+    cell = 0.05
+    walls = [{"type": "bounding_box"}]
+    common = dict(E=5e4, frame_dt=0.02, n_grid=24, g=[0, 0, -G], sim_area=area)
+
+    def run(name, scene, **kw):
+        cfg = parse_config(base_config(**common, **kw))
+        return simulate_stage(cfg, out=tmp_path / name, objects=[tmp_path / "obj.ply"], scene=scene,
+                              render=RenderOptions(width=16, height=16))
+
+    rest = run("rest", tmp_path / "floor.ply", frame_num=10, boundary_conditions=walls)
+    h_end = rest.metrics["centre_of_mass_end"][2] - (-0.005)
+    assert 0.1 - cell < h_end < 0.1 + 0.5 * cell  # the centre (0.1 above its base) rests on the surface, ±< 1 cell
+    kick = walls + [{"type": "object_impulse", "force": [0, 0, 200], "num_dt": 5}]
+    rise = {k: run(k, s, frame_num=3, boundary_conditions=kick).metrics["centre_of_mass_drop_along_gravity"]
+            for k, s in (("free", None), ("floor", tmp_path / "floor.ply"))}
+    assert -rise["free"] > 0.5 * cell  # the kick lifts it by more than half a cell in 0.06 s ...
+    assert rise["floor"] / rise["free"] > 0.9  # ... and the floor under it hardly holds it back

@@ -59,6 +59,14 @@ RESTORED = {
 }
 """Workspace files this stage reads (written by the restore and segment stages)."""
 OUT = "simulate"
+SCENE_CONTACT_DROP = 1.5
+"""Scene points are lowered by this many cells (along gravity) before they mark Dirichlet nodes.
+
+A particle at height x (in cells) feels a node at height k once x < k + 1.5 (its quadratic
+B-spline stencil reaches 1.5 cells). Nodes marked at the surface itself would hold an object
+1–1.5 cells above the real surface and glue a resting object's bottom layer to it; lowered
+by 1.5 cells, contact starts at the surface and a resting object can still be lifted off.
+"""
 VIDEO, SHEET, SUMMARY, FRAMES = "simulation.mp4", "contact_sheet.png", "simulation.json", "frames"
 
 
@@ -336,7 +344,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
             lo, hi = torch.tensor(cfg.sim_area[0::2]), torch.tensor(cfg.sim_area[1::2])
             w = scene.means[scene.opacities > thr]
             inside &= ((w >= lo) & (w <= hi)).all(dim=1)
-        scene_sim = s[inside]
+        scene_sim = s[inside] - torch.tensor([0.0, 0.0, SCENE_CONTACT_DROP * o.dx])
 
     n_frames = cfg.frame_num + 1
     centre = cloud0.means.mean(0).double().numpy()
