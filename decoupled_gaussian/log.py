@@ -5,6 +5,7 @@ tests share one switch instead of each stage checking a flag.
 """
 from __future__ import annotations
 
+import time
 from typing import Iterable, Iterator, TypeVar
 
 from rich.console import Console
@@ -51,7 +52,9 @@ class Bar:
         self._progress = None
 
     def __enter__(self) -> "Bar":
-        if not _state["quiet"]:
+        self._plain = not _state["quiet"] and not console.is_terminal
+        self._last_print = 0.0
+        if not _state["quiet"] and not self._plain:
             columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                        TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[info]}"))
             self._progress = Progress(*columns, console=console)
@@ -60,6 +63,11 @@ class Bar:
         return self
 
     def update(self, advance: int = 1, info: str | None = None) -> None:
+        self.completed += advance
+        if self._plain and (time.time() - self._last_print > 30 or self.completed == self.total):
+            # logs (CI, nohup) get a line every 30 s instead of a live bar
+            self._last_print = time.time()
+            console.print(f"{self.description}: {self.completed}/{self.total if self.total else '?'} {info or ''}")
         if self._progress is not None:
             kwargs = {} if info is None else {"info": info}
             self._progress.update(self._task, advance=advance, **kwargs)
