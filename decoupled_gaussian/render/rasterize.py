@@ -464,12 +464,13 @@ def _view_params(viewmat: torch.Tensor, K: torch.Tensor, width: int, height: int
 
 
 def _w(t: torch.Tensor, dtype=None):
-    return wp.from_torch(t, dtype=dtype) if dtype is not None else wp.from_torch(t)
+    # requires_grad=False: the kernels are hand-differentiated, so Warp need not look at torch's .grad
+    return wp.from_torch(t, dtype=dtype, requires_grad=False)
 
 
 def _w4(t: torch.Tensor):
     """[rows, 4·G] float32 (contiguous) as a Warp [rows, G] array of vec4."""
-    return wp.from_torch(t.view(t.shape[0], t.shape[1] // 4, 4), dtype=wp.vec4)
+    return wp.from_torch(t.view(t.shape[0], t.shape[1] // 4, 4), dtype=wp.vec4, requires_grad=False)
 
 
 def _grouped(launch, t: torch.Tensor, groups: int) -> torch.Tensor:
