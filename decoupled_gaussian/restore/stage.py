@@ -8,7 +8,8 @@ made them from clicks, else the dataset's own per-view masks. In a label map
 the object is the label that overlaps M_O^proj most over all views.
 
 Writes under ``restore/``: ``object.ply`` (G_O, INRIA layout, extra field
-``interior``), ``object_interior.npy`` (dense interior points for simulation),
+``interior``), ``object_interior.npy`` (dense interior points for simulation; absent with
+--no-dense),
 ``scene.ply`` (raw S + patch), ``patch.ply``, ``proxy_points.ply``, the meshes
 ``scene_poisson.ply``, ``object_poisson.ply``, ``scene_patch.ply``, and a
 ``decouple`` entry in ``report.json`` with config, timings per step and counts.
@@ -140,8 +141,12 @@ def decouple_workspace(workspace: str | Path, config: DecoupleConfig, masks_dir:
     t = time.time()
     out = ws.path(OUT)
     write_ply(out / "object.ply", result.object)
-    with atomic_path(out / "object_interior.npy") as tmp:
-        np.save(tmp, result.interior.astype(np.float32))
+    interior_path = out / "object_interior.npy"
+    if config.dense:
+        with atomic_path(interior_path) as tmp:
+            np.save(tmp, result.interior.astype(np.float32))
+    else:  # --no-dense: no file, which is how dgs simulate knows (a stale one from an earlier run goes)
+        interior_path.unlink(missing_ok=True)
     write_ply(out / "scene.ply", result.scene)
     write_ply(out / "patch.ply", result.patch)
     write_points_ply(out / "proxy_points.ply", result.proxy.points, (result.proxy.colors * 255).round().astype(np.uint8))
