@@ -268,6 +268,9 @@ def test_resting_object_touches_the_scene_surface_and_an_impulse_lifts_it_off(tm
     floor = cloud_at(lattice((-0.4, -0.4, -0.01), (0.4, 0.4, 0.0), 0.01), seed=11, degree=0)  # top at z = −0.005
     write_ply(tmp_path / "obj.ply", obj)
     write_ply(tmp_path / "floor.ply", floor)
+    # Segmentation leftovers: scene Gaussians inside the object must not pin it (the object owns those nodes).
+    leak = cloud_at(lattice((-0.08, -0.08, 0.1), (0.08, 0.08, 0.2), 0.04), seed=12, degree=0)
+    write_ply(tmp_path / "leaky.ply", GaussianCloud.concat([floor, leak]))
     area = [-0.4, 0.4, -0.4, 0.4, -0.2, 0.6]  # 0.8 m over 24 − 2·4 = 16 cells: one cell is 0.05 m
     cell = 0.05
     walls = [{"type": "bounding_box"}]
@@ -282,7 +285,9 @@ def test_resting_object_touches_the_scene_surface_and_an_impulse_lifts_it_off(tm
     h_end = rest.metrics["centre_of_mass_end"][2] - (-0.005)
     assert 0.1 - cell < h_end < 0.1 + 0.5 * cell  # the centre (0.1 above its base) rests on the surface, ±< 1 cell
     kick = walls + [{"type": "object_impulse", "force": [0, 0, 200], "num_dt": 5}]
-    rise = {k: run(k, s, frame_num=3, boundary_conditions=kick).metrics["centre_of_mass_drop_along_gravity"]
-            for k, s in (("free", None), ("floor", tmp_path / "floor.ply"))}
-    assert -rise["free"] > 0.5 * cell  # the kick lifts it by more than half a cell in 0.06 s ...
-    assert rise["floor"] / rise["free"] > 0.9  # ... and the floor under it hardly holds it back
+    runs = {k: run(k, s, frame_num=3, boundary_conditions=kick).metrics
+            for k, s in (("free", None), ("floor", tmp_path / "floor.ply"), ("leaky", tmp_path / "leaky.ply"))}
+    rise = {k: -m["centre_of_mass_drop_along_gravity"] for k, m in runs.items()}
+    assert rise["free"] > 0.5 * cell  # the kick lifts it by more than half a cell in 0.06 s ...
+    assert rise["floor"] / rise["free"] > 0.9 and rise["leaky"] / rise["free"] > 0.9  # ... the floor hardly holds it
+    assert runs["leaky"]["scene_points_inside_object"] == len(leak) and runs["floor"]["scene_points_inside_object"] == 0

@@ -289,6 +289,24 @@ def _sim_area_space(cfg: SimConfig, pts: torch.Tensor, up: np.ndarray, padding: 
                             fall_depth=0.0)
 
 
+def scene_dirichlet_points(scene_sim: torch.Tensor, object_sim: torch.Tensor, dx: float) -> tuple[torch.Tensor, int]:
+    """Scene points that mark Dirichlet nodes, and how many were dropped for lying inside the object.
+
+    Points are lowered by SCENE_CONTACT_DROP cells (simulation z is up). A node that an object particle
+    is nearest to at t = 0 belongs to the object: scene Gaussians there (segmentation leftovers inside
+    the restored object) would pin it in place, so they mark nothing.
+    """
+    lowered = scene_sim - torch.tensor([0.0, 0.0, SCENE_CONTACT_DROP * dx])
+
+    both = torch.cat([lowered, object_sim.to(lowered)])
+    idx = torch.round(both / dx).long()
+    idx = idx - idx.min(0).values  # non-negative node indices, so one integer key per node
+    m = int(idx.max()) + 1
+    keys = (idx[:, 0] * m + idx[:, 1]) * m + idx[:, 2]
+    inside = torch.isin(keys[: len(lowered)], keys[len(lowered):])
+    return lowered[~inside], int(inside.sum())
+
+
 def _frame_cloud(cloud0_sim: GaussianCloud, solver, space: SimSpace) -> GaussianCloud:
     """The rendered Gaussians at the solver's current state, in world coordinates."""
     n = len(cloud0_sim)
@@ -335,7 +353,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
     cloud0_sim = space.cloud_to_sim(cloud0)
     particles = build_particles(cloud0_sim.means, None if interior is None else space.to_sim(interior), o.dx,
                                 object_id=torch.cat(ids_g + ids_i))
-    scene_sim = None
+    scene_sim, n_inside_object = None, 0
     scene = None if inputs.scene is None else plain(inputs.scene).detach().to("cpu")
     if scene is not None:
         s = space.to_sim(scene.means[scene.opacities > thr])
@@ -344,7 +362,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
             lo, hi = torch.tensor(cfg.sim_area[0::2]), torch.tensor(cfg.sim_area[1::2])
             w = scene.means[scene.opacities > thr]
             inside &= ((w >= lo) & (w <= hi)).all(dim=1)
-        scene_sim = s[inside] - torch.tensor([0.0, 0.0, SCENE_CONTACT_DROP * o.dx])
+        scene_sim, n_inside_object = scene_dirichlet_points(s[inside], particles.x, o.dx)
 
     n_frames = cfg.frame_num + 1
     centre = cloud0.means.mean(0).double().numpy()
@@ -398,6 +416,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
         "objects": objects, "particles": int(particles.x.shape[0]), "rendered_gaussians": len(cloud0),
         "interior_points": 0 if interior is None else int(interior.shape[0]),
         "scene_dirichlet_points": 0 if scene_sim is None else int(scene_sim.shape[0]),
+        "scene_points_inside_object": n_inside_object,
         "world_to_sim": {"R": space.R.tolist(), "origin": space.origin.tolist(), "scale": space.scale,
                          "offset": space.offset.tolist()},
         "centre_of_mass_start": com_t[0].tolist(), "centre_of_mass_end": com_t[-1].tolist(),
