@@ -160,7 +160,7 @@ def test_user_errors_name_the_key_or_flag(tmp_path, capsys):
         simulate_stage(parse_config(base_config()), out=tmp_path / "o", objects=[tmp_path / "obj.ply"],
                        into=tmp_path / "obj.ply")
     (tmp_path / "ok.json").write_text(json.dumps(base_config()))
-    assert main(["simulate", "--object", str(tmp_path / "missing.ply"), "--out", str(tmp_path / "o"),
+    assert main(["simulate", "--object_path", str(tmp_path / "missing.ply"), "--output_path", str(tmp_path / "o"),
                  "--config", str(tmp_path / "ok.json")]) == 2
     assert "missing.ply" in capsys.readouterr().err
 

@@ -290,20 +290,24 @@ def _sim_area_space(cfg: SimConfig, pts: torch.Tensor, up: np.ndarray, padding: 
 
 
 def scene_dirichlet_points(scene_sim: torch.Tensor, object_sim: torch.Tensor, dx: float) -> tuple[torch.Tensor, int]:
-    """Scene points that mark Dirichlet nodes, and how many were dropped for lying inside the object.
+    """Scene points that mark Dirichlet nodes, and how many were dropped because the object owns their node.
 
-    Points are lowered by SCENE_CONTACT_DROP cells (simulation z is up). A node that an object particle
-    is nearest to at t = 0 belongs to the object: scene Gaussians there (segmentation leftovers inside
-    the restored object) would pin it in place, so they mark nothing.
+    Points are lowered by SCENE_CONTACT_DROP cells (simulation z is up). The object owns the nodes its
+    particles are nearest to at t = 0 and their horizontal neighbours: scene Gaussians there are
+    segmentation leftovers inside or around the restored object (a restore that left a shell of object
+    Gaussians in the scene would otherwise pin the object in place). Nodes below the object are never
+    owned, so the surface it rests on stays a boundary.
     """
     lowered = scene_sim - torch.tensor([0.0, 0.0, SCENE_CONTACT_DROP * dx])
-
-    both = torch.cat([lowered, object_sim.to(lowered)])
-    idx = torch.round(both / dx).long()
-    idx = idx - idx.min(0).values  # non-negative node indices, so one integer key per node
-    m = int(idx.max()) + 1
-    keys = (idx[:, 0] * m + idx[:, 1]) * m + idx[:, 2]
-    inside = torch.isin(keys[: len(lowered)], keys[len(lowered):])
+    obj = torch.round(object_sim.to(lowered) / dx).long()
+    pts = torch.round(lowered / dx).long()
+    lo = torch.minimum(obj.min(0).values, pts.min(0).values if len(pts) else obj.min(0).values) - 1
+    obj, pts = obj - lo, pts - lo
+    shape = (torch.maximum(obj.max(0).values, pts.max(0).values if len(pts) else obj.max(0).values) + 2).tolist()
+    occupied = torch.zeros(shape)
+    occupied[obj[:, 0], obj[:, 1], obj[:, 2]] = 1.0
+    owned = torch.nn.functional.max_pool3d(occupied[None, None], (3, 3, 1), stride=1, padding=(1, 1, 0))[0, 0] > 0
+    inside = owned[pts[:, 0], pts[:, 1], pts[:, 2]]
     return lowered[~inside], int(inside.sum())
 
 
