@@ -69,7 +69,21 @@ def sample_mesh(path: Path, count: int):
     import open3d as o3d
 
     mesh = o3d.io.read_triangle_mesh(str(path))
-    return mesh, np.asarray(mesh.sample_points_uniformly(count, seed=0).points)
+    o3d.utility.random.seed(0)
+    return mesh, np.asarray(mesh.sample_points_uniformly(count).points)
+
+
+def support_under(path: Path, lo: np.ndarray, hi: np.ndarray, n: int = 200) -> np.ndarray:
+    """Where vertical rays over the box's footprint [lo, hi] first hit the mesh: ``[M, 3]``."""
+    import open3d as o3d
+
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(path))))
+    x, y = np.meshgrid(np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n))
+    rays = np.c_[x.ravel(), y.ravel(), np.full(x.size, hi[2] + 0.1), np.zeros((x.size, 2)), -np.ones(x.size)]
+    t = rc.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+    ok = np.isfinite(t)
+    return rays[ok, :3] + t[ok, None] * rays[ok, 3:]
 
 
 def chamfer(a: np.ndarray, b: np.ndarray) -> dict:
@@ -151,14 +165,14 @@ def main() -> None:
     up = -np.asarray(meta["gravity"], np.float64)
     p0, n0 = np.asarray(meta["support"]["plane_point"]), np.asarray(meta["support"]["plane_normal"])
     lo, hi = np.asarray(meta["objects"][0]["bbox_min"]), np.asarray(meta["objects"][0]["bbox_max"])
-    _, sup = sample_mesh(args.scene / "gt_geometry" / meta["support"]["mesh"], 400_000)
-    foot = lambda p: ((p[:, :2] >= lo[:2]) & (p[:, :2] <= hi[:2])).all(1)  # noqa: E731  (z is up here)
     assert np.allclose(up, [0, 0, 1]), "the footprint test assumes z up (benchmark scenes are)"
-    top = foot(sup) & (np.abs((sup - p0) @ n0) < 1e-3)
+    # the GT surface in the hole: rays straight down onto the support mesh over the object's footprint
+    sup = support_under(args.scene / "gt_geometry" / meta["support"]["mesh"], lo, hi)
+    foot = lambda p: ((p[:, :2] >= lo[:2]) & (p[:, :2] <= hi[:2])).all(1)  # noqa: E731  (z is up here)
     pc = patch.means.numpy().astype(np.float64)
     pin = pc[foot(pc)]
-    geo = chamfer(pin, sup[top]) if len(pin) else None
-    scene_geometry = {"patch_gaussians_in_hole": int(len(pin)), "gt_surface_samples": int(top.sum()),
+    geo = chamfer(pin, sup) if len(pin) else None
+    scene_geometry = {"patch_gaussians_in_hole": int(len(pin)), "gt_surface_samples": int(len(sup)),
                       "chamfer": geo, "chamfer_over_height": geo["mean"] / height if geo else None,
                       "patch_height_above_plane": {"median": float(np.median((pin - p0) @ n0)) if len(pin) else None}}
 

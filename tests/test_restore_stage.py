@@ -135,3 +135,16 @@ def test_cli_flags_reach_the_config():
     c = config_from_args(args)
     assert (c.proxy, c.joint, c.dense, c.unce, c.object_iterations, c.poisson_depth) == (False, False, False, False, 7, 6)
     assert DecoupleConfig.from_json(c.to_json()) == c
+
+
+def test_object_label_is_the_one_overlapping_the_projected_mask():
+    from decoupled_gaussian.restore.stage import object_label
+
+    lab = np.zeros((8, 8), np.int64)
+    lab[1:4, 1:4] = 1
+    lab[4:8, 4:8] = 3
+    proj = np.zeros((8, 8), bool)
+    proj[4:7, 4:8] = True
+    assert object_label([lab, None], [proj, proj]) == 3
+    with pytest.raises(Exception, match="no non-zero label"):
+        object_label([np.zeros((8, 8), np.int64)], [proj])
