@@ -23,6 +23,7 @@ from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.prepare.stage import prepare
 from decoupled_gaussian.prepare.train import PrepareConfig, scene_extent
 from decoupled_gaussian.render.helpers import render_planar
+from decoupled_gaussian.runtime import configure_threads
 
 
 def depth_error(scene_dir: Path, ply: Path) -> dict:
@@ -54,6 +55,7 @@ def depth_error(scene_dir: Path, ply: Path) -> dict:
 
 
 def main() -> None:
+    configure_threads()
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_prepare.json"))
     ap.add_argument("--work", type=Path, default=Path("out/bench_prepare"))

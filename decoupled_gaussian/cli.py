@@ -152,6 +152,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     log.set_quiet(args.quiet)
+    from .runtime import configure_threads
+
+    configure_threads()
     try:
         return int(args.func(args) or 0)
     except UserError as e:

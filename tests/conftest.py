@@ -2,6 +2,10 @@ from pathlib import Path
 
 import pytest
 
+from decoupled_gaussian.runtime import configure_threads
+
+configure_threads()
+
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 
