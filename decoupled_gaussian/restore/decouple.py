@@ -26,7 +26,7 @@ from .object import carve_with_unce, isometric_gaussians
 from .poisson import (ConflictReport, Grid, drop_small_components, indicator_field, interior_points, map_field, marching_cubes, poisson_mesh,
                       resolve_conflicts)
 from .proxy import LayoutView, ProxyPoints, centre_points, object_box, proxy_points
-from .scene_texture import fine_tune_patch, inpaint_views, texture_from_nearest
+from .scene_texture import InpaintedViews, fine_tune_patch, inpaint_views, texture_from_nearest
 from .texture import bare
 
 
@@ -55,8 +55,8 @@ class DecoupleResult:
     metrics: dict = field(default_factory=dict)
 
 
-def scene_normals(scene: GaussianCloud, cameras: list[Camera]) -> torch.Tensor:
-    """View-voted normals of the scene Gaussians (suppl. "Normals Disambiguities"), from the PLY when present."""
+def gaussian_normals(scene: GaussianCloud, cameras: list[Camera]) -> torch.Tensor:
+    """View-voted normals of flattened Gaussians (suppl. "Normals Disambiguities"), from the PLY when present."""
     if "normals" in scene.extras:
         return scene.extras["normals"]
     from ..prepare.normals import voted_normals
@@ -96,7 +96,9 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     if not (len(cameras) == len(images) == len(object_masks)):
         raise UserError("decouple: cameras, images and object masks must have one entry per view")
     torch.manual_seed(config.seed)
-    obj, scene = obj.detach(), scene.detach()
+    device = obj.device  # the geometry runs on the CPU (Open3D, SciPy); the fine-tuning where the clouds are
+    obj, scene = obj.detach().to("cpu"), scene.detach().to("cpu")
+    images_d = [im.to(device) for im in images]
     timings: dict[str, float] = {}
     t0 = time.time()
 
@@ -109,7 +111,7 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     if config.proxy:
         proxy = proxy_points(obj, scene, cameras, config, views)
     else:
-        proxy = centre_points(obj, scene_normals(obj, cameras))
+        proxy = centre_points(obj, gaussian_normals(obj, cameras))
     lap("proxy")
 
     # (2) Poisson fields in their own canonical grids (§4.2.1 (1))
@@ -120,7 +122,7 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     if s_sel.sum() < 10:
         raise UserError("fewer than 10 visible scene Gaussians around the object: nothing to rebuild the scene from")
     log.info(f"Poisson: scene from {int(s_sel.sum())} Gaussians, object from {len(proxy.points)} points")
-    s_nrm = scene_normals(scene, cameras).cpu().numpy()[s_sel]
+    s_nrm = gaussian_normals(scene, cameras).cpu().numpy()[s_sel]
     mesh_s = drop_small_components(poisson_mesh(s_pts[s_sel], s_nrm, config.poisson_depth, config.poisson_threads),
                                    config.min_component_fraction)
     grid_s = Grid.around(lo, hi, n, config.scene_grid_scale)
@@ -149,18 +151,20 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
 
     # (5) object Gaussians carved by UNCE (§4.2.3)
     g_o = isometric_gaussians(proxy.points, proxy.colors, dense, grid_s.cell, config)
-    masks_t = [torch.from_numpy(np.asarray(m, bool)) for m in object_masks]
-    carved = carve_with_unce(g_o, cameras, images, masks_t, config)
+    masks_t = [torch.from_numpy(np.asarray(m, bool)).to(device) for m in object_masks]
+    carved = carve_with_unce(g_o.to(device), cameras, images_d, masks_t, config)
     lap("object_carving")
 
     # (6) scene texture from inpainted views (§4.2.4)
     inpainter = inpainter or make_inpainter(config.inpainter, config.lama_checkpoint, config.inpaint_radius)
-    targets = inpaint_views(images, [np.asarray(m, bool) for m in object_masks], inpainter, config.inpaint_dilation)
+    targets = inpaint_views([im.cpu() for im in images], [np.asarray(m, bool) for m in object_masks], inpainter,
+                            config.inpaint_dilation)
     lap("inpainting")
-    patch = fine_tune_patch(patch, scene, cameras, targets, config)
+    targets = InpaintedViews([t.to(device) for t in targets.images], [m.to(device) for m in targets.masks])
+    patch = fine_tune_patch(patch.to(device), scene.to(device), cameras, targets, config)
     lap("scene_texture")
 
-    restored = GaussianCloud.concat([bare(scene), bare(patch)])
+    restored = GaussianCloud.concat([bare(scene.to(device)), bare(patch)])
     interior = carved.cloud.means[carved.cloud.extras["interior"] > 0.5].cpu().numpy()
     meshes = Meshes((np.asarray(mesh_s.vertices), np.asarray(mesh_s.triangles)),
                     (np.asarray(mesh_o.vertices), np.asarray(mesh_o.triangles)), (pv, pf))

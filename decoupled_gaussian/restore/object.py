@@ -96,7 +96,7 @@ def carve_with_unce(cloud: GaussianCloud, cameras: list[Camera], images: list[to
     with log.Bar(iterations, "object carving (UNCE)") as bar:
         for step in range(1, iterations + 1):
             i = valid[int(torch.randint(len(valid), (1,), generator=gen))]
-            bg = torch.rand(3, generator=gen)
+            bg = torch.rand(3, generator=gen).to(images[i].device)
             m = masks[i].float()[..., None]
             target = images[i] * m + bg * (1 - m)
             c = tex.cloud()

@@ -66,7 +66,7 @@ def fine_tune_patch(patch: GaussianCloud, fixed: GaussianCloud | None, cameras: 
     valid = [i for i, m in enumerate(views.masks) if bool(m.any())]
     if not valid or iterations == 0:
         return patch
-    bg = torch.zeros(3) if background is None else background
+    bg = torch.zeros(3, device=patch.device) if background is None else background.to(patch.device)
     tex = TextureParams(patch, config)
     gen = torch.Generator().manual_seed(config.seed + 1)
     with log.Bar(iterations, description) as bar:
