@@ -31,7 +31,9 @@ class DemoSize:
     """Training views of the generated scene."""
     novel_views: int = 8
     """Object ground-truth views of the generated scene."""
-    prepare_iterations: int = 1500
+    prepare_iterations: int = 1000
+    max_gaussians: int = 25_000
+    """Cap of the prepare stage's densification (64 px views need no more)."""
     segment_iterations: int = 200
     """Affinity feature training steps."""
     object_iterations: int = 300
@@ -50,7 +52,7 @@ class DemoSize:
     @classmethod
     def tiny(cls) -> "DemoSize":
         """The end-to-end test's size: every stage runs, nothing converges."""
-        return cls(resolution=40, views=10, novel_views=4, prepare_iterations=60, segment_iterations=30,
+        return cls(resolution=40, views=10, novel_views=4, prepare_iterations=60, max_gaussians=10_000, segment_iterations=30,
                    object_iterations=20, scene_iterations=10, poisson_depth=5, tsdf_resolution=32,
                    n_grid=24, frames=6, video_size=48)
 
@@ -203,8 +205,9 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: DemoSize, timer: StageTimer,
     from .simulate.video import RenderOptions
 
     ws = Workspace(ws_dir)
-    timer.step("prepare", ws.path("gaussians", "scene.ply"), lambda: prepare(
-        dataset, ws_dir, PrepareConfig(iterations=size.prepare_iterations, seed=seed), downscale=downscale))
+    prepare_config = PrepareConfig(iterations=size.prepare_iterations, seed=seed)
+    prepare_config.densify.max_gaussians = size.max_gaussians
+    timer.step("prepare", ws.path("gaussians", "scene.ply"), lambda: prepare(dataset, ws_dir, prepare_config, downscale=downscale))
 
     def run_segment():
         click = click_for(ws)

@@ -14,7 +14,7 @@ def test_tiny_demo_writes_every_output_and_reuses_stages(tmp_path, capsys):
     assert "demo finished" in printed and "held-out PSNR" in printed
     for name in ("demo.mp4", "contact_sheet.png", "report.json"):
         assert (out / name).stat().st_size > 0, name
-    frames = list(imageio.get_reader(str(out / "demo.mp4")))
+    frames = [f for f in imageio.get_reader(str(out / "demo.mp4"))]  # list() would ask len(): inf
     assert len(frames) == DemoSize.tiny().frames + 1  # frame 0 is the initial state
     report = json.loads((out / "report.json").read_text())
     assert set(report["stage_s"]) == {"scene", "prepare", "segment", "decouple", "simulate"}
