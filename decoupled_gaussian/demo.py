@@ -40,8 +40,9 @@ class DemoSize:
     """Object opacity/SH fine-tuning steps of the decouple stage."""
     scene_iterations: int = 200
     """Scene patch texture fine-tuning steps of the decouple stage."""
-    poisson_depth: int = 7
-    tsdf_resolution: int = 96
+    poisson_depth: int = 6
+    """Poisson octree depth (64³): the object's interior points, at this grid's spacing, are also its Gaussians."""
+    tsdf_resolution: int = 64
     n_grid: int = 48
     """Simulation grid cells per side."""
     frames: int = 40
@@ -103,7 +104,7 @@ def knock_off_config(ws: Workspace, size: DemoSize) -> dict:
     centre = [grid_lim / 2] * 3
     return {
         "material": "jelly", "E": 2e5, "nu": 0.3, "density": 200, "grid_lim": grid_lim,
-        "n_grid": size.n_grid, "substep_dt": 2e-4, "frame_dt": 0.04, "frame_num": size.frames,
+        "n_grid": size.n_grid, "substep_dt": 4e-4, "frame_dt": 0.04, "frame_num": size.frames,
         "boundary_conditions": [
             {"type": "bounding_box"},
             {"type": "enforce_particle_translation", "point": centre, "size": centre, "velocity": velocity,
