@@ -40,7 +40,7 @@ def gt_object_gaussians(means: np.ndarray, mesh_path: Path, height: float, fract
 
     mesh = o3d.t.io.read_triangle_mesh(str(mesh_path))
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh.to_legacy()))
+    scene.add_triangles(mesh)
     sd = scene.compute_signed_distance(o3d.core.Tensor(means.astype(np.float32))).numpy()
     return sd <= fraction * height
 

@@ -39,7 +39,7 @@ def add_parser(sub) -> None:
     p.add_argument("--click-negative", action="append", default=[], metavar="VIEW:X,Y",
                    help="a pixel that is not the object (repeatable)")
     p.add_argument("--up", metavar="X,Y,Z", help="world up direction; overrides gravity from the support normal")
-    p.add_argument("--tau", type=float, help="cosine similarity threshold of the selection (default 0.8)")
+    p.add_argument("--tau", type=float, help="cosine similarity threshold of the selection (default 0.5)")
     p.add_argument("--iterations", type=int, help="affinity feature training steps (default 300)")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")

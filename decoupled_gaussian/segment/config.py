@@ -20,8 +20,9 @@ class SegmentConfig:
     """Adam learning rate of the linear class head ζ."""
     smooth_k: int = 8
     """Neighbours (self included) averaged by the local feature smoothing after training; 1 turns it off."""
-    tau: float = 0.8
-    """Cosine similarity a Gaussian's feature needs with the clicked α-blended feature to join the object."""
+    tau: float = 0.5
+    """Cosine similarity a Gaussian's feature needs with the clicked α-blended feature to join the object.
+    Trained object features spread over cos 0.6-0.95 to the click, the rest sit below -0.6 (duck scene)."""
     outlier_k: int = 16
     """Neighbours of the statistical outlier removal on the selected centres."""
     outlier_std_ratio: float = 2.0

@@ -176,11 +176,18 @@ def mark_clicks(seed: np.ndarray, clicks: list[Click], negatives: list[Click], r
     return seed
 
 
-def mask_seed(rendered: np.ndarray, inner: int = 2, band: int = 6) -> np.ndarray:
-    """GrabCut trimap around a rendered mask: its eroded core certain, its rim and a band outside uncertain."""
+def mask_seed(rendered: np.ndarray, inner: int = 2, band: int | None = None) -> np.ndarray:
+    """GrabCut trimap around a rendered mask: its eroded core certain, its rim and a band outside uncertain.
+
+    The band defaults to the mask's equivalent radius (at least 6 px): a mask
+    lifted from views on one side covers only part of the object seen from the
+    other side, and GrabCut may only grow it into the uncertain band.
+    """
     import cv2
 
     m = rendered.astype(np.uint8)
+    if band is None:
+        band = max(6, int(round(np.sqrt(m.sum() / np.pi))))
     core = cv2.erode(m, np.ones((2 * inner + 1,) * 2, np.uint8)) > 0
     outer = cv2.dilate(m, np.ones((2 * band + 1,) * 2, np.uint8)) > 0
     gc = np.full(m.shape, cv2.GC_BGD, np.uint8)
