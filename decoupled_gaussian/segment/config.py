@@ -25,8 +25,9 @@ class SegmentConfig:
     Trained object features spread over cos 0.6-0.95 to the click, the rest sit below -0.6 (duck scene)."""
     outlier_k: int = 16
     """Neighbours of the statistical outlier removal on the selected centres."""
-    outlier_std_ratio: float = 2.0
-    """A selected Gaussian whose mean neighbour distance exceeds mean + ratio·std of all of them is dropped."""
+    outlier_std_ratio: float = 4.0
+    """A selected Gaussian whose mean neighbour distance exceeds mean + ratio·std of all of them is dropped.
+    On the duck scene 2.0 dropped only true object Gaussians (surface edges have long-tailed spacing)."""
     mask_threshold: float = 0.5
     """Accumulated object opacity above which a pixel belongs to the projected mask M_O^proj."""
     footprint_scale: float = 1.5
