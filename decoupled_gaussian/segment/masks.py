@@ -143,7 +143,8 @@ def discontinuities(depth: np.ndarray, normal: np.ndarray, alpha: np.ndarray, re
 def click_seed(shape: tuple[int, int], edges: np.ndarray, clicks: list[Click], negatives: list[Click],
                radius: int, max_fraction: float = 0.25) -> np.ndarray:
     """GrabCut trimap of the clicked view: the region reached from the clicks without crossing a
-    discontinuity is probable foreground (a window round the clicks if that region floods the image),
+    discontinuity is probable foreground (a window round the clicks if that region floods the image, or is
+    smaller than a quarter of the window, as noisy depth makes it),
     the clicks are certain foreground, negative clicks and the image border certain background."""
     import cv2
 
@@ -155,8 +156,8 @@ def click_seed(shape: tuple[int, int], edges: np.ndarray, clicks: list[Click], n
         if free[y, x]:
             _, labels = cv2.connectedComponents(free, connectivity=4)
             region |= labels == labels[y, x]
-    if region.sum() > max_fraction * region.size or region.sum() == 0:
-        window = max(4, int(0.1 * min(shape)))
+    window = max(4, int(0.1 * min(shape)))
+    if not np.pi * window ** 2 / 4 <= region.sum() <= max_fraction * region.size:  # flooded, or cut off by noise
         region = np.zeros(shape, bool)
         for c in clicks:
             region |= _disc(shape, c.x, c.y, window)
