@@ -91,7 +91,7 @@ def click_on_object(ws: Workspace, centre: np.ndarray):
 FALL_DEPTH = 6.0  # object heights of room below the duck in the sim area: the table's height and the floor
 
 
-def knock_off_config(ws: Workspace, size: DemoSize) -> dict:
+def knock_off_config(ws: Workspace, size: DemoSize, floor: tuple | None = None) -> dict:
     """A jelly duck launched sideways off the table, away from the table's centre, landing on the floor.
 
     The launch is a velocity enforced on every particle for the first 0.04 s
@@ -99,23 +99,42 @@ def knock_off_config(ws: Workspace, size: DemoSize) -> dict:
     come from the segment stage; the table's centre is the centroid of the
     scene Gaussians on the support plane.
     """
+    from .io.ply import read_ply
+    from .segment.stage import workspace_cameras
+
     grid_lim = 1.0
-    velocity = _launch_velocity(ws, size.n_grid, grid_lim)
+    velocity, space = _launch_velocity(ws, size.n_grid, grid_lim)
     centre = [grid_lim / 2] * 3
+    obj_centre = read_ply(ws.path("restore", "object.ply")).means.double().numpy().mean(0)
+    ref = workspace_cameras(ws)[0].center - obj_centre
+    radius = 2.5 * float(np.linalg.norm(ref))  # table and floor in view
+    # azimuth 0 faces the reference camera (video.orbit_cameras); look across the push, not along it
+    up = space.R.T.double().numpy() @ np.array([0.0, 0.0, 1.0])
+    e1 = ref - (ref @ up) * up
+    e1 /= np.linalg.norm(e1)
+    push = space.R.T.double().numpy() @ np.asarray(velocity)
+    azimuth = float(np.degrees(np.arctan2(push @ np.cross(up, e1), push @ e1))) - 90.0
+    bcs = [
+        {"type": "bounding_box"},
+        {"type": "enforce_particle_translation", "point": centre, "size": centre, "velocity": velocity,
+         "start_time": 0.0, "end_time": 0.04},
+    ]
+    if floor is not None:  # a floor no training view saw (hidden under the table) as a planar collider
+        point = space.to_sim(torch.tensor([floor[0]], dtype=torch.float32))[0]
+        normal = space.R @ torch.tensor(floor[1], dtype=torch.float32)
+        bcs.append({"type": "surface_collider", "point": [float(v) for v in point],
+                    "normal": [float(v) for v in normal], "surface": "sticky"})
     return {
         "material": "jelly", "E": 2e5, "nu": 0.3, "density": 200, "grid_lim": grid_lim,
         "n_grid": size.n_grid, "substep_dt": 4e-4, "frame_dt": 0.04, "frame_num": size.frames,
-        "boundary_conditions": [
-            {"type": "bounding_box"},
-            {"type": "enforce_particle_translation", "point": centre, "size": centre, "velocity": velocity,
-             "start_time": 0.0, "end_time": 0.04},
-        ],
-        "init_azimuthm": 30.0, "init_elevation": 25.0, "move_camera": True, "delta_a": 2.0,
+        "boundary_conditions": bcs,
+        "init_azimuthm": azimuth, "init_elevation": 20.0, "init_radius": radius, "move_camera": True, "delta_a": 2.0,
     }
 
 
-def _launch_velocity(ws: Workspace, n_grid: int, grid_lim: float, speed: float = 1.6, lift: float = 1.2) -> list[float]:
-    """Simulation-space velocity of ``speed`` m/s away from the table centre plus ``lift`` m/s up (world units)."""
+def _launch_velocity(ws: Workspace, n_grid: int, grid_lim: float, speed: float = 1.5, lift: float = 0.6):
+    """Simulation-space velocity of ``speed`` m/s away from the table centre plus ``lift`` m/s up (world
+    units), and the simulation space the stage will derive."""
     from .io.ply import read_ply
     from .simulate.setup import derive_sim_space
 
@@ -134,7 +153,7 @@ def _launch_velocity(ws: Workspace, n_grid: int, grid_lim: float, speed: float =
     away /= np.linalg.norm(away)
     space = derive_sim_space(obj, torch.from_numpy(up), grid_lim, n_grid, fall_depth=FALL_DEPTH)
     v_world = torch.from_numpy(away * speed + up * lift).float()
-    return [float(x) for x in (space.R @ v_world) * space.scale]
+    return [float(x) for x in (space.R @ v_world) * space.scale], space
 
 
 def _render_cloud(path: Path, cam: Camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:
@@ -178,8 +197,9 @@ def write_contact_sheet(ws: Workspace, out: Path, video: Path) -> Path:
     under = _render_cloud(obj_path, below, (0.0, 0.0, 0.0))
     frames = [f for f in imageio.get_reader(str(video))]
     picks = [frames[int(round(i))] for i in np.linspace(0, len(frames) - 1, 4)]
-    picks = [cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in picks]
-    tiles = [image, overlay, scene, under] + picks
+    tile = (max(picks[0].shape[1], 128), max(picks[0].shape[0], 128))
+    tiles = [cv2.resize(t, tile, interpolation=cv2.INTER_NEAREST if t.shape[0] < tile[1] else cv2.INTER_AREA)
+             for t in [image, overlay, scene, under] + picks]
     sheet = np.concatenate([np.concatenate(tiles[:4], 1), np.concatenate(tiles[4:], 1)], 0)
     with atomic_path(out) as tmp:
         cv2.imwrite(str(tmp), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
@@ -188,7 +208,7 @@ def write_contact_sheet(ws: Workspace, out: Path, video: Path) -> Path:
 
 def run_pipeline(dataset: Path, ws_dir: Path, size: DemoSize, timer: StageTimer, click_for: Callable,
                  up: np.ndarray | None = None, sim_config: dict | None = None, downscale: int = 1,
-                 seed: int = 0) -> Path:
+                 seed: int = 0, floor: tuple | None = None) -> Path:
     """prepare → segment (from a click) → decouple → simulate on one dataset; returns the video path.
 
     ``click_for(workspace)`` gives the click once the workspace is prepared
@@ -223,7 +243,7 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: DemoSize, timer: StageTimer,
     video = ws.path("simulate", "simulation.mp4")
 
     def run_simulate():
-        cfg_json = sim_config or knock_off_config(ws, size)
+        cfg_json = sim_config or knock_off_config(ws, size, floor)
         write_json(ws.path("simulate", "sim.json"), cfg_json)
         simulate_stage(parse_config(cfg_json, str(ws.path("simulate", "sim.json"))), workspace=ws_dir,
                        render=RenderOptions(width=size.video_size, height=size.video_size),
@@ -260,7 +280,9 @@ def run_demo(out: str | Path, size: DemoSize | None = None, force: bool = False,
     meta = json.loads((scene_dir / "gt_geometry" / "meta.json").read_text())
     box = meta["objects"][0]
     centre = (np.asarray(box["bbox_min"]) + np.asarray(box["bbox_max"])) / 2
-    video = run_pipeline(scene_dir, ws_dir, size, timer, lambda ws: click_on_object(ws, centre), seed=seed)
+    # PyBullet's ground is z = 0 (scene README): the floor below the table, which the views barely see
+    video = run_pipeline(scene_dir, ws_dir, size, timer, lambda ws: click_on_object(ws, centre), seed=seed,
+                         floor=((0.0, 0.0, 0.0), (0.0, 0.0, 1.0)))
     return finish(out, Workspace(ws_dir), scene_dir, video, timer, t0, size)
 
 

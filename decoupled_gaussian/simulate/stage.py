@@ -154,7 +154,13 @@ def workspace_inputs(workspace: str | Path) -> SimInputs:
     normal, offset, gravity = read_support(ws.path(*RESTORED["support"]))
     interior_path = ws.path(*RESTORED["interior"])
     interior = None
-    if interior_path.is_file():
+    if "interior" in obj.extras:
+        # restore keeps the dense interior P_O as Gaussians flagged 'interior' (object_interior.npy holds the
+        # same points): they simulate but do not render, and must not be added twice
+        flag = obj.extras.pop("interior") > 0.5
+        interior = obj.means[flag].float()
+        obj = obj.subset(~flag)
+    elif interior_path.is_file():
         interior = read_interior(interior_path)
     else:
         log.info(f"{interior_path} not found (restore ran with --no-dense): simulating the object's Gaussians alone")
