@@ -129,3 +129,10 @@ def test_sam2_tiny_random_model_runs_the_protocol(scene):
     maps = source.label_maps(SegmentInputs(scene.cloud, cams, load_images(cams), SegmentConfig()))
     assert len(maps) == 3 and all(m.shape == (c.height, c.width) for m, c in zip(maps, cams))
     assert all(set(np.unique(m)) <= {0, 1} for m in maps)
+
+
+def test_click_on_the_background_class_is_a_user_error(scene, capsys):
+    x, y = click_on_object(scene.cameras[1], centre=[-0.6, 0.6, 0.0])  # on the checker plane
+    rc = main(["segment", str(scene.workspace), "--masks", str(scene.dataset / "masks"),
+               "--click", f"1:{x:.1f},{y:.1f}", "--iterations", "20"])
+    assert rc == 2 and "background class" in capsys.readouterr().err

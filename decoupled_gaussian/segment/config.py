@@ -42,6 +42,8 @@ class SegmentConfig:
     """Lift → render → GrabCut rounds of the click source (the issue asks for two)."""
     grabcut_iterations: int = 5
     """cv2.grabCut iterations per view."""
+    lift_depth_tolerance: float = 0.03
+    """A Gaussian counts as seen in a view when its camera depth is within this fraction behind the rendered depth."""
     click_radius: int = 2
     """Pixels around a click marked as certain foreground (or background for negative clicks)."""
     test_every: int = 8

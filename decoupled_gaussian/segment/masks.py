@@ -286,7 +286,7 @@ class ClickGrabCut:
             masks[i] = grabcut(inputs.images[i].cpu().numpy(), seed, cfg.grabcut_iterations, cfg.seed)
         depths = {i: renders[i].depth for i in views}
         for _ in log.track(range(cfg.grabcut_rounds), "click masks"):
-            votes = lift_masks(cloud, cams, masks, depths)
+            votes = lift_masks(cloud, cams, masks, depths, cfg.lift_depth_tolerance)
             masks, depths = {}, {}
             for i, cam in enumerate(cams):
                 r = render_labels(cloud, (votes >= 0.5).float(), cam)

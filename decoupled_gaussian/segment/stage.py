@@ -112,6 +112,9 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     t = time.time()
     clicks = list(clicks) if clicks else [auto_click(labels, train)]
     sel = select_object(cloud, model, cameras, clicks, config, list(negatives))
+    if sel.query_class == 0:
+        raise UserError(f"the click {clicks[0].view}:{clicks[0].x:g},{clicks[0].y:g} falls in the background class "
+                        f"of the {source.name} label maps; check the masks (or click elsewhere)")
     cloud.extras["affinity"] = model.features
     obj, scene = cloud.subset(sel.mask), cloud.subset(~sel.mask)
     timings["select_s"] = time.time() - t
