@@ -2,21 +2,15 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from .. import log
-from ..errors import UserError
+from ..configs import load_config_file
 from .train import PrepareConfig
 
 
 def _config_from_args(args) -> PrepareConfig:
-    config = PrepareConfig()
-    if args.config is not None:
-        try:
-            config = PrepareConfig.from_json(json.loads(Path(args.config).read_text()))
-        except (OSError, json.JSONDecodeError) as e:
-            raise UserError(f"{args.config}: cannot read the prepare config ({e})") from None
+    config = PrepareConfig() if args.config is None else load_config_file(args.config, PrepareConfig, "prepare config")
     for name in ("iterations", "resolution_scale", "seed", "init"):
         value = getattr(args, name, None)
         if value is not None:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +19,7 @@ import torch
 
 from .. import log
 from ..cameras import Camera
+from ..configs import config_from_json
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.dataset import Dataset
@@ -87,20 +88,7 @@ class PrepareConfig:
 
     @classmethod
     def from_json(cls, data: dict) -> "PrepareConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise UserError(f"prepare config: unknown key(s) {', '.join(sorted(unknown))}")
-        data = dict(data)
-        if "densify" in data:
-            dk = {f.name for f in fields(DensifyConfig)}
-            bad = set(data["densify"]) - dk
-            if bad:
-                raise UserError(f"prepare config: unknown key(s) densify.{', densify.'.join(sorted(bad))}")
-            data["densify"] = DensifyConfig(**data["densify"])
-        if data.get("background") is not None:
-            data["background"] = tuple(data["background"])
-        return cls(**data)
+        return config_from_json(cls, data, "prepare config")
 
 
 def split_views(cameras: list[Camera], test_every: int) -> tuple[list[int], list[int]]:

@@ -2,10 +2,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from ..errors import UserError
+from ..configs import load_config_file
 from .config import DecoupleConfig
 
 EPILOG = """examples:
@@ -54,14 +53,8 @@ def add_parser(sub) -> None:
 
 
 def config_from_args(args) -> DecoupleConfig:
-    config = DecoupleConfig()
-    if args.config is not None:
-        try:
-            data = json.loads(Path(args.config).read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise UserError(f"{args.config}: cannot read the decouple config ({e})") from None
-        data = {k: v for k, v in data.items() if k not in ("test_every", "device")}
-        config = DecoupleConfig.from_json(data)
+    config = DecoupleConfig() if args.config is None else load_config_file(
+        args.config, DecoupleConfig, "decouple config", run_keys=("test_every", "device"))
     for flag, name in _OVERRIDES.items():
         if getattr(args, flag) is not None:
             setattr(config, name, getattr(args, flag))

@@ -1,8 +1,9 @@
 """The decouple stage's settings in one typed config, saved in report.json (paper §4.2, suppl. B)."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
+from ..configs import config_from_json
 from ..errors import UserError
 
 
@@ -115,10 +116,7 @@ class DecoupleConfig:
 
     @classmethod
     def from_json(cls, data: dict) -> "DecoupleConfig":
-        unknown = set(data) - {f.name for f in fields(cls)}
-        if unknown:
-            raise UserError(f"decouple config: unknown key(s) {', '.join(sorted(unknown))}")
-        return cls(**data)
+        return config_from_json(cls, data, "decouple config")
 
     def validate(self) -> None:
         if not 3 <= self.poisson_depth <= 10:
