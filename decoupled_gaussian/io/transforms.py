@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cameras import Camera, camera_from_opengl_c2w
+from ..cameras import camera_from_opengl_c2w
 from ..errors import UserError
 from .dataset import Dataset, check_images_found
 

@@ -7,7 +7,6 @@ so the normal must make an angle above 90° with the viewing direction
 """
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from ..cameras import Camera

@@ -2,11 +2,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from .. import log
 from ..errors import UserError
+from ..configs import load_config_file
 from .config import SegmentConfig
 
 EPILOG = """examples:
@@ -48,12 +48,7 @@ def add_parser(sub) -> None:
 
 
 def _config(args) -> SegmentConfig:
-    config = SegmentConfig()
-    if args.config is not None:
-        try:
-            config = SegmentConfig.from_json(json.loads(Path(args.config).read_text()))
-        except (OSError, json.JSONDecodeError) as e:
-            raise UserError(f"{args.config}: cannot read the segment config ({e})") from None
+    config = SegmentConfig() if args.config is None else load_config_file(args.config, SegmentConfig, "segment config")
     for flag, name in (("tau", "tau"), ("iterations", "feature_iterations"), ("seed", "seed")):
         if getattr(args, flag) is not None:
             setattr(config, name, getattr(args, flag))

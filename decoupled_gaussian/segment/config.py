@@ -1,8 +1,9 @@
 """The segment stage's hyperparameters in one typed config, saved in report.json."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
+from ..configs import config_from_json
 from ..errors import UserError
 
 
@@ -56,10 +57,7 @@ class SegmentConfig:
 
     @classmethod
     def from_json(cls, data: dict) -> "SegmentConfig":
-        unknown = set(data) - {f.name for f in fields(cls)}
-        if unknown:
-            raise UserError(f"segment config: unknown key(s) {', '.join(sorted(unknown))}")
-        return cls(**data)
+        return config_from_json(cls, data, "segment config")
 
     def validate(self) -> None:
         if not -1.0 <= self.tau <= 1.0:
