@@ -145,6 +145,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def check_device(device: str | None) -> None:
+    """A CUDA device asked for on a machine without one is a user mistake, not a traceback from torch."""
+    if device is None or not str(device).startswith("cuda"):
+        return
+    import torch
+
+    if not torch.cuda.is_available():
+        raise UserError(f"--device {device}: no CUDA device is available here (torch {torch.__version__}, "
+                        "CPU build or no driver); use --device cpu, or install a CUDA torch with TORCH_SPEC")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -156,6 +167,7 @@ def main(argv: list[str] | None = None) -> int:
 
     configure_threads()
     try:
+        check_device(getattr(args, "device", None))
         return int(args.func(args) or 0)
     except UserError as e:
         log.console.print(f"[red]error:[/red] {e}", highlight=False, soft_wrap=True)

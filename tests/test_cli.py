@@ -42,3 +42,13 @@ def test_report_appends_stages(tmp_path):
     report = json.loads(ws.report_path.read_text())
     assert [s["stage"] for s in report["stages"]] == ["prepare", "segment"]
     assert report["stages"][0]["metrics"]["psnr"] == 30.0
+
+
+def test_cuda_device_without_cuda_is_a_user_error(tmp_path, capsys):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    assert main(["segment", str(tmp_path), "--click", "0:1,1", "--device", "cuda"]) == 2
+    err = capsys.readouterr().err
+    assert "--device cuda" in err and "Traceback" not in err
