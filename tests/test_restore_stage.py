@@ -148,3 +148,31 @@ def test_object_label_is_the_one_overlapping_the_projected_mask():
     assert object_label([lab, None], [proj, proj]) == 3
     with pytest.raises(Exception, match="no non-zero label"):
         object_label([np.zeros((8, 8), np.int64)], [proj])
+
+
+@pytest.mark.parametrize("drop", [True, False])
+def test_scene_leftovers_inside_the_object_are_dropped(tmp_path, drop):
+    """Scene Gaussians deep inside the ball (an imperfect selection) must not survive into the restored scene."""
+    import dataclasses
+
+    from decoupled_gaussian.gaussians import GaussianCloud
+    from synthetic_restore import flat_cloud
+
+    log.set_quiet(True)
+    s = ball_on_plane(views=6, res=48)
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(60, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    centre = np.array([0.0, 0.0, RADIUS])
+    pts = centre + d * RADIUS * rng.uniform(0.1, 0.5, (60, 1))
+    leftovers = flat_cloud(pts, d, np.full((60, 3), 0.5), 0.02)
+    s = dataclasses.replace(s, scene=GaussianCloud.concat([s.scene, leftovers]))
+    ws = write_workspace(tmp_path, s)
+    out = decouple_workspace(ws, dataclasses.replace(TINY, drop_scene_leftovers=drop), test_every=0)
+    restored = out.result.scene.means.cpu().numpy()
+    deep = int((np.linalg.norm(restored - centre, axis=1) < 0.55 * RADIUS).sum())
+    if drop:
+        assert out.result.metrics["scene_leftovers_dropped"] >= 57
+        assert deep == 0
+    else:
+        assert deep >= 60  # the control: the leftovers really were there to drop

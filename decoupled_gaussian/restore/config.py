@@ -103,6 +103,10 @@ class DecoupleConfig:
     """False (--no-proxy): Poisson for O on the object Gaussian centres instead of P_O."""
     joint: bool = True
     """False (--no-joint): independent fields, no conflict resolution."""
+    drop_scene_leftovers: bool = True
+    """Scene Gaussians deep inside the object's field (X_O > band_high) are leftovers of an imperfect
+    selection, not scene: they are kept out of the scene's Poisson input and of the restored scene.
+    Not in the paper; without it such leftovers lift the patch off the support and show as a ghost."""
     dense: bool = True
     """False (--no-dense): no interior points."""
     unce: bool = True

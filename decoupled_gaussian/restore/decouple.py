@@ -24,6 +24,7 @@ from .inpaint import Inpainter, make_inpainter
 from .mesh2gaussians import crop_faces, isotropic_remesh, mesh_to_gaussians
 from .object import carve_with_unce, isometric_gaussians
 from .poisson import (ConflictReport, Grid, drop_small_components, indicator_field, interior_points, map_field, marching_cubes, poisson_mesh,
+                      sample_field,
                       resolve_conflicts)
 from .proxy import LayoutView, ProxyPoints, centre_points, object_box, proxy_points
 from .scene_texture import InpaintedViews, fine_tune_patch, inpaint_views, texture_from_nearest
@@ -114,11 +115,21 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
         proxy = centre_points(obj, gaussian_normals(obj, cameras))
     lap("proxy")
 
-    # (2) Poisson fields in their own canonical grids (§4.2.1 (1))
+    # (2) Poisson fields in their own canonical grids (§4.2.1 (1)); the object's first, so that scene
+    # Gaussians deep inside it (segmentation leftovers of the object) can be told apart
     n = 2 ** config.poisson_depth
     lo, hi = object_box(obj)
+    mesh_o = drop_small_components(poisson_mesh(proxy.points, proxy.normals, config.poisson_depth,
+                                                config.poisson_threads), config.min_component_fraction)
+    grid_o = Grid.around(proxy.points.min(0), proxy.points.max(0), n, 1 + 2 * config.object_grid_pad)
+    x_o = indicator_field(mesh_o, grid_o, config.band_cells, config.band_high)
+    lap("poisson_object")
     s_pts = scene.means.cpu().numpy().astype(np.float64)
-    s_sel = _in_box(s_pts, lo, hi, config.scene_input_scale) & (scene.opacities.cpu().numpy() >= config.min_scene_opacity)
+    leftovers = np.zeros(len(s_pts), bool)
+    if config.drop_scene_leftovers:
+        leftovers = sample_field(x_o, grid_o, s_pts, outside=0.0) > config.band_high
+    s_sel = (_in_box(s_pts, lo, hi, config.scene_input_scale) & (scene.opacities.cpu().numpy() >= config.min_scene_opacity)
+             & ~leftovers)
     if s_sel.sum() < 10:
         raise UserError("fewer than 10 visible scene Gaussians around the object: nothing to rebuild the scene from")
     log.info(f"Poisson: scene from {int(s_sel.sum())} Gaussians, object from {len(proxy.points)} points")
@@ -128,11 +139,6 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     grid_s = Grid.around(lo, hi, n, config.scene_grid_scale)
     x_s = indicator_field(mesh_s, grid_s, config.band_cells, config.band_high)
     lap("poisson_scene")
-    mesh_o = drop_small_components(poisson_mesh(proxy.points, proxy.normals, config.poisson_depth,
-                                                config.poisson_threads), config.min_component_fraction)
-    grid_o = Grid.around(proxy.points.min(0), proxy.points.max(0), n, 1 + 2 * config.object_grid_pad)
-    x_o = indicator_field(mesh_o, grid_o, config.band_cells, config.band_high)
-    lap("poisson_object")
 
     # (2') X_O → X_O^S and conflicts, the scene wins (§4.2.1 (2), suppl. steps 1–5)
     x_os = map_field(x_o, grid_o, grid_s)
@@ -164,13 +170,15 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     patch = fine_tune_patch(patch.to(device), scene.to(device), cameras, targets, config)
     lap("scene_texture")
 
-    restored = GaussianCloud.concat([bare(scene.to(device)), bare(patch)])
+    kept_scene = scene.subset(torch.from_numpy(~leftovers))
+    restored = GaussianCloud.concat([bare(kept_scene.to(device)), bare(patch)])
     interior = carved.cloud.means[carved.cloud.extras["interior"] > 0.5].cpu().numpy()
     meshes = Meshes((np.asarray(mesh_s.vertices), np.asarray(mesh_s.triangles)),
                     (np.asarray(mesh_o.vertices), np.asarray(mesh_o.triangles)), (pv, pf))
     metrics = {
         "proxy_points": len(proxy.points), "proxy_fused_points": proxy.fused,
-        "scene_poisson_inputs": int(s_sel.sum()), "dense_points": len(dense),
+        "scene_poisson_inputs": int(s_sel.sum()), "scene_leftovers_dropped": int(leftovers.sum()),
+        "dense_points": len(dense),
         "object_gaussians_initial": len(g_o), "object_gaussians": len(carved.cloud), "pruned": carved.pruned,
         "interior_points_kept": len(interior), "patch_gaussians": len(patch), "patch_faces": len(pf),
         "scene_gaussians": len(restored), "grid_cell_scene": grid_s.cell, "grid_cell_object": grid_o.cell,
