@@ -219,6 +219,15 @@ def test_up_overrides_gravity_and_bad_up_is_rejected():
             parse_up(bad)
 
 
+def test_an_object_not_touching_the_plane_is_a_user_error():
+    rng = np.random.default_rng(3)
+    normal, scene, blob, cams = _plane_scene([0.0, 0.0, 1.0], rng)
+    cfg = SegmentConfig(ransac_distance=0.005, footprint_scale=6.0)
+    fit_support_plane(scene, blob, cams, 3.0, cfg)  # resting on it: fine
+    with pytest.raises(UserError, match="does not touch"):
+        fit_support_plane(scene, blob + 0.6 * normal, cams, 3.0, cfg)
+
+
 def test_no_scene_near_the_object_is_a_user_error():
     blob = np.random.default_rng(2).normal(0, 0.05, (100, 3))
     far = blob + 10.0

@@ -33,6 +33,8 @@ class SegmentConfig:
     """Accumulated object opacity above which a pixel belongs to the projected mask M_O^proj."""
     footprint_scale: float = 1.5
     """The support plane is fitted to scene Gaussians within this times the object's radius of its centre."""
+    max_contact_gap: float = 0.15
+    """The object must touch its support: its closest Gaussian may lie at most this fraction of its size off the plane."""
     ransac_distance: float = 0.01
     """RANSAC inlier distance, as a fraction of the scene's camera extent."""
     ransac_iterations: int = 1000

@@ -75,5 +75,9 @@ def fit_support_plane(scene_points: np.ndarray, object_points: np.ndarray, camer
     normal, offset = normal / norm, offset / norm
     if np.median(camera_centres @ normal + offset) < 0:
         normal, offset = -normal, -offset
+    gap, size = float(np.min(np.abs(object_points @ normal + offset))), 2 * max(radius, 1e-9)
+    if gap > config.max_contact_gap * size:
+        raise UserError(f"the object does not touch the plane found under it (closest Gaussian {gap:.3g} away, "
+                        f"{gap / size:.0%} of its size): check the selection, or raise max_contact_gap")
     gravity, source = (-normal, "plane") if up is None else (-np.asarray(up, dtype=np.float64), "--up")
     return SupportPlane(normal, offset, gravity, source, near[np.asarray(inl, dtype=np.int64)], len(near), threshold)
