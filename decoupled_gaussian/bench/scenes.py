@@ -556,7 +556,9 @@ def _write_view_set(root: Path, cams: list[Camera], renders: list[tuple], labels
             _write_png(cam.mask_path, mask)
         written.append(cam)
     sky = [c / 255 for c in (background or SKY)]  # training uses it as the colour behind all Gaussians
-    write_dataset(root, written, points, colors, {**meta, "depth": "depth/{name}.npy", "background": sky})
+    # rendered under fixed lighting: every view has the same exposure, nothing for training to compensate
+    write_dataset(root, written, points, colors, {**meta, "depth": "depth/{name}.npy", "background": sky,
+                                                  "fixed_exposure": True})
 
 
 def points_from_depth(cams: list[Camera], images: list[np.ndarray], depths: list[np.ndarray], max_points: int,

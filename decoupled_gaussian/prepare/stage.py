@@ -22,7 +22,7 @@ from ..io.dataset import Dataset, load_dataset
 from ..io.ply import read_ply, write_ply
 from ..workspace import Workspace, write_json
 from .normals import voted_normals
-from .train import (PrepareConfig, Trainer, evaluate, initial_cloud, load_images, run_training, scaled_cameras,
+from .train import (PrepareConfig, Trainer, apply_dataset_defaults, evaluate, initial_cloud, load_images, run_training, scaled_cameras,
                     split_views)
 
 SCENE_PLY = ("gaussians", "scene.ply")
@@ -76,8 +76,7 @@ def prepare(dataset_path: str | Path, workspace: str | Path, config: PrepareConf
     dataset = load_dataset(dataset_path, downscale)
     ws = Workspace(workspace)
     torch.manual_seed(config.seed)
-    if config.background is None:
-        config.background = tuple(float(v) for v in dataset.meta.get("background", (0.0, 0.0, 0.0)))
+    apply_dataset_defaults(config, dataset.meta)
     cameras = scaled_cameras(dataset, config.resolution_scale)
     train, test = split_views(cameras, config.test_every)
     images = load_images(cameras)
@@ -108,6 +107,7 @@ def import_ply(ply_path: str | Path, dataset_path: str | Path, workspace: str | 
     cloud: GaussianCloud = read_ply(ply_path)
     cloud.extras.pop("normals", None)
     dataset = load_dataset(dataset_path, downscale)
+    apply_dataset_defaults(config, dataset.meta)
     ws = Workspace(workspace)
     cameras = scaled_cameras(dataset, config.resolution_scale)
     train, test = split_views(cameras, config.test_every)

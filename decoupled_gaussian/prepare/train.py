@@ -73,8 +73,10 @@ class PrepareConfig:
     """Weight of the single-view depth-normal consistency (PGSR)."""
     normal_from_fraction: float = 7000 / 30000
     """The depth-normal loss starts at this fraction of the run (PGSR: 7k of 30k)."""
-    exposure: bool = True
-    """Learn a per-image affine colour transform (applied to training renders only)."""
+    exposure: bool | None = None
+    """Learn a per-image affine colour transform (applied to training renders only); None: on, unless the
+    dataset's meta says 'fixed_exposure' (rendered benchmark scenes), where it only absorbs model error
+    (duck/table, 1000 steps: held-out PSNR 27.7 dB without it, 26.5 dB with it)."""
     lr_exposure: float = 0.001
     lambda_exposure: float = 0.01
     """Weight of the regulariser pulling each exposure transform towards identity."""
@@ -89,6 +91,15 @@ class PrepareConfig:
     @classmethod
     def from_json(cls, data: dict) -> "PrepareConfig":
         return config_from_json(cls, data, "prepare config")
+
+
+def apply_dataset_defaults(config: PrepareConfig, meta: dict) -> PrepareConfig:
+    """Fill the settings left to the dataset (None): the background colour and exposure compensation."""
+    if config.background is None:
+        config.background = tuple(float(v) for v in meta.get("background", (0.0, 0.0, 0.0)))
+    if config.exposure is None:
+        config.exposure = not meta.get("fixed_exposure", False)
+    return config
 
 
 def split_views(cameras: list[Camera], test_every: int) -> tuple[list[int], list[int]]:
@@ -152,7 +163,7 @@ class Trainer:
 
     def __init__(self, cloud: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor],
                  config: PrepareConfig, densify: bool = True):
-        self.config = config
+        self.config = apply_dataset_defaults(config, {})  # no-op after prepare() filled them from the dataset
         self.cameras = cameras
         self.images = images
         self.extent = scene_extent(cameras)
@@ -173,8 +184,7 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(config.seed)
         self.order: list[int] = []
         self.step = 0
-        self.background = torch.tensor(config.background if config.background is not None else (0.0, 0.0, 0.0),
-                                       dtype=torch.float32)
+        self.background = torch.tensor(config.background, dtype=torch.float32)
 
     @property
     def sh_degree(self) -> int:
