@@ -132,7 +132,7 @@ def knock_off_config(ws: Workspace, size: DemoSize, floor: tuple | None = None) 
     }
 
 
-def _launch_velocity(ws: Workspace, n_grid: int, grid_lim: float, speed: float = 1.5, lift: float = 0.6):
+def _launch_velocity(ws: Workspace, n_grid: int, grid_lim: float, speed: float = 2.5, lift: float = 1.2):
     """Simulation-space velocity of ``speed`` m/s away from the table centre plus ``lift`` m/s up (world
     units), and the simulation space the stage will derive."""
     from .io.ply import read_ply
