@@ -101,18 +101,22 @@ def knock_off_config(ws: Workspace, size: DemoSize, floor: tuple | None = None) 
     """
     from .io.ply import read_ply
     from .segment.stage import workspace_cameras
+    from .simulate.setup import derive_sim_space
 
     grid_lim = 1.0
-    velocity, space = _launch_velocity(ws, size.n_grid, grid_lim)
+    obj = read_ply(ws.path("restore", "object.ply")).means.double()
+    obj_centre = obj.numpy().mean(0)
+    normal, offset, gravity = _support(ws)
+    up = -gravity
+    push = _launch_velocity(ws, obj_centre, normal, offset, up)  # world units
+    space = derive_sim_space(obj, torch.from_numpy(up), grid_lim, size.n_grid, fall_depth=FALL_DEPTH)
+    velocity = [float(x) for x in (space.R @ torch.from_numpy(push).float()) * space.scale]
     centre = [grid_lim / 2] * 3
-    obj_centre = read_ply(ws.path("restore", "object.ply")).means.double().numpy().mean(0)
     ref = workspace_cameras(ws)[0].center - obj_centre
     radius = 2.5 * float(np.linalg.norm(ref))  # table and floor in view
     # azimuth 0 faces the reference camera (video.orbit_cameras); look across the push, not along it
-    up = space.R.T.double().numpy() @ np.array([0.0, 0.0, 1.0])
     e1 = ref - (ref @ up) * up
     e1 /= np.linalg.norm(e1)
-    push = space.R.T.double().numpy() @ np.asarray(velocity)
     azimuth = float(np.degrees(np.arctan2(push @ np.cross(up, e1), push @ e1))) - 90.0
     bcs = [
         {"type": "bounding_box"},
@@ -121,9 +125,9 @@ def knock_off_config(ws: Workspace, size: DemoSize, floor: tuple | None = None) 
     ]
     if floor is not None:  # a floor no training view saw (hidden under the table) as a planar collider
         point = space.to_sim(torch.tensor([floor[0]], dtype=torch.float32))[0]
-        normal = space.R @ torch.tensor(floor[1], dtype=torch.float32)
+        floor_normal = space.R @ torch.tensor(floor[1], dtype=torch.float32)
         bcs.append({"type": "surface_collider", "point": [float(v) for v in point],
-                    "normal": [float(v) for v in normal], "surface": "sticky"})
+                    "normal": [float(v) for v in floor_normal], "surface": "sticky"})
     return {
         "material": "jelly", "E": 2e5, "nu": 0.3, "density": 200, "grid_lim": grid_lim,
         "n_grid": size.n_grid, "substep_dt": 4e-4, "frame_dt": 0.04, "frame_num": size.frames,
@@ -132,37 +136,39 @@ def knock_off_config(ws: Workspace, size: DemoSize, floor: tuple | None = None) 
     }
 
 
-def _launch_velocity(ws: Workspace, n_grid: int, grid_lim: float, speed: float = 2.5, lift: float = 1.2):
-    """Simulation-space velocity of ``speed`` m/s away from the table centre plus ``lift`` m/s up (world
-    units), and the simulation space the stage will derive."""
-    from .io.ply import read_ply
-    from .simulate.setup import derive_sim_space
+def _support(ws: Workspace) -> tuple[np.ndarray, float, np.ndarray]:
+    """(plane normal, offset, gravity) of the segment stage's support.json, read as the simulator reads it."""
+    from .simulate.stage import RESTORED, read_support
 
-    support = json.loads(ws.path("segment", "support.json").read_text())
-    up = -np.asarray(support["gravity"], float)
-    n, d = np.asarray(support["plane"]["normal"], float), float(support["plane"]["offset"])
+    return read_support(ws.path(*RESTORED["support"]))
+
+
+def _perpendicular(up: np.ndarray) -> np.ndarray:
+    """Some direction perpendicular to ``up`` (not normalised)."""
+    return np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 1.0, 0])
+
+
+def _launch_velocity(ws: Workspace, obj_centre: np.ndarray, normal: np.ndarray, offset: float, up: np.ndarray,
+                     speed: float = 2.5, lift: float = 1.2) -> np.ndarray:
+    """World velocity of ``speed`` m/s away from the table centre (or off a wall) plus ``lift`` m/s up."""
+    from .io.ply import read_ply
+
     scene = read_ply(ws.path("segment", "scene.ply")).means.double().numpy()
-    obj = read_ply(ws.path("restore", "object.ply")).means.double()
-    on_plane = scene[np.abs(scene @ n + d) < 0.01]
-    centre = obj.numpy().mean(0)
-    off_wall = n - (n @ up) * up  # a wall-mounted object (support not facing up) is pushed off the wall
-    away = off_wall if np.linalg.norm(off_wall) > 0.5 else centre - (on_plane.mean(0) if len(on_plane) else centre)
+    on_plane = scene[np.abs(scene @ normal + offset) < 0.01]
+    off_wall = normal - (normal @ up) * up  # a wall-mounted object (support not facing up) is pushed off the wall
+    away = off_wall if np.linalg.norm(off_wall) > 0.5 else obj_centre - (on_plane.mean(0) if len(on_plane) else obj_centre)
     away = away - (away @ up) * up
     if np.linalg.norm(away) < 1e-6:
-        away = np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 1.0, 0])
+        away = _perpendicular(up)
     away /= np.linalg.norm(away)
-    space = derive_sim_space(obj, torch.from_numpy(up), grid_lim, n_grid, fall_depth=FALL_DEPTH)
-    v_world = torch.from_numpy(away * speed + up * lift).float()
-    return [float(x) for x in (space.R @ v_world) * space.scale], space
+    return away * speed + up * lift
 
 
-def _render_cloud(path: Path, cam: Camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:
-    from .io.ply import read_ply
+def _render_cloud(cloud, cam: Camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:
     from .render.helpers import render_sh
 
-    c = read_ply(path)
     with torch.no_grad():
-        img, _, _ = render_sh(c.means, c.quats, c.scales, c.opacities, c.sh, cam,
+        img, _, _ = render_sh(cloud.means, cloud.quats, cloud.scales, cloud.opacities, cloud.sh, cam,
                               background=torch.tensor(background, dtype=torch.float32))
     return (img.clamp(0, 1).numpy() * 255).round().astype(np.uint8)
 
@@ -173,6 +179,7 @@ def write_contact_sheet(ws: Workspace, out: Path, video: Path) -> Path:
     import imageio.v2 as imageio
 
     from .io.images import load_image
+    from .io.ply import read_ply
     from .segment.stage import workspace_cameras
 
     cams = workspace_cameras(ws)
@@ -183,18 +190,15 @@ def write_contact_sheet(ws: Workspace, out: Path, video: Path) -> Path:
     mask = cv2.resize(cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE), size, interpolation=cv2.INTER_NEAREST) > 0
     overlay = image.copy()
     overlay[mask] = (0.5 * overlay[mask] + 0.5 * np.array([255, 40, 40])).astype(np.uint8)
-    scene = _render_cloud(ws.path("restore", "scene.ply"), cam)
-    obj_path = ws.path("restore", "object.ply")
-    from .io.ply import read_ply
-
-    pts = read_ply(obj_path).means.double().numpy()
+    scene = _render_cloud(read_ply(ws.path("restore", "scene.ply")), cam)
+    obj = read_ply(ws.path("restore", "object.ply"))
+    pts = obj.means.double().numpy()
     centre, radius = pts.mean(0), float(np.linalg.norm(pts - pts.mean(0), axis=1).max())
-    support = json.loads(ws.path("segment", "support.json").read_text())
-    up = -np.asarray(support["gravity"], float)
-    side = np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 1.0, 0])
+    up = -_support(ws)[2]
+    side = _perpendicular(up)
     eye = centre - up * 2.5 * radius + side / np.linalg.norm(side) * 1.2 * radius
     below = Camera("below", cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, look_at(eye, centre, side))
-    under = _render_cloud(obj_path, below, (0.0, 0.0, 0.0))
+    under = _render_cloud(obj, below, (0.0, 0.0, 0.0))
     frames = [f for f in imageio.get_reader(str(video))]
     picks = [frames[int(round(i))] for i in np.linspace(0, len(frames) - 1, 4)]
     tile = (max(picks[0].shape[1], 128), max(picks[0].shape[0], 128))
