@@ -24,7 +24,7 @@ from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.dataset import Dataset
 from ..io.images import load_image
-from ..render.helpers import render_planar, sh_colors, camera_tensors
+from ..render.helpers import camera_tensors, render_planar, render_sh, sh_colors
 from ..render.losses import photometric_loss, psnr, ssim
 from .densify import DensifyConfig, DensifyStrategy
 from .init import cloud_from_points, random_points_in_frusta
@@ -294,12 +294,9 @@ def evaluate(cloud: GaussianCloud, cameras: list[Camera], images: list[torch.Ten
     if not cameras:
         return {"psnr": None, "ssim": None, "views": 0}
     ps, ss = [], []
-    colors_cache = None
     for cam, target in zip(cameras, images):
-        viewmat = camera_tensors(cam)[0]
-        colors_cache = sh_colors(cloud.means, cloud.sh, viewmat)
-        out = render_planar(cloud.means, cloud.quats, cloud.scales, cloud.opacities, colors_cache, cam, background)
-        img = out.image.clamp(0, 1)
+        img = render_sh(cloud.means, cloud.quats, cloud.scales, cloud.opacities, cloud.sh, cam,
+                        background=background)[0].clamp(0, 1)
         ps.append(psnr(img, target))
         ss.append(float(ssim(img, target)))
     return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), "views": len(cameras)}
