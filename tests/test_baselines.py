@@ -8,21 +8,16 @@ import pytest
 import torch
 
 from decoupled_gaussian.bench.baselines import (
-    FILLED,
     GICFill,
-    Grid,
-    PhysGaussianFill,
     VRGSConfig,
-    box_grid,
     gic_object,
     hole_gaussians,
-    opacity_field,
     physgaussian_object,
     scene_depth,
-    seen_along_all_axes,
     shown_outside_regions,
     vrgs_scene,
 )
+from decoupled_gaussian.simulate.filling import FILLED, Grid, PhysGaussianFill, box_grid, opacity_field, seen_along_all_axes
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.gaussians import GaussianCloud
 from decoupled_gaussian.render.helpers import render_sh

@@ -579,9 +579,7 @@ def _measured(stage_result: dict) -> dict:
 def run_case(case: Case, out: str | Path, lpips_path: str | None = None, quiet: bool | None = None) -> dict:
     """Every stage of one case; returns ``{"metrics": {METHOD: {METRIC: v}}, "reference": {...}, "timings": {...}}``."""
     from ..io.ply import read_ply
-    from ..prepare.stage import prepare
-    from ..prepare.train import apply_dataset_defaults
-    from ..io.dataset import load_dataset
+    from ..prepare.stage import prepare, training_background
     from ..restore.stage import object_label
     from ..runtime import configure_threads
     from ..segment.masks import MaskDir
@@ -619,7 +617,7 @@ def run_case(case: Case, out: str | Path, lpips_path: str | None = None, quiet: 
         return {"label": object_label(_labels_for(cams, scene_dir / "masks"), projected)}
 
     s_seg = cached(root / "segment", [s_prep["key"], conf["segment"]], run_segment, timings, "segment")
-    background = apply_dataset_defaults(copy.deepcopy(prep_cfg), load_dataset(scene_dir).meta).background
+    background = training_background(Workspace(root / "segment")).tolist()
     data = load_case_data(scene_dir, root / "segment", int(s_seg["label"]), prep_cfg.test_every, background)
     ev: EvalConfig = case.config("eval")
 

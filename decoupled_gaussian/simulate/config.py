@@ -19,7 +19,7 @@ Keys of the official DecoupledGaussian / PhysGaussian configs beyond the above:
   from world into the frame in which ``g`` and ``sim_area`` are given, as in PhysGaussian.
 - ``z_offset``: added to the objects' world z before anything else (official ``load_all_ply``).
 - ``particle_filling``: objects that come without interior points are filled by our PhysGaussian-style
-  filling (:func:`decoupled_gaussian.bench.baselines.physgaussian_object`) at its own grid settings;
+  filling (:func:`decoupled_gaussian.simulate.filling.physgaussian_object`) at its own grid settings;
   ``visualize`` decides whether the fill is rendered. The block's other keys are validated and
   reported unused: that fill works on a grid over the object, not over the simulation domain.
 - ``mpm_space_viewpoint_center``, ``mpm_space_vertical_upward_axis``, ``show_hint``: camera

@@ -236,7 +236,7 @@ def insert_objects(objects: list[SimObject], src_up: np.ndarray, plane: tuple[np
 
 def fill_objects(objects: list[SimObject], render_fill: bool) -> list[SimObject]:
     """Config key particle_filling: objects without interior points get PhysGaussian-style filling."""
-    from decoupled_gaussian.bench.baselines import PhysGaussianFill, physgaussian_object
+    from .filling import PhysGaussianFill, physgaussian_object
 
     out = []
     for o in objects:
