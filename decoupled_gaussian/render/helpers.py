@@ -76,6 +76,7 @@ class PlanarRender:
     normal: torch.Tensor  # [H, W, 3] blended camera-frame normal n(p) (not renormalised)
     distance: torch.Tensor  # [H, W, 1] blended plane distance d(p)
     depth: torch.Tensor  # [H, W, 1] unbiased depth D(p) (camera z); 0 where no plane faces the pixel
+    median_depth: torch.Tensor  # [H, W, 1] the median Gaussian's own ray–plane depth; 0 where T stays ≥ 0.5
     meta: dict
 
 
@@ -94,6 +95,12 @@ def render_planar(
     nᵀX = −d, so along the pixel ray X = D·K⁻¹p̃ the depth is D = d / (−nᵀK⁻¹p̃):
     the paper's formula with the sign of its outward-facing normal made explicit.
     Blending n and d with the same weights leaves the ratio unbiased by alpha.
+
+    ``median_depth`` is the same formula on the plane of the median Gaussian alone
+    (the one that takes transmittance below 0.5, as 2DGS/RaDe-GS's median depth):
+    blended n and d mix the first surface with what lies behind it wherever that
+    surface is semi-transparent, which pulls D behind the surface; the median
+    Gaussian is on the first surface that is half opaque.
     """
     viewmat, K, width, height = camera_tensors(camera, means.device)
     normal, dist = plane_normals_distances(means, quats, scales, viewmat)
@@ -107,7 +114,16 @@ def render_planar(
     v, u = torch.meshgrid(torch.arange(height, device=means.device), torch.arange(width, device=means.device), indexing="ij")
     pix = torch.stack([u + 0.5, v + 0.5, torch.ones_like(u, dtype=torch.float32)], -1).float()  # p̃ at pixel centres
     rays = pix @ torch.linalg.inv(K).T  # K⁻¹p̃, z = 1
-    denom = -(n_map * rays).sum(-1, keepdim=True)
+    depth = _ray_plane_depth(n_map, d_map, rays)
+    ids = meta["median_ids"].long()
+    hit = (ids >= 0)[..., None]
+    g = ids.clamp_min(0)
+    median = torch.where(hit, _ray_plane_depth(normal[g], dist[g][..., None], rays), torch.zeros_like(depth))
+    return PlanarRender(out[..., :nc], alpha, n_map, d_map, depth, median, meta)
+
+
+def _ray_plane_depth(normal: torch.Tensor, dist: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
+    """D = d / (−nᵀK⁻¹p̃) for ``normal [H,W,3]``, ``dist [H,W,1]``, ``rays [H,W,3]``; 0 where no plane faces the ray."""
+    denom = -(normal * rays).sum(-1, keepdim=True)
     ok = denom > 1e-6
-    depth = torch.where(ok, d_map / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(denom))
-    return PlanarRender(out[..., :nc], alpha, n_map, d_map, depth, meta)
+    return torch.where(ok, dist / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(denom))

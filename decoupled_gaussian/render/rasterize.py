@@ -13,6 +13,9 @@ One code path for device "cpu" and "cuda". Semantics are those of the original
 * Front-to-back compositing at pixel centres ``(u+0.5, v+0.5)``:
   ``α = min(0.99, o·exp(-power))``, skip ``α < 1/255``, and stop before the
   Gaussian that would take transmittance below 1e-4.
+* Per pixel, the id of the *median* Gaussian, the one that takes transmittance
+  below 0.5 (2DGS/RaDe-GS median depth; −1 where T stays ≥ 0.5): one int
+  write per pixel, no gradient.
 * Hand-written backward kernels (back-to-front, transmittance recovered by
   division as in 3DGS) inside one ``torch.autograd.Function``.
 
@@ -250,6 +253,7 @@ def raster_forward_kernel(
     final_t: wp.array(dtype=float),
     last_ids: wp.array(dtype=wp.int32),
     n_touched: wp.array(dtype=wp.int32),
+    median_ids: wp.array(dtype=wp.int32),
 ):
     pix = wp.tid()
     v = pix // width
@@ -266,6 +270,7 @@ def raster_forward_kernel(
     d = float(0.0)
     last = start - 1
     n = int(0)
+    median = int(-1)
     for i in range(start, end):
         g = ids[i]
         s = splats[g]
@@ -282,6 +287,8 @@ def raster_forward_kernel(
         for c in range(nc):
             image4[pix, c] += w * colors[g, c]
         d += w * s[6]
+        if t >= 0.5 and t_next < 0.5:
+            median = g
         t = t_next
         last = i
         n += 1
@@ -294,6 +301,7 @@ def raster_forward_kernel(
     final_t[pix] = t
     last_ids[pix] = last
     n_touched[pix] = n
+    median_ids[pix] = median
 
 
 @wp.kernel
@@ -568,18 +576,21 @@ class _RasterizeFunction(torch.autograd.Function):
             final_t = torch.empty(npix, **f32)
             last_ids = torch.empty(npix, **i32)
             n_touched = torch.empty(npix, **i32)
+            median_ids = torch.empty(npix, **i32)
             launch(raster_forward_kernel, npix, [
                 _w(ranges), _w(ids), _w(splats, vec8), _w4(colors4), _w4(background4)[0], width, view.blocks_x,
-                _w4(image4), _w(image), _w(alpha), _w(depth), _w(final_t), _w(last_ids), _w(n_touched)])
+                _w4(image4), _w(image), _w(alpha), _w(depth), _w(final_t), _w(last_ids), _w(n_touched),
+                _w(median_ids)])
             ctx.view, ctx.width, ctx.channels = view, width, nc
             ctx.set_materialize_grads(False)  # unused outputs read as stride-0 zeros below
             ctx.save_for_backward(means, quats, scales, colors4, background4, splats, radii, ranges, ids, final_t, last_ids)
-            ctx.mark_non_differentiable(radii, n_touched)
+            ctx.mark_non_differentiable(radii, n_touched, median_ids)
             shape = (height, width)
-            return image.view(*shape, nc), alpha.view(*shape, 1), depth.view(*shape, 1), radii, n_touched.view(shape)
+            return (image.view(*shape, nc), alpha.view(*shape, 1), depth.view(*shape, 1), radii, n_touched.view(shape),
+                    median_ids.view(shape))
 
     @staticmethod
-    def backward(ctx, g_image, g_alpha, g_depth, _g_radii, _g_touched):
+    def backward(ctx, g_image, g_alpha, g_depth, _g_radii, _g_touched, _g_median):
         means, quats, scales, colors4, background4, splats, radii, ranges, ids, final_t, last_ids = ctx.saved_tensors
         view, width, nc = ctx.view, ctx.width, ctx.channels
         with _warp_on(means) as launch:
@@ -638,7 +649,9 @@ def rasterize(
     * ``means2d [N, 2]``: projected centres in pixels; after ``backward()`` its
       ``.grad`` holds ∂L/∂means2d (densification reads its norm),
     * ``radii [N]`` int32 pixel radius (0 = culled),
-    * ``n_touched [H, W]`` int32: Gaussians blended into each pixel.
+    * ``n_touched [H, W]`` int32: Gaussians blended into each pixel,
+    * ``median_ids [H, W]`` int32: the Gaussian whose blend takes transmittance
+      below 0.5 (−1 where it stays ≥ 0.5); its own depth is the median depth.
 
     Gradients flow to means, quats, scales, opacities and colors; the camera
     and background are constants. The same call runs on CPU and CUDA tensors.
@@ -658,8 +671,8 @@ def rasterize(
     view = _view_params(viewmat, K, int(width), int(height), near, far)
     needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (means, quats, scales, opacities, colors))
     means2d = torch.empty(n, 2, dtype=torch.float32, device=device, requires_grad=needs_grad)  # filled by projection
-    image, alpha, depth, radii, n_touched = _RasterizeFunction.apply(
+    image, alpha, depth, radii, n_touched, median_ids = _RasterizeFunction.apply(
         means, quats, scales, opacities, colors, means2d, background, view, int(width), int(height)
     )
-    meta = {"depth": depth, "means2d": means2d, "radii": radii, "n_touched": n_touched}
+    meta = {"depth": depth, "means2d": means2d, "radii": radii, "n_touched": n_touched, "median_ids": median_ids}
     return image, alpha, meta

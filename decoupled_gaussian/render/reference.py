@@ -64,7 +64,8 @@ def _project(means, quats, scales, viewmat, K, width: int, height: int, near: fl
 def _rasterize_pixels(means2d, conics, opacities, colors, depths, rects, width: int, height: int, background):
     """Front-to-back compositing of every Gaussian at every pixel centre (u+0.5, v+0.5).
 
-    Returns image [H,W,C], alpha [H,W,1], blended depth [H,W,1], contributors [H,W].
+    Returns image [H,W,C], alpha [H,W,1], blended depth [H,W,1], contributors [H,W] and the
+    median Gaussian [H,W] (int64 id of the one taking transmittance below 0.5, −1 if none).
     """
     v, u = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
     u, v = u.reshape(-1), v.reshape(-1)
@@ -85,8 +86,12 @@ def _rasterize_pixels(means2d, conics, opacities, colors, depths, rects, width: 
     weights = alpha * trans[:, :-1]
     image = weights @ colors[order] + trans[:, -1:] * background
     depth = weights @ depths[order][:, None]
+    with torch.no_grad():
+        crossed = live & (trans[:, :-1] >= 0.5) & (trans[:, 1:] < 0.5)  # at most one per pixel
+        median = torch.where(crossed.any(1), order[crossed.long().argmax(1)], torch.full_like(u, -1))
     shape = (height, width)
-    return image.reshape(*shape, -1), (1 - trans[:, -1]).reshape(*shape, 1), depth.reshape(*shape, 1), live.sum(1).reshape(shape)
+    return (image.reshape(*shape, -1), (1 - trans[:, -1]).reshape(*shape, 1), depth.reshape(*shape, 1),
+            live.sum(1).reshape(shape), median.reshape(shape))
 
 
 def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height, background=None, near=0.01, far=1e10):
@@ -94,8 +99,9 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height
     means2d, conics, depths, radii, rects = _project(means, quats, scales, viewmat, K, width, height, near, far)
     if background is None:
         background = torch.zeros(colors.shape[1], dtype=colors.dtype)
-    image, alpha, depth, n_touched = _rasterize_pixels(
+    image, alpha, depth, n_touched, median_ids = _rasterize_pixels(
         means2d, conics, opacities, colors, depths, rects, width, height, background
     )
-    meta = {"means2d": means2d, "conics": conics, "depths": depths, "radii": radii, "depth": depth, "n_touched": n_touched}
+    meta = {"means2d": means2d, "conics": conics, "depths": depths, "radii": radii, "depth": depth, "n_touched": n_touched,
+            "median_ids": median_ids}
     return image, alpha, meta

@@ -22,6 +22,11 @@ class DecoupleConfig:
     """A fused point farther than this many voxels from every object Gaussian is dropped (silhouette smear)."""
     mask_threshold: float = 0.5
     """Accumulated object opacity above which a pixel is in the projected mask M_O^proj."""
+    tsdf_depth: str = "unbiased"
+    """Depth fused by the TSDF: 'unbiased' (PGSR eq. 2, blended planes) or 'median' (the plane of the Gaussian
+    that takes transmittance below 0.5, as 2DGS). Measured on duck/table (prepared at 128 px), against GT depth
+    on the duck's pixels: both 5.4 mm too far (median), 'median' spreads more (q10–q90 3.5–8.3 mm against
+    4.1–7.7), so the bias is not see-through blending and 'unbiased' stays the default."""
 
     # --- joint Poisson fields W (§4.2.1, suppl. "Joint Poisson Fields")
     poisson_depth: int = 7
@@ -135,6 +140,8 @@ class DecoupleConfig:
             raise UserError("decouple config: need 0.5 <= band_low < band_high < 1")
         if self.scene_input_scale < self.scene_grid_scale:
             raise UserError("decouple config: scene_input_scale must be at least scene_grid_scale")
+        if self.tsdf_depth not in ("unbiased", "median"):
+            raise UserError(f"decouple config: tsdf_depth must be 'unbiased' or 'median', got '{self.tsdf_depth}'")
         for name in ("tsdf_resolution", "color_neighbours", "prune_every", "inpaint_dilation"):
             if getattr(self, name) < 1:
                 raise UserError(f"decouple config: {name} must be at least 1, got {getattr(self, name)}")

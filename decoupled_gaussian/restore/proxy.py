@@ -45,15 +45,18 @@ class LayoutView:
 
 
 @torch.no_grad()
-def render_layout(obj: GaussianCloud, scene: GaussianCloud, cam: Camera, threshold: float) -> LayoutView:
-    """RGB and unbiased depth of O ∪ S, and M_O^proj (the other Gaussians at zero opacity) for one view."""
+def render_layout(obj: GaussianCloud, scene: GaussianCloud, cam: Camera, threshold: float,
+                  depth: str = "unbiased") -> LayoutView:
+    """RGB and depth of O ∪ S (``depth``: 'unbiased' D of eq. 2 or 'median', see
+    :class:`DecoupleConfig`), and M_O^proj (the other Gaussians at zero opacity) for one view."""
     both = GaussianCloud.concat([bare(obj), bare(scene)])
     viewmat, K, w, h = camera_tensors(cam, both.device)
     out = render_planar(both.means, both.quats, both.scales, both.opacities,
                         sh_colors(both.means, both.sh, viewmat), cam)
     _, alpha, _ = rasterize(obj.means, obj.quats, obj.scales, obj.opacities,
                             torch.ones(len(obj), 1, device=obj.device), viewmat, K, w, h)
-    return LayoutView(out.image.clamp(0, 1).cpu().numpy(), out.depth[..., 0].cpu().numpy(),
+    d = out.median_depth if depth == "median" else out.depth
+    return LayoutView(out.image.clamp(0, 1).cpu().numpy(), d[..., 0].cpu().numpy(),
                       alpha[..., 0].cpu().numpy() > threshold)
 
 
@@ -108,7 +111,8 @@ def proxy_points(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera]
                  views: list[LayoutView] | None = None) -> ProxyPoints:
     """P_O (§4.2.2): TSDF fusion of D ∘ M_O^proj, then the nearest-Gaussian label filter."""
     if views is None:
-        views = [render_layout(obj, scene, c, config.mask_threshold) for c in log.track(cameras, "rendering layout")]
+        views = [render_layout(obj, scene, c, config.mask_threshold, config.tsdf_depth)
+                 for c in log.track(cameras, "rendering layout")]
     lo, hi = object_box(obj)
     pts, nrm, col = fuse_tsdf(views, cameras, lo, hi, config)
     voxel = float((hi - lo).max()) * (1 + 2 * config.tsdf_box_pad) / config.tsdf_resolution
