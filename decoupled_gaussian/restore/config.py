@@ -20,6 +20,14 @@ class DecoupleConfig:
     """TSDF truncation distance in voxels."""
     proxy_max_voxels: float = 3.0
     """A fused point farther than this many voxels from every object Gaussian is dropped (silhouette smear)."""
+    silhouette_offset: bool = True
+    """Move P_O along its normals by the offset whose surface silhouettes best match M_O^GT (see
+    proxy.silhouette_offset). Not in the paper: its unbiased depth is exact at capture resolution, but at
+    128 px the centres sit a splat radius inside (duck/table: fused surface 3.7 mm inside the GT)."""
+    silhouette_offset_voxels: float = 4.0
+    """The offset is searched in ±this many TSDF voxels ..."""
+    silhouette_offset_step: float = 0.25
+    """... in steps of this many voxels."""
     mask_threshold: float = 0.5
     """Accumulated object opacity above which a pixel is in the projected mask M_O^proj."""
     tsdf_depth: str = "unbiased"
@@ -142,6 +150,8 @@ class DecoupleConfig:
             raise UserError("decouple config: scene_input_scale must be at least scene_grid_scale")
         if self.tsdf_depth not in ("unbiased", "median"):
             raise UserError(f"decouple config: tsdf_depth must be 'unbiased' or 'median', got '{self.tsdf_depth}'")
+        if not (self.silhouette_offset_voxels >= 0 and self.silhouette_offset_step > 0):
+            raise UserError("decouple config: silhouette_offset_voxels must be >= 0 and silhouette_offset_step > 0")
         for name in ("tsdf_resolution", "color_neighbours", "prune_every", "inpaint_dilation"):
             if getattr(self, name) < 1:
                 raise UserError(f"decouple config: {name} must be at least 1, got {getattr(self, name)}")

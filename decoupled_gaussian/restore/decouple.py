@@ -26,7 +26,8 @@ from .mesh2gaussians import crop_faces, isotropic_remesh, mesh_to_gaussians
 from .object import carve_with_unce, isometric_gaussians
 from .poisson import (ConflictReport, Grid, drop_small_components, indicator_field, interior_points, logistic_width,
                       map_field, marching_cubes, poisson_mesh, resolve_conflicts, sample_field)
-from .proxy import LayoutView, ProxyPoints, centre_points, object_box, proxy_points
+from .proxy import (LayoutView, ProxyPoints, centre_points, object_box, offset_points, proxy_points,
+                    silhouette_offset, tsdf_voxel)
 from .scene_texture import InpaintedViews, fine_tune_patch, inpaint_views, texture_from_nearest
 from .texture import bare
 
@@ -110,8 +111,20 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
         t0 = time.time()
 
     # (1) proxy points P_O (§4.2.2)
+    offset, offset_ious = 0.0, None
     if config.proxy:
         proxy = proxy_points(obj, scene, cameras, config, views)
+        if config.silhouette_offset and any(np.asarray(m).any() for m in object_masks):
+            mesh0 = drop_small_components(poisson_mesh(proxy.points, proxy.normals, config.poisson_depth,
+                                                       config.poisson_threads), config.min_component_fraction)
+            mesh0.compute_vertex_normals()
+            r = config.silhouette_offset_voxels
+            steps = tsdf_voxel(*object_box(obj), config) * np.arange(-r, r + 1e-9, config.silhouette_offset_step)
+            offset, offset_ious = silhouette_offset(np.asarray(mesh0.vertices), np.asarray(mesh0.vertex_normals),
+                                                    np.asarray(mesh0.triangles), cameras, object_masks, steps)
+            proxy = offset_points(proxy, offset)
+            log.info(f"proxy points moved {offset:.4g} along their normals (silhouette IoU "
+                     f"{offset_ious.get(0.0, float('nan')):.4f} -> {offset_ious[offset]:.4f})")
     else:
         proxy = centre_points(obj, gaussian_normals(obj, cameras))
     lap("proxy")
@@ -178,7 +191,8 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     meshes = Meshes((np.asarray(mesh_s.vertices), np.asarray(mesh_s.triangles)),
                     (np.asarray(mesh_o.vertices), np.asarray(mesh_o.triangles)), (pv, pf))
     metrics = {
-        "proxy_points": len(proxy.points), "proxy_fused_points": proxy.fused,
+        "proxy_points": len(proxy.points), "proxy_fused_points": proxy.fused, "proxy_offset": offset,
+        "proxy_offset_silhouette_iou": [[d, iou] for d, iou in offset_ious.items()] if offset_ious else None,
         "scene_poisson_inputs": int(s_sel.sum()), "scene_leftovers_dropped": int(leftovers.sum()),
         "dense_points": len(dense),
         "object_gaussians_initial": len(g_o), "object_gaussians": len(carved.cloud), "pruned": carved.pruned,

@@ -67,13 +67,18 @@ def object_box(obj: GaussianCloud, quantile: float = 0.005) -> tuple[np.ndarray,
     return np.quantile(p, quantile, axis=0), np.quantile(p, 1 - quantile, axis=0)
 
 
+def tsdf_voxel(lo: np.ndarray, hi: np.ndarray, config: DecoupleConfig) -> float:
+    """Voxel length of the TSDF cube around box [lo, hi]."""
+    return float((hi - lo).max()) * (1 + 2 * config.tsdf_box_pad) / config.tsdf_resolution
+
+
 def fuse_tsdf(views: list[LayoutView], cameras: list[Camera], lo: np.ndarray, hi: np.ndarray,
               config: DecoupleConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points, normals and colours of Open3D's uniform TSDF over the cube around box [lo, hi]."""
     import open3d as o3d
 
-    side = float((hi - lo).max()) * (1 + 2 * config.tsdf_box_pad)
-    voxel = side / config.tsdf_resolution
+    voxel = tsdf_voxel(lo, hi, config)
+    side = voxel * config.tsdf_resolution
     origin = (lo + hi) / 2 - side / 2
     volume = o3d.pipelines.integration.UniformTSDFVolume(
         length=side, resolution=config.tsdf_resolution, sdf_trunc=config.tsdf_trunc_voxels * voxel,
@@ -115,13 +120,58 @@ def proxy_points(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera]
                  for c in log.track(cameras, "rendering layout")]
     lo, hi = object_box(obj)
     pts, nrm, col = fuse_tsdf(views, cameras, lo, hi, config)
-    voxel = float((hi - lo).max()) * (1 + 2 * config.tsdf_box_pad) / config.tsdf_resolution
+    voxel = tsdf_voxel(lo, hi, config)
     keep = keep_object_points(pts, obj, scene, config.proxy_max_voxels * voxel)
     if keep.sum() < 10:
         raise UserError(f"only {int(keep.sum())} fused points lie nearest to object Gaussians; the segmentation "
                         "or the projected masks look wrong")
     return ProxyPoints(pts[keep].astype(np.float32), nrm[keep].astype(np.float32), col[keep].astype(np.float32),
                        len(pts))
+
+
+def _mask_rays(cam: Camera, mask: np.ndarray, pad: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+    """World rays ``[R, 6]`` (origin, direction with camera z = 1) through the pixel centres of the mask's
+    bounding box padded by ``pad`` of its size, and the mask there ``[R]``."""
+    v, u = np.nonzero(mask)
+    h, w = mask.shape
+    mu, mv = int(pad * (u.max() - u.min())) + 2, int(pad * (v.max() - v.min())) + 2
+    u0, u1, v0, v1 = max(u.min() - mu, 0), min(u.max() + mu + 1, w), max(v.min() - mv, 0), min(v.max() + mv + 1, h)
+    vv, uu = np.mgrid[v0:v1, u0:u1]
+    pix = np.stack([uu + 0.5, vv + 0.5, np.ones_like(uu)], -1).reshape(-1, 3).astype(np.float64)
+    E = np.asarray(cam.world_to_camera, np.float64)
+    dirs = pix @ np.linalg.inv(np.asarray(cam.K, np.float64)).T @ E[:3, :3]  # Rᵀ K⁻¹ p̃, as row vectors
+    origin = np.broadcast_to(-E[:3, :3].T @ E[:3, 3], dirs.shape)
+    return np.concatenate([origin, dirs], 1).astype(np.float32), mask[v0:v1, u0:u1].reshape(-1)
+
+
+def silhouette_offset(vertices: np.ndarray, normals: np.ndarray, triangles: np.ndarray, cameras: list[Camera],
+                      masks: list[np.ndarray], steps: np.ndarray) -> tuple[float, dict]:
+    """The offset δ along the outward vertex normals (one of ``steps``) whose mesh silhouettes best match
+    the object masks M_O^GT (IoU pooled over the views with a mask), and the IoU of each step.
+
+    Why: Gaussian centres, and so the planes of PGSR's depth, sit inside the surface by about a splat's
+    radius where the capture is coarse, while the splats' extent keeps the silhouettes right (duck/table at
+    128 px: depth 5.4 mm too far on the duck, the fused surface 3.7 mm inside it; 1 px ≈ 4.6 mm there).
+    The masks are the independent evidence of where the surface ends, so the fused surface moves to them.
+    """
+    import open3d as o3d
+
+    rays, inside = zip(*[_mask_rays(c, np.asarray(m, bool)) for c, m in zip(cameras, masks) if np.asarray(m).any()])
+    rays, inside = o3d.core.Tensor(np.concatenate(rays)), np.concatenate(inside)
+    faces = o3d.core.Tensor(np.asarray(triangles, np.uint32))
+    ious = {}
+    for delta in steps:
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor((vertices + delta * normals).astype(np.float32)), faces)
+        hit = np.isfinite(scene.cast_rays(rays)["t_hit"].numpy())
+        ious[float(delta)] = float((hit & inside).sum() / max(int((hit | inside).sum()), 1))
+    return max(ious, key=ious.get), ious
+
+
+def offset_points(proxy: ProxyPoints, delta: float) -> ProxyPoints:
+    """P_O moved by ``delta`` along its outward normals."""
+    return ProxyPoints((proxy.points + delta * proxy.normals).astype(np.float32), proxy.normals, proxy.colors,
+                       proxy.fused)
 
 
 def centre_points(obj: GaussianCloud, normals: torch.Tensor) -> ProxyPoints:

@@ -1,0 +1,67 @@
+"""The silhouette offset of the proxy surface (restore.proxy.silhouette_offset) against analytic spheres."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from synthetic_restore import ring
+
+from decoupled_gaussian.restore.proxy import ProxyPoints, offset_points, silhouette_offset
+
+CENTRE = np.array([0.0, 0.0, 0.25])
+RADIUS = 0.3
+
+
+def sphere_masks(cameras, radius: float) -> list[np.ndarray]:
+    """Exact silhouettes of the ball |x − CENTRE| ≤ radius: the pixel-centre ray passes within radius."""
+    out = []
+    for cam in cameras:
+        E = np.asarray(cam.world_to_camera, np.float64)
+        v, u = np.mgrid[0:cam.height, 0:cam.width]
+        pix = np.stack([u + 0.5, v + 0.5, np.ones_like(u)], -1).astype(np.float64)
+        d = pix @ np.linalg.inv(np.asarray(cam.K, np.float64)).T @ E[:3, :3]
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        o = -E[:3, :3].T @ E[:3, 3]
+        w = CENTRE - o
+        along = d @ w
+        miss = np.linalg.norm(w - along[..., None] * d, axis=-1)
+        out.append((miss < radius) & (along > 0))
+    return out
+
+
+def sphere_mesh(radius: float):
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh.create_sphere(radius, resolution=60)
+    mesh.translate(CENTRE)
+    mesh.compute_vertex_normals()
+    return np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals), np.asarray(mesh.triangles)
+
+
+@pytest.mark.parametrize("inset", [0.0, 0.012, -0.008])
+def test_offset_moves_a_shrunk_or_grown_sphere_onto_its_silhouettes(inset):
+    """A sphere fused ``inset`` inside the true one (a pixel here is ≈ 0.017 at the ball) comes back to
+    the true radius within one search step, and a correct one stays."""
+    cameras = ring(12, 64)
+    cameras += ring(6, 64, height=-0.4)  # some from below, so every side of the ball bounds a silhouette
+    masks = sphere_masks(cameras, RADIUS)
+    v, n, f = sphere_mesh(RADIUS - inset)
+    step = 0.002
+    steps = step * np.arange(-10, 11)
+    delta, ious = silhouette_offset(v, n, f, cameras, masks, steps)
+    assert abs(delta - inset) <= step + 1e-9
+    assert ious[delta] > 0.97 and ious[delta] >= max(ious.values())
+    if inset:
+        assert ious[delta] > ious[0.0]
+
+
+def test_offset_points_moves_along_normals():
+    g = np.random.default_rng(0)
+    normals = g.normal(size=(20, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    points = CENTRE + (RADIUS - 0.01) * normals
+    moved = offset_points(ProxyPoints(points.astype(np.float32), normals.astype(np.float32),
+                                      np.zeros((20, 3), np.float32), 20), 0.01)
+    np.testing.assert_allclose(np.linalg.norm(moved.points - CENTRE, axis=1), RADIUS, atol=1e-6)
+    assert math.isclose(float(np.abs(moved.normals - normals).max()), 0.0, abs_tol=1e-7) and moved.fused == 20
