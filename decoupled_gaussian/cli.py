@@ -89,6 +89,9 @@ def _add_demo(sub) -> None:
                    help="a pixel that is not the object (repeatable)")
     r.add_argument("--config", type=Path, help="simulation config JSON (default: a kick off the support)")
     r.add_argument("--up", metavar="X,Y,Z", help="world up; needed when the support is not the floor (a wall)")
+    r.add_argument("--settings", type=Path, metavar="FILE",
+                   help="stage sizes JSON over the demo's defaults, e.g. {\"prepare_iterations\": 3000, "
+                   "\"object_iterations\": 1000} (keys: the 'size' block of OUT/report.json)")
     r.add_argument("--downscale", type=int, default=1, help="dataset downscale factor N (reads images_N/)")
     r.add_argument("--force", action="store_true", help="redo finished stages")
     r.add_argument("--seed", type=int, default=0, help="random seed")
@@ -104,7 +107,7 @@ def _run_demo(args) -> int:
 
 
 def _run_capture(args) -> int:
-    from .demo import format_summary, run_capture
+    from .demo import DemoSize, format_summary, load_run_size, run_capture
     from .segment.select import parse_click
     from .segment.stage import workspace_cameras
     from .segment.support import parse_up
@@ -115,12 +118,14 @@ def _run_capture(args) -> int:
         load_config(args.config)  # validate before hours of training
         sim = json.loads(args.config.read_text())
     up = parse_up(args.up) if args.up else None
+    size = load_run_size(args.settings) if args.settings is not None else DemoSize()
+
     def clicks(ws):
         cams = workspace_cameras(ws)
         return ([parse_click(c, cams) for c in args.click],
                 [parse_click(c, cams, "--click-negative") for c in args.click_negative])
 
-    summary = run_capture(args.dataset, args.out, clicks, up, sim, args.downscale, force=args.force, seed=args.seed)
+    summary = run_capture(args.dataset, args.out, clicks, up, sim, args.downscale, size, args.force, args.seed)
     print(format_summary(summary))
     return 0
 

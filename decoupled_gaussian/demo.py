@@ -58,6 +58,23 @@ class DemoSize:
                    n_grid=24, frames=6, video_size=48)
 
 
+SCENE_ONLY = ("resolution", "views", "novel_views")
+"""DemoSize fields that only shape the generated demo scene; a capture has its own images."""
+
+
+def load_run_size(path: str | Path) -> DemoSize:
+    """``dgs run --settings FILE``: the stage sizes (iterations, grids, video) over the demo's defaults."""
+    from .configs import load_config_file
+
+    size = load_config_file(path, DemoSize, "run settings")
+    given = json.loads(Path(path).read_text())
+    scene_only = sorted(k for k in SCENE_ONLY if k in given)
+    if scene_only:
+        raise UserError(f"{path}: run settings: {', '.join(scene_only)} only shape the generated demo scene; "
+                        f"a capture keeps its own images (use --downscale)")
+    return size
+
+
 @dataclass
 class StageTimer:
     """Runs named steps, skips finished ones, and records wall times for the summary."""

@@ -1,11 +1,13 @@
 """`dgs demo` end to end at a tiny size: every stage runs and every output exists."""
 import json
 import math
+import shutil
+from dataclasses import asdict
 
 import imageio.v2 as imageio
 
 from decoupled_gaussian.cli import main
-from decoupled_gaussian.demo import DemoSize
+from decoupled_gaussian.demo import SCENE_ONLY, DemoSize
 
 
 def test_tiny_demo_writes_every_output_and_reuses_stages(tmp_path, capsys):
@@ -32,3 +34,34 @@ def test_tiny_demo_writes_every_output_and_reuses_stages(tmp_path, capsys):
     assert main(["--quiet", "demo", str(out), "--tiny"]) == 0
     report = json.loads((out / "report.json").read_text())
     assert all(t == 0.0 for t in report["stage_s"].values())
+
+    # `dgs run` on the same scene as a capture: the user's click, tiny stage sizes from --settings,
+    # prepare reused from the demo's workspace (its outputs copied in), every later stage redone
+    run = tmp_path / "run"
+    shutil.copytree(ws / "gaussians", run / "workspace" / "gaussians")
+    for part in ("workspace.json", "report.json"):
+        shutil.copyfile(ws / part, run / "workspace" / part)
+    seg = [e for e in json.loads((ws / "report.json").read_text())["stages"] if e["stage"] == "segment"][-1]
+    view, x, y = seg["metrics"]["clicks"][0]
+    settings = tmp_path / "tiny.json"
+    tiny = {k: v for k, v in asdict(DemoSize.tiny()).items() if k not in SCENE_ONLY}
+    settings.write_text(json.dumps(tiny))
+    assert main(["--quiet", "run", str(out / "scene"), str(run), "--click", f"{view}:{x},{y}",
+                 "--settings", str(settings)]) == 0
+    report = json.loads((run / "report.json").read_text())
+    assert report["stage_s"]["prepare"] == 0.0 and report["stage_s"]["simulate"] > 0
+    assert {k: report["size"][k] for k in tiny} == tiny
+    frames = [f for f in imageio.get_reader(str(run / "demo.mp4"))]
+    assert len(frames) == DemoSize.tiny().frames + 1
+
+
+def test_run_settings_errors_name_the_file_and_key(tmp_path, capsys):
+    bad = tmp_path / "s.json"
+    for text, expected in (('{"object_iteration": 5}', "object_iteration"), ('{"resolution": 32}', "resolution"),
+                           ("{", "cannot read")):
+        bad.write_text(text)
+        assert main(["--quiet", "run", str(tmp_path / "nowhere"), str(tmp_path / "o"), "--click", "0:1,1",
+                     "--settings", str(bad)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert expected in err and "s.json" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()  # nothing was started
