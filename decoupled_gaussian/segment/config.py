@@ -49,6 +49,24 @@ class SegmentConfig:
     """A Gaussian counts as seen in a view when its camera depth is within this fraction behind the rendered depth."""
     click_radius: int = 2
     """Pixels around a click marked as certain foreground (or background for negative clicks)."""
+    plane_prior: bool = True
+    """Click masks use the dominant plane the object sticks out of (table, wall) as a GrabCut prior: colour
+    alone cannot tell a fox from a wallpaper of the same hues, its height above the wall can. False turns it off."""
+    plane_tolerance: float = 0.15
+    """Pixels and Gaussians less than this fraction of the click's height above the plane count as on the plane
+    (floored at the RANSAC distance); the object's own contact rim lies within it, and GrabCut keeps that rim."""
+    plane_certain_height: float = 0.2
+    """Probable-object pixels higher than this fraction of the click's height, reached from the object without
+    crossing a depth edge, are certain foreground: geometry, not colour, decides them."""
+    plane_margin: float = 0.02
+    """On-plane pixels within this fraction of the image's shorter side (at least 1 px) of the probable object
+    stay uncertain for GrabCut (the object's contact rim); farther ones are certain background."""
+    plane_grow_scale: float = 1.25
+    """In the other views, off-plane regions next to the lifted mask grow into it within this times the lifted
+    Gaussians' radius of their centre (parts the clicked view never saw); other things off the plane lie farther."""
+    plane_search_scale: float = 3.0
+    """The prior's plane is fitted to the clicked view's surface points within this times the rough object
+    radius of the click (the first GrabCut's), so a nearby table wins over a distant floor."""
     test_every: int = 8
     """Views with index % test_every == 0 are held out from feature training (as in prepare)."""
     seed: int = 0
@@ -67,5 +85,9 @@ class SegmentConfig:
         for name in ("feature_dim", "smooth_k", "outlier_k", "ransac_iterations"):
             if getattr(self, name) < 1:
                 raise UserError(f"segment config: {name} must be at least 1, got {getattr(self, name)}")
+        if not 0.0 < self.plane_tolerance < self.plane_certain_height or not 0 <= self.plane_margin < 0.5 \
+                or min(self.plane_search_scale, self.plane_grow_scale) <= 0:
+            raise UserError("segment config: need 0 < plane_tolerance < plane_certain_height, 0 ≤ plane_margin < 0.5 "
+                            "and plane_search_scale, plane_grow_scale > 0")
         if self.feature_iterations < 0 or self.grabcut_rounds < 1:
             raise UserError("segment config: feature_iterations must be ≥ 0 and grabcut_rounds ≥ 1")

@@ -145,16 +145,16 @@ def click_seed(shape: tuple[int, int], edges: np.ndarray, clicks: list[Click], n
     """GrabCut trimap of the clicked view: the region reached from the clicks without crossing a
     discontinuity is probable foreground (a window round the clicks if that region floods the image, or is
     smaller than a quarter of the window, as noisy depth makes it),
-    the clicks are certain foreground, negative clicks and the image border certain background."""
+    the clicks are certain foreground, negative clicks' regions and the image border certain background."""
     import cv2
 
     gc = np.full(shape, cv2.GC_PR_BGD, np.uint8)
     free = (~edges).astype(np.uint8)
+    _, labels = cv2.connectedComponents(free, connectivity=4)
     region = np.zeros(shape, bool)
     for c in clicks:
         x, y = c.pixel()
         if free[y, x]:
-            _, labels = cv2.connectedComponents(free, connectivity=4)
             region |= labels == labels[y, x]
     window = max(4, int(0.1 * min(shape)))
     if not np.pi * window ** 2 / 4 <= region.sum() <= max_fraction * region.size:  # flooded, or cut off by noise
@@ -162,9 +162,25 @@ def click_seed(shape: tuple[int, int], edges: np.ndarray, clicks: list[Click], n
         for c in clicks:
             region |= _disc(shape, c.x, c.y, window)
     gc[region] = cv2.GC_PR_FGD
+    gc[negative_regions(labels, clicks, negatives, max_fraction)] = cv2.GC_BGD
     gc[[0, -1], :] = cv2.GC_BGD
     gc[:, [0, -1]] = cv2.GC_BGD
     return mark_clicks(gc, clicks, negatives, radius)
+
+
+def negative_regions(labels: np.ndarray, clicks: list[Click], negatives: list[Click],
+                     max_fraction: float = 0.25) -> np.ndarray:
+    """``[H, W]`` bool: the discontinuity-bounded regions (``labels``, 0 = edge) under the negative clicks that
+    hold no positive click and are not most of the image. A negative click means "that thing", not "that pixel"."""
+    keep = {int(labels[c.pixel()[1], c.pixel()[0]]) for c in clicks}
+    out = np.zeros(labels.shape, bool)
+    for c in negatives:
+        x, y = c.pixel()
+        lab = int(labels[y, x])
+        region = labels == lab
+        if lab > 0 and lab not in keep and region.sum() <= max_fraction * region.size:
+            out |= region
+    return out
 
 
 def mark_clicks(seed: np.ndarray, clicks: list[Click], negatives: list[Click], radius: int) -> np.ndarray:
@@ -250,6 +266,7 @@ class _ViewRender:
     depth: np.ndarray  # [H, W] expected depth (0 where uncovered)
     normal: np.ndarray  # [H, W, 3]
     alpha: np.ndarray  # [H, W]
+    median_depth: np.ndarray  # [H, W] the median Gaussian's depth (0 where T stays ≥ 0.5): faint floaters don't move it
 
 
 def render_labels(cloud: GaussianCloud, labels: torch.Tensor, cam: Camera) -> _ViewRender:
@@ -260,7 +277,115 @@ def render_labels(cloud: GaussianCloud, labels: torch.Tensor, cam: Camera) -> _V
     alpha = out.alpha[..., 0].cpu().numpy()
     depth = (out.meta["depth"][..., 0] / out.alpha[..., 0].clamp_min(1e-6)).cpu().numpy()
     return _ViewRender(out.image[..., 0].cpu().numpy() >= 0.5, np.where(alpha > 0.5, depth, 0.0),
-                       out.normal.cpu().numpy(), alpha)
+                       out.normal.cpu().numpy(), alpha, out.median_depth[..., 0].cpu().numpy())
+
+
+def backproject(depth: np.ndarray, cam: Camera) -> np.ndarray:
+    """World points ``[H, W, 3]`` of a camera-z ``depth [H, W]`` map, at pixel centres."""
+    v, u = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
+    rays = np.stack([(u + 0.5 - cam.cx) / cam.fx, (v + 0.5 - cam.cy) / cam.fy, np.ones(depth.shape)], -1)
+    c2w = cam.camera_to_world
+    return (rays * depth[..., None]) @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+@dataclass
+class PlanePrior:
+    """The dominant plane the clicked object sticks out of (the duck's table, the fox's wall).
+
+    GrabCut separates by colour, and a fox is the colour of its wallpaper:
+    a mask that leaks onto the wall is lifted onto wall Gaussians, rendered
+    into the other views and grows there. Height above the plane does not
+    share that ambiguity, so pixels and Gaussians on (or behind) the plane
+    are background whatever their colour. ``tolerance`` is a fraction of the
+    click's height, so the object's contact rim is uncertain rather than lost.
+    """
+
+    normal: np.ndarray  # [3] unit, towards the clicked camera
+    offset: float
+    tolerance: float  # world units
+    click_height: float
+    inliers: int  # RANSAC inliers among the candidates
+    candidates: int
+
+    def height(self, points: np.ndarray) -> np.ndarray:
+        """Signed height ``[...]`` of ``points [..., 3]`` above the plane (positive on the cameras' side)."""
+        return points @ self.normal + self.offset
+
+    def pixel_heights(self, render: _ViewRender, cam: Camera) -> np.ndarray:
+        """``[H, W]`` height of each pixel's surface (its median Gaussian's depth) above the plane; -inf where none."""
+        return np.where(render.median_depth > 0, self.height(backproject(render.median_depth, cam)), -np.inf)
+
+    def to_json(self) -> dict:
+        return {"normal": self.normal.tolist(), "offset": self.offset, "tolerance": self.tolerance,
+                "click_height": self.click_height, "inliers": self.inliers, "candidates": self.candidates}
+
+
+def fit_plane_prior(render: _ViewRender, cam: Camera, clicks: list[Click], rough: np.ndarray,
+                    config: SegmentConfig, extent: float) -> PlanePrior | None:
+    """RANSAC plane of the clicked view's surface outside the rough object mask ``rough`` and within
+    ``plane_search_scale`` × its radius of the click; ``None`` (with a warning) when the click lies on it."""
+    from .support import ransac_plane
+
+    pts, covered = backproject(render.median_depth, cam), render.median_depth > 0
+    near_click = np.zeros(covered.shape, bool)
+    for c in clicks:
+        near_click |= _disc(covered.shape, c.x, c.y, max(config.click_radius, 1))
+    if not (near_click & covered).any():
+        return None
+    anchor = np.median(pts[near_click & covered], axis=0)
+    obj = rough & covered
+    radius = float(np.percentile(np.linalg.norm(pts[obj] - anchor, axis=-1), 95)) if obj.any() else np.inf
+    cand = covered & ~rough & (np.linalg.norm(pts - anchor, axis=-1) <= config.plane_search_scale * radius)
+    if cand.sum() < 100:
+        cand = covered & ~rough
+    threshold = config.ransac_distance * extent
+    if cand.sum() < 100:
+        log.warn("plane prior: too little surface outside the click's rough mask to fit a plane; prior off")
+        return None
+    normal, offset, inl = ransac_plane(pts[cand], cam.center, threshold, config.ransac_iterations, config.seed)
+    height = float(np.median(pts[near_click & covered] @ normal + offset))
+    if height <= 2 * threshold:
+        log.warn(f"plane prior: the click lies on the dominant plane (height {height:.3g}); prior off")
+        return None
+    return PlanePrior(normal, offset, max(config.plane_tolerance * height, threshold), height, len(inl),
+                      int(cand.sum()))
+
+
+def plane_trimap(seed: np.ndarray, heights: np.ndarray, edges: np.ndarray, plane: PlanePrior,
+                 config: SegmentConfig, rendered: np.ndarray | None = None,
+                 reach: np.ndarray | None = None) -> np.ndarray:
+    """The trimap with the plane's verdicts: on-plane pixels certain background beyond ``plane_margin`` of
+    the probable object (its contact rim stays for GrabCut), and probable-object pixels that stand well off the
+    plane (``plane_certain_height``), reached without crossing a depth edge, certain foreground.
+
+    With ``rendered`` (a mask lifted from other views) and ``reach`` (pixels whose surface lies within the
+    lifted object's ball), the off-plane regions next to the mask join the probable object first, inside
+    ``reach``: parts the clicked view never saw (the fox's chest, a ball's far side) stick out of the plane
+    too, where colour alone would give them to the wallpaper.
+    """
+    import cv2
+
+    on_plane = heights <= plane.tolerance
+    free = ~on_plane & ~edges
+    out = seed.copy()
+    if rendered is not None:
+        grow = free & reach
+        _, labels = cv2.connectedComponents(grow.astype(np.uint8), connectivity=4)
+        touched = np.unique(labels[(cv2.dilate(rendered.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0) & grow])
+        out[np.isin(labels, touched[touched > 0]) & (out == cv2.GC_PR_BGD)] = cv2.GC_PR_FGD
+    fg = (out == cv2.GC_FGD) | (out == cv2.GC_PR_FGD)
+    out[fg & free & (heights >= config.plane_certain_height * plane.click_height)] = cv2.GC_FGD
+    margin = max(1, int(round(config.plane_margin * min(seed.shape))))
+    near = cv2.dilate(fg.astype(np.uint8), np.ones((2 * margin + 1,) * 2, np.uint8)) > 0
+    out[on_plane & ~near] = cv2.GC_BGD
+    out[on_plane & near & (out == cv2.GC_PR_FGD)] = cv2.GC_PR_BGD
+    return out
+
+
+def object_ball(points: np.ndarray, scale: float) -> tuple[np.ndarray, float]:
+    """Centre (median) and radius (``scale`` × the 95th-percentile distance) of ``points [M, 3]``."""
+    centre = np.median(points, axis=0)
+    return centre, scale * float(np.percentile(np.linalg.norm(points - centre, axis=1), 95))
 
 
 @dataclass
@@ -271,32 +396,71 @@ class ClickGrabCut:
     negatives: list[Click] = field(default_factory=list)
     out_dir: Path | None = None
     name: str = "click-grabcut"
+    plane: PlanePrior | None = None  # the plane prior of the last run (None when off or not found)
 
     def label_maps(self, inputs: SegmentInputs) -> list[np.ndarray]:
+        import cv2
+
+        from ..prepare.train import scene_extent
+
         cfg, cams, cloud = inputs.config, inputs.cameras, inputs.cloud
+        images = [img.cpu().numpy() for img in inputs.images]
         views = sorted({c.view for c in self.clicks})
-        zeros = torch.zeros(len(cloud))
-        renders = {i: render_labels(cloud, zeros, cams[i]) for i in views}
-        masks = {}
+        pos = {i: [c for c in self.clicks if c.view == i] for i in range(len(cams))}
+        neg = {i: [c for c in self.negatives if c.view == i] for i in range(len(cams))}
+        renders = {i: render_labels(cloud, torch.zeros(len(cloud)), cams[i]) for i in views}
+        edges = {i: discontinuities(r.depth, r.normal, r.alpha) for i, r in renders.items()}
+        masks = {i: grabcut(images[i], click_seed(edges[i].shape, edges[i], pos[i], neg[i], cfg.click_radius),
+                            cfg.grabcut_iterations, cfg.seed) for i in views}
+        self.plane = None
+        if cfg.plane_prior:
+            self.plane = fit_plane_prior(renders[views[0]], cams[views[0]], pos[views[0]], masks[views[0]], cfg,
+                                         scene_extent(cams))
+        negatives = {}
         for i in views:
-            r = renders[i]
-            edges = discontinuities(r.depth, r.normal, r.alpha)
-            seed = click_seed(r.alpha.shape, edges, [c for c in self.clicks if c.view == i],
-                              [c for c in self.negatives if c.view == i], cfg.click_radius)
-            masks[i] = grabcut(inputs.images[i].cpu().numpy(), seed, cfg.grabcut_iterations, cfg.seed)
+            blocked, fraction = edges[i], 0.25
+            if self.plane is not None:  # the plane bounds the click's region: it may be large, it cannot flood
+                heights = self.plane.pixel_heights(renders[i], cams[i])
+                blocked, fraction = edges[i] | (heights <= self.plane.tolerance), 0.5
+                seed = click_seed(blocked.shape, blocked, pos[i], neg[i], cfg.click_radius, fraction)
+                seed = plane_trimap(seed, heights, edges[i], self.plane, cfg)
+                masks[i] = grabcut(images[i], mark_clicks(seed, pos[i], neg[i], cfg.click_radius),
+                                   cfg.grabcut_iterations, cfg.seed)
+            _, labels = cv2.connectedComponents((~blocked).astype(np.uint8), connectivity=4)
+            negatives[i] = negative_regions(labels, pos[i], neg[i], fraction)
+            for c in neg[i]:
+                negatives[i] |= _disc(labels.shape, c.x, c.y, cfg.click_radius)
         depths = {i: renders[i].depth for i in views}
+        means = cloud.means.detach().cpu().numpy().astype(np.float64)
+        vetoed = lift_masks(cloud, cams, negatives, depths, cfg.lift_depth_tolerance).numpy() > 0
+        if self.plane is not None:
+            vetoed |= self.plane.height(means) <= self.plane.tolerance  # on the plane: never the object
         for _ in log.track(range(cfg.grabcut_rounds), "click masks"):
             votes = lift_masks(cloud, cams, masks, depths, cfg.lift_depth_tolerance)
+            chosen = (votes.numpy() >= 0.5) & ~vetoed
+            lifted = torch.as_tensor(chosen, dtype=torch.float32)
+            if self.plane is not None and chosen.any():
+                centre, radius = object_ball(means[chosen], cfg.plane_grow_scale)
             masks, depths = {}, {}
             for i, cam in enumerate(cams):
-                r = render_labels(cloud, (votes >= 0.5).float(), cam)
+                r = render_labels(cloud, lifted, cam)
                 depths[i] = r.depth
-                seed = mark_clicks(mask_seed(r.mask), [c for c in self.clicks if c.view == i],
-                                   [c for c in self.negatives if c.view == i], cfg.click_radius)
-                masks[i] = grabcut(inputs.images[i].cpu().numpy(), seed, cfg.grabcut_iterations, cfg.seed)
+                seed = mask_seed(r.mask)
+                if self.plane is not None and chosen.any():
+                    reach = np.linalg.norm(backproject(r.median_depth, cam) - centre, axis=-1) <= radius
+                    seed = plane_trimap(seed, self.plane.pixel_heights(r, cam), discontinuities(r.depth, r.normal, r.alpha),
+                                        self.plane, cfg, r.mask, reach)
+                if i in negatives:
+                    seed[negatives[i]] = cv2.GC_BGD
+                masks[i] = grabcut(images[i], mark_clicks(seed, pos[i], neg[i], cfg.click_radius),
+                                   cfg.grabcut_iterations, cfg.seed)
         maps = [masks[i].astype(np.int64) for i in range(len(cams))]
         if self.out_dir is not None:
             write_masks(self.out_dir, cams, [m > 0 for m in maps])
+            if self.plane is not None:
+                from ..workspace import write_json
+
+                write_json(self.out_dir / "plane_prior.json", self.plane.to_json())
         return maps
 
 

@@ -49,6 +49,22 @@ def parse_up(text: str) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+def ransac_plane(points: np.ndarray, camera_centres: np.ndarray, threshold: float, iterations: int,
+                 seed: int) -> tuple[np.ndarray, float, np.ndarray]:
+    """Open3D RANSAC plane of ``points [M, 3]``: unit normal (cameras on its positive side), offset, inlier indices."""
+    import open3d as o3d
+
+    o3d.utility.random.seed(seed)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    model, inl = pcd.segment_plane(distance_threshold=threshold, ransac_n=3, num_iterations=iterations)
+    normal, offset = np.asarray(model[:3], dtype=np.float64), float(model[3])
+    norm = np.linalg.norm(normal)
+    normal, offset = normal / norm, offset / norm
+    if np.median(np.atleast_2d(camera_centres) @ normal + offset) < 0:
+        normal, offset = -normal, -offset
+    return normal, offset, np.asarray(inl, dtype=np.int64)
+
+
 def fit_support_plane(scene_points: np.ndarray, object_points: np.ndarray, camera_centres: np.ndarray,
                       extent: float, config: SegmentConfig, up: np.ndarray | None = None) -> SupportPlane:
     """RANSAC plane of ``scene_points [M, 3]`` around ``object_points [K, 3]``; ``extent`` sets the scale.
@@ -56,8 +72,6 @@ def fit_support_plane(scene_points: np.ndarray, object_points: np.ndarray, camer
     The object's radius is the 95th percentile of its centres' distances from
     their median, so a few stray Gaussians do not inflate the search region.
     """
-    import open3d as o3d
-
     if len(object_points) == 0:
         raise UserError("the selection is empty: no object to find a support for")
     centre = np.median(object_points, axis=0)
@@ -66,18 +80,12 @@ def fit_support_plane(scene_points: np.ndarray, object_points: np.ndarray, camer
     if len(near) < 10:
         raise UserError(f"only {len(near)} scene Gaussians within {config.footprint_scale}x the object's radius: "
                         "no support surface to fit (raise footprint_scale)")
-    o3d.utility.random.seed(config.seed)
     threshold = config.ransac_distance * extent
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene_points[near].astype(np.float64)))
-    model, inl = pcd.segment_plane(distance_threshold=threshold, ransac_n=3, num_iterations=config.ransac_iterations)
-    normal, offset = np.asarray(model[:3], dtype=np.float64), float(model[3])
-    norm = np.linalg.norm(normal)
-    normal, offset = normal / norm, offset / norm
-    if np.median(camera_centres @ normal + offset) < 0:
-        normal, offset = -normal, -offset
+    normal, offset, inl = ransac_plane(scene_points[near], camera_centres, threshold, config.ransac_iterations,
+                                       config.seed)
     gap, size = float(np.min(np.abs(object_points @ normal + offset))), 2 * max(radius, 1e-9)
     if gap > config.max_contact_gap * size:
         raise UserError(f"the object does not touch the plane found under it (closest Gaussian {gap:.3g} away, "
                         f"{gap / size:.0%} of its size): check the selection, or raise max_contact_gap")
     gravity, source = (-normal, "plane") if up is None else (-np.asarray(up, dtype=np.float64), "--up")
-    return SupportPlane(normal, offset, gravity, source, near[np.asarray(inl, dtype=np.int64)], len(near), threshold)
+    return SupportPlane(normal, offset, gravity, source, near[inl], len(near), threshold)

@@ -1,0 +1,178 @@
+"""The click masks' plane prior (segment/masks.py) on a sphere resting on a plane of the *same colour*.
+
+Colour alone cannot separate the two, as the fox cannot be told from its
+wallpaper by colour; height above the plane can. Truth is analytic: a pixel
+shows the sphere when its ray passes within the radius of the centre.
+"""
+import math
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from decoupled_gaussian.errors import UserError
+from decoupled_gaussian.gaussians import GaussianCloud
+from decoupled_gaussian.render.helpers import camera_tensors
+from decoupled_gaussian.render.rasterize import rasterize
+from decoupled_gaussian.segment.config import SegmentConfig
+from decoupled_gaussian.segment.masks import (ClickGrabCut, PlanePrior, SegmentInputs, backproject, fit_plane_prior,
+                                              negative_regions, plane_trimap, render_labels)
+from decoupled_gaussian.segment.select import Click
+from decoupled_gaussian.segment.support import ransac_plane
+from decoupled_gaussian.sh import rgb_to_sh0
+
+from synthetic import checker_plane_gaussians, ring_cameras
+from synthetic_objects import SPHERE_CENTRE, SPHERE_RADIUS, click_on_object, sphere_gaussians
+
+COLOUR = np.array([0.75, 0.55, 0.35])
+N_SPHERE = 1500
+
+
+@pytest.fixture(scope="module")
+def same_colour_scene():
+    """Sphere on a plane, every Gaussian the same colour up to shared noise; images rendered from them
+    (the sphere's Gaussians come last)."""
+    pm, pq, ps, po, _ = checker_plane_gaussians(cells=40)
+    sm, sq, ss = sphere_gaussians(N_SPHERE)
+    means, quats, scales = torch.cat([pm, sm]), torch.cat([pq, sq]), torch.cat([ps, ss])
+    opac = torch.cat([po, torch.full((len(sm),), 0.95)])
+    rng = np.random.default_rng(0)
+    rgb = torch.tensor(COLOUR + rng.normal(0, 0.04, (len(means), 3)), dtype=torch.float32).clamp(0, 1)
+    cams = ring_cameras(6, 96, radius=2.0, height=1.4, fov_deg=50.0)
+    images = []
+    for cam in cams:
+        viewmat, K, w, h = camera_tensors(cam)
+        with torch.no_grad():
+            img, _, _ = rasterize(means, quats, scales, opac, rgb, viewmat, K, w, h)
+        images.append(img.clamp(0, 1))
+    cloud = GaussianCloud(means, quats, torch.log(scales), torch.logit(opac), rgb_to_sh0(rgb)[:, None, :])
+    return cloud, cams, images
+
+
+def sphere_silhouette(cam) -> np.ndarray:
+    """``[H, W]`` bool: pixels whose ray passes within the sphere's radius of its centre (analytic)."""
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width]
+    rays = np.stack([(u + 0.5 - cam.cx) / cam.fx, (v + 0.5 - cam.cy) / cam.fy, np.ones(u.shape)], -1)
+    rays = rays @ cam.camera_to_world[:3, :3].T
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    to_centre = SPHERE_CENTRE - cam.center
+    along = rays @ to_centre
+    return np.linalg.norm(to_centre) ** 2 - along ** 2 <= SPHERE_RADIUS ** 2
+
+
+def sphere_coverage(cloud, cam) -> np.ndarray:
+    """``[H, W]`` bool: where the sphere's own Gaussians alone reach opacity 0.5, the object as the images show it.
+
+    At 96 px the splats blur the silhouette by about a pixel, so this is what a mask can match; the
+    analytic silhouette checks it.
+    """
+    obj = cloud.subset(torch.arange(len(cloud)) >= len(cloud) - N_SPHERE)
+    viewmat, K, w, h = camera_tensors(cam)
+    with torch.no_grad():
+        _, alpha, _ = rasterize(obj.means, obj.quats, obj.scales, obj.opacities, torch.ones(len(obj), 1), viewmat, K, w, h)
+    truth = alpha[..., 0].numpy() >= 0.5
+    sil = sphere_silhouette(cam)
+    assert (truth & sil).sum() == sil.sum() and truth.sum() < 1.5 * sil.sum()  # the analytic disc, a pixel wider
+    return truth
+
+
+def _ious(maps, cloud, cams):
+    out = []
+    for m, cam in zip(maps, cams):
+        truth = sphere_coverage(cloud, cam)
+        out.append((truth & (m > 0)).sum() / max((truth | (m > 0)).sum(), 1))
+    return np.array(out)
+
+
+def test_plane_prior_recovers_a_sphere_the_colour_of_its_plane(same_colour_scene):
+    cloud, cams, images = same_colour_scene
+    click = Click(0, *click_on_object(cams[0]))
+    on = ClickGrabCut([click])
+    with_prior = _ious(on.label_maps(SegmentInputs(cloud, cams, images, SegmentConfig())), cloud, cams)
+    without = _ious(ClickGrabCut([click]).label_maps(SegmentInputs(cloud, cams, images,
+                                                                    SegmentConfig(plane_prior=False))), cloud, cams)
+    # A one-pixel rim is a fifth of a 22-px disc: 0.8 is a mask that matches up to about that rim.
+    assert with_prior.min() > 0.75 and with_prior.mean() > 0.8, with_prior
+    assert without.mean() < 0.3, without  # colour alone loses the sphere in the plane
+    assert on.plane is not None and abs(on.plane.normal[2]) > math.cos(math.radians(2.0))
+    assert abs(on.plane.offset) < 0.01
+
+
+def test_fitted_plane_and_click_height_match_the_scene(same_colour_scene):
+    cloud, cams, _ = same_colour_scene
+    cam = cams[3]
+    r = render_labels(cloud, torch.zeros(len(cloud)), cam)
+    click = Click(3, *click_on_object(cam))
+    rough = sphere_silhouette(cam)  # the colour-only mask would be wider; any rough object mask will do
+    cfg = SegmentConfig()
+    plane = fit_plane_prior(r, cam, [click], rough, cfg, extent=2.2)
+    assert plane.normal[2] > math.cos(math.radians(2.0))  # z up: the cameras are above the plane
+    # The click sees the sphere's front surface: height between the centre's and the top's (0.22 .. 0.44).
+    surface = backproject(r.median_depth, cam)[int(click.y), int(click.x)]
+    assert abs(plane.click_height - surface[2]) < 0.02 and 0.1 < plane.click_height < 2 * SPHERE_RADIUS
+    assert plane.tolerance == pytest.approx(cfg.plane_tolerance * plane.click_height)
+
+
+def test_a_click_on_the_plane_itself_turns_the_prior_off(same_colour_scene):
+    cloud, cams, _ = same_colour_scene
+    cam = cams[0]
+    r = render_labels(cloud, torch.zeros(len(cloud)), cam)
+    rough = np.zeros((cam.height, cam.width), bool)
+    rough[:4, :4] = True
+    assert fit_plane_prior(r, cam, [Click(0, 4.5, 60.5)], rough, SegmentConfig(), extent=2.2) is None
+
+
+def test_plane_trimap_verdicts():
+    h, w = 40, 40
+    plane = PlanePrior(np.array([0.0, 0.0, 1.0]), 0.0, tolerance=0.1, click_height=1.0, inliers=0, candidates=0)
+    heights = np.zeros((h, w))
+    heights[10:20, 10:20] = 1.0  # the object, well off the plane
+    heights[20:22, 10:20] = 0.05  # its contact rim, on the plane
+    edges = np.zeros((h, w), bool)
+    seed = np.full((h, w), cv2.GC_PR_BGD, np.uint8)
+    seed[10:20, 10:20] = cv2.GC_PR_FGD
+    cfg = SegmentConfig(plane_margin=3 / 40)
+    out = plane_trimap(seed, heights, edges, plane, cfg)
+    assert (out[10:20, 10:20] == cv2.GC_FGD).all()  # geometry decides: high and reached without an edge
+    assert (out[20:22, 10:20] == cv2.GC_PR_BGD).all()  # the rim within the margin is left to GrabCut
+    assert out[35, 35] == cv2.GC_BGD and out[5, 15] == cv2.GC_BGD and out[8, 15] == cv2.GC_PR_BGD  # 3-px margin
+    edges[15, :] = True  # a depth edge across the object: beyond it nothing is reached, nothing is certain
+    seed[16:20, 10:20] = cv2.GC_PR_BGD
+    out = plane_trimap(seed, heights, edges, plane, cfg)
+    assert (out[10:15, 10:20] == cv2.GC_FGD).all() and (out[16:20, 10:20] == cv2.GC_PR_BGD).all()
+    edges[15, :] = False
+    seed[16:20, 10:20] = cv2.GC_PR_FGD
+    # A rendered mask that covers part of the object grows over the rest of its off-plane region.
+    rendered = np.zeros((h, w), bool)
+    rendered[10:14, 10:20] = True
+    seed2 = np.full((h, w), cv2.GC_PR_BGD, np.uint8)
+    seed2[rendered] = cv2.GC_PR_FGD
+    reach = np.ones((h, w), bool)
+    reach[18:] = False  # the lifted object's ball ends there
+    out = plane_trimap(seed2, heights, edges, plane, cfg, rendered, reach)
+    assert (out[10:18, 10:20] == cv2.GC_FGD).all() and (out[18:20, 10:20] == cv2.GC_PR_BGD).all()
+
+
+def test_negative_click_marks_its_whole_region_but_never_the_clicked_one():
+    labels = np.zeros((30, 30), np.int32)
+    labels[2:10, 2:10] = 1  # the clicked object
+    labels[15:25, 15:25] = 2  # a second thing the user rejects
+    labels[12:14, :] = 0  # an edge
+    region = negative_regions(labels, [Click(0, 5.5, 5.5)], [Click(0, 20.5, 20.5), Click(0, 3.5, 3.5)])
+    assert region[15:25, 15:25].all() and not region[2:10, 2:10].any() and region.sum() == 100
+
+
+def test_ransac_plane_faces_the_cameras():
+    rng = np.random.default_rng(1)
+    pts = np.c_[rng.uniform(-1, 1, (500, 2)), rng.normal(0, 0.002, 500)]
+    for centre in ([0.0, 0.0, 3.0], [0.0, 0.0, -3.0]):
+        normal, offset, inliers = ransac_plane(pts, np.array(centre), 0.01, 200, 0)
+        assert np.sign(normal[2]) == np.sign(centre[2]) and abs(offset) < 0.01 and len(inliers) > 450
+
+
+def test_plane_prior_config_is_checked():
+    with pytest.raises(UserError, match="plane_tolerance"):
+        SegmentConfig(plane_tolerance=0.5, plane_certain_height=0.2).validate()
+    with pytest.raises(UserError, match="plane_margin"):
+        SegmentConfig(plane_margin=-0.1).validate()
