@@ -16,8 +16,9 @@ from decoupled_gaussian.gaussians import GaussianCloud
 from decoupled_gaussian.render.helpers import camera_tensors
 from decoupled_gaussian.render.rasterize import rasterize
 from decoupled_gaussian.segment.config import SegmentConfig
-from decoupled_gaussian.segment.masks import (ClickGrabCut, PlanePrior, SegmentInputs, backproject, fit_plane_prior,
-                                              negative_regions, plane_trimap, render_labels)
+from decoupled_gaussian.segment.masks import (ClickGrabCut, PlanePrior, SegmentInputs, backproject,
+                                              drop_plane_gaussians, fit_plane_prior, negative_regions, plane_trimap,
+                                              render_labels)
 from decoupled_gaussian.segment.select import Click
 from decoupled_gaussian.segment.support import ransac_plane
 from decoupled_gaussian.sh import rgb_to_sh0
@@ -176,3 +177,16 @@ def test_plane_prior_config_is_checked():
         SegmentConfig(plane_tolerance=0.5, plane_certain_height=0.2).validate()
     with pytest.raises(UserError, match="plane_margin"):
         SegmentConfig(plane_margin=-0.1).validate()
+
+
+def test_selected_gaussians_on_the_plane_are_dropped_the_contact_rim_kept():
+    means = torch.tensor([[0.0, 0.0, 0.5], [0.0, 0.0, 0.005], [0.0, 0.0, 0.03], [0.0, 0.0, -0.2]])
+    n = len(means)
+    cloud = GaussianCloud(means, torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1), torch.zeros(n, 3), torch.zeros(n),
+                          torch.zeros(n, 1, 3))
+    source = ClickGrabCut([Click(0, 1.0, 1.0)])
+    selected = torch.ones(n, dtype=torch.bool)
+    assert drop_plane_gaussians(selected, cloud, source).all()  # no prior (not run, or off): unchanged
+    source.plane = PlanePrior(np.array([0.0, 0.0, 1.0]), 0.0, tolerance=0.1, click_height=0.5, inliers=0,
+                              candidates=0, threshold=0.01)
+    assert drop_plane_gaussians(selected, cloud, source).tolist() == [True, False, True, False]

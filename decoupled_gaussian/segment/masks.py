@@ -306,6 +306,7 @@ class PlanePrior:
     click_height: float
     inliers: int  # RANSAC inliers among the candidates
     candidates: int
+    threshold: float = 0.0  # the RANSAC inlier distance: what lies this close to the plane is the plane
 
     def height(self, points: np.ndarray) -> np.ndarray:
         """Signed height ``[...]`` of ``points [..., 3]`` above the plane (positive on the cameras' side)."""
@@ -316,8 +317,20 @@ class PlanePrior:
         return np.where(render.median_depth > 0, self.height(backproject(render.median_depth, cam)), -np.inf)
 
     def to_json(self) -> dict:
-        return {"normal": self.normal.tolist(), "offset": self.offset, "tolerance": self.tolerance,
-                "click_height": self.click_height, "inliers": self.inliers, "candidates": self.candidates}
+        return {"normal": self.normal.tolist(), "offset": float(self.offset), "tolerance": self.tolerance,
+                "click_height": self.click_height, "inliers": self.inliers, "candidates": self.candidates,
+                "ransac_threshold": self.threshold}
+
+
+def drop_plane_gaussians(selected: torch.Tensor, cloud: GaussianCloud, source: LabelSource) -> torch.Tensor:
+    """``selected [N]`` minus the Gaussians on (or behind) the source's plane prior, if it has one: features
+    trained on 2D labels still pick a few wall Gaussians whose colour matches the object. The object's contact
+    rim (above the RANSAC distance) stays."""
+    plane = getattr(source, "plane", None)
+    if plane is None:
+        return selected
+    height = plane.height(cloud.means.detach().cpu().numpy().astype(np.float64))
+    return selected & torch.as_tensor(height > plane.threshold, device=selected.device)
 
 
 def fit_plane_prior(render: _ViewRender, cam: Camera, clicks: list[Click], rough: np.ndarray,
@@ -348,7 +361,7 @@ def fit_plane_prior(render: _ViewRender, cam: Camera, clicks: list[Click], rough
         log.warn(f"plane prior: the click lies on the dominant plane (height {height:.3g}); prior off")
         return None
     return PlanePrior(normal, offset, max(config.plane_tolerance * height, threshold), height, len(inl),
-                      int(cand.sum()))
+                      int(cand.sum()), threshold)
 
 
 def plane_trimap(seed: np.ndarray, heights: np.ndarray, edges: np.ndarray, plane: PlanePrior,
