@@ -7,7 +7,11 @@ weights a user must bring, so the default for a real capture is SAM-free:
 * :class:`ClickGrabCut`: GrabCut in the clicked view, seeded by the click and
   the rendered depth/normal discontinuities, lifted to the Gaussians by
   visibility voting, rendered into every view and refined there by GrabCut
-  seeded with the rendered mask; two rounds;
+  seeded with the rendered mask; two rounds. A :class:`PlanePrior` (the
+  dominant plane the object sticks out of, by RANSAC on the clicked view's
+  surface) overrules colour where geometry is clear: on-plane pixels and
+  Gaussians are background, well-off-plane pixels reached from the object are
+  object (``SegmentConfig.plane_prior`` turns it off);
 * :class:`Sam2Video`: SAM2's video predictor prompted by the clicks (optional).
 
 Every source returns one ``[H, W]`` int64 map per camera: 0 background,
