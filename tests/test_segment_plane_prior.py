@@ -180,7 +180,9 @@ def test_plane_prior_config_is_checked():
 
 
 def test_selected_gaussians_on_the_plane_are_dropped_the_contact_rim_kept():
-    means = torch.tensor([[0.0, 0.0, 0.5], [0.0, 0.0, 0.005], [0.0, 0.0, 0.03], [0.0, 0.0, -0.2]])
+    # off the plane; on it right under the object (its contact cap); just above the RANSAC distance; behind
+    # the plane beside the object; on it far from the object
+    means = torch.tensor([[0.0, 0.0, 0.05], [0.05, 0.0, 0.005], [0.0, 0.0, 0.03], [0.3, 0.0, -0.2], [1.0, 0.0, 0.0]])
     n = len(means)
     cloud = GaussianCloud(means, torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1), torch.zeros(n, 3), torch.zeros(n),
                           torch.zeros(n, 1, 3))
@@ -189,4 +191,4 @@ def test_selected_gaussians_on_the_plane_are_dropped_the_contact_rim_kept():
     assert drop_plane_gaussians(selected, cloud, source).all()  # no prior (not run, or off): unchanged
     source.plane = PlanePrior(np.array([0.0, 0.0, 1.0]), 0.0, tolerance=0.1, click_height=0.5, inliers=0,
                               candidates=0, threshold=0.01)
-    assert drop_plane_gaussians(selected, cloud, source).tolist() == [True, False, True, False]
+    assert drop_plane_gaussians(selected, cloud, source).tolist() == [True, True, True, False, False]

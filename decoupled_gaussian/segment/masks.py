@@ -327,14 +327,26 @@ class PlanePrior:
 
 
 def drop_plane_gaussians(selected: torch.Tensor, cloud: GaussianCloud, source: LabelSource) -> torch.Tensor:
-    """``selected [N]`` minus the Gaussians on (or behind) the source's plane prior, if it has one: features
-    trained on 2D labels still pick a few wall Gaussians whose colour matches the object. The object's contact
-    rim (above the RANSAC distance) stays."""
+    """``selected [N]`` minus the Gaussians on (or behind) the source's plane prior, if it has one, outside the
+    object's footprint (the selected off-plane Gaussians projected onto the plane, grown by its tolerance):
+    features trained on 2D labels still pick a few wall Gaussians whose colour matches the object, while the
+    object's own contact cap, under it, stays."""
+    from scipy.spatial import cKDTree
+
     plane = getattr(source, "plane", None)
     if plane is None:
         return selected
-    height = plane.height(cloud.means.detach().cpu().numpy().astype(np.float64))
-    return selected & torch.as_tensor(height > plane.threshold, device=selected.device)
+    means = cloud.means.detach().cpu().numpy().astype(np.float64)
+    chosen = selected.cpu().numpy()
+    on = chosen & (plane.height(means) <= plane.threshold)
+    off = chosen & ~on
+    if not on.any() or not off.any():
+        return selected & torch.as_tensor(~on, device=selected.device)
+    flat = means - plane.height(means)[:, None] * plane.normal  # projected onto the plane
+    dist, _ = cKDTree(flat[off]).query(flat[on], distance_upper_bound=plane.tolerance)
+    drop = np.zeros(len(means), bool)
+    drop[np.nonzero(on)[0][~np.isfinite(dist)]] = True
+    return selected & torch.as_tensor(~drop, device=selected.device)
 
 
 def fit_plane_prior(render: _ViewRender, cam: Camera, clicks: list[Click], rough: np.ndarray,
