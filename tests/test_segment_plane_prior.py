@@ -17,7 +17,7 @@ from decoupled_gaussian.render.helpers import camera_tensors
 from decoupled_gaussian.render.rasterize import rasterize
 from decoupled_gaussian.segment.config import SegmentConfig
 from decoupled_gaussian.segment.masks import (ClickGrabCut, PlanePrior, SegmentInputs, backproject,
-                                              drop_plane_gaussians, fit_plane_prior, negative_regions, plane_trimap,
+                                              drop_unlabelled, fit_plane_prior, negative_regions, plane_trimap,
                                               render_labels)
 from decoupled_gaussian.segment.select import Click
 from decoupled_gaussian.segment.support import ransac_plane
@@ -179,16 +179,21 @@ def test_plane_prior_config_is_checked():
         SegmentConfig(plane_margin=-0.1).validate()
 
 
-def test_selected_gaussians_on_the_plane_are_dropped_the_contact_rim_kept():
-    # off the plane; on it right under the object (its contact cap); just above the RANSAC distance; behind
-    # the plane beside the object; on it far from the object
-    means = torch.tensor([[0.0, 0.0, 0.05], [0.05, 0.0, 0.005], [0.0, 0.0, 0.03], [0.3, 0.0, -0.2], [1.0, 0.0, 0.0]])
-    n = len(means)
-    cloud = GaussianCloud(means, torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1), torch.zeros(n, 3), torch.zeros(n),
-                          torch.zeros(n, 1, 3))
-    source = ClickGrabCut([Click(0, 1.0, 1.0)])
-    selected = torch.ones(n, dtype=torch.bool)
-    assert drop_plane_gaussians(selected, cloud, source).all()  # no prior (not run, or off): unchanged
-    source.plane = PlanePrior(np.array([0.0, 0.0, 1.0]), 0.0, tolerance=0.1, click_height=0.5, inliers=0,
-                              candidates=0, threshold=0.01)
-    assert drop_plane_gaussians(selected, cloud, source).tolist() == [True, True, True, False, False]
+def test_label_veto_drops_visible_gaussians_the_masks_leave_out_and_keeps_hidden_ones(same_colour_scene):
+    cloud, cams, images = same_colour_scene
+    source = ClickGrabCut([Click(0, *click_on_object(cams[0]))])
+    source.label_maps(SegmentInputs(cloud, cams, images, SegmentConfig()))
+    means = cloud.means.numpy()
+    sphere = np.arange(len(cloud)) >= len(cloud) - N_SPHERE
+    far_plane = ~sphere & (np.linalg.norm(means[:, :2] - SPHERE_CENTRE[:2], axis=1) > 2 * SPHERE_RADIUS)
+    under = ~sphere & (np.linalg.norm(means[:, :2] - SPHERE_CENTRE[:2], axis=1) < 0.3 * SPHERE_RADIUS)
+    assert source.unlabelled[far_plane].mean() > 0.9  # seen, never in a mask
+    assert source.unlabelled[sphere].mean() < 0.05 and not source.unlabelled[under].any()  # hidden under it
+    everything = torch.ones(len(cloud), dtype=torch.bool)
+    kept = drop_unlabelled(everything, source)
+    assert torch.equal(kept, torch.as_tensor(~source.unlabelled))
+    assert torch.equal(drop_unlabelled(everything, MaskDirLike()), everything)  # sources without it: unchanged
+
+
+class MaskDirLike:
+    name = "masks"

@@ -47,6 +47,9 @@ class SegmentConfig:
     """cv2.grabCut iterations per view."""
     lift_depth_tolerance: float = 0.03
     """A Gaussian counts as seen in a view when its camera depth is within this fraction behind the rendered depth."""
+    label_veto: float = 0.1
+    """A selected Gaussian seen in some views but inside the click masks in fewer than this fraction of them is
+    dropped (click sources only; 0 turns it off)."""
     click_radius: int = 2
     """Pixels around a click marked as certain foreground (or background for negative clicks)."""
     plane_prior: bool = True
@@ -89,5 +92,7 @@ class SegmentConfig:
                 or min(self.plane_search_scale, self.plane_grow_scale) <= 0:
             raise UserError("segment config: need 0 < plane_tolerance < plane_certain_height, 0 ≤ plane_margin < 0.5 "
                             "and plane_search_scale, plane_grow_scale > 0")
+        if not 0.0 <= self.label_veto <= 0.5:
+            raise UserError(f"segment config: label_veto must be in [0, 0.5], got {self.label_veto}")
         if self.feature_iterations < 0 or self.grabcut_rounds < 1:
             raise UserError("segment config: feature_iterations must be ≥ 0 and grabcut_rounds ≥ 1")

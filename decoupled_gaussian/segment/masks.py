@@ -326,27 +326,15 @@ class PlanePrior:
                 "ransac_threshold": self.threshold}
 
 
-def drop_plane_gaussians(selected: torch.Tensor, cloud: GaussianCloud, source: LabelSource) -> torch.Tensor:
-    """``selected [N]`` minus the Gaussians on (or behind) the source's plane prior, if it has one, outside the
-    object's footprint (the selected off-plane Gaussians projected onto the plane, grown by its tolerance):
-    features trained on 2D labels still pick a few wall Gaussians whose colour matches the object, while the
-    object's own contact cap, under it, stays."""
-    from scipy.spatial import cKDTree
-
-    plane = getattr(source, "plane", None)
-    if plane is None:
+def drop_unlabelled(selected: torch.Tensor, source: LabelSource) -> torch.Tensor:
+    """``selected [N]`` minus the Gaussians the source's label maps leave out wherever they are seen, when the
+    source knows them (``unlabelled``): features trained on 2D labels, smoothed over 3D neighbours, still pick
+    a few wall and frame Gaussians the colour of the object (fox: 116 never inside a click mask). Gaussians
+    no view sees, such as an object's hidden contact cap, stay."""
+    unlabelled = getattr(source, "unlabelled", None)
+    if unlabelled is None:
         return selected
-    means = cloud.means.detach().cpu().numpy().astype(np.float64)
-    chosen = selected.cpu().numpy()
-    on = chosen & (plane.height(means) <= plane.threshold)
-    off = chosen & ~on
-    if not on.any() or not off.any():
-        return selected & torch.as_tensor(~on, device=selected.device)
-    flat = means - plane.height(means)[:, None] * plane.normal  # projected onto the plane
-    dist, _ = cKDTree(flat[off]).query(flat[on], distance_upper_bound=plane.tolerance)
-    drop = np.zeros(len(means), bool)
-    drop[np.nonzero(on)[0][~np.isfinite(dist)]] = True
-    return selected & torch.as_tensor(~drop, device=selected.device)
+    return selected & ~torch.as_tensor(unlabelled, device=selected.device)
 
 
 def fit_plane_prior(render: _ViewRender, cam: Camera, clicks: list[Click], rough: np.ndarray,
@@ -426,6 +414,7 @@ class ClickGrabCut:
     out_dir: Path | None = None
     name: str = "click-grabcut"
     plane: PlanePrior | None = None  # the plane prior of the last run (None when off or not found)
+    unlabelled: np.ndarray | None = None  # [N] bool of the last run: seen in some view, rarely inside its masks
 
     def label_maps(self, inputs: SegmentInputs) -> list[np.ndarray]:
         import cv2
@@ -483,6 +472,12 @@ class ClickGrabCut:
                     seed[negatives[i]] = cv2.GC_BGD
                 masks[i] = grabcut(images[i], mark_clicks(seed, pos[i], neg[i], cfg.click_radius),
                                    cfg.grabcut_iterations, cfg.seed)
+        self.unlabelled = None
+        if cfg.label_veto > 0:
+            seen = lift_masks(cloud, cams, {i: np.ones_like(m) for i, m in masks.items()}, depths,
+                              cfg.lift_depth_tolerance).numpy() > 0
+            inside = lift_masks(cloud, cams, masks, depths, cfg.lift_depth_tolerance).numpy()
+            self.unlabelled = seen & (inside < cfg.label_veto)
         maps = [masks[i].astype(np.int64) for i in range(len(cams))]
         if self.out_dir is not None:
             write_masks(self.out_dir, cams, [m > 0 for m in maps])

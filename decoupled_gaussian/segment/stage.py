@@ -29,7 +29,7 @@ from ..render.rasterize import rasterize
 from ..workspace import Workspace, write_json
 from .config import SegmentConfig
 from .features import IGNORE, smooth_features, train_affinity
-from .masks import LabelSource, SegmentInputs, drop_plane_gaussians, write_masks
+from .masks import LabelSource, SegmentInputs, drop_unlabelled, write_masks
 from .select import Click, Selection, select_object
 from .support import SupportPlane, fit_support_plane
 
@@ -112,7 +112,7 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     t = time.time()
     clicks = list(clicks) if clicks else [auto_click(labels, train)]
     sel = select_object(cloud, model, cameras, clicks, config, list(negatives))
-    sel.mask = drop_plane_gaussians(sel.mask, cloud, source)
+    sel.mask = drop_unlabelled(sel.mask, source)
     if sel.query_class == 0:
         raise UserError(f"the click {clicks[0].view}:{clicks[0].x:g},{clicks[0].y:g} falls in the background class "
                         f"of the {source.name} label maps; check the masks (or click elsewhere)")
