@@ -71,7 +71,8 @@ def sphere_coverage(cloud, cam) -> np.ndarray:
     obj = cloud.subset(torch.arange(len(cloud)) >= len(cloud) - N_SPHERE)
     viewmat, K, w, h = camera_tensors(cam)
     with torch.no_grad():
-        _, alpha, _ = rasterize(obj.means, obj.quats, obj.scales, obj.opacities, torch.ones(len(obj), 1), viewmat, K, w, h)
+        _, alpha, _ = rasterize(obj.means, obj.quats, obj.scales, obj.opacities, torch.ones(len(obj), 1),
+                                viewmat, K, w, h)
     truth = alpha[..., 0].numpy() >= 0.5
     sil = sphere_silhouette(cam)
     assert (truth & sil).sum() == sil.sum() and truth.sum() < 1.5 * sil.sum()  # the analytic disc, a pixel wider

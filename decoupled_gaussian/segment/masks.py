@@ -270,7 +270,7 @@ class _ViewRender:
     depth: np.ndarray  # [H, W] expected depth (0 where uncovered)
     normal: np.ndarray  # [H, W, 3]
     alpha: np.ndarray  # [H, W]
-    median_depth: np.ndarray  # [H, W] the median Gaussian's depth (0 where T stays ≥ 0.5): faint floaters don't move it
+    median_depth: np.ndarray  # [H, W] the median Gaussian's depth (0 where T stays ≥ 0.5): floaters don't move it
 
 
 def render_labels(cloud: GaussianCloud, labels: torch.Tensor, cam: Camera) -> _ViewRender:
@@ -417,6 +417,9 @@ class ClickGrabCut:
     unlabelled: np.ndarray | None = None  # [N] bool of the last run: seen in some view, rarely inside its masks
 
     def label_maps(self, inputs: SegmentInputs) -> list[np.ndarray]:
+        """Clicked views: colour-only GrabCut (the rough mask the plane is fitted around), then again with the
+        plane prior; negative clicks' regions veto their Gaussians. Then ``grabcut_rounds`` of lift (on-plane
+        Gaussians vetoed) → render into every view → plane trimap → GrabCut."""
         import cv2
 
         from ..prepare.train import scene_extent
@@ -466,8 +469,8 @@ class ClickGrabCut:
                 seed = mask_seed(r.mask)
                 if self.plane is not None and chosen.any():
                     reach = np.linalg.norm(backproject(r.median_depth, cam) - centre, axis=-1) <= radius
-                    seed = plane_trimap(seed, self.plane.pixel_heights(r, cam), discontinuities(r.depth, r.normal, r.alpha),
-                                        self.plane, cfg, r.mask, reach)
+                    edges_i = discontinuities(r.depth, r.normal, r.alpha)
+                    seed = plane_trimap(seed, self.plane.pixel_heights(r, cam), edges_i, self.plane, cfg, r.mask, reach)
                 if i in negatives:
                     seed[negatives[i]] = cv2.GC_BGD
                 masks[i] = grabcut(images[i], mark_clicks(seed, pos[i], neg[i], cfg.click_radius),
