@@ -65,3 +65,52 @@ def test_offset_points_moves_along_normals():
                                       np.zeros((20, 3), np.float32), 20), 0.01)
     np.testing.assert_allclose(np.linalg.norm(moved.points - CENTRE, axis=1), RADIUS, atol=1e-6)
     assert math.isclose(float(np.abs(moved.normals - normals).max()), 0.0, abs_tol=1e-7) and moved.fused == 20
+
+
+def test_outside_masks_is_the_visual_hull_of_the_masks_with_a_pixel_of_tolerance():
+    import torch
+
+    from decoupled_gaussian.restore.object import outside_masks
+
+    cameras = ring(8, 48)
+    masks = [torch.from_numpy(m) for m in sphere_masks(cameras, RADIUS)]
+    d = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [0.6, 0.8, 0]])
+    pixel = 1.1 * 1.0 / (0.5 * 48 / math.tan(math.radians(55) / 2))  # ≈ one pixel at the ball's distance
+    pts = np.concatenate([CENTRE + 0.9 * RADIUS * d, CENTRE + (RADIUS + 0.3 * pixel) * d[:2],
+                          CENTRE + (RADIUS + 4 * pixel) * d[:2]])
+    got = outside_masks(torch.as_tensor(pts, dtype=torch.float32), cameras, masks, tolerance=1).numpy()
+    np.testing.assert_array_equal(got, [False] * 4 + [False, False] + [True, True])
+    strict = outside_masks(torch.as_tensor(pts, dtype=torch.float32), cameras, masks, tolerance=0).numpy()
+    assert not strict[:4].any() and strict[6:].all()
+
+
+@pytest.mark.parametrize("only_outside", [True, False])
+def test_carving_prunes_faint_gaussians_only_where_a_mask_rejects_them(only_outside):
+    """A faint Gaussian in the middle of the ball survives the prune (every view sees object there) unless
+    the paper's rule (every faint one) is asked for; one far outside the masks goes either way."""
+    import torch
+
+    from decoupled_gaussian.gaussians import GaussianCloud
+    from decoupled_gaussian.restore.config import DecoupleConfig
+    from decoupled_gaussian.restore.object import carve_with_unce
+
+    cameras = ring(6, 24)
+    masks = [torch.from_numpy(m) for m in sphere_masks(cameras, RADIUS)]
+    images = [m.float()[..., None].expand(-1, -1, 3) * torch.tensor([0.9, 0.7, 0.1]) for m in masks]
+    g = np.random.default_rng(1)
+    inside = CENTRE + 0.5 * RADIUS * g.uniform(-1, 1, (40, 3)) / math.sqrt(3)
+    means = np.concatenate([inside, [CENTRE + [0, 0, 1.5 * RADIUS]], [CENTRE]])  # last two: outside, faint centre
+    n = len(means)
+    opacity = np.full(n, 0.5)
+    opacity[-2:] = [0.06, 0.01]
+    quats = torch.zeros(n, 4)
+    quats[:, 0] = 1
+    sh = torch.zeros(n, 1, 3)
+    cloud = GaussianCloud(torch.as_tensor(means, dtype=torch.float32), quats, torch.full((n, 3), math.log(0.05)),
+                          torch.logit(torch.as_tensor(opacity, dtype=torch.float32)), sh,
+                          {"tag": torch.arange(n, dtype=torch.float32)})
+    config = DecoupleConfig(sh_degree=0, prune_every=5, prune_outside_masks_only=only_outside)
+    out = carve_with_unce(cloud, cameras, images, masks, config, iterations=20)
+    tags = set(out.cloud.extras["tag"].long().tolist())
+    assert n - 2 not in tags, "the Gaussian above the ball is outside every mask's hull and fades: pruned"
+    assert (n - 1 in tags) == only_outside

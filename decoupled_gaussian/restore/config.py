@@ -84,6 +84,15 @@ class DecoupleConfig:
     """Fine-tuning steps of the object's opacity and SH (one training view each)."""
     unce_weight: float = 1e-4
     """Weight of UNCE, summed over the pixels of a view, against the mean L1/SSIM terms."""
+    carve_keeps_projected: bool = True
+    """Carving takes M_O^GT ∪ M_O^proj as the object's pixels. Not in the paper: one view's mask that misses a
+    part (demo: GrabCut masks at 64 px drop the beak or the tail in some views) would carve that part away for
+    every view, while M_O^proj is what the selected Gaussians, agreed on by all views, cover."""
+    prune_outside_masks_only: bool = True
+    """The prune takes only faint Gaussians outside the masks' visual hull (see object.py); False: every
+    faint one, as the paper."""
+    hull_tolerance_px: int = 1
+    """A centre within this many pixels of a view's mask is not rejected by that view (the rim's rounding)."""
     prune_opacity: float = 0.05
     """Object Gaussians with σ ≤ this are removed ..."""
     prune_every: int = 100
@@ -155,7 +164,7 @@ class DecoupleConfig:
         for name in ("tsdf_resolution", "color_neighbours", "prune_every", "inpaint_dilation"):
             if getattr(self, name) < 1:
                 raise UserError(f"decouple config: {name} must be at least 1, got {getattr(self, name)}")
-        for name in ("object_iterations", "scene_iterations", "conflict_iterations"):
+        for name in ("object_iterations", "scene_iterations", "conflict_iterations", "hull_tolerance_px"):
             if getattr(self, name) < 0:
                 raise UserError(f"decouple config: {name} must be ≥ 0, got {getattr(self, name)}")
         if self.inpainter not in ("telea", "lama"):

@@ -26,7 +26,7 @@ from .mesh2gaussians import crop_faces, isotropic_remesh, mesh_to_gaussians
 from .object import carve_with_unce, isometric_gaussians
 from .poisson import (ConflictReport, Grid, drop_small_components, indicator_field, interior_points, logistic_width,
                       map_field, marching_cubes, poisson_mesh, resolve_conflicts, sample_field)
-from .proxy import (LayoutView, ProxyPoints, centre_points, object_box, offset_points, proxy_points,
+from .proxy import (LayoutView, ProxyPoints, centre_points, object_box, offset_points, proxy_points, render_layout,
                     silhouette_offset, tsdf_voxel)
 from .scene_texture import InpaintedViews, fine_tune_patch, inpaint_views, texture_from_nearest
 from .texture import bare
@@ -111,6 +111,9 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
         t0 = time.time()
 
     # (1) proxy points P_O (§4.2.2)
+    if views is None and (config.proxy or config.carve_keeps_projected):
+        views = [render_layout(obj, scene, c, config.mask_threshold, config.tsdf_depth)
+                 for c in log.track(cameras, "rendering layout")]
     offset, offset_ious = 0.0, None
     if config.proxy:
         proxy = proxy_points(obj, scene, cameras, config, views)
@@ -172,7 +175,10 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
 
     # (5) object Gaussians carved by UNCE (§4.2.3)
     g_o = isometric_gaussians(proxy.points, proxy.colors, dense, grid_s.cell, config)
-    masks_t = [torch.from_numpy(np.asarray(m, bool)).to(device) for m in object_masks]
+    carve_masks = [np.asarray(m, bool) for m in object_masks]
+    if config.carve_keeps_projected:  # a view with no M_O^GT stays skipped
+        carve_masks = [m | v.object_mask if m.any() else m for m, v in zip(carve_masks, views)]
+    masks_t = [torch.from_numpy(m).to(device) for m in carve_masks]
     carved = carve_with_unce(g_o.to(device), cameras, images_d, masks_t, config)
     lap("object_carving")
 

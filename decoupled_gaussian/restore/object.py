@@ -16,6 +16,15 @@ it penalises only opacity where the mask says "not the object", so it carves
 the Poisson expansion that no view sees. UNCE is summed over the pixels of
 the view (the photometric terms are means), so w = 1e-4 carries weight at
 any resolution. Every 100 steps Gaussians with σ ≤ 0.05 are removed.
+
+Our change (``prune_outside_masks_only``): the prune removes only faint
+Gaussians that some view's mask rejects (outside the masks' visual hull,
+what UNCE carves). A Gaussian every view sees as object fades when others
+already make its pixels opaque, or when its ≥ 0.55 px blur (the rasterizer's
+0.3 px² low-pass) spills over the silhouette of the views where it is on the
+rim: removing those hollows the interior that simulation fills with
+particles and strips the surface layer (duck/table at 128 px: 37,479 of
+37,678 surface Gaussians went, at 64 px all but 26 of 8,293).
 """
 from __future__ import annotations
 
@@ -24,12 +33,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
 from .. import log
 from ..cameras import Camera
 from ..gaussians import GaussianCloud
-from ..render.helpers import render_sh
+from ..render.helpers import camera_tensors, render_sh
 from ..render.losses import photometric_loss, psnr
 from ..sh import num_coeffs, rgb_to_sh0
 from .config import DecoupleConfig
@@ -69,6 +79,21 @@ def isometric_gaussians(surface: np.ndarray, surface_colors: np.ndarray, interio
                          torch.full((n,), logit), sh, {"interior": flag})
 
 
+def outside_masks(means: torch.Tensor, cameras: list[Camera], masks: list[torch.Tensor], tolerance: int) -> torch.Tensor:
+    """``[N]`` bool: the centre projects, in some view, into the image but farther than ``tolerance`` pixels
+    from that view's mask: a view says it is not the object (outside the masks' visual hull)."""
+    out = torch.zeros(len(means), dtype=torch.bool, device=means.device)
+    for cam, mask in zip(cameras, masks):
+        viewmat, K, w, h = camera_tensors(cam, means.device)
+        p = means @ viewmat[:3, :3].T + viewmat[:3, 3]
+        uv = (p @ K.T)[:, :2] / p[:, 2:].clamp_min(1e-9)
+        u, v = uv[:, 0].floor().long(), uv[:, 1].floor().long()
+        seen = (p[:, 2] > 0) & (u >= 0) & (v >= 0) & (u < w) & (v < h)
+        grown = F.max_pool2d(mask.float()[None, None], 2 * tolerance + 1, 1, tolerance)[0, 0] > 0
+        out |= seen & ~grown[v.clamp(0, h - 1), u.clamp(0, w - 1)]
+    return out
+
+
 def unce(alpha: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Σ_p −(1 − M(p))·log(1 − 1_O(p)) of accumulated opacity ``alpha [H, W]`` and mask ``[H, W]`` in {0, 1}."""
     return -((1 - mask) * torch.log((1 - alpha).clamp_min(1e-6))).sum()
@@ -91,6 +116,8 @@ def carve_with_unce(cloud: GaussianCloud, cameras: list[Camera], images: list[to
     if not valid or iterations == 0:
         return CarveResult(cloud, 0, 0, None)
     tex = TextureParams(cloud, config)
+    prunable = (outside_masks(cloud.means, [cameras[i] for i in valid], [masks[i] for i in valid],
+                              config.hull_tolerance_px) if config.prune_outside_masks_only else None)
     gen = torch.Generator().manual_seed(config.seed)
     pruned, last = 0, None
     with log.Bar(iterations, "object carving (UNCE)") as bar:
@@ -107,7 +134,11 @@ def carve_with_unce(cloud: GaussianCloud, cameras: list[Camera], images: list[to
             tex.step(loss)
             if config.unce and step % config.prune_every == 0:
                 with torch.no_grad():
-                    pruned += tex.prune(torch.sigmoid(tex.params["opacity_logits"]) <= config.prune_opacity)
+                    faint = torch.sigmoid(tex.params["opacity_logits"]) <= config.prune_opacity
+                    if prunable is not None:
+                        faint &= prunable
+                        prunable = prunable[~faint]
+                    pruned += tex.prune(faint)
             if step % 10 == 0 or step == iterations:
                 last = psnr(img.detach().clamp(0, 1), target)
                 bar.update(10 if step % 10 == 0 else step % 10, info=f"PSNR {last:.2f}  N {len(tex)}")
