@@ -20,8 +20,10 @@ from decoupled_gaussian.restore.stage import decouple_workspace
 
 from synthetic_restore import HOLE, RADIUS, ball_on_plane, write_workspace
 
+# silhouette_offset off: this ball's masks are its splats' extent (R + about a splat radius), not the
+# silhouette of the surface its centres sit on, so the offset would rightly move P_O off radius R
 TINY = DecoupleConfig(poisson_depth=5, tsdf_resolution=32, object_iterations=20, scene_iterations=12,
-                      prune_every=10, remesh_iterations=2)
+                      prune_every=10, remesh_iterations=2, silhouette_offset=False)
 
 
 @pytest.fixture(scope="module")

@@ -77,7 +77,7 @@ def test_unce_lowers_the_opacity_that_renders_outside_the_masks():
     assert out[1e-3] < out[1e-4] < out[0.0] < _outside_alpha(cloud, s.cameras, s.masks)
     assert out[1e-3] < 0.92 * out[0.0]
     # pruning: with σ ≤ 0.05 removed every few steps, the carved Gaussians go
-    cfg_p = DecoupleConfig(prune_every=4, sh_degree=0, lr_opacity=0.2)
+    cfg_p = DecoupleConfig(prune_every=4, sh_degree=0, lr_opacity=0.2, prune_outside_masks_only=False)  # paper's rule
     pruned = carve_with_unce(cloud, s.cameras, s.images, masks, cfg_p, iterations=8, unce_weight=1e-3)
     assert pruned.pruned > 0 and len(pruned.cloud) == len(cloud) - pruned.pruned
     assert (pruned.cloud.opacities > 0.05).all()  # 8 steps: the last prune ran after the last update
