@@ -108,13 +108,18 @@ def click_on_object(ws: Workspace, centre: np.ndarray):
 FALL_DEPTH = 6.0  # object heights of room below the duck in the sim area: the table's height and the floor
 
 
-def knock_off_config(ws: Workspace, size: DemoSize, floor: tuple | None = None) -> dict:
+def knock_off_config(ws: Workspace, size: DemoSize, floor: tuple | None = None, capture: bool = False) -> dict:
     """A jelly duck launched sideways off the table, away from the table's centre, landing on the floor.
 
     The launch is a velocity enforced on every particle for the first 0.04 s
     (a kick independent of the object's mass). The support plane and gravity
     come from the segment stage; the table's centre is the centroid of the
     scene Gaussians on the support plane.
+
+    The demo's generated scene is covered all round, so its camera orbits wide across the push. A
+    ``capture`` is only reconstructed where its photos looked: the camera starts at the first training
+    view's direction, elevation and distance (a little farther, to see the fall) and turns slowly, and
+    the frames are shorter so the fall stays in view for a while.
     """
     from .io.ply import read_ply
     from .segment.stage import workspace_cameras
@@ -130,11 +135,14 @@ def knock_off_config(ws: Workspace, size: DemoSize, floor: tuple | None = None) 
     velocity = [float(x) for x in (space.R @ torch.from_numpy(push).float()) * space.scale]
     centre = [grid_lim / 2] * 3
     ref = workspace_cameras(ws)[0].center - obj_centre
-    radius = 2.5 * float(np.linalg.norm(ref))  # table and floor in view
-    # azimuth 0 faces the reference camera (video.orbit_cameras); look across the push, not along it
-    e1 = ref - (ref @ up) * up
-    e1 /= np.linalg.norm(e1)
-    azimuth = float(np.degrees(np.arctan2(push @ np.cross(up, e1), push @ e1))) - 90.0
+    if capture:  # azimuth 0 faces the reference camera (video.orbit_cameras)
+        radius, azimuth, delta_a, frame_dt = 1.3 * float(np.linalg.norm(ref)), 0.0, 0.5, 0.01
+        elevation = float(np.degrees(np.arcsin(np.clip(ref @ up / np.linalg.norm(ref), -1, 1))))
+    else:  # table and floor in view; look across the push, not along it
+        e1 = ref - (ref @ up) * up
+        e1 /= np.linalg.norm(e1)
+        azimuth = float(np.degrees(np.arctan2(push @ np.cross(up, e1), push @ e1))) - 90.0
+        radius, elevation, delta_a, frame_dt = 2.5 * float(np.linalg.norm(ref)), 20.0, 2.0, 0.04
     bcs = [
         {"type": "bounding_box"},
         {"type": "enforce_particle_translation", "point": centre, "size": centre, "velocity": velocity,
@@ -147,9 +155,10 @@ def knock_off_config(ws: Workspace, size: DemoSize, floor: tuple | None = None) 
                     "normal": [float(v) for v in floor_normal], "surface": "sticky"})
     return {
         "material": "jelly", "E": 2e5, "nu": 0.3, "density": 200, "grid_lim": grid_lim,
-        "n_grid": size.n_grid, "substep_dt": 4e-4, "frame_dt": 0.04, "frame_num": size.frames,
+        "n_grid": size.n_grid, "substep_dt": 4e-4, "frame_dt": frame_dt, "frame_num": size.frames,
         "boundary_conditions": bcs,
-        "init_azimuthm": azimuth, "init_elevation": 20.0, "init_radius": radius, "move_camera": True, "delta_a": 2.0,
+        "init_azimuthm": azimuth, "init_elevation": elevation, "init_radius": radius, "move_camera": True,
+        "delta_a": delta_a,
     }
 
 
@@ -229,11 +238,12 @@ def write_contact_sheet(ws: Workspace, out: Path, video: Path) -> Path:
 
 def run_pipeline(dataset: Path, ws_dir: Path, size: DemoSize, timer: StageTimer, click_for: Callable,
                  up: np.ndarray | None = None, sim_config: dict | None = None, downscale: int = 1,
-                 seed: int = 0, floor: tuple | None = None) -> Path:
+                 seed: int = 0, floor: tuple | None = None, capture: bool = False) -> Path:
     """prepare → segment (from a click) → decouple → simulate on one dataset; returns the video path.
 
     ``click_for(workspace)`` gives the (positive, negative) clicks once the workspace is prepared
-    (the demo computes one, ``dgs run`` takes the user's).
+    (the demo computes one, ``dgs run`` takes the user's); ``capture`` picks the default sim's camera
+    (:func:`knock_off_config`).
     """
     from .prepare.stage import prepare, training_background
     from .prepare.train import PrepareConfig
@@ -265,10 +275,10 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: DemoSize, timer: StageTimer,
     video = ws.path("simulate", "simulation.mp4")
 
     def run_simulate():
-        cfg_json = sim_config or knock_off_config(ws, size, floor)
+        cfg_json = sim_config or knock_off_config(ws, size, floor, capture)
         write_json(ws.path("simulate", "sim.json"), cfg_json)
         simulate_stage(parse_config(cfg_json, str(ws.path("simulate", "sim.json"))), workspace=ws_dir,
-                       render=RenderOptions(width=size.video_size, height=size.video_size,
+                       render=RenderOptions(width=size.video_size,  # height: the training views' aspect
                                             background=tuple(training_background(ws).tolist())),
                        fall_depth=FALL_DEPTH, seed=seed, config_json=cfg_json)
 
@@ -317,7 +327,8 @@ def run_capture(dataset: str | Path, out: str | Path, click, up: np.ndarray | No
     out = Path(out)
     timer = StageTimer(force)
     t0 = time.time()
-    video = run_pipeline(Path(dataset), out / "workspace", size, timer, click, up, sim_config, downscale, seed)
+    video = run_pipeline(Path(dataset), out / "workspace", size, timer, click, up, sim_config, downscale, seed,
+                         capture=True)
     return finish(out, Workspace(out / "workspace"), Path(dataset), video, timer, t0, size)
 
 
