@@ -170,7 +170,7 @@ def test_scene_leftovers_inside_the_object_are_dropped(tmp_path, drop):
     d[30:, 2] = np.abs(d[30:, 2])
     radii = np.concatenate([rng.uniform(0.1, 0.5, 30), np.full(30, 1.0)])[:, None]
     pts = centre + d * RADIUS * radii
-    leftovers = flat_cloud(pts, d, np.full((60, 3), 0.5), 0.02)
+    leftovers = flat_cloud(pts, d, np.tile([1.0, 0.0, 0.0], (60, 1)), 0.02)  # red: the ball and plane are not
     s = dataclasses.replace(s, scene=GaussianCloud.concat([s.scene, leftovers]))
     ws = write_workspace(tmp_path, s)
     out = decouple_workspace(ws, dataclasses.replace(TINY, drop_scene_leftovers=drop), test_every=0)
@@ -183,5 +183,9 @@ def test_scene_leftovers_inside_the_object_are_dropped(tmp_path, drop):
         assert out.result.metrics["scene_leftovers_dropped"] >= 57
         assert on_or_in == 0
         assert kept_far >= far_plane  # the plane away from the ball is all kept
+        # the patch took its colours from the kept scene, not from the dropped red leftovers
+        patch = read_ply(ws / "restore" / "patch.ply")
+        rgb = patch.sh[:, 0].numpy() * 0.28209479177387814 + 0.5
+        assert int(((rgb[:, 0] - rgb[:, 1:].max(1)) > 0.3).sum()) == 0
     else:
         assert on_or_in >= 55  # the control: the leftovers really were there to drop

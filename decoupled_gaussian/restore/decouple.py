@@ -170,7 +170,10 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     dense = interior_points(x_os, grid_s) if config.dense else np.zeros((0, 3), np.float32)
     both = np.concatenate([proxy.points, dense]) if len(dense) else proxy.points
     pv, pf = scene_patch(x_s, grid_s, both.min(0), both.max(0), config)
-    patch = texture_from_nearest(mesh_to_gaussians(pv, pf, config.flat_scale, config.sh_degree), scene)
+    # the patch learns from the scene that will be kept: leftovers of the object would colour it (the demo's
+    # table showed a yellow duck print) and, rendered in front of it while fine-tuning, hide it from the loss
+    kept_scene = scene.subset(torch.from_numpy(~leftovers))
+    patch = texture_from_nearest(mesh_to_gaussians(pv, pf, config.flat_scale, config.sh_degree), kept_scene)
     lap("patch")
 
     # (5) object Gaussians carved by UNCE (§4.2.3)
@@ -188,10 +191,9 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
                             config.inpaint_dilation)
     lap("inpainting")
     targets = InpaintedViews([t.to(device) for t in targets.images], [m.to(device) for m in targets.masks])
-    patch = fine_tune_patch(patch.to(device), scene.to(device), cameras, targets, config, background=background)
+    patch = fine_tune_patch(patch.to(device), kept_scene.to(device), cameras, targets, config, background=background)
     lap("scene_texture")
 
-    kept_scene = scene.subset(torch.from_numpy(~leftovers))
     restored = GaussianCloud.concat([bare(kept_scene.to(device)), bare(patch)])
     interior = carved.cloud.means[carved.cloud.extras["interior"] > 0.5].cpu().numpy()
     meshes = Meshes((np.asarray(mesh_s.vertices), np.asarray(mesh_s.triangles)),
