@@ -68,6 +68,13 @@ class Camera:
             uv = np.stack([self.fx * p[:, 0] / z + self.cx, self.fy * p[:, 1] / z + self.cy], axis=-1)
         return uv, z
 
+    def backproject(self, u: np.ndarray, v: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """World points ``[..., 3]`` at camera depth ``depth`` through the centres of pixels (column ``u``,
+        row ``v``), any matching shapes: the inverse of :meth:`project`."""
+        rays = np.stack([(u + 0.5 - self.cx) / self.fx, (v + 0.5 - self.cy) / self.fy, np.ones(np.shape(depth))], -1)
+        r, t = self.world_to_camera[:3, :3], self.world_to_camera[:3, 3]
+        return (rays * np.asarray(depth)[..., None] - t) @ r
+
     def scaled(self, factor: float) -> "Camera":
         """The same camera for images resized by ``factor`` (0.25 for a 4x downscale)."""
         return replace(

@@ -199,3 +199,16 @@ def test_dgs_info_bad_dataset_exits_2(tmp_path):
     (tmp_path / "dataset.json").write_text("{not json")
     out = subprocess.run([sys.executable, "-m", "decoupled_gaussian.cli", "info", str(tmp_path)], capture_output=True, text=True)
     assert out.returncode == 2 and "dataset.json" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_backproject_inverts_project():
+    """Camera.backproject puts a pixel centre at a depth back where Camera.project found it."""
+    rng = np.random.default_rng(0)
+    cam = Camera("c", 120.0, 95.0, 31.5, 24.0, 64, 48, look_at(np.array([1.0, -2.0, 1.5]), np.zeros(3), np.array([0, 0, 1.0])))
+    pts = rng.uniform(-0.5, 0.5, (50, 3))
+    uv, z = cam.project(pts)
+    back = cam.backproject(uv[:, 0] - 0.5, uv[:, 1] - 0.5, z)  # project gives centres at integer + 0.5
+    assert np.abs(back - pts).max() < 1e-9
+    grid = cam.backproject(*np.meshgrid(np.arange(4.0), np.arange(3.0)), np.full((3, 4), 2.0))
+    assert grid.shape == (3, 4, 3)
+    assert np.allclose(cam.project(grid.reshape(-1, 3))[1], 2.0)

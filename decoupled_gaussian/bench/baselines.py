@@ -274,14 +274,6 @@ def shown_outside_regions(points: np.ndarray, cameras: list[Camera], depths: lis
     return shown
 
 
-def _back_project(camera: Camera, pixels: np.ndarray, depth: np.ndarray) -> np.ndarray:
-    """World points ``[P, 3]`` at camera depth ``depth`` through the centres of ``pixels`` (row, col)."""
-    uv1 = np.c_[pixels[:, 1] + 0.5, pixels[:, 0] + 0.5, np.ones(len(pixels))]
-    cam = (uv1 @ np.linalg.inv(np.asarray(camera.K, np.float64)).T) * depth[:, None]
-    w2c = np.asarray(camera.world_to_camera, np.float64)
-    return (cam - w2c[:3, 3]) @ w2c[:3, :3]
-
-
 def hole_gaussians(scene: GaussianCloud, obj: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor],
                    object_masks: list[np.ndarray], config: VRGSConfig) -> GaussianCloud:
     """New isotropic Gaussians in the hole: hole pixels of every view back-projected with inpainted depth,
@@ -296,7 +288,7 @@ def hole_gaussians(scene: GaussianCloud, obj: GaussianCloud, cameras: list[Camer
         if not m.any():
             continue
         pix, z = _hole_pixels(depth, np.asarray(m, bool), config)
-        p = _back_project(cam, pix, z)
+        p = cam.backproject(pix[:, 1], pix[:, 0], z)  # pix are (row, col)
         keep = ((p >= lo) & (p <= hi)).all(1)
         points.append(p[keep])
         colours.append(img.cpu().numpy()[pix[keep, 0], pix[keep, 1]])

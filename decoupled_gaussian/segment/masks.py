@@ -287,9 +287,7 @@ def render_labels(cloud: GaussianCloud, labels: torch.Tensor, cam: Camera) -> _V
 def backproject(depth: np.ndarray, cam: Camera) -> np.ndarray:
     """World points ``[H, W, 3]`` of a camera-z ``depth [H, W]`` map, at pixel centres."""
     v, u = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
-    rays = np.stack([(u + 0.5 - cam.cx) / cam.fx, (v + 0.5 - cam.cy) / cam.fy, np.ones(depth.shape)], -1)
-    c2w = cam.camera_to_world
-    return (rays * depth[..., None]) @ c2w[:3, :3].T + c2w[:3, 3]
+    return cam.backproject(u, v, depth)
 
 
 @dataclass
