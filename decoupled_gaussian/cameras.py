@@ -68,6 +68,18 @@ class Camera:
             uv = np.stack([self.fx * p[:, 0] / z + self.cx, self.fy * p[:, 1] / z + self.cy], axis=-1)
         return uv, z
 
+    def pixels(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(column, row, depth, inside)`` of world ``points [M, 3]``: the integer pixel each projects into,
+        its camera depth and whether it lies in front of the camera and inside the image (column and row
+        are clipped into the image, so ``image[row, col]`` is safe to read for every point)."""
+        uv, z = self.project(points)
+        with np.errstate(invalid="ignore"):
+            col, row = np.floor(uv[:, 0]), np.floor(uv[:, 1])
+            inside = (z > 0) & (col >= 0) & (row >= 0) & (col < self.width) & (row < self.height)
+        col = np.clip(np.nan_to_num(col), 0, self.width - 1).astype(int)
+        row = np.clip(np.nan_to_num(row), 0, self.height - 1).astype(int)
+        return col, row, z, inside
+
     def backproject(self, u: np.ndarray, v: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """World points ``[..., 3]`` at camera depth ``depth`` through the centres of pixels (column ``u``,
         row ``v``), any matching shapes: the inverse of :meth:`project`."""

@@ -212,3 +212,20 @@ def test_backproject_inverts_project():
     grid = cam.backproject(*np.meshgrid(np.arange(4.0), np.arange(3.0)), np.full((3, 4), 2.0))
     assert grid.shape == (3, 4, 3)
     assert np.allclose(cam.project(grid.reshape(-1, 3))[1], 2.0)
+
+
+def test_pixels_finds_the_pixel_a_point_falls_in_and_flags_the_rest():
+    """Camera.pixels: a point back-projected from inside pixel (col, row) comes back to it; points behind the
+    camera or off the image are flagged, and their clipped indices still read safely."""
+    cam = Camera("c", 120.0, 95.0, 31.5, 24.0, 64, 48, look_at(np.array([1.0, -2.0, 1.5]), np.zeros(3), np.array([0, 0, 1.0])))
+    cols, rows = np.meshgrid(np.arange(64), np.arange(48))
+    # 0.3 px off the centre, towards the pixel's top-left corner: still the same pixel.
+    pts = cam.backproject(cols.ravel() - 0.3, rows.ravel() - 0.3, np.full(cols.size, 1.7))
+    col, row, z, inside = cam.pixels(pts)
+    assert inside.all() and (col == cols.ravel()).all() and (row == rows.ravel()).all() and np.allclose(z, 1.7)
+    off = np.stack([cam.backproject(np.array(-2.0), np.array(5.0), np.array(1.0)),  # left of the image
+                    cam.backproject(np.array(10.0), np.array(48.5), np.array(1.0)),  # below it
+                    2 * cam.center - cam.backproject(np.array(10.0), np.array(5.0), np.array(1.0))])  # behind
+    col, row, z, inside = cam.pixels(off)
+    assert not inside.any() and (col >= 0).all() and (col < 64).all() and (row >= 0).all() and (row < 48).all()
+    assert z[2] < 0

@@ -265,12 +265,9 @@ def shown_outside_regions(points: np.ndarray, cameras: list[Camera], depths: lis
     the scene there or against nothing, where that view's image shows the scene is right as it is."""
     shown = np.zeros(len(points), bool)
     for cam, depth, region in zip(cameras, depths, regions):
-        uv, z = cam.project(points)
-        col, row = np.floor(uv[:, 0]), np.floor(uv[:, 1])
-        inside = (z > 0) & (col >= 0) & (row >= 0) & (col < cam.width) & (row < cam.height)
-        r, c = row[inside].astype(int), col[inside].astype(int)
+        c, r, z, inside = cam.pixels(points)
         d = depth[r, c]
-        shown[np.nonzero(inside)[0]] |= ~region[r, c] & ((d <= 0) | (z[inside] < d * (1 - tolerance)))
+        shown |= inside & ~region[r, c] & ((d <= 0) | (z < d * (1 - tolerance)))
     return shown
 
 

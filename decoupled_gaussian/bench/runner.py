@@ -385,9 +385,7 @@ def visible_colours(points: np.ndarray, cams, images, depths, masks, tolerance: 
     """
     acc, n = np.zeros((len(points), 3)), np.zeros(len(points))
     for cam, img, depth, mask in zip(cams, images, depths, masks):
-        uv, z = cam.project(points)
-        u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
-        ok = (z > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+        u, v, z, ok = cam.pixels(points)
         idx = np.nonzero(ok)[0]
         seen = np.abs(depth[v[idx], u[idx]] - z[idx]) < tolerance
         seen &= mask.numpy()[v[idx], u[idx]]

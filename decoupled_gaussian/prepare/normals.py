@@ -26,8 +26,7 @@ def voted_normals(cloud: GaussianCloud, cameras: list[Camera]) -> torch.Tensor:
     k = cloud.means.detach().double()
     votes = torch.zeros(len(cloud), dtype=torch.float64)
     for cam in cameras:
-        uv, z = cam.project(k.numpy())
-        inside = torch.from_numpy((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height))
+        inside = torch.from_numpy(cam.pixels(k.numpy())[3])
         facing = ((k - torch.from_numpy(cam.center)) * n).sum(-1) < 0
         votes += inside * torch.where(facing, 1.0, -1.0)
     sign = torch.where(votes < 0, -1.0, 1.0)

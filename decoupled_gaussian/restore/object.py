@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 from .. import log
 from ..cameras import Camera
 from ..gaussians import GaussianCloud
-from ..render.helpers import camera_tensors, render_sh
+from ..render.helpers import render_sh
 from ..render.losses import photometric_loss, psnr
 from ..sh import num_coeffs, rgb_to_sh0
 from .config import DecoupleConfig
@@ -82,16 +82,13 @@ def isometric_gaussians(surface: np.ndarray, surface_colors: np.ndarray, interio
 def outside_masks(means: torch.Tensor, cameras: list[Camera], masks: list[torch.Tensor], tolerance: int) -> torch.Tensor:
     """``[N]`` bool: the centre projects, in some view, into the image but farther than ``tolerance`` pixels
     from that view's mask: a view says it is not the object (outside the masks' visual hull)."""
-    out = torch.zeros(len(means), dtype=torch.bool, device=means.device)
+    points = means.detach().cpu().double().numpy()
+    out = np.zeros(len(points), bool)
     for cam, mask in zip(cameras, masks):
-        viewmat, K, w, h = camera_tensors(cam, means.device)
-        p = means @ viewmat[:3, :3].T + viewmat[:3, 3]
-        uv = (p @ K.T)[:, :2] / p[:, 2:].clamp_min(1e-9)
-        u, v = uv[:, 0].floor().long(), uv[:, 1].floor().long()
-        seen = (p[:, 2] > 0) & (u >= 0) & (v >= 0) & (u < w) & (v < h)
-        grown = F.max_pool2d(mask.float()[None, None], 2 * tolerance + 1, 1, tolerance)[0, 0] > 0
-        out |= seen & ~grown[v.clamp(0, h - 1), u.clamp(0, w - 1)]
-    return out
+        col, row, _, seen = cam.pixels(points)
+        grown = (F.max_pool2d(mask.float()[None, None], 2 * tolerance + 1, 1, tolerance)[0, 0] > 0).cpu().numpy()
+        out |= seen & ~grown[row, col]
+    return torch.from_numpy(out).to(means.device)
 
 
 def unce(alpha: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -248,19 +248,11 @@ def lift_masks(cloud: GaussianCloud, cameras: list[Camera], masks: dict[int, np.
     inside = np.zeros(len(means))
     seen = np.zeros(len(means))
     for i, mask in masks.items():
-        cam = cameras[i]
-        uv, z = cam.project(means)
-        with np.errstate(invalid="ignore"):
-            u, v = np.floor(uv[:, 0]), np.floor(uv[:, 1])
-            ok = (z > 0) & (u >= 0) & (v >= 0) & (u < cam.width) & (v < cam.height)
-        ui, vi = u[ok].astype(int), v[ok].astype(int)
-        d = depths[i][vi, ui]
-        visible = np.zeros(len(means), bool)
-        visible[np.nonzero(ok)[0]] = (d > 0) & (z[ok] <= d * (1 + rel_tol))
+        col, row, z, ok = cameras[i].pixels(means)
+        d = depths[i][row, col]
+        visible = ok & (d > 0) & (z <= d * (1 + rel_tol))
         seen += visible
-        hit = np.zeros(len(means), bool)
-        hit[np.nonzero(ok)[0]] = mask[vi, ui]
-        inside += visible & hit
+        inside += visible & mask[row, col]
     return torch.as_tensor(np.where(seen > 0, inside / np.maximum(seen, 1), 0.0), dtype=torch.float32)
 
 
