@@ -114,3 +114,36 @@ def test_carving_prunes_faint_gaussians_only_where_a_mask_rejects_them(only_outs
     tags = set(out.cloud.extras["tag"].long().tolist())
     assert n - 2 not in tags, "the Gaussian above the ball is outside every mask's hull and fades: pruned"
     assert (n - 1 in tags) == only_outside
+
+
+@pytest.mark.parametrize("fraction", [1.0, 0.5])
+def test_fit_to_silhouettes_moves_the_proxy_points_by_the_fraction_asked(fraction):
+    """decouple.fit_to_silhouettes: proxy points fused 0.012 inside the ball move out by ``fraction`` of the
+    offset their Poisson surface needs to match the ball's silhouettes (within one search step)."""
+    from dataclasses import replace
+
+    from decoupled_gaussian.restore.config import DecoupleConfig
+    from decoupled_gaussian.restore.decouple import fit_to_silhouettes
+
+    cameras = ring(12, 64) + ring(6, 64, height=-0.4)
+    inset, step = 0.012, 0.002
+    normals = np.random.default_rng(1).normal(size=(4000, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    proxy = ProxyPoints((CENTRE + (RADIUS - inset) * normals).astype(np.float32), normals.astype(np.float32),
+                        np.zeros((4000, 3), np.float32), 4000)
+    config = replace(DecoupleConfig(), poisson_depth=6, silhouette_offset_voxels=10, silhouette_offset_step=1,
+                     silhouette_offset_fraction=fraction)
+    moved, offset, ious = fit_to_silhouettes(proxy, step, cameras, sphere_masks(cameras, RADIUS), config)
+    best = max(ious, key=ious.get)
+    assert abs(best - inset) <= step + 1e-9 and offset == pytest.approx(fraction * best)
+    radii = np.linalg.norm(moved.points - CENTRE, axis=1)
+    np.testing.assert_allclose(radii, RADIUS - inset + fraction * best, atol=1e-6)
+
+
+@pytest.mark.parametrize("bad", [-0.1, 1.5])
+def test_an_offset_fraction_outside_zero_to_one_is_refused_naming_the_key(bad):
+    from decoupled_gaussian.errors import UserError
+    from decoupled_gaussian.restore.config import DecoupleConfig
+
+    with pytest.raises(UserError, match="silhouette_offset_fraction"):
+        DecoupleConfig(silhouette_offset_fraction=bad).validate()

@@ -24,6 +24,12 @@ class DecoupleConfig:
     """Move P_O along its normals by the offset whose surface silhouettes best match M_O^GT (see
     proxy.silhouette_offset). Not in the paper: its unbiased depth is exact at capture resolution, but at
     128 px the centres sit a splat radius inside (duck/table: fused surface 3.7 mm inside the GT)."""
+    silhouette_offset_fraction: float = 1.0
+    """The part of that offset P_O moves: 1 puts it on the masks' silhouettes (geometry), 0 leaves the fused
+    surface. Splats at the true surface render about a blur radius fat at low resolution, so geometry and
+    appearance pull apart. Measured on duck/table at 128 px (1000 carving steps), against raw O's 34.11 dB
+    and a Chamfer ratio target of 0.5: fraction 1 gives 33.89 dB and 0.20; 0.625 gives 34.08 and 0.29;
+    0.375 gives 34.15 and 0.38; 0 gives 34.21 and 0.54."""
     silhouette_offset_voxels: float = 4.0
     """The offset is searched in ±this many TSDF voxels ..."""
     silhouette_offset_step: float = 0.25
@@ -159,6 +165,9 @@ class DecoupleConfig:
             raise UserError("decouple config: scene_input_scale must be at least scene_grid_scale")
         if self.tsdf_depth not in ("unbiased", "median"):
             raise UserError(f"decouple config: tsdf_depth must be 'unbiased' or 'median', got '{self.tsdf_depth}'")
+        if not 0 <= self.silhouette_offset_fraction <= 1:
+            raise UserError(f"decouple config: silhouette_offset_fraction must be in [0, 1], "
+                            f"got {self.silhouette_offset_fraction}")
         if not (self.silhouette_offset_voxels >= 0 and self.silhouette_offset_step > 0):
             raise UserError("decouple config: silhouette_offset_voxels must be >= 0 and silhouette_offset_step > 0")
         for name in ("tsdf_resolution", "color_neighbours", "prune_every", "inpaint_dilation"):

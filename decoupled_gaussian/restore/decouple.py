@@ -86,6 +86,24 @@ def scene_patch(x_s: np.ndarray, grid: Grid, lo: np.ndarray, hi: np.ndarray, con
     return crop_faces(verts, faces, c - half, c + half)
 
 
+def fit_to_silhouettes(proxy: ProxyPoints, voxel: float, cameras: list[Camera], object_masks: list[np.ndarray],
+                       config: DecoupleConfig) -> tuple[ProxyPoints, float, dict]:
+    """P_O moved along its normals by ``silhouette_offset_fraction`` of the offset (searched in TSDF voxels
+    of length ``voxel``) at which its Poisson surface's silhouettes best match M_O^GT; with that offset and
+    the silhouette IoU of every step searched."""
+    mesh = drop_small_components(poisson_mesh(proxy.points, proxy.normals, config.poisson_depth,
+                                              config.poisson_threads), config.min_component_fraction)
+    mesh.compute_vertex_normals()
+    r = config.silhouette_offset_voxels
+    steps = voxel * np.arange(-r, r + 1e-9, config.silhouette_offset_step)
+    best, ious = silhouette_offset(np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals),
+                                   np.asarray(mesh.triangles), cameras, object_masks, steps)
+    offset = config.silhouette_offset_fraction * best
+    log.info(f"proxy points moved {offset:.4g} along their normals ({config.silhouette_offset_fraction:g} of "
+             f"{best:.4g}; silhouette IoU {ious.get(0.0, float('nan')):.4f} -> {ious[best]:.4f} at {best:.4g})")
+    return offset_points(proxy, offset), offset, ious
+
+
 def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor],
              object_masks: list[np.ndarray], config: DecoupleConfig, views: list[LayoutView] | None = None,
              inpainter: Inpainter | None = None, background: torch.Tensor | None = None) -> DecoupleResult:
@@ -118,16 +136,8 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     if config.proxy:
         proxy = proxy_points(obj, scene, cameras, config, views)
         if config.silhouette_offset and any(np.asarray(m).any() for m in object_masks):
-            mesh0 = drop_small_components(poisson_mesh(proxy.points, proxy.normals, config.poisson_depth,
-                                                       config.poisson_threads), config.min_component_fraction)
-            mesh0.compute_vertex_normals()
-            r = config.silhouette_offset_voxels
-            steps = tsdf_voxel(*object_box(obj), config) * np.arange(-r, r + 1e-9, config.silhouette_offset_step)
-            offset, offset_ious = silhouette_offset(np.asarray(mesh0.vertices), np.asarray(mesh0.vertex_normals),
-                                                    np.asarray(mesh0.triangles), cameras, object_masks, steps)
-            proxy = offset_points(proxy, offset)
-            log.info(f"proxy points moved {offset:.4g} along their normals (silhouette IoU "
-                     f"{offset_ious.get(0.0, float('nan')):.4f} -> {offset_ious[offset]:.4f})")
+            proxy, offset, offset_ious = fit_to_silhouettes(proxy, tsdf_voxel(*object_box(obj), config), cameras,
+                                                            object_masks, config)
     else:
         proxy = centre_points(obj, gaussian_normals(obj, cameras))
     lap("proxy")
