@@ -18,7 +18,7 @@ maps as M_O^GT, then measures against the scene's ground truth:
 * time of each step (report.json).
 
     .venv/bin/python benchmarks/bench_restore.py --scene out/duck_table --workspace out/duck_ws \\
-        [--object-iterations N] [--scene-iterations N] [--out benchmarks/results/bench_restore.json]
+        [--set KEY=JSON ...] [--object-iterations N] [--scene-iterations N] [--out benchmarks/results/bench_restore.json]
 """
 from __future__ import annotations
 
@@ -53,6 +53,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", type=Path, required=True, help="the benchmark scene folder (dgs make-scene)")
     ap.add_argument("--workspace", type=Path, required=True, help="its prepared and segmented workspace")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
+                    help="a decouple config key, e.g. silhouette_offset_fraction=0.375 (repeatable)")
     ap.add_argument("--object-iterations", type=int, default=None)
     ap.add_argument("--scene-iterations", type=int, default=None)
     ap.add_argument("--baseline-iterations", type=int, default=None, help="inpaint-only baseline steps (default: scene's)")
@@ -60,7 +62,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_restore.json"))
     args = ap.parse_args()
     log.set_quiet(True)
-    config = DecoupleConfig()
+    config = DecoupleConfig.from_json({k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)})
     if args.object_iterations is not None:
         config.object_iterations = args.object_iterations
     if args.scene_iterations is not None:
