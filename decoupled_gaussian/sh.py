@@ -100,6 +100,11 @@ def rgb_to_sh0(rgb: torch.Tensor) -> torch.Tensor:
     return (rgb - 0.5) / C0
 
 
+def sh0_to_rgb(sh0: torch.Tensor) -> torch.Tensor:
+    """The view-independent colour a DC coefficient renders as, before clamping (inverse of :func:`rgb_to_sh0`)."""
+    return sh0 * C0 + 0.5
+
+
 def _fibonacci_directions(n: int) -> torch.Tensor:
     """``n`` well-spread unit directions (float64), fixed so the solve is reproducible."""
     i = torch.arange(n, dtype=torch.float64) + 0.5

@@ -20,7 +20,7 @@ from decoupled_gaussian.cameras import Camera, look_at
 from decoupled_gaussian.gaussians import GaussianCloud, rotmat_to_quat
 from decoupled_gaussian.render.helpers import camera_tensors
 from decoupled_gaussian.render.rasterize import rasterize
-from decoupled_gaussian.sh import rgb_to_sh0
+from decoupled_gaussian.sh import rgb_to_sh0, sh0_to_rgb
 
 RADIUS = 0.3
 HOLE = 0.25  # radius of the unobserved disc under the ball
@@ -98,7 +98,7 @@ def ball_on_plane(views: int = 10, res: int = 48) -> BallOnPlane:
     layout = GaussianCloud.concat([obj, scene])
     label = torch.cat([torch.ones(len(obj), 1), torch.zeros(len(scene), 1)])
     images, scene_images, masks = [], [], []
-    rgb = lambda c: (c.sh[:, 0] * 0.28209479177387814 + 0.5).clamp(0, 1)  # noqa: E731
+    rgb = lambda c: sh0_to_rgb(c.sh[:, 0]).clamp(0, 1)  # noqa: E731
     for cam in cams:
         images.append(_render(layout, cam, rgb(layout))[0].clamp(0, 1))
         scene_images.append(_render(full, cam, rgb(full))[0].clamp(0, 1))

@@ -17,6 +17,7 @@ from decoupled_gaussian.render.losses import psnr
 from decoupled_gaussian.restore.config import DecoupleConfig
 from decoupled_gaussian.restore.inpaint import dilate_mask
 from decoupled_gaussian.restore.stage import decouple_workspace
+from decoupled_gaussian.sh import sh0_to_rgb
 
 from synthetic_restore import HOLE, RADIUS, ball_on_plane, write_workspace
 
@@ -185,7 +186,7 @@ def test_scene_leftovers_inside_the_object_are_dropped(tmp_path, drop):
         assert kept_far >= far_plane  # the plane away from the ball is all kept
         # the patch took its colours from the kept scene, not from the dropped red leftovers
         patch = read_ply(ws / "restore" / "patch.ply")
-        rgb = patch.sh[:, 0].numpy() * 0.28209479177387814 + 0.5
+        rgb = sh0_to_rgb(patch.sh[:, 0]).numpy()
         assert int(((rgb[:, 0] - rgb[:, 1:].max(1)) > 0.3).sum()) == 0
     else:
         assert on_or_in >= 55  # the control: the leftovers really were there to drop

@@ -15,7 +15,7 @@ from decoupled_gaussian.restore.config import DecoupleConfig
 from decoupled_gaussian.restore.inpaint import TeleaInpainter, dilate_mask, make_inpainter
 from decoupled_gaussian.restore.object import blend_colors, carve_with_unce, isometric_gaussians, isometric_scale, unce
 from decoupled_gaussian.restore.scene_texture import texture_from_nearest
-from decoupled_gaussian.sh import C0
+from decoupled_gaussian.sh import sh0_to_rgb
 
 from synthetic_restore import RADIUS, ball_on_plane, plane
 
@@ -39,7 +39,7 @@ def test_isometric_gaussians_follow_the_paper():
     assert len(g) == 5 and g.sh.shape[1] == 9 and (g.sh[:, 1:] == 0).all()
     np.testing.assert_allclose(g.scales.numpy(), 0.2 * (3 / (4 * math.pi)) ** (1 / 3), rtol=1e-6)
     np.testing.assert_allclose(g.opacities.numpy(), 0.1, rtol=1e-5)
-    rgb = g.sh[:, 0] * C0 + 0.5
+    rgb = sh0_to_rgb(g.sh[:, 0])
     np.testing.assert_allclose(rgb[:3].numpy(), cols, atol=1e-6)
     # an interior point next to the red proxy is mostly red; colours are convex blends of the 3
     assert rgb[3, 0] > 0.5 and rgb[3, 0] > rgb[3, 1]

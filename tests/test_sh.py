@@ -57,3 +57,13 @@ def test_known_values_match_3dgs_convention():
     sh[0, 3, 0] = 1.0
     val = eval_sh(sh, torch.tensor([[-1.0, 0.0, 0.0]], dtype=torch.float64))
     assert val[0, 0].item() == pytest.approx(0.4886025119029199)
+
+
+def test_dc_colour_round_trips_and_matches_degree_zero_evaluation():
+    """sh0_to_rgb inverts rgb_to_sh0, and is what sh_to_rgb renders for a DC-only coefficient."""
+    from decoupled_gaussian.sh import rgb_to_sh0, sh0_to_rgb, sh_to_rgb
+
+    rgb = torch.rand((20, 3), generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    torch.testing.assert_close(sh0_to_rgb(rgb_to_sh0(rgb)), rgb)
+    dirs = unit(torch.Generator().manual_seed(1), 20)
+    torch.testing.assert_close(sh_to_rgb(rgb_to_sh0(rgb)[:, None], dirs, 0), rgb)

@@ -176,9 +176,9 @@ def offset_points(proxy: ProxyPoints, delta: float) -> ProxyPoints:
 
 def centre_points(obj: GaussianCloud, normals: torch.Tensor) -> ProxyPoints:
     """The --no-proxy ablation: object Gaussian centres, their voted normals and DC colours."""
-    from ..sh import C0
+    from ..sh import sh0_to_rgb
 
-    rgb = (obj.sh[:, 0].detach() * C0 + 0.5).clamp(0, 1).cpu().numpy()
+    rgb = sh0_to_rgb(obj.sh[:, 0].detach()).clamp(0, 1).cpu().numpy()
     p = obj.means.detach().cpu().numpy()
     return ProxyPoints(p.astype(np.float32), normals.detach().cpu().numpy().astype(np.float32),
                        rgb.astype(np.float32), len(p))
