@@ -13,7 +13,8 @@ from decoupled_gaussian.render.helpers import camera_tensors
 from decoupled_gaussian.render.rasterize import rasterize
 from decoupled_gaussian.restore.config import DecoupleConfig
 from decoupled_gaussian.restore.inpaint import TeleaInpainter, dilate_mask, make_inpainter
-from decoupled_gaussian.restore.object import blend_colors, carve_with_unce, isometric_gaussians, isometric_scale, unce
+from decoupled_gaussian.restore.object import (blend_colors, carve_with_unce, carving_mask, isometric_gaussians,
+                                               isometric_scale, unce)
 from decoupled_gaussian.restore.scene_texture import texture_from_nearest
 from decoupled_gaussian.sh import sh0_to_rgb
 
@@ -28,6 +29,20 @@ def test_unce_is_the_unilateral_cross_entropy_and_ignores_object_pixels():
     value.backward()
     assert alpha.grad[0, 0] == 0 and alpha.grad[1, 1] == 0  # inside the mask: no push either way
     assert float(alpha.grad[0, 1]) == pytest.approx(1 / (1 - 0.7), rel=1e-5)
+
+
+def test_carving_mask_adds_missed_parts_of_the_projection_but_not_its_rim_band():
+    mask = np.zeros((20, 20), bool)
+    mask[5:15, 5:15] = True
+    projected = np.zeros_like(mask)
+    projected[4:16, 4:16] = True          # the projection one pixel fat all round: blur, not a missed part
+    projected[7:11, 15:20] = True         # a 4x5 part the mask misses (a beak), touching the mask
+    got = carving_mask(mask, projected, 3)
+    beak = np.zeros_like(mask)
+    beak[7:11, 15:20] = True
+    assert np.array_equal(got, mask | beak)
+    assert np.array_equal(carving_mask(mask, projected, 1), mask | projected)
+    assert not carving_mask(np.zeros_like(mask), np.zeros_like(mask), 3).any()
 
 
 def test_isometric_gaussians_follow_the_paper():

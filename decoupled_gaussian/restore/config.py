@@ -94,6 +94,9 @@ class DecoupleConfig:
     """Carving takes M_O^GT ∪ M_O^proj as the object's pixels. Not in the paper: one view's mask that misses a
     part (demo: GrabCut masks at 64 px drop the beak or the tail in some views) would carve that part away for
     every view, while M_O^proj is what the selected Gaussians, agreed on by all views, cover."""
+    projected_min_width_px: int = 3
+    """M_O^proj adds to a view's mask only regions at least this many pixels wide (see object.carving_mask);
+    1 adds all of it."""
     prune_outside_masks_only: bool = True
     """The prune takes only faint Gaussians outside the masks' visual hull (see object.py); False: every
     faint one, as the paper."""
@@ -170,7 +173,7 @@ class DecoupleConfig:
                             f"got {self.silhouette_offset_fraction}")
         if not (self.silhouette_offset_voxels >= 0 and self.silhouette_offset_step > 0):
             raise UserError("decouple config: silhouette_offset_voxels must be >= 0 and silhouette_offset_step > 0")
-        for name in ("tsdf_resolution", "color_neighbours", "prune_every", "inpaint_dilation"):
+        for name in ("tsdf_resolution", "color_neighbours", "prune_every", "inpaint_dilation", "projected_min_width_px"):
             if getattr(self, name) < 1:
                 raise UserError(f"decouple config: {name} must be at least 1, got {getattr(self, name)}")
         for name in ("object_iterations", "scene_iterations", "conflict_iterations", "hull_tolerance_px"):

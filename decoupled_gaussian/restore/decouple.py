@@ -23,7 +23,7 @@ from ..gaussians import GaussianCloud
 from .config import DecoupleConfig
 from .inpaint import Inpainter, make_inpainter
 from .mesh2gaussians import crop_faces, isotropic_remesh, mesh_to_gaussians
-from .object import carve_with_unce, isometric_gaussians
+from .object import carve_with_unce, carving_mask, isometric_gaussians
 from .poisson import (ConflictReport, Grid, drop_small_components, indicator_field, interior_points, logistic_width,
                       map_field, marching_cubes, poisson_mesh, resolve_conflicts, sample_field)
 from .proxy import (LayoutView, ProxyPoints, centre_points, object_box, offset_points, proxy_points, render_layout,
@@ -190,7 +190,8 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     g_o = isometric_gaussians(proxy.points, proxy.colors, dense, grid_s.cell, config)
     carve_masks = [np.asarray(m, bool) for m in object_masks]
     if config.carve_keeps_projected:  # a view with no M_O^GT stays skipped
-        carve_masks = [m | v.object_mask if m.any() else m for m, v in zip(carve_masks, views)]
+        carve_masks = [carving_mask(m, v.object_mask, config.projected_min_width_px) if m.any() else m
+                       for m, v in zip(carve_masks, views)]
     masks_t = [torch.from_numpy(m).to(device) for m in carve_masks]
     carved = carve_with_unce(g_o.to(device), cameras, images_d, masks_t, config)
     lap("object_carving")

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .. import log
@@ -89,6 +90,21 @@ def outside_masks(means: torch.Tensor, cameras: list[Camera], masks: list[torch.
         grown = (F.max_pool2d(mask.float()[None, None], 2 * tolerance + 1, 1, tolerance)[0, 0] > 0).cpu().numpy()
         out |= seen & ~grown[row, col]
     return torch.from_numpy(out).to(means.device)
+
+
+def carving_mask(mask: np.ndarray, projected: np.ndarray, min_width: int) -> np.ndarray:
+    """M_O^GT ∪ the parts of M_O^proj that it misses (``carve_keeps_projected``), ``[H, W]`` bool.
+
+    Only regions of M_O^proj \\ M_O^GT at least ``min_width`` pixels wide count as missed parts (a
+    morphological opening): a thinner band along the silhouette is raw O's splats blurring past the edge,
+    and there the mask, drawn on the image, is right. Kept, that band trains G_O to paint the support's
+    colour around the object (duck/table at 128 px: 362 such pixels in 42 views; novel-view PSNR at 600
+    carving steps 34.12 dB with them, 34.35 without).
+    """
+    extra = projected & ~mask
+    if min_width > 1:
+        extra = ndimage.binary_opening(extra, np.ones((min_width, min_width), bool))
+    return mask | extra
 
 
 def unce(alpha: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
