@@ -11,6 +11,7 @@ import torch
 
 from decoupled_gaussian import log
 from decoupled_gaussian.cli import main
+from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.render.helpers import render_sh
 from decoupled_gaussian.render.losses import psnr
@@ -107,6 +108,36 @@ def test_outputs_and_report(run):
                  "inpainting_s", "scene_texture_s", "total_s"):
         assert entry["timings"][step] >= 0
     assert entry["metrics"]["mask_source"] == "dataset masks"
+    assert entry["metrics"]["carving_mask_width_px"] == 3  # given masks: M_O^proj adds only missed regions
+    assert entry["metrics"]["carving_pixels_added"] >= 0
+
+
+def test_click_masks_are_marked_as_our_estimate(run, tmp_path):
+    import shutil
+
+    from decoupled_gaussian.restore.stage import gt_object_masks
+    from decoupled_gaussian.segment.stage import workspace_cameras
+    from decoupled_gaussian.workspace import Workspace
+
+    _, ws, _ = run
+    copy = tmp_path / "ws"
+    shutil.copytree(ws, copy)
+    ws_c = Workspace(copy)
+    cams = workspace_cameras(ws_c)
+    shutil.copytree(copy / "segment" / "masks", copy / "segment" / "click_masks")
+    projected = [np.ones((c.height, c.width), bool) for c in cams]
+    assert gt_object_masks(ws_c, cams, projected, None)[2] is True
+    assert gt_object_masks(ws_c, cams, projected, copy / "segment" / "masks")[2] is False
+
+
+def test_carving_mask_width_follows_the_masks_source_unless_set():
+    assert DecoupleConfig().carving_mask_width(masks_estimated=False) == 3
+    assert DecoupleConfig().carving_mask_width(masks_estimated=True) == 1
+    assert DecoupleConfig(projected_min_width_px=5).carving_mask_width(masks_estimated=True) == 5
+    with pytest.raises(UserError, match="projected_min_width_px"):
+        DecoupleConfig(projected_min_width_px=0).validate()
+    c = DecoupleConfig(projected_min_width_px=2)
+    assert DecoupleConfig.from_json(c.to_json()) == c
 
 
 def test_restored_scene_beats_the_hole_inside_the_mask(run):

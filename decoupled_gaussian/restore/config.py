@@ -94,9 +94,12 @@ class DecoupleConfig:
     """Carving takes M_O^GT ∪ M_O^proj as the object's pixels. Not in the paper: one view's mask that misses a
     part (demo: GrabCut masks at 64 px drop the beak or the tail in some views) would carve that part away for
     every view, while M_O^proj is what the selected Gaussians, agreed on by all views, cover."""
-    projected_min_width_px: int = 3
-    """M_O^proj adds to a view's mask only regions at least this many pixels wide (see object.carving_mask);
-    1 adds all of it."""
+    projected_min_width_px: int | None = None
+    """M_O^proj adds to a view's mask only regions at least this many pixels wide (object.carving_mask; 1 adds
+    all of it). None picks by where the masks came from: 3 for masks given to us (--masks, the dataset's),
+    which are right at the silhouette where raw O's blur is not (duck/table GT masks at 128 px, 1000 carving
+    steps: 34.25 dB against 33.89 with all of M_O^proj); 1 for our click-GrabCut estimate, which at 64 px
+    falls 1–2 px short of the silhouette all round (demo, 300 steps: 28.90 dB with 1, 27.81 with 3)."""
     prune_outside_masks_only: bool = True
     """The prune takes only faint Gaussians outside the masks' visual hull (see object.py); False: every
     faint one, as the paper."""
@@ -157,6 +160,12 @@ class DecoupleConfig:
     def from_json(cls, data: dict) -> "DecoupleConfig":
         return config_from_json(cls, data, "decouple config")
 
+    def carving_mask_width(self, masks_estimated: bool) -> int:
+        """``projected_min_width_px``, with None resolved by the masks' source."""
+        if self.projected_min_width_px is not None:
+            return self.projected_min_width_px
+        return 1 if masks_estimated else 3
+
     def validate(self) -> None:
         if not 3 <= self.poisson_depth <= 10:
             raise UserError(f"decouple config: poisson_depth must be in 3..10, got {self.poisson_depth}")
@@ -173,7 +182,10 @@ class DecoupleConfig:
                             f"got {self.silhouette_offset_fraction}")
         if not (self.silhouette_offset_voxels >= 0 and self.silhouette_offset_step > 0):
             raise UserError("decouple config: silhouette_offset_voxels must be >= 0 and silhouette_offset_step > 0")
-        for name in ("tsdf_resolution", "color_neighbours", "prune_every", "inpaint_dilation", "projected_min_width_px"):
+        if self.projected_min_width_px is not None and self.projected_min_width_px < 1:
+            raise UserError(f"decouple config: projected_min_width_px must be at least 1 or null, "
+                            f"got {self.projected_min_width_px}")
+        for name in ("tsdf_resolution", "color_neighbours", "prune_every", "inpaint_dilation"):
             if getattr(self, name) < 1:
                 raise UserError(f"decouple config: {name} must be at least 1, got {getattr(self, name)}")
         for name in ("object_iterations", "scene_iterations", "conflict_iterations", "hull_tolerance_px"):

@@ -106,12 +106,14 @@ def fit_to_silhouettes(proxy: ProxyPoints, voxel: float, cameras: list[Camera], 
 
 def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor],
              object_masks: list[np.ndarray], config: DecoupleConfig, views: list[LayoutView] | None = None,
-             inpainter: Inpainter | None = None, background: torch.Tensor | None = None) -> DecoupleResult:
+             inpainter: Inpainter | None = None, background: torch.Tensor | None = None,
+             masks_estimated: bool = False) -> DecoupleResult:
     """Restore a closed, filled object and a hole-free scene from the segmented O and S (paper §4.2).
 
     ``cameras``/``images`` are the training views, ``object_masks`` M_O^GT per view
     (``[H, W]`` bool), ``views`` optional pre-rendered layout views (M_O^proj, D), ``background``
-    the colour the scene was trained over (black if None), behind the scene texture's renders.
+    the colour the scene was trained over (black if None), behind the scene texture's renders,
+    ``masks_estimated`` whether the masks are our click-GrabCut estimate (see ``projected_min_width_px``).
     """
     config.validate()
     if not (len(cameras) == len(images) == len(object_masks)):
@@ -189,9 +191,10 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     # (5) object Gaussians carved by UNCE (§4.2.3)
     g_o = isometric_gaussians(proxy.points, proxy.colors, dense, grid_s.cell, config)
     carve_masks = [np.asarray(m, bool) for m in object_masks]
-    if config.carve_keeps_projected:  # a view with no M_O^GT stays skipped
-        carve_masks = [carving_mask(m, v.object_mask, config.projected_min_width_px) if m.any() else m
-                       for m, v in zip(carve_masks, views)]
+    width = config.carving_mask_width(masks_estimated) if config.carve_keeps_projected else None
+    if width is not None:  # a view with no M_O^GT stays skipped
+        carve_masks = [carving_mask(m, v.object_mask, width) if m.any() else m for m, v in zip(carve_masks, views)]
+    added = sum(int(c.sum() - np.asarray(m, bool).sum()) for c, m in zip(carve_masks, object_masks))
     masks_t = [torch.from_numpy(m).to(device) for m in carve_masks]
     carved = carve_with_unce(g_o.to(device), cameras, images_d, masks_t, config)
     lap("object_carving")
@@ -218,7 +221,7 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
         "interior_points_kept": len(interior), "patch_gaussians": len(patch), "patch_faces": len(pf),
         "scene_gaussians": len(restored), "grid_cell_scene": grid_s.cell, "grid_cell_object": grid_o.cell,
         "isometric_scale": float(carved.cloud.scales[0, 0]) if len(carved.cloud) else None,
-        "carving_final_psnr": carved.final_psnr,
+        "carving_final_psnr": carved.final_psnr, "carving_mask_width_px": width, "carving_pixels_added": added,
         "conflicts": conflicts.to_json() if conflicts else None,
     }
     return DecoupleResult(carved.cloud, interior, patch, restored, proxy, meshes, grid_s, grid_o, conflicts,

@@ -77,8 +77,10 @@ def object_label(label_maps: list[np.ndarray | None], projected: list[np.ndarray
 
 
 def gt_object_masks(ws: Workspace, cameras: list[Camera], projected: list[np.ndarray],
-                    masks_dir: Path | None) -> tuple[list[np.ndarray], str]:
-    """M_O^GT per view (empty where a view has no mask: those views are skipped) and where they came from."""
+                    masks_dir: Path | None) -> tuple[list[np.ndarray], str, bool]:
+    """M_O^GT per view (empty where a view has no mask: those views are skipped), where they came from, and
+    whether they are our own click-GrabCut estimate (segment/click_masks) rather than masks given to us."""
+    estimated = False
     if masks_dir is not None:
         if not Path(masks_dir).is_dir():
             raise UserError(f"--masks {masks_dir}: not a folder")
@@ -86,6 +88,7 @@ def gt_object_masks(ws: Workspace, cameras: list[Camera], projected: list[np.nda
     elif ws.path(SEGMENT_DIR, "click_masks").is_dir():
         folder = ws.path(SEGMENT_DIR, "click_masks")
         maps, source = _read_png_masks(folder, cameras), str(folder)
+        estimated = True
     elif any(c.mask_path is not None for c in cameras):
         maps = [load_mask(c) if c.mask_path is not None else None for c in cameras]
         source = "dataset masks"
@@ -94,7 +97,8 @@ def gt_object_masks(ws: Workspace, cameras: list[Camera], projected: list[np.nda
     if all(m is None for m in maps):
         raise UserError(f"{source}: no mask file for any training view")
     label = object_label(maps, projected)
-    return [np.zeros((c.height, c.width), bool) if m is None else m == label for m, c in zip(maps, cameras)], source
+    return ([np.zeros((c.height, c.width), bool) if m is None else m == label for m, c in zip(maps, cameras)], source,
+            estimated)
 
 
 def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
@@ -133,10 +137,11 @@ def decouple_workspace(workspace: str | Path, config: DecoupleConfig, masks_dir:
         raise UserError(f"{seg / SEGMENT_FILES['projected_masks']}: projected masks missing for some views; "
                         "rerun dgs segment")
     projected = [m > 0 for m in proj_maps]
-    masks, source = gt_object_masks(ws, cameras, projected, masks_dir)
+    masks, source, estimated = gt_object_masks(ws, cameras, projected, masks_dir)
     load_s = time.time() - t0
 
-    result = decouple(obj, scene, cameras, images, masks, config, inpainter=inpainter, background=training_background(ws))
+    result = decouple(obj, scene, cameras, images, masks, config, inpainter=inpainter, background=training_background(ws),
+                      masks_estimated=estimated)
 
     t = time.time()
     out = ws.path(OUT)
