@@ -27,9 +27,10 @@ class DecoupleConfig:
     silhouette_offset_fraction: float = 1.0
     """The part of that offset P_O moves: 1 puts it on the masks' silhouettes (geometry), 0 leaves the fused
     surface. Splats at the true surface render about a blur radius fat at low resolution, so geometry and
-    appearance pull apart. Measured on duck/table at 128 px (1000 carving steps), against raw O's 34.11 dB
-    and a Chamfer ratio target of 0.5: fraction 1 gives 33.89 dB and 0.20; 0.625 gives 34.08 and 0.29;
-    0.5 gives 34.11 and 0.33; 0.375 gives 34.15 and 0.38; 0 gives 34.21 and 0.54."""
+    appearance pull apart. Measured on duck/table at 128 px (1000 carving steps, GT masks), against raw O's
+    34.11 dB and a Chamfer ratio target of 0.5: fraction 1 gives 34.25 dB and 0.20; 0.375 gives 34.45 and
+    0.38. With all of M_O^proj in the carving mask (projected_min_width_px 1), every fraction loses
+    0.2–0.35 dB: 1 gives 33.89; 0.625 34.08 (0.29); 0.5 34.11 (0.33); 0.375 34.15; 0 34.21 (0.54)."""
     silhouette_offset_voxels: float = 4.0
     """The offset is searched in ±this many TSDF voxels ..."""
     silhouette_offset_step: float = 0.25
