@@ -68,6 +68,30 @@ def test_ops_keep_adam_state_aligned():
     assert not torch.equal(before, params["means"])
 
 
+def test_fused_adam_matches_torchs_foreach_adam_through_prune_and_clone():
+    from decoupled_gaussian.runtime import adam
+
+    runs = []
+    for make in (lambda groups: torch.optim.Adam(groups, eps=1e-15, foreach=True), lambda groups: adam(groups, eps=1e-15)):
+        params, _ = make_params(8)
+        opt = make([{"params": [p], "name": k, "lr": 0.01} for k, p in params.items()])
+        target = torch.linspace(-1, 1, 5)
+        for step in range(12):
+            loss = sum(((p - target[i]) ** 4).sum() for i, p in enumerate(params.values()))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if step == 4:
+                ops.remove(params, opt, torch.tensor([False, True] + [False] * 6))
+            if step == 8:
+                ops.duplicate(params, opt, torch.tensor([True] + [False] * 6))
+        runs.append({k: v.detach() for k, v in params.items()})
+    assert runs[1]["means"].shape[0] == 8
+    for k in runs[0]:
+        torch.testing.assert_close(runs[1][k], runs[0][k], rtol=1e-5, atol=1e-6)
+    assert adam([{"params": [torch.nn.Parameter(torch.zeros(2))]}]).defaults["fused"]
+
+
 def test_split_samples_from_the_parent_gaussian():
     params, opt = make_params(1)
     with torch.no_grad():

@@ -26,6 +26,7 @@ from ..io.dataset import Dataset
 from ..io.images import load_image
 from ..render.helpers import camera_tensors, render_planar, render_sh, sh_colors
 from ..render.losses import photometric_loss, psnr, ssim
+from ..runtime import adam
 from .densify import DensifyConfig, DensifyStrategy
 from .init import cloud_from_points, random_points_in_frusta
 from .triangulate import TriangulateConfig, cached_triangulation
@@ -195,7 +196,7 @@ class Trainer:
         self.params = {k: torch.nn.Parameter(v.detach().float().clone().contiguous()) for k, v in self.params.items()}
         lrs = {"means": config.lr_means * self.extent, "quats": config.lr_quats, "log_scales": config.lr_scales,
                "opacity_logits": config.lr_opacity, "sh_dc": config.lr_sh_dc, "sh_rest": config.lr_sh_rest}
-        self.optimizer = torch.optim.Adam([{"params": [self.params[k]], "name": k, "lr": lrs[k]} for k in _PARAM_NAMES], eps=1e-15)
+        self.optimizer = adam([{"params": [self.params[k]], "name": k, "lr": lrs[k]} for k in _PARAM_NAMES], eps=1e-15)
         self.exposure = torch.nn.Parameter(torch.eye(3, 4).repeat(len(cameras), 1, 1))
         self.exposure_opt = torch.optim.Adam([self.exposure], lr=config.lr_exposure)
         self.densify_config = config.densify.for_iterations(config.iterations)

@@ -10,6 +10,7 @@ import torch
 
 from ..gaussians import GaussianCloud
 from ..prepare.densify_ops import remove
+from ..runtime import adam
 from .config import DecoupleConfig
 
 
@@ -31,8 +32,7 @@ class TextureParams:
             "sh_rest": torch.nn.Parameter(cloud.sh[:, 1:].detach().clone()),
         }
         lrs = {"opacity_logits": config.lr_opacity, "sh_dc": config.lr_sh_dc, "sh_rest": config.lr_sh_rest}
-        self.optimizer = torch.optim.Adam([{"params": [p], "lr": lrs[k], "name": k} for k, p in self.params.items()],
-                                          eps=1e-15)
+        self.optimizer = adam([{"params": [p], "lr": lrs[k], "name": k} for k, p in self.params.items()], eps=1e-15)
 
     def __len__(self) -> int:
         return self.geometry["means"].shape[0]
