@@ -1,4 +1,4 @@
-"""Adam step time, torch's foreach implementation against the fused one that runtime.adam picks.
+"""Adam step time: torch's default on CPU (a loop over the tensors), foreach, and the fused one runtime.adam picks.
 
 The parameters are shaped like the carving's G_O (opacity logit, SH DC, 15 higher SH bands × RGB per
 Gaussian) at the counts of the duck/table acceptance (280k) and the demo (32k), with random gradients.
@@ -21,11 +21,12 @@ import torch
 from decoupled_gaussian.runtime import adam
 
 
-def step_seconds(n: int, fused: bool, steps: int = 20) -> float:
+def step_seconds(n: int, kind: str, steps: int = 20) -> float:
     g = torch.Generator().manual_seed(0)
     params = [torch.nn.Parameter(torch.randn(shape, generator=g)) for shape in ((n,), (n, 1, 3), (n, 15, 3))]
     groups = [{"params": [p], "lr": 1e-3} for p in params]
-    opt = adam(groups, eps=1e-15) if fused else torch.optim.Adam(groups, eps=1e-15, foreach=True)
+    opt = (adam(groups, eps=1e-15) if kind == "fused" else
+           torch.optim.Adam(groups, eps=1e-15, foreach=True if kind == "foreach" else None))
     for p in params:
         p.grad = torch.randn(p.shape, generator=g)
     times = []
@@ -45,11 +46,12 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     rows = []
     for n in (32_000, 280_000):
-        foreach, fused = step_seconds(n, False), step_seconds(n, True)
-        rows.append({"gaussians": n, "foreach_s": foreach, "fused_s": fused, "speedup": foreach / fused})
-        print(f"{n:>8} Gaussians: foreach {foreach * 1e3:.1f} ms, fused {fused * 1e3:.1f} ms, {foreach / fused:.1f}x")
+        s = {kind: step_seconds(n, kind) for kind in ("default", "foreach", "fused")}
+        rows.append({"gaussians": n, **{f"{k}_s": v for k, v in s.items()}, "speedup": s["default"] / s["fused"]})
+        print(f"{n:>8} Gaussians: " + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in s.items())
+              + f"; fused is {s['default'] / s['fused']:.1f}x the default")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"benchmark": "Adam step, foreach vs fused", "machine": platform.platform(),
+    args.out.write_text(json.dumps({"benchmark": "Adam step: default, foreach, fused", "machine": platform.platform(),
                                     "torch": torch.__version__, "threads": args.threads, "rows": rows}, indent=2) + "\n")
 
 

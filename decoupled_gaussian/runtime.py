@@ -22,8 +22,8 @@ def configure_threads() -> int:
 
 def adam(param_groups: list[dict], **kwargs):
     """torch's Adam, fused where the device has the kernel (CPU, CUDA): the same update in one pass over the
-    elements instead of a dozen foreach passes (G_O's 280k Gaussians × 49 channels, one CPU thread: 0.10 s a
-    step foreach, 0.018 s fused; benchmarks/bench_adam.py)."""
+    elements; torch's CPU default loops over the tensors op by op (G_O's 280k Gaussians × 49 channels, one CPU
+    thread: 88 ms a step by default, 20 ms fused; benchmarks/bench_adam.py)."""
     import torch
 
     devices = {p.device.type for g in param_groups for p in g["params"]}
