@@ -26,5 +26,6 @@ def adam(param_groups: list[dict], **kwargs):
     thread: 88 ms a step by default, 20 ms fused; benchmarks/bench_adam.py)."""
     import torch
 
-    devices = {p.device.type for g in param_groups for p in g["params"]}
-    return torch.optim.Adam(param_groups, fused=devices <= {"cpu", "cuda"}, **kwargs)
+    groups = [{**g, "params": list(g["params"])} for g in param_groups]  # a generator would be spent below
+    devices = {p.device.type for g in groups for p in g["params"]}
+    return torch.optim.Adam(groups, fused=devices <= {"cpu", "cuda"}, **kwargs)

@@ -90,6 +90,8 @@ def test_fused_adam_matches_torchs_foreach_adam_through_prune_and_clone():
     for k in runs[0]:
         torch.testing.assert_close(runs[1][k], runs[0][k], rtol=1e-5, atol=1e-6)
     assert adam([{"params": [torch.nn.Parameter(torch.zeros(2))]}]).defaults["fused"]
+    head = torch.nn.Linear(3, 2)
+    assert len(adam([{"params": head.parameters()}]).param_groups[0]["params"]) == 2  # a generator, as segment passes
 
 
 def test_split_samples_from_the_parent_gaussian():

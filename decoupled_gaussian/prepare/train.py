@@ -198,7 +198,7 @@ class Trainer:
                "opacity_logits": config.lr_opacity, "sh_dc": config.lr_sh_dc, "sh_rest": config.lr_sh_rest}
         self.optimizer = adam([{"params": [self.params[k]], "name": k, "lr": lrs[k]} for k in _PARAM_NAMES], eps=1e-15)
         self.exposure = torch.nn.Parameter(torch.eye(3, 4).repeat(len(cameras), 1, 1))
-        self.exposure_opt = torch.optim.Adam([self.exposure], lr=config.lr_exposure)
+        self.exposure_opt = adam([{"params": [self.exposure]}], lr=config.lr_exposure)
         self.densify_config = config.densify.for_iterations(config.iterations)
         centre = np.stack([c.center for c in cameras]).mean(0)
         self.strategy = DensifyStrategy(self.densify_config, self.extent, config.seed, centre) if densify else None

@@ -98,8 +98,8 @@ def carving_mask(mask: np.ndarray, projected: np.ndarray, min_width: int) -> np.
     Only regions of M_O^proj \\ M_O^GT at least ``min_width`` pixels wide count as missed parts (a
     morphological opening): a thinner band along the silhouette is raw O's splats blurring past the edge,
     and there the mask, drawn on the image, is right. Kept, that band trains G_O to paint the support's
-    colour around the object (duck/table at 128 px: 362 such pixels in 42 views; novel-view PSNR at 600
-    carving steps 34.12 dB with them, 34.35 without).
+    colour around the object (duck/table at 128 px, offset fraction 0.375: 362 such pixels in 42 views;
+    novel-view PSNR at 600 carving steps 34.12 dB with them, 34.35 without).
     """
     extra = projected & ~mask
     if min_width > 1:

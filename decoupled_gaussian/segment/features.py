@@ -20,6 +20,7 @@ from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..render.helpers import camera_tensors
 from ..render.rasterize import rasterize
+from ..runtime import adam
 from .config import SegmentConfig
 
 IGNORE = -1  # label of pixels that supervise nothing
@@ -87,8 +88,7 @@ def train_affinity(cloud: GaussianCloud, cameras: list[Camera], labels: list[np.
     with torch.no_grad():
         head.weight.copy_(torch.randn(head.weight.shape, generator=gen) / config.feature_dim ** 0.5)
         head.bias.zero_()
-    opt = torch.optim.Adam([{"params": [feats], "lr": config.feature_lr},
-                            {"params": head.parameters(), "lr": config.head_lr}])
+    opt = adam([{"params": [feats], "lr": config.feature_lr}, {"params": head.parameters(), "lr": config.head_lr}])
     targets = [torch.as_tensor(lab, dtype=torch.long, device=device) for lab in labels]
     order = np.random.default_rng(config.seed)
     loss_value = float("nan")
