@@ -13,6 +13,9 @@ import numpy as np
 from ..cameras import Camera
 from ..errors import UserError
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+"""Photo file types the loaders and ``dgs sfm`` look for (lower case)."""
+
 
 def _read(path: Path, flags: int) -> np.ndarray:
     import cv2

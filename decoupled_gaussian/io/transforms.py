@@ -17,6 +17,7 @@ import numpy as np
 from ..cameras import camera_from_opengl_c2w
 from ..errors import UserError
 from .dataset import Dataset, check_images_found
+from .images import IMAGE_SUFFIXES
 
 _DISTORTION_KEYS = ("k1", "k2", "p1", "p2", "k3")
 _SUPPORTED_MODELS = {None, "OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"}
@@ -28,7 +29,7 @@ def _image_path(root: Path, file_path: str, downscale: int) -> Path:
     if downscale > 1:
         p = p.parent.with_name(f"{p.parent.name}_{downscale}") / p.name
     if not p.suffix and not p.exists():
-        for ext in (".png", ".jpg", ".jpeg"):
+        for ext in IMAGE_SUFFIXES:
             if p.with_suffix(ext).exists():
                 return p.with_suffix(ext)
     return p

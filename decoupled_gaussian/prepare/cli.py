@@ -45,8 +45,30 @@ def add_parser(sub) -> None:
                    "triangulate (SIFT matches with the known poses, via pycolmap) or random")
     p.add_argument("--no-planar", action="store_true", help="plain 3DGS: no flattening or depth-normal losses")
     p.add_argument("--resume", action="store_true", help="continue from WORKSPACE/prepare/checkpoint.pt")
+    p.add_argument("--accept-poses", action="store_true",
+                   help="train even when many views are posed turning on the spot (a degenerate SfM model)")
     _common(p)
     p.set_defaults(func=_run_prepare)
+
+    s = sub.add_parser(
+        "sfm",
+        help="camera poses and SfM points for a folder of photos (pycolmap), checked before training",
+        description="Run structure from motion (SIFT, matching, global SfM by default) on SOURCE (a folder of "
+        "photos, or a dataset folder with images/) and write a COLMAP dataset to OUT: images/ (and any images_N/ "
+        "beside the source's), sparse/0. Fails if the model has views posed turning on the spot, the signature "
+        "of a failed reconstruction that dgs prepare also refuses. Use it when a capture has no poses or when "
+        "dgs prepare reports degenerate ones.",
+        epilog="example:\n  dgs sfm ../shared/data/bonsai out/bonsai_sfm && dgs prepare out/bonsai_sfm out/ws --downscale 2",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    s.add_argument("source", type=Path, help="folder of photos, or a dataset folder holding images/")
+    s.add_argument("out", type=Path, help="new dataset folder (must not exist)")
+    s.add_argument("--mapper", choices=["global", "incremental"], default="global",
+                   help="global SfM (GLOMAP, default) or COLMAP's incremental mapper")
+    s.add_argument("--camera-model", default="SIMPLE_RADIAL", help="COLMAP camera model shared by all photos")
+    s.add_argument("--max-features", type=int, default=8192, help="SIFT features per photo")
+    s.add_argument("--seed", type=int, default=0, help="random seed of COLMAP's RANSAC")
+    s.set_defaults(func=_run_sfm)
 
     q = sub.add_parser(
         "import-ply",
@@ -73,7 +95,15 @@ def _print(result) -> None:
 def _run_prepare(args) -> int:
     from .stage import prepare
 
-    _print(prepare(args.dataset, args.workspace, _config_from_args(args), args.downscale, args.resume))
+    _print(prepare(args.dataset, args.workspace, _config_from_args(args), args.downscale, args.resume, args.accept_poses))
+    return 0
+
+
+def _run_sfm(args) -> int:
+    from .sfm import SfmConfig, run_sfm
+
+    run_sfm(args.source, args.out, SfmConfig(mapper=args.mapper, camera_model=args.camera_model,
+                                            max_features=args.max_features, seed=args.seed))
     return 0
 
 

@@ -21,6 +21,7 @@ from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.dataset import Dataset, load_dataset
 from ..io.ply import read_ply, write_ply
+from ..io.poses import check_pose_layout
 from ..workspace import Workspace, write_json
 from .normals import voted_normals
 from .train import (PrepareConfig, Trainer, apply_dataset_defaults, evaluate, initial_cloud, load_images, run_training, scaled_cameras,
@@ -82,11 +83,21 @@ def _finish(ws: Workspace, trainer: Trainer, cameras, images, test, config: Prep
     return PrepareResult(out, metrics)
 
 
+def check_poses(dataset: Dataset, source: Path, accept_poses: bool) -> None:
+    """Refuse a capture whose SfM put many views turning on one spot (:mod:`io.poses`), unless accepted."""
+    layout = check_pose_layout(dataset.cameras, dataset.points)
+    if layout.degenerate:
+        if not accept_poses:
+            raise UserError(layout.message(str(source)))
+        log.warn(f"{layout.summary(str(source))}; training anyway (--accept-poses)")
+
+
 def prepare(dataset_path: str | Path, workspace: str | Path, config: PrepareConfig, downscale: int = 1,
-            resume: bool = False) -> PrepareResult:
+            resume: bool = False, accept_poses: bool = False) -> PrepareResult:
     """Train planar Gaussians on a dataset (paper §4.1.1) and write them to the workspace."""
     t_start = time.time()
     dataset = load_dataset(dataset_path, downscale)
+    check_poses(dataset, Path(dataset_path), accept_poses)
     ws = Workspace(workspace)
     torch.manual_seed(config.seed)
     apply_dataset_defaults(config, dataset.meta)

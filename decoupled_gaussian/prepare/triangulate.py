@@ -43,11 +43,11 @@ class TriangulateConfig:
     """Threads for SIFT extraction, matching and triangulation."""
 
 
-def _import_pycolmap():
+def import_pycolmap(feature: str = "--init triangulate"):
     try:
         import pycolmap
     except ImportError:
-        raise UserError("--init triangulate needs the Python package 'pycolmap' (pip install pycolmap)") from None
+        raise UserError(f"{feature} needs the Python package 'pycolmap' (pip install pycolmap)") from None
     return pycolmap
 
 
@@ -58,7 +58,7 @@ def image_names(cameras: list[Camera]) -> list[str]:
 
 def posed_reconstruction(cameras: list[Camera], names: list[str]):
     """A ``pycolmap.Reconstruction`` with one pinhole camera, rig, frame and image per view (ids 1..n), no points."""
-    pycolmap = _import_pycolmap()
+    pycolmap = import_pycolmap()
     rec = pycolmap.Reconstruction()
     for i, (c, name) in enumerate(zip(cameras, names), start=1):
         cam = pycolmap.Camera(model="PINHOLE", width=int(c.width), height=int(c.height),
@@ -91,7 +91,7 @@ def _write_images(cameras: list[Camera], names: list[str], folder: Path) -> None
 
 def _write_database(rec, path: Path) -> None:
     """Put our cameras, rigs, frames and images in the database first, so feature extraction keeps their ids."""
-    pycolmap = _import_pycolmap()
+    pycolmap = import_pycolmap()
     with pycolmap.Database.open(str(path)) as db:
         for cam in rec.cameras.values():
             db.write_camera(cam, use_camera_id=True)
@@ -103,6 +103,32 @@ def _write_database(rec, path: Path) -> None:
             db.write_image(image, use_image_id=True)
 
 
+def extract_and_match(db_path: Path, images_dir: Path, names: list[str], max_features: int, exhaustive_max_views: int,
+                      num_threads: int, step: str, reader=None, camera_mode=None) -> None:
+    """SIFT on ``names`` under ``images_dir`` into the database, then matching: every pair up to
+    ``exhaustive_max_views`` views, beyond that each view with its 20 neighbours in the given order."""
+    pycolmap = import_pycolmap()
+    cpu = pycolmap.Device.cpu
+    log.info(f"{step}: SIFT on {len(names)} views (≤ {max_features} features each)")
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = num_threads
+    extraction.sift.max_num_features = max_features
+    optional = {k: v for k, v in (("reader_options", reader), ("camera_mode", camera_mode)) if v is not None}
+    pycolmap.extract_features(db_path, images_dir, image_names=names, extraction_options=extraction, device=cpu,
+                              **optional)
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = num_threads
+    if len(names) <= exhaustive_max_views:
+        log.info(f"{step}: matching all {len(names) * (len(names) - 1) // 2} view pairs")
+        pycolmap.match_exhaustive(db_path, matching_options=matching, device=cpu)
+    else:
+        log.info(f"{step}: {len(names)} views > {exhaustive_max_views}: matching each view with its "
+                 "20 neighbours in capture order")
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = 20
+        pycolmap.match_sequential(db_path, matching_options=matching, pairing_options=pairing, device=cpu)
+
+
 def triangulate_dataset(dataset: Dataset, work_dir: Path, config: TriangulateConfig | None = None,
                         seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Points ``[M, 3]`` (world frame) and colours ``[M, 3]`` uint8 triangulated from the dataset's posed images.
@@ -111,7 +137,7 @@ def triangulate_dataset(dataset: Dataset, work_dir: Path, config: TriangulateCon
     ``seed`` seeds COLMAP's RANSAC.
     """
     config = config or TriangulateConfig()
-    pycolmap = _import_pycolmap()
+    pycolmap = import_pycolmap()
     cameras = dataset.cameras
     if len(cameras) < 2:
         raise UserError(f"{dataset.root}: triangulation needs at least 2 posed views, got {len(cameras)}")
@@ -126,24 +152,9 @@ def triangulate_dataset(dataset: Dataset, work_dir: Path, config: TriangulateCon
     _write_images(cameras, names, images_dir)
     rec = posed_reconstruction(cameras, names)
     _write_database(rec, db_path)
-    cpu = pycolmap.Device.cpu
     t0 = time.time()
-    log.info(f"triangulate: SIFT on {len(cameras)} views (≤ {config.max_features} features each)")
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = config.num_threads
-    extraction.sift.max_num_features = config.max_features
-    pycolmap.extract_features(db_path, images_dir, image_names=names, extraction_options=extraction, device=cpu)
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = config.num_threads
-    if len(cameras) <= config.exhaustive_max_views:
-        log.info(f"triangulate: matching all {len(cameras) * (len(cameras) - 1) // 2} view pairs")
-        pycolmap.match_exhaustive(db_path, matching_options=matching, device=cpu)
-    else:
-        log.info(f"triangulate: {len(cameras)} views > {config.exhaustive_max_views}: matching each view with its "
-                 "20 neighbours in capture order")
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = 20
-        pycolmap.match_sequential(db_path, matching_options=matching, pairing_options=pairing, device=cpu)
+    extract_and_match(db_path, images_dir, names, config.max_features, config.exhaustive_max_views,
+                      config.num_threads, "triangulate")
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = config.num_threads
     options.random_seed = seed
