@@ -1,4 +1,4 @@
-"""Acceptance figures of the prepare stage (issue 5), written as JSON.
+"""Acceptance figures of the prepare stage (issue 5) and its step time at real size (issue 18), written as JSON.
 
 Duck-on-table benchmark scene: held-out PSNR, median |unbiased depth − GT
 depth| over object and support pixels (as a fraction of the scene extent),
@@ -6,6 +6,12 @@ the fraction of flat Gaussians (min/max scale < 0.1), and the same model
 trained with --no-planar. Optionally the real fox capture.
 
     .venv/bin/python benchmarks/bench_prepare.py --iterations 3000 [--fox --fox-iterations 3000 --fox-init triangulate]
+    .venv/bin/python benchmarks/bench_prepare.py --skip-duck --capture out/bonsai --downscale 2 [--sizes 50000,200000,500000]
+
+``--capture`` times training steps on a real capture at fixed Gaussian counts
+(the SfM points, each repeated with jitter to the count, planar losses on from
+the first step, densification off), split into the phases of
+``Trainer.train_step``, with the peak resident memory of the process.
 """
 from __future__ import annotations
 
@@ -56,6 +62,43 @@ def depth_error(scene_dir: Path, ply: Path) -> dict:
             "median_depth_error_fraction": float(np.median(e) / extent), "pixels": int(e.size)}
 
 
+def step_times(capture: Path, downscale: int, sizes: list[int], steps: int, warmup: int = 3) -> list[dict]:
+    """ms per training step at each Gaussian count, split into the trainer's phases."""
+    import resource
+
+    from decoupled_gaussian.prepare.init import cloud_from_points
+    from decoupled_gaussian.prepare.train import PHASES, Trainer, apply_dataset_defaults, load_images, split_views
+
+    dataset = load_dataset(capture, downscale)
+    cams = dataset.cameras
+    train, _ = split_views(cams, 8)
+    images = load_images([cams[i] for i in train])
+    rows = []
+    for n in sizes:
+        rng = np.random.default_rng(0)
+        idx = rng.integers(0, len(dataset.points), n)
+        spacing = float(np.median(np.linalg.norm(np.diff(dataset.points[:1000], axis=0), axis=1)))
+        points = dataset.points[idx] + rng.normal(0, 0.01 * spacing, (n, 3)).astype(np.float32)
+        config = apply_dataset_defaults(PrepareConfig(iterations=10 ** 6, normal_from_fraction=0.0), dataset.meta)
+        trainer = Trainer(cloud_from_points(points, dataset.point_colors[idx], flat=True), [cams[i] for i in train],
+                          images, config, densify=True)
+        trainer.strategy.config.start_iter = 10 ** 7  # accumulate gradients as training does, never edit
+        for _ in range(warmup):
+            trainer.train_step()
+        trainer.phase_s = dict.fromkeys(PHASES, 0.0)
+        t = time.perf_counter()
+        for _ in range(steps):
+            trainer.train_step()
+        wall = time.perf_counter() - t
+        row = {"gaussians": n, "width": cams[0].width, "height": cams[0].height, "steps": steps,
+               "ms_per_step": 1000 * wall / steps,
+               **{f"{p}_ms": 1000 * trainer.phase_s[p] / steps for p in PHASES},
+               "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    return rows
+
+
 def main() -> None:
     configure_threads()
     ap = argparse.ArgumentParser(description=__doc__)
@@ -71,6 +114,10 @@ def main() -> None:
     ap.add_argument("--fox-opacity-reset-every", type=int, default=None,
                     help="opacity reset period at the 30k-step reference schedule, 0 = never (default: DensifyConfig's)")
     ap.add_argument("--skip-duck", action="store_true")
+    ap.add_argument("--capture", type=Path, help="a real capture to time training steps on (e.g. a dgs sfm dataset)")
+    ap.add_argument("--downscale", type=int, default=2)
+    ap.add_argument("--sizes", default="50000,200000,500000", help="Gaussian counts to time")
+    ap.add_argument("--steps", type=int, default=10, help="timed steps per size")
     args = ap.parse_args()
     results = {"machine_note": "2-core CPU, possibly shared", "iterations": args.iterations}
     if not args.skip_duck:
@@ -103,6 +150,11 @@ def main() -> None:
             results["fox"]["triangulate_s"] = json.loads(cache.read_text())["triangulate_s"]
             results["fox"]["triangulated_points"] = json.loads(cache.read_text())["points"]
         print("fox", json.dumps(results["fox"], indent=1), flush=True)
+    if args.capture is not None:
+        results["capture"] = {"path": str(args.capture), "downscale": args.downscale, "load_average_start": os.getloadavg(),
+                              "rows": step_times(args.capture, args.downscale, [int(v) for v in args.sizes.split(",")],
+                                                 args.steps),
+                              "load_average_end": os.getloadavg()}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
 

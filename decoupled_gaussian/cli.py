@@ -89,9 +89,14 @@ def _add_demo(sub) -> None:
                    help="a pixel that is not the object (repeatable)")
     r.add_argument("--config", type=Path, help="simulation config JSON (default: a kick off the support)")
     r.add_argument("--up", metavar="X,Y,Z", help="world up; needed when the support is not the floor (a wall)")
+    r.add_argument("--quality", choices=["draft", "default", "high"], default="default",
+                   help="stage sizes from the capture's resolution and views: draft (minutes), default, "
+                   "high (the paper's settings; hours on a CPU)")
     r.add_argument("--settings", type=Path, metavar="FILE",
-                   help="stage sizes JSON over the demo's defaults, e.g. {\"prepare_iterations\": 3000, "
+                   help="single stage sizes JSON over the preset, e.g. {\"prepare_iterations\": 3000, "
                    "\"object_iterations\": 1000} (keys: the 'size' block of OUT/report.json)")
+    r.add_argument("--accept-poses", action="store_true",
+                   help="train even when many views are posed turning on the spot (a degenerate SfM model)")
     r.add_argument("--downscale", type=int, default=1, help="dataset downscale factor N (reads images_N/)")
     r.add_argument("--force", action="store_true", help="redo finished stages")
     r.add_argument("--seed", type=int, default=0, help="random seed")
@@ -99,15 +104,17 @@ def _add_demo(sub) -> None:
 
 
 def _run_demo(args) -> int:
-    from .demo import DemoSize, format_summary, run_demo
+    from .demo import RunSize, format_summary, run_demo
 
-    summary = run_demo(args.out, DemoSize.tiny() if args.tiny else DemoSize(), args.force, args.seed)
+    summary = run_demo(args.out, RunSize.tiny() if args.tiny else RunSize(), args.force, args.seed)
     print(format_summary(summary))
     return 0
 
 
 def _run_capture(args) -> int:
-    from .demo import DemoSize, format_summary, load_run_size, run_capture
+    from .demo import format_summary, run_capture
+    from .io.dataset import load_dataset
+    from .presets import CaptureShape, RunSize, estimate_stage_s, format_plan, override_size, size_for_capture
     from .segment.select import parse_click
     from .segment.stage import workspace_cameras
     from .segment.support import parse_up
@@ -118,14 +125,22 @@ def _run_capture(args) -> int:
         load_config(args.config)  # validate before hours of training
         sim = json.loads(args.config.read_text())
     up = parse_up(args.up) if args.up else None
-    size = load_run_size(args.settings) if args.settings is not None else DemoSize()
+    if args.settings is not None:
+        override_size(RunSize(), args.settings)  # a bad file fails before the capture is even read
+    shape = CaptureShape.of(load_dataset(args.dataset, args.downscale).cameras)
+    size = size_for_capture(shape, args.quality)
+    if args.settings is not None:
+        size = override_size(size, args.settings)
+    estimate = estimate_stage_s(size, shape)
+    log.info(format_plan(size, shape, args.quality, estimate))
 
     def clicks(ws):
         cams = workspace_cameras(ws)
         return ([parse_click(c, cams) for c in args.click],
                 [parse_click(c, cams, "--click-negative") for c in args.click_negative])
 
-    summary = run_capture(args.dataset, args.out, clicks, up, sim, args.downscale, size, args.force, args.seed)
+    summary = run_capture(args.dataset, args.out, clicks, up, sim, args.downscale, size, args.force, args.seed,
+                          estimate=estimate, accept_poses=args.accept_poses)
     print(format_summary(summary))
     return 0
 

@@ -18,61 +18,8 @@ import torch
 from . import log
 from .cameras import Camera, look_at
 from .errors import UserError
+from .presets import RunSize
 from .workspace import Workspace, atomic_path, write_json
-
-
-@dataclass
-class DemoSize:
-    """How big the demo runs; the defaults fit the 10-minute budget on a 2-core CPU."""
-
-    resolution: int = 64
-    """Image width and height of the generated scene."""
-    views: int = 24
-    """Training views of the generated scene."""
-    novel_views: int = 8
-    """Object ground-truth views of the generated scene."""
-    prepare_iterations: int = 1000
-    max_gaussians: int = 25_000
-    """Cap of the prepare stage's densification (64 px views need no more)."""
-    segment_iterations: int = 200
-    """Affinity feature training steps."""
-    object_iterations: int = 300
-    """Object opacity/SH fine-tuning steps of the decouple stage."""
-    scene_iterations: int = 200
-    """Scene patch texture fine-tuning steps of the decouple stage."""
-    poisson_depth: int = 6
-    """Poisson octree depth (64³): the object's interior points, at this grid's spacing, are also its Gaussians."""
-    tsdf_resolution: int = 64
-    n_grid: int = 48
-    """Simulation grid cells per side."""
-    frames: int = 40
-    """Simulated (and rendered) frames."""
-    video_size: int = 160
-    """Width and height of the simulation video."""
-
-    @classmethod
-    def tiny(cls) -> "DemoSize":
-        """The end-to-end test's size: every stage runs, nothing converges."""
-        return cls(resolution=40, views=10, novel_views=4, prepare_iterations=60, max_gaussians=10_000, segment_iterations=30,
-                   object_iterations=20, scene_iterations=10, poisson_depth=5, tsdf_resolution=32,
-                   n_grid=24, frames=6, video_size=48)
-
-
-SCENE_ONLY = ("resolution", "views", "novel_views")
-"""DemoSize fields that only shape the generated demo scene; a capture has its own images."""
-
-
-def load_run_size(path: str | Path) -> DemoSize:
-    """``dgs run --settings FILE``: the stage sizes (iterations, grids, video) over the demo's defaults."""
-    from .configs import load_config_file
-
-    size = load_config_file(path, DemoSize, "run settings")
-    given = json.loads(Path(path).read_text())
-    scene_only = sorted(k for k in SCENE_ONLY if k in given)
-    if scene_only:
-        raise UserError(f"{path}: run settings: {', '.join(scene_only)} only shape the generated demo scene; "
-                        f"a capture keeps its own images (use --downscale)")
-    return size
 
 
 @dataclass
@@ -108,7 +55,7 @@ def click_on_object(ws: Workspace, centre: np.ndarray):
 FALL_DEPTH = 6.0  # object heights of room below the duck in the sim area: the table's height and the floor
 
 
-def knock_off_config(ws: Workspace, size: DemoSize, floor: tuple | None = None, capture: bool = False) -> dict:
+def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, capture: bool = False) -> dict:
     """A jelly duck launched sideways off the table, away from the table's centre, landing on the floor.
 
     The launch is a velocity enforced on every particle for the first 0.04 s
@@ -236,9 +183,9 @@ def write_contact_sheet(ws: Workspace, out: Path, video: Path) -> Path:
     return out
 
 
-def run_pipeline(dataset: Path, ws_dir: Path, size: DemoSize, timer: StageTimer, click_for: Callable,
+def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, click_for: Callable,
                  up: np.ndarray | None = None, sim_config: dict | None = None, downscale: int = 1,
-                 seed: int = 0, floor: tuple | None = None, capture: bool = False) -> Path:
+                 seed: int = 0, floor: tuple | None = None, capture: bool = False, accept_poses: bool = False) -> Path:
     """prepare → segment (from a click) → decouple → simulate on one dataset; returns the video path.
 
     ``click_for(workspace)`` gives the (positive, negative) clicks once the workspace is prepared
@@ -259,7 +206,8 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: DemoSize, timer: StageTimer,
     ws = Workspace(ws_dir)
     prepare_config = PrepareConfig(iterations=size.prepare_iterations, seed=seed)
     prepare_config.densify.max_gaussians = size.max_gaussians
-    timer.step("prepare", ws.path("gaussians", "scene.ply"), lambda: prepare(dataset, ws_dir, prepare_config, downscale=downscale))
+    timer.step("prepare", ws.path("gaussians", "scene.ply"), lambda: prepare(dataset, ws_dir, prepare_config, downscale=downscale,
+                                                                               accept_poses=accept_poses))
 
     def run_segment():
         clicks, negatives = click_for(ws)
@@ -286,7 +234,8 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: DemoSize, timer: StageTimer,
     return video
 
 
-def finish(out: Path, ws: Workspace, dataset: Path, video: Path, timer: StageTimer, t0: float, size: DemoSize) -> dict:
+def finish(out: Path, ws: Workspace, dataset: Path, video: Path, timer: StageTimer, t0: float, size: RunSize,
+           estimate: dict | None = None) -> dict:
     """Copy the video to OUT, write the contact sheet, report.json, and return the summary."""
     import shutil
 
@@ -294,15 +243,17 @@ def finish(out: Path, ws: Workspace, dataset: Path, video: Path, timer: StageTim
         shutil.copyfile(video, tmp)
     sheet = write_contact_sheet(ws, out / "contact_sheet.png", video)
     summary = demo_summary(ws, dataset, out, sheet, timer.timings, time.time() - t0, size)
+    if estimate is not None:
+        summary["estimated_stage_s"] = {k: round(v, 1) for k, v in estimate.items()}
     write_json(out / "report.json", summary)
     return summary
 
 
-def run_demo(out: str | Path, size: DemoSize | None = None, force: bool = False, seed: int = 0) -> dict:
+def run_demo(out: str | Path, size: RunSize | None = None, force: bool = False, seed: int = 0) -> dict:
     """Generate the duck-on-table scene and run every stage on it; returns the printed summary."""
     from .bench.scenes import SceneConfig, make_scene
 
-    size = size or DemoSize()
+    size = size or RunSize()
     out = Path(out)
     scene_dir, ws_dir = out / "scene", out / "workspace"
     timer = StageTimer(force)
@@ -320,16 +271,16 @@ def run_demo(out: str | Path, size: DemoSize | None = None, force: bool = False,
 
 
 def run_capture(dataset: str | Path, out: str | Path, click, up: np.ndarray | None = None,
-                sim_config: dict | None = None, downscale: int = 1, size: DemoSize | None = None,
-                force: bool = False, seed: int = 0) -> dict:
+                sim_config: dict | None = None, downscale: int = 1, size: RunSize | None = None,
+                force: bool = False, seed: int = 0, estimate: dict | None = None, accept_poses: bool = False) -> dict:
     """``dgs run``: the whole pipeline on a user's dataset from clicks (``click(ws) -> (clicks, negatives)``)."""
-    size = size or DemoSize()
+    size = size or RunSize()
     out = Path(out)
     timer = StageTimer(force)
     t0 = time.time()
     video = run_pipeline(Path(dataset), out / "workspace", size, timer, click, up, sim_config, downscale, seed,
-                         capture=True)
-    return finish(out, Workspace(out / "workspace"), Path(dataset), video, timer, t0, size)
+                         capture=True, accept_poses=accept_poses)
+    return finish(out, Workspace(out / "workspace"), Path(dataset), video, timer, t0, size, estimate)
 
 
 def _last_metrics(ws: Workspace, stage: str) -> dict:
@@ -357,7 +308,7 @@ def restoration_vs_truth(ws: Workspace, scene_dir: Path) -> dict | None:
 
 
 def demo_summary(ws: Workspace, scene_dir: Path, out: Path, sheet: Path, timings: dict, wall: float,
-                 size: DemoSize) -> dict:
+                 size: RunSize) -> dict:
     prep = _last_metrics(ws, "prepare")
     seg = _last_metrics(ws, "segment")
     dec = _last_metrics(ws, "decouple")
@@ -380,7 +331,9 @@ def demo_summary(ws: Workspace, scene_dir: Path, out: Path, sheet: Path, timings
 
 def format_summary(s: dict) -> str:
     lines = [f"demo finished in {s['wall_s']:.0f} s"]
-    lines += [f"  {name:<9} {t:7.1f} s" for name, t in s["stage_s"].items()]
+    estimate = s.get("estimated_stage_s", {})
+    lines += [f"  {name:<9} {t:7.1f} s" + (f"  (estimated {estimate[name]:.0f} s)" if name in estimate else "")
+              for name, t in s["stage_s"].items()]
     if s["heldout_psnr"] is not None:
         lines.append(f"  held-out PSNR (prepare): {s['heldout_psnr']:.2f} dB")
     for key in ("segment", "decouple"):

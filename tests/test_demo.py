@@ -7,7 +7,7 @@ from dataclasses import asdict
 import imageio.v2 as imageio
 
 from decoupled_gaussian.cli import main
-from decoupled_gaussian.demo import SCENE_ONLY, DemoSize
+from decoupled_gaussian.presets import SCENE_ONLY, RunSize
 
 
 def test_tiny_demo_writes_every_output_and_reuses_stages(tmp_path, capsys):
@@ -18,7 +18,7 @@ def test_tiny_demo_writes_every_output_and_reuses_stages(tmp_path, capsys):
     for name in ("demo.mp4", "contact_sheet.png", "report.json"):
         assert (out / name).stat().st_size > 0, name
     frames = [f for f in imageio.get_reader(str(out / "demo.mp4"))]  # list() would ask len(): inf
-    assert len(frames) == DemoSize.tiny().frames + 1  # frame 0 is the initial state
+    assert len(frames) == RunSize.tiny().frames + 1  # frame 0 is the initial state
     report = json.loads((out / "report.json").read_text())
     assert set(report["stage_s"]) == {"scene", "prepare", "segment", "decouple", "simulate"}
     assert "vs ground truth" in printed
@@ -44,7 +44,7 @@ def test_tiny_demo_writes_every_output_and_reuses_stages(tmp_path, capsys):
     seg = [e for e in json.loads((ws / "report.json").read_text())["stages"] if e["stage"] == "segment"][-1]
     view, x, y = seg["metrics"]["clicks"][0]
     settings = tmp_path / "tiny.json"
-    tiny = {k: v for k, v in asdict(DemoSize.tiny()).items() if k not in SCENE_ONLY}
+    tiny = {k: v for k, v in asdict(RunSize.tiny()).items() if k not in SCENE_ONLY}
     settings.write_text(json.dumps(tiny))
     assert main(["--quiet", "run", str(out / "scene"), str(run), "--click", f"{view}:{x},{y}",
                  "--settings", str(settings)]) == 0
@@ -52,7 +52,7 @@ def test_tiny_demo_writes_every_output_and_reuses_stages(tmp_path, capsys):
     assert report["stage_s"]["prepare"] == 0.0 and report["stage_s"]["simulate"] > 0
     assert {k: report["size"][k] for k in tiny} == tiny
     frames = [f for f in imageio.get_reader(str(run / "demo.mp4"))]
-    assert len(frames) == DemoSize.tiny().frames + 1
+    assert len(frames) == RunSize.tiny().frames + 1
 
 
 def test_run_settings_errors_name_the_file_and_key(tmp_path, capsys):

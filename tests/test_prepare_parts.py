@@ -149,9 +149,13 @@ def test_world_scale_prune_waits_for_the_reset_and_spares_the_far_background():
     assert strat.world_scale_limit(torch.tensor([[30.0, 0, 0]])).item() > 2.0 > 0.1 * strat.extent
 
 
-def test_schedule_scales_with_iterations():
-    c = DensifyConfig().for_iterations(3000)
-    assert (c.start_iter, c.stop_iter, c.reset_every) == (50, 1500, 300)
+def test_schedule_is_3dgs_cut_to_the_run():
+    full = DensifyConfig().for_iterations(30_000)
+    assert (full.start_iter, full.stop_iter, full.interval, full.reset_every) == (500, 15_000, 100, 3000)  # 3DGS
+    c = DensifyConfig().for_iterations(4480)
+    assert (c.start_iter, c.stop_iter, c.interval, c.reset_every) == (448, 2240, 100, 3000)  # no reset before 2240
+    short = DensifyConfig().for_iterations(800)
+    assert (short.start_iter, short.stop_iter, short.interval) == (80, 400, 21)  # 15 rounds
 
 
 def test_knn_scales_of_a_grid():

@@ -10,7 +10,16 @@ from .train import PrepareConfig
 
 
 def _config_from_args(args) -> PrepareConfig:
-    config = PrepareConfig() if args.config is None else load_config_file(args.config, PrepareConfig, "prepare config")
+    """The replayed --config as saved, else the --quality preset's steps and cap for this capture; flags win."""
+    if args.config is not None:
+        config = load_config_file(args.config, PrepareConfig, "prepare config")
+    else:
+        from ..io.dataset import load_dataset
+        from ..presets import CaptureShape, size_for_capture
+
+        size = size_for_capture(CaptureShape.of(load_dataset(args.dataset, args.downscale).cameras), args.quality)
+        config = PrepareConfig(iterations=size.prepare_iterations)
+        config.densify.max_gaussians = size.max_gaussians
     for name in ("iterations", "resolution_scale", "seed", "init"):
         value = getattr(args, name, None)
         if value is not None:
@@ -25,6 +34,8 @@ def _common(p) -> None:
     p.add_argument("--resolution-scale", type=float, help="train at this fraction of the images' resolution")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--config", type=Path, help="a JSON PrepareConfig (as saved in report.json) to replay")
+    p.add_argument("--quality", choices=["draft", "default", "high"], default="default",
+                   help="steps and Gaussian cap sized by the capture (high: 3DGS's 30k steps); ignored with --config")
 
 
 def add_parser(sub) -> None:
@@ -39,7 +50,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument("dataset", type=Path, help="dataset folder (dataset.json, transforms.json or COLMAP)")
     p.add_argument("workspace", type=Path, help="output workspace folder")
-    p.add_argument("--iterations", type=int, help="optimisation steps (default 3000)")
+    p.add_argument("--iterations", type=int, help="optimisation steps (default: the --quality preset's)")
     p.add_argument("--init", choices=["points", "triangulate", "random"],
                    help="initial Gaussians: dataset points (default; triangulated when the dataset has none), "
                    "triangulate (SIFT matches with the known poses, via pycolmap) or random")

@@ -13,8 +13,6 @@ import torch
 
 from . import densify_ops as ops
 
-# 3DGS's schedule is for 30k iterations; shorter runs scale it (see DensifyConfig.for_iterations).
-_REFERENCE_ITERATIONS = 30_000
 
 
 @dataclass
@@ -32,7 +30,7 @@ class DensifyConfig:
     interval: int = 100
     """Iterations between densification steps."""
     reset_every: int = 3000
-    """Iterations between opacity resets (0 disables)."""
+    """Iterations between opacity resets while densifying (0 disables); never compressed for short runs."""
     prune_opacity: float = 0.005
     """Gaussians less opaque than this are removed."""
     max_screen_radius: float = 20.0
@@ -46,18 +44,19 @@ class DensifyConfig:
     """Hard cap on the number of Gaussians (densification stops adding beyond it)."""
 
     def for_iterations(self, iterations: int) -> "DensifyConfig":
-        """The same schedule compressed to a run of ``iterations`` (interval ≥ 20 steps, resets ≥ 10 intervals apart)."""
-        f = iterations / _REFERENCE_ITERATIONS
-        interval = max(20, int(self.interval * f))
-        # Opacity must recover between resets: keep at least 10 densification steps between them.
-        reset = max(int(self.reset_every * f), 10 * interval) if self.reset_every else 0
-        return replace(
-            self,
-            start_iter=max(1, int(self.start_iter * f)),
-            stop_iter=int(self.stop_iter * f),
-            interval=interval,
-            reset_every=reset,
-        )
+        """3DGS's schedule cut to a run of ``iterations``, not compressed into it.
+
+        Densification starts at step 500 (sooner only in runs under 5000 steps, at a tenth of the run) and
+        stops at half the run (3DGS: 15k of 30k), with at least 15 rounds; the opacity reset keeps its
+        3000-step period, so a run that stops densifying before step 3000 never resets. Compressing the
+        whole 30k schedule instead put resets every 200–300 steps in a 2–3k run: every reset makes the
+        scene transparent again, 200 steps cannot recover, and the held-out PSNR of bonsai fell to 11 dB
+        (``docs/decisions.md``, "Short training schedules").
+        """
+        start = min(self.start_iter, max(1, iterations // 10))
+        stop = min(self.stop_iter, iterations // 2)
+        interval = max(20, min(self.interval, (stop - start) // 15)) if stop > start else self.interval
+        return replace(self, start_iter=start, stop_iter=stop, interval=interval)
 
 
 class DensifyStrategy:

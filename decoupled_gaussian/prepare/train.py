@@ -32,6 +32,7 @@ from .init import cloud_from_points, random_points_in_frusta
 from .triangulate import TriangulateConfig, cached_triangulation
 
 _PARAM_NAMES = ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "sh_rest")
+PHASES = ("render", "losses", "backward", "densify", "optimizer")
 
 
 @dataclass
@@ -55,7 +56,9 @@ class PrepareConfig:
     sh_degree: int = 3
     """Final SH degree; training starts at 0 and adds one every `sh_up_every` steps."""
     sh_up_every: int | None = None
-    """Steps per SH degree increase (default: iterations/30, as 3DGS's 1000 of 30k)."""
+    """Steps per SH degree increase (default: 3DGS's 1000, or iterations/6 in runs under 6000 steps, so that the
+    full degree is reached at half the run; iterations/30 gave degree 3 by step 300 of 3000, fitting
+    view-dependent colour to a handful of passes over the views)."""
     background: tuple[float, float, float] | None = None
     """Colour behind all Gaussians; None takes the dataset's meta 'background' (benchmark scenes: white sky), else black."""
     lambda_dssim: float = 0.2
@@ -89,7 +92,7 @@ class PrepareConfig:
     test_every: int = 8
     """Hold out views with index % test_every == 0 (Mip-NeRF 360 convention)."""
     densify: DensifyConfig = field(default_factory=DensifyConfig)
-    """Densification hyperparameters at the 30k-step reference schedule; scaled to `iterations`."""
+    """Densification hyperparameters of 3DGS's 30k-step schedule; cut to `iterations` (DensifyConfig.for_iterations)."""
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -179,6 +182,19 @@ def edge_weight(image: torch.Tensor) -> torch.Tensor:
     return (1 - grad) ** 2
 
 
+class _PhaseClock:
+    """Adds the time since the last lap to ``totals[phase]``."""
+
+    def __init__(self, totals: dict):
+        self.totals = totals
+        self.t = time.perf_counter()
+
+    def lap(self, phase: str) -> None:
+        now = time.perf_counter()
+        self.totals[phase] += now - self.t
+        self.t = now
+
+
 class Trainer:
     """Owns the parameters, optimisers, densification state and schedule of one prepare run."""
 
@@ -207,10 +223,12 @@ class Trainer:
         self.order: list[int] = []
         self.step = 0
         self.background = torch.tensor(config.background, dtype=torch.float32)
+        self.phase_s = {phase: 0.0 for phase in PHASES}
+        """Seconds spent in each phase of train_step so far (benchmarks/bench_prepare.py splits a step with it)."""
 
     @property
     def sh_degree(self) -> int:
-        every = self.config.sh_up_every or max(1, self.config.iterations // 30)
+        every = self.config.sh_up_every or max(1, min(1000, self.config.iterations // 6))
         return min(self.config.sh_degree, self.step // every)
 
     def cloud(self) -> GaussianCloud:
@@ -245,7 +263,9 @@ class Trainer:
         self._lr_schedule()
         i = self.next_view()
         cam, target = self.cameras[i], self.images[i]
+        clock = _PhaseClock(self.phase_s)
         out = self.render(cam, self.sh_degree)
+        clock.lap("render")
         image = out.image
         if c.exposure:
             a = self.exposure[i]
@@ -268,12 +288,15 @@ class Trainer:
             normal = c.lambda_normal * (w * (n_depth - n_render).abs().sum(-1)).sum() / valid.sum().clamp_min(1)
             loss = loss + normal
             terms["normal"] = float(normal.detach())
+        clock.lap("losses")
         loss.backward()
+        clock.lap("backward")
         if self.strategy is not None:
             means2d = out.meta["means2d"]
             grad = means2d.grad if means2d.grad is not None else torch.zeros_like(means2d)
             self.densify_state = self.strategy.step_post_backward(
                 self.params, self.optimizer, self.densify_state, self.step, grad, out.meta["radii"], cam.width, cam.height)
+        clock.lap("densify")
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
         if c.exposure:
@@ -281,6 +304,7 @@ class Trainer:
             self.exposure_opt.zero_grad(set_to_none=True)
         with torch.no_grad():
             self.params["quats"].div_(self.params["quats"].norm(dim=-1, keepdim=True).clamp_min(1e-12))
+        clock.lap("optimizer")
         terms["psnr"] = psnr(image.detach().clamp(0, 1), target)
         terms["loss"] = float(loss.detach())
         return terms

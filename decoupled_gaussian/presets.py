@@ -1,0 +1,159 @@
+"""Stage sizes in one place: quality presets sized by the capture, and the time each stage is expected to take.
+
+A capture's sizes follow from what it holds, not from the demo: training
+steps from the number of views (passes over the capture), the Gaussian cap from
+the pixels of one view, the Poisson and TSDF grids from the image resolution.
+``high`` is the paper's settings (3DGS's 30k steps, 3000 carving and 1000 scene
+steps). The demo is one more preset (:meth:`RunSize.demo_size`), small enough
+for its 10-minute budget.
+
+The time estimates are a throughput model with constants measured on the
+2-core development CPU (``docs/decisions.md``, "Stage time model"); ``dgs run``
+prints them before it starts and reports the time taken beside them.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from .errors import UserError
+
+QUALITIES = ("draft", "default", "high")
+
+
+@dataclass
+class RunSize:
+    """How big each stage runs; the defaults are the demo's, which fit its 10-minute budget on a 2-core CPU."""
+
+    resolution: int = 64
+    """Image width and height of the generated demo scene."""
+    views: int = 24
+    """Training views of the generated demo scene."""
+    novel_views: int = 8
+    """Object ground-truth views of the generated demo scene."""
+    prepare_iterations: int = 1000
+    max_gaussians: int = 25_000
+    """Cap of the prepare stage's densification."""
+    segment_iterations: int = 200
+    """Affinity feature training steps."""
+    object_iterations: int = 300
+    """Object opacity/SH fine-tuning (carving) steps of the decouple stage."""
+    scene_iterations: int = 200
+    """Scene patch texture fine-tuning steps of the decouple stage."""
+    poisson_depth: int = 6
+    """Poisson octree depth (64³): the object's interior points, at this grid's spacing, are also its Gaussians."""
+    tsdf_resolution: int = 64
+    n_grid: int = 48
+    """Simulation grid cells per side."""
+    frames: int = 40
+    """Simulated (and rendered) frames."""
+    video_size: int = 160
+    """Width of the simulation video (its height keeps the training views' aspect)."""
+
+    @classmethod
+    def tiny(cls) -> "RunSize":
+        """The end-to-end test's size: every stage runs, nothing converges."""
+        return cls(resolution=40, views=10, novel_views=4, prepare_iterations=60, max_gaussians=10_000, segment_iterations=30,
+                   object_iterations=20, scene_iterations=10, poisson_depth=5, tsdf_resolution=32,
+                   n_grid=24, frames=6, video_size=48)
+
+
+SCENE_ONLY = ("resolution", "views", "novel_views")
+"""RunSize fields that only shape the generated demo scene; a capture has its own images."""
+
+
+@dataclass
+class CaptureShape:
+    """What a capture's stage sizes are derived from."""
+
+    width: int
+    height: int
+    views: int
+    """Training views (the held-out ones excluded)."""
+
+    @classmethod
+    def of(cls, cameras, test_every: int = 8) -> "CaptureShape":
+        from .prepare.train import split_views
+
+        train, _ = split_views(cameras, test_every)
+        return cls(max(c.width for c in cameras), max(c.height for c in cameras), len(train))
+
+
+# passes over the training views, Gaussians per pixel of one view, octree depth below log2(image width)
+_PRESETS = {
+    "draft": dict(passes=20, per_pixel=0.5, depth_below=2, segment_passes=3, object=300, scene=100, n_grid=48, frames=40),
+    "default": dict(passes=70, per_pixel=2.0, depth_below=1, segment_passes=5, object=1000, scene=300, n_grid=64, frames=60),
+    "high": dict(passes=None, per_pixel=4.0, depth_below=0, segment_passes=10, object=3000, scene=1000, n_grid=96, frames=90),
+}
+
+
+def size_for_capture(shape: CaptureShape, quality: str = "default") -> RunSize:
+    """The stage sizes of ``quality`` for a capture of ``shape`` (``high``: the paper's)."""
+    if quality not in QUALITIES:
+        raise UserError(f"--quality must be one of {', '.join(QUALITIES)}, got '{quality}'")
+    p = _PRESETS[quality]
+    pixels = shape.width * shape.height
+    iterations = 30_000 if p["passes"] is None else int(min(30_000, max(1000, p["passes"] * shape.views)))
+    depth = int(min(10, max(6, round(math.log2(max(shape.width, shape.height))) - p["depth_below"])))
+    return RunSize(
+        prepare_iterations=iterations,
+        max_gaussians=int(max(50_000, p["per_pixel"] * pixels) if quality != "high" else max(1_000_000, p["per_pixel"] * pixels)),
+        segment_iterations=int(max(200, p["segment_passes"] * shape.views)),
+        object_iterations=p["object"], scene_iterations=p["scene"],
+        poisson_depth=depth, tsdf_resolution=2 ** (depth - 1) if quality != "high" else 2 ** depth,
+        n_grid=p["n_grid"], frames=p["frames"], video_size=int(min(shape.width, 960)),
+    )
+
+
+def override_size(size: RunSize, path: str | Path) -> RunSize:
+    """``--settings FILE``: single sizes over a preset (keys: the 'size' block of OUT/report.json)."""
+    from .configs import load_config_file
+
+    load_config_file(path, RunSize, "run settings")  # unreadable files, unknown keys, bad types: one line
+    given = json.loads(Path(path).read_text())
+    scene_only = sorted(k for k in SCENE_ONLY if k in given)
+    if scene_only:
+        raise UserError(f"{path}: run settings: {', '.join(scene_only)} only shape the generated demo scene; "
+                        f"a capture keeps its own images (use --downscale)")
+    return replace(size, **given)
+
+
+# --- the stage time model (seconds on the 2-core development CPU; docs/decisions.md "Stage time model")
+_STEP_S = dict(base=0.02, per_megapixel=1.2, per_million_gaussians=1.6)
+"""A prepare step: constant + image pixels + the Gaussians it renders (on average ~60 % of the cap)."""
+
+
+def _step_s(pixels: int, gaussians: float, channels_factor: float = 1.0) -> float:
+    return channels_factor * (_STEP_S["base"] + _STEP_S["per_megapixel"] * pixels / 1e6
+                              + _STEP_S["per_million_gaussians"] * gaussians / 1e6)
+
+
+def estimate_stage_s(size: RunSize, shape: CaptureShape) -> dict:
+    """Expected seconds per stage of ``dgs run`` at ``size`` on a capture of ``shape``."""
+    pixels = shape.width * shape.height
+    gaussians = 0.6 * size.max_gaussians
+    prepare = size.prepare_iterations * _step_s(pixels, gaussians)
+    segment = size.segment_iterations * _step_s(pixels, gaussians, channels_factor=2.0) + 2.0 * shape.views
+    object_gaussians = 0.1 * gaussians + 8 ** (size.poisson_depth - 6) * 2e4
+    decouple = (size.object_iterations + size.scene_iterations) * _step_s(pixels, object_gaussians) \
+        + 8 ** (size.poisson_depth - 6) * 6.0 + (size.tsdf_resolution / 64) ** 3 * 3.0 * shape.views / 24
+    simulate = size.frames * (0.6 * (size.n_grid / 48) ** 3 + 0.002 * size.video_size)
+    return {"prepare": prepare, "segment": segment, "decouple": decouple, "simulate": simulate}
+
+
+def format_plan(size: RunSize, shape: CaptureShape, quality: str, estimate: dict) -> str:
+    """The plan ``dgs run`` prints before it starts."""
+    mins = lambda s: f"{s / 60:.0f} min" if s >= 90 else f"{s:.0f} s"  # noqa: E731
+    rows = [
+        ("prepare", f"{size.prepare_iterations} steps, ≤ {size.max_gaussians:,} Gaussians"),
+        ("segment", f"{size.segment_iterations} feature steps"),
+        ("decouple", f"Poisson depth {size.poisson_depth}, TSDF {size.tsdf_resolution}³, "
+                     f"{size.object_iterations} carving + {size.scene_iterations} scene steps"),
+        ("simulate", f"grid {size.n_grid}³, {size.frames} frames, video {size.video_size} px wide"),
+    ]
+    lines = [f"plan ({quality}, {shape.views} training views at {shape.width}×{shape.height}); "
+             f"estimated {mins(sum(estimate.values()))} on a 2-core CPU:"]
+    lines += [f"  {name:<9} {what:<70} ~{mins(estimate[name])}" for name, what in rows]
+    return "\n".join(lines)
