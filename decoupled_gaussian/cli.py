@@ -95,6 +95,7 @@ def _add_demo(sub) -> None:
     r.add_argument("--settings", type=Path, metavar="FILE",
                    help="single stage sizes JSON over the preset, e.g. {\"prepare_iterations\": 3000, "
                    "\"object_iterations\": 1000} (keys: the 'size' block of OUT/report.json)")
+    r.add_argument("--plan-only", action="store_true", help="print the plan and estimated times, run nothing")
     r.add_argument("--accept-poses", action="store_true",
                    help="train even when many views are posed turning on the spot (a degenerate SfM model)")
     r.add_argument("--downscale", type=int, default=1, help="dataset downscale factor N (reads images_N/)")
@@ -116,7 +117,6 @@ def _run_capture(args) -> int:
     from .io.dataset import load_dataset
     from .presets import CaptureShape, RunSize, estimate_stage_s, format_plan, override_size, size_for_capture
     from .segment.select import parse_click
-    from .segment.stage import workspace_cameras
     from .segment.support import parse_up
     from .simulate.config import load_config
 
@@ -127,19 +127,19 @@ def _run_capture(args) -> int:
     up = parse_up(args.up) if args.up else None
     if args.settings is not None:
         override_size(RunSize(), args.settings)  # a bad file fails before the capture is even read
-    shape = CaptureShape.of(load_dataset(args.dataset, args.downscale).cameras)
+    cameras = load_dataset(args.dataset, args.downscale).cameras  # what the clicks refer to (dgs run trains at scale 1)
+    picked = ([parse_click(c, cameras) for c in args.click],
+              [parse_click(c, cameras, "--click-negative") for c in args.click_negative])  # checked before training
+    shape = CaptureShape.of(cameras)
     size = size_for_capture(shape, args.quality)
     if args.settings is not None:
         size = override_size(size, args.settings)
     estimate = estimate_stage_s(size, shape)
     log.info(format_plan(size, shape, args.quality, estimate))
+    if args.plan_only:
+        return 0
 
-    def clicks(ws):
-        cams = workspace_cameras(ws)
-        return ([parse_click(c, cams) for c in args.click],
-                [parse_click(c, cams, "--click-negative") for c in args.click_negative])
-
-    summary = run_capture(args.dataset, args.out, clicks, up, sim, args.downscale, size, args.force, args.seed,
+    summary = run_capture(args.dataset, args.out, lambda ws: picked, up, sim, args.downscale, size, args.force, args.seed,
                           estimate=estimate, accept_poses=args.accept_poses)
     print(format_summary(summary))
     return 0

@@ -81,11 +81,17 @@ class CaptureShape:
         return cls(max(c.width for c in cameras), max(c.height for c in cameras), len(train))
 
 
-# passes over the training views, Gaussians per pixel of one view, octree depth below log2(image width)
+# passes over the training views, Gaussians per pixel of one view, Poisson octree depth below log2(image width)
+# and its ceiling: the object's interior points sit at the Poisson grid's spacing and become its Gaussians and
+# its simulation particles, and the indicator grids are dense (2^depth)³ float64, so depth 8 means ~1–2.5M
+# interior Gaussians and ~4 GB of grids, depth 9 ~10–20M and ~30 GB
 _PRESETS = {
-    "draft": dict(passes=20, per_pixel=0.5, depth_below=2, segment_passes=3, object=300, scene=100, n_grid=48, frames=40),
-    "default": dict(passes=70, per_pixel=2.0, depth_below=1, segment_passes=5, object=1000, scene=300, n_grid=64, frames=60),
-    "high": dict(passes=None, per_pixel=4.0, depth_below=0, segment_passes=10, object=3000, scene=1000, n_grid=96, frames=90),
+    "draft": dict(passes=20, per_pixel=0.5, depth_below=3, max_depth=6, segment_passes=3, object=300, scene=100,
+                  n_grid=48, frames=40),
+    "default": dict(passes=70, per_pixel=2.0, depth_below=2, max_depth=7, segment_passes=5, object=1000, scene=300,
+                    n_grid=64, frames=60),
+    "high": dict(passes=None, per_pixel=4.0, depth_below=1, max_depth=8, segment_passes=10, object=3000, scene=1000,
+                 n_grid=96, frames=90),
 }
 
 
@@ -96,13 +102,13 @@ def size_for_capture(shape: CaptureShape, quality: str = "default") -> RunSize:
     p = _PRESETS[quality]
     pixels = shape.width * shape.height
     iterations = 30_000 if p["passes"] is None else int(min(30_000, max(1000, p["passes"] * shape.views)))
-    depth = int(min(10, max(6, round(math.log2(max(shape.width, shape.height))) - p["depth_below"])))
+    depth = int(min(p["max_depth"], max(5, round(math.log2(max(shape.width, shape.height))) - p["depth_below"])))
     return RunSize(
         prepare_iterations=iterations,
         max_gaussians=int(max(50_000, p["per_pixel"] * pixels) if quality != "high" else max(1_000_000, p["per_pixel"] * pixels)),
         segment_iterations=int(max(200, p["segment_passes"] * shape.views)),
         object_iterations=p["object"], scene_iterations=p["scene"],
-        poisson_depth=depth, tsdf_resolution=2 ** (depth - 1) if quality != "high" else 2 ** depth,
+        poisson_depth=depth, tsdf_resolution=2 ** depth,
         n_grid=p["n_grid"], frames=p["frames"], video_size=int(min(shape.width, 960)),
     )
 

@@ -70,3 +70,51 @@ def plane_depth(cam: Camera) -> np.ndarray:
     hit = c + t[..., None] * rays
     ok = (t > 0) & (np.abs(hit[..., 0]) < 0.9) & (np.abs(hit[..., 1]) < 0.9)
     return np.where(ok, t, np.inf)
+
+
+def wave_colors(means: np.ndarray, seed: int = 0, frequency: float = 12.0) -> np.ndarray:
+    """Colours ``[N, 3]`` from smooth random waves over space: blobs at several scales, so that SIFT finds
+    features that survive a change of view and a splat model has detail to learn."""
+    rng = np.random.default_rng(seed)
+    freqs = rng.normal(0, frequency, (3, 24, 3))
+    phases = rng.uniform(0, 2 * np.pi, (3, 24))
+    return 0.5 + 0.5 * np.tanh(np.stack([np.sin(means @ freqs[c].T + phases[c]).sum(1) / 3 for c in range(3)], 1))
+
+
+def box_faces(centre, half, spacing: float, open_faces: tuple = ()) -> np.ndarray:
+    """Points ``[M, 3]`` on a grid of ``spacing`` over the faces of an axis-aligned box (``open_faces``: e.g.
+    ``("-z",)`` leaves the bottom out)."""
+    centre, half = np.asarray(centre, float), np.asarray(half, float) * np.ones(3)
+    faces = []
+    for axis in range(3):
+        others = [i for i in range(3) if i != axis]
+        a, b = (np.arange(-half[i], half[i] + 1e-9, spacing) for i in others)
+        grid = np.stack(np.meshgrid(a, b), -1).reshape(-1, 2)
+        for sign, name in ((-1, f"-{'xyz'[axis]}"), (1, f"+{'xyz'[axis]}")):
+            if name in open_faces:
+                continue
+            p = np.zeros((len(grid), 3))
+            p[:, axis] = sign * half[axis]
+            p[:, others] = grid
+            faces.append(p + centre)
+    return np.concatenate(faces)
+
+
+def splats(means: np.ndarray, scale: float, seed: int = 0):
+    """Opaque isotropic splats at ``means`` with wave colours, as rasterize() takes them."""
+    t = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
+    n = len(means)
+    return (t(means), t(np.tile([1.0, 0, 0, 0], (n, 1))), t(np.full((n, 3), scale)), torch.full((n,), 0.95),
+            t(wave_colors(means, seed)))
+
+
+def render_photos(folder: Path, cameras: list[Camera], scene, background=(0.5, 0.5, 0.5)) -> None:
+    """Render ``scene`` (rasterize()'s first five arguments) into PNGs named after the cameras."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for cam in cameras:
+        viewmat, K, w, h = camera_tensors(cam)
+        with torch.no_grad():
+            img, _, _ = rasterize(*scene, viewmat, K, w, h, background=torch.tensor(background, dtype=torch.float32))
+        rgb = (img.clamp(0, 1).numpy() * 255).round().astype(np.uint8)
+        cv2.imwrite(str(folder / f"{cam.name}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        cam.image_path = folder / f"{cam.name}.png"
