@@ -136,22 +136,25 @@ def sh_rotation_matrices(rot: torch.Tensor, degree: int) -> list[torch.Tensor]:
     return mats
 
 
-def rotate_sh(sh: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
+def rotate_sh(sh: torch.Tensor, rot: torch.Tensor, chunk: int = 65_536) -> torch.Tensor:
     """Rotate coefficients ``sh [N, K, 3]`` by ``rot`` ([3,3] shared or [N,3,3] per Gaussian).
 
-    The DC term is rotation invariant; degrees 1..3 are mixed within each degree.
+    The DC term is rotation invariant; degrees 1..3 are mixed within each degree. Gaussians whose
+    higher-degree coefficients are all zero (an object's dense interior, most of its Gaussians) are
+    unchanged by any rotation and skipped; the rest go in chunks of ``chunk``, since the per-Gaussian
+    solve holds ~10 KB of float64 each.
     """
     degree = degree_from_coeffs(sh.shape[-2])
+    out = sh.clone()
     if degree == 0:
-        return sh.clone()
+        return out
     batched = rot.dim() == 3
-    mats = sh_rotation_matrices(rot if batched else rot[None], degree)
-    out = [sh[:, :1]]
-    for l, d in enumerate(mats, start=1):
-        block = sh[:, l * l : (l + 1) * (l + 1)].to(torch.float64)
-        if batched:
-            rotated = torch.einsum("nkm,nmc->nkc", d, block)
-        else:
-            rotated = torch.einsum("km,nmc->nkc", d[0], block)
-        out.append(rotated.to(sh.dtype))
-    return torch.cat(out, dim=1)
+    todo = torch.nonzero(sh[:, 1:].flatten(1).abs().amax(1) > 0).flatten()
+    for start in range(0, len(todo), chunk):
+        idx = todo[start : start + chunk]
+        mats = sh_rotation_matrices(rot[idx] if batched else rot[None], degree)
+        for l, d in enumerate(mats, start=1):
+            block = sh[idx, l * l : (l + 1) * (l + 1)].to(torch.float64)
+            rotated = torch.einsum("nkm,nmc->nkc", d, block) if batched else torch.einsum("km,nmc->nkc", d[0], block)
+            out[idx, l * l : (l + 1) * (l + 1)] = rotated.to(sh.dtype)
+    return out

@@ -42,6 +42,18 @@ def test_per_gaussian_rotations():
     torch.testing.assert_close(eval_sh(rotated, torch.einsum("nij,nj->ni", rots, d)), eval_sh(sh, d), atol=1e-6, rtol=0)
 
 
+def test_per_gaussian_rotations_in_chunks_skipping_dc_only_gaussians():
+    gen = torch.Generator().manual_seed(8)
+    rots = random_rotation(gen, 40)
+    sh = torch.randn((40, 16, 3), generator=gen, dtype=torch.float64)
+    sh[::3, 1:] = 0  # interior Gaussians: colour only
+    d = unit(gen, 40)
+    rotated = rotate_sh(sh, rots, chunk=7)
+    torch.testing.assert_close(eval_sh(rotated, torch.einsum("nij,nj->ni", rots, d)), eval_sh(sh, d), atol=1e-6, rtol=0)
+    torch.testing.assert_close(rotated[::3], sh[::3], atol=0, rtol=0)
+    torch.testing.assert_close(rotated, rotate_sh(sh, rots), atol=1e-12, rtol=0)
+
+
 def test_basis_is_orthonormal_real_sh():
     """Monte-Carlo check against the definition: ∫ Y_i Y_j dΩ = δ_ij for the 16 basis functions."""
     gen = torch.Generator().manual_seed(0)
