@@ -14,6 +14,7 @@ from pathlib import Path
 
 from .errors import UserError
 from . import log
+from .presets import add_quality_flag
 
 EPILOG = """examples:
   dgs make-scene out/duck --object duck --support table   # a benchmark scene with ground truth
@@ -89,9 +90,7 @@ def _add_demo(sub) -> None:
                    help="a pixel that is not the object (repeatable)")
     r.add_argument("--config", type=Path, help="simulation config JSON (default: a kick off the support)")
     r.add_argument("--up", metavar="X,Y,Z", help="world up; needed when the support is not the floor (a wall)")
-    r.add_argument("--quality", choices=["draft", "default", "high"], default="default",
-                   help="stage sizes from the capture's resolution and views: draft (minutes), default, "
-                   "high (the paper's settings; hours on a CPU)")
+    add_quality_flag(r, "every stage's steps, grids and video")
     r.add_argument("--settings", type=Path, metavar="FILE",
                    help="single stage sizes JSON over the preset, e.g. {\"prepare_iterations\": 3000, "
                    "\"object_iterations\": 1000} (keys: the 'size' block of OUT/report.json)")

@@ -113,6 +113,20 @@ def size_for_capture(shape: CaptureShape, quality: str = "default") -> RunSize:
     )
 
 
+def add_quality_flag(parser, what: str) -> None:
+    """The --quality flag every computing stage takes; ``what`` names the sizes it sets there."""
+    parser.add_argument("--quality", choices=QUALITIES, default="default",
+                        help=f"{what} sized by the capture (draft, default, high = the paper's); ignored with --config")
+
+
+def workspace_size(workspace: str | Path, quality: str) -> RunSize:
+    """The preset for a prepared workspace's capture (its training views at their training resolution)."""
+    from .segment.stage import workspace_cameras
+    from .workspace import Workspace
+
+    return size_for_capture(CaptureShape.of(workspace_cameras(Workspace(workspace))), quality)
+
+
 def override_size(size: RunSize, path: str | Path) -> RunSize:
     """``--settings FILE``: single sizes over a preset (keys: the 'size' block of OUT/report.json)."""
     from .configs import load_config_file
@@ -161,5 +175,5 @@ def format_plan(size: RunSize, shape: CaptureShape, quality: str, estimate: dict
     ]
     lines = [f"plan ({quality}, {shape.views} training views at {shape.width}×{shape.height}); "
              f"estimated {mins(sum(estimate.values()))} on a 2-core CPU:"]
-    lines += [f"  {name:<9} {what:<70} ~{mins(estimate[name])}" for name, what in rows]
+    lines += [f"  {name:<9} ~{mins(estimate[name]):>7}  {what}" for name, what in rows]
     return "\n".join(lines)

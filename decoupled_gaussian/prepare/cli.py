@@ -6,6 +6,7 @@ from pathlib import Path
 
 from .. import log
 from ..configs import load_config_file
+from ..presets import add_quality_flag
 from .train import PrepareConfig
 
 
@@ -34,8 +35,7 @@ def _common(p) -> None:
     p.add_argument("--resolution-scale", type=float, help="train at this fraction of the images' resolution")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--config", type=Path, help="a JSON PrepareConfig (as saved in report.json) to replay")
-    p.add_argument("--quality", choices=["draft", "default", "high"], default="default",
-                   help="steps and Gaussian cap sized by the capture (high: 3DGS's 30k steps); ignored with --config")
+    add_quality_flag(p, "steps and Gaussian cap")
 
 
 def add_parser(sub) -> None:

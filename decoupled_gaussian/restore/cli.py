@@ -5,6 +5,7 @@ import argparse
 from pathlib import Path
 
 from ..configs import load_config_file
+from ..presets import add_quality_flag, workspace_size
 from .config import DecoupleConfig
 
 EPILOG = """examples:
@@ -36,10 +37,10 @@ def add_parser(sub) -> None:
     p.add_argument("--masks", type=Path, metavar="DIR",
                    help="object masks M_O^GT as label maps per view (default: segment's click masks, else the "
                    "dataset's masks)")
-    p.add_argument("--object-iterations", type=int, help="object opacity/SH fine-tuning steps (default 3000)")
-    p.add_argument("--scene-iterations", type=int, help="scene patch texture fine-tuning steps (default 1000)")
-    p.add_argument("--poisson-depth", type=int, help="screened Poisson octree depth (default 7: 128³)")
-    p.add_argument("--tsdf-resolution", type=int, help="TSDF voxels along the object's cube (default 128)")
+    p.add_argument("--object-iterations", type=int, help="object opacity/SH fine-tuning steps (default: --quality's)")
+    p.add_argument("--scene-iterations", type=int, help="scene patch texture fine-tuning steps (default: --quality's)")
+    p.add_argument("--poisson-depth", type=int, help="screened Poisson octree depth (default: --quality's)")
+    p.add_argument("--tsdf-resolution", type=int, help="TSDF voxels along the object's cube (default: --quality's)")
     p.add_argument("--inpainter", choices=("telea", "lama"), help="2D inpainting (default telea)")
     p.add_argument("--lama-checkpoint", type=Path, metavar="PATH", help="big-lama TorchScript weights for --inpainter lama")
     p.add_argument("--no-proxy", action="store_true", help="ablation: Poisson on object Gaussian centres, not P_O")
@@ -49,12 +50,17 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     p.add_argument("--config", type=Path, help="a JSON DecoupleConfig (as saved in report.json) to replay")
+    add_quality_flag(p, "Poisson depth, TSDF resolution, carving and scene steps")
     p.set_defaults(func=_run)
 
 
 def config_from_args(args) -> DecoupleConfig:
-    config = DecoupleConfig() if args.config is None else load_config_file(
-        args.config, DecoupleConfig, "decouple config", run_keys=("test_every", "device"))
+    if args.config is None:
+        size = workspace_size(args.workspace, args.quality)
+        config = DecoupleConfig(object_iterations=size.object_iterations, scene_iterations=size.scene_iterations,
+                                poisson_depth=size.poisson_depth, tsdf_resolution=size.tsdf_resolution)
+    else:
+        config = load_config_file(args.config, DecoupleConfig, "decouple config", run_keys=("test_every", "device"))
     for flag, name in _OVERRIDES.items():
         if getattr(args, flag) is not None:
             setattr(config, name, getattr(args, flag))

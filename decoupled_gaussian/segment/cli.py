@@ -7,6 +7,7 @@ from pathlib import Path
 from .. import log
 from ..errors import UserError
 from ..configs import load_config_file
+from ..presets import add_quality_flag, workspace_size
 from .config import SegmentConfig
 
 EPILOG = """examples:
@@ -40,15 +41,19 @@ def add_parser(sub) -> None:
                    help="a pixel that is not the object (repeatable)")
     p.add_argument("--up", metavar="X,Y,Z", help="world up direction; overrides gravity from the support normal")
     p.add_argument("--tau", type=float, help="cosine similarity threshold of the selection (default 0.5)")
-    p.add_argument("--iterations", type=int, help="affinity feature training steps (default 300)")
+    p.add_argument("--iterations", type=int, help="affinity feature training steps (default: --quality's)")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     p.add_argument("--config", type=Path, help="a JSON SegmentConfig (as saved in report.json) to replay")
+    add_quality_flag(p, "affinity feature steps")
     p.set_defaults(func=_run)
 
 
 def _config(args) -> SegmentConfig:
-    config = SegmentConfig() if args.config is None else load_config_file(args.config, SegmentConfig, "segment config")
+    if args.config is None:
+        config = SegmentConfig(feature_iterations=workspace_size(args.workspace, args.quality).segment_iterations)
+    else:
+        config = load_config_file(args.config, SegmentConfig, "segment config")
     for flag, name in (("tau", "tau"), ("iterations", "feature_iterations"), ("seed", "seed")):
         if getattr(args, flag) is not None:
             setattr(config, name, getattr(args, flag))
