@@ -119,12 +119,17 @@ def add_quality_flag(parser, what: str) -> None:
                         help=f"{what} sized by the capture (draft, default, high = the paper's); ignored with --config")
 
 
-def workspace_size(workspace: str | Path, quality: str) -> RunSize:
-    """The preset for a prepared workspace's capture (its training views at their training resolution)."""
+def workspace_size(workspace: str | Path, quality: str) -> RunSize | None:
+    """The preset for a prepared workspace's capture (its training views at their training resolution); None
+    when ``workspace`` is not prepared, so that the stage itself reports what is missing."""
+    from .prepare.stage import WORKSPACE_FILE
     from .segment.stage import workspace_cameras
     from .workspace import Workspace
 
-    return size_for_capture(CaptureShape.of(workspace_cameras(Workspace(workspace))), quality)
+    ws = Workspace(workspace)
+    if not ws.path(WORKSPACE_FILE).exists():
+        return None
+    return size_for_capture(CaptureShape.of(workspace_cameras(ws)), quality)
 
 
 def override_size(size: RunSize, path: str | Path) -> RunSize:

@@ -53,3 +53,14 @@ def test_dgs_run_prints_the_plan_and_checks_clicks_before_it_starts(tmp_path, ca
     assert main(["run", str(root), str(out), "--click", "0:20,20", "--click", "0:99,20"]) == 2
     assert "pixel outside the 48x48 image of view 0" in capsys.readouterr().err  # refused before any training
     assert not out.exists()
+
+
+def test_stage_flags_win_over_the_preset():
+    from decoupled_gaussian.cli import build_parser
+    from decoupled_gaussian.restore.cli import config_from_args
+
+    size = size_for_capture(CaptureShape(400, 266, 64), "draft")
+    args = build_parser().parse_args(["decouple", "ws", "--object-iterations", "7"])
+    c = config_from_args(args, size)
+    assert (c.object_iterations, c.scene_iterations, c.poisson_depth, c.tsdf_resolution) == (
+        7, size.scene_iterations, size.poisson_depth, size.tsdf_resolution)

@@ -54,11 +54,13 @@ def add_parser(sub) -> None:
     p.set_defaults(func=_run)
 
 
-def config_from_args(args) -> DecoupleConfig:
+def config_from_args(args, size=None) -> DecoupleConfig:
+    """--config as saved, else ``size``'s (the --quality preset's) sizes; flags win over both."""
     if args.config is None:
-        size = workspace_size(args.workspace, args.quality)
-        config = DecoupleConfig(object_iterations=size.object_iterations, scene_iterations=size.scene_iterations,
-                                poisson_depth=size.poisson_depth, tsdf_resolution=size.tsdf_resolution)
+        config = DecoupleConfig()
+        if size is not None:
+            config = DecoupleConfig(object_iterations=size.object_iterations, scene_iterations=size.scene_iterations,
+                                    poisson_depth=size.poisson_depth, tsdf_resolution=size.tsdf_resolution)
     else:
         config = load_config_file(args.config, DecoupleConfig, "decouple config", run_keys=("test_every", "device"))
     for flag, name in _OVERRIDES.items():
@@ -79,5 +81,6 @@ def config_from_args(args) -> DecoupleConfig:
 def _run(args) -> int:
     from .stage import decouple_workspace
 
-    decouple_workspace(args.workspace, config_from_args(args), args.masks, args.device)
+    decouple_workspace(args.workspace, config_from_args(args, workspace_size(args.workspace, args.quality)),
+                       args.masks, args.device)
     return 0

@@ -51,7 +51,8 @@ def add_parser(sub) -> None:
 
 def _config(args) -> SegmentConfig:
     if args.config is None:
-        config = SegmentConfig(feature_iterations=workspace_size(args.workspace, args.quality).segment_iterations)
+        size = workspace_size(args.workspace, args.quality)
+        config = SegmentConfig() if size is None else SegmentConfig(feature_iterations=size.segment_iterations)
     else:
         config = load_config_file(args.config, SegmentConfig, "segment config")
     for flag, name in (("tau", "tau"), ("iterations", "feature_iterations"), ("seed", "seed")):
