@@ -200,3 +200,22 @@ def test_training_background_is_the_last_prepare_runs(tmp_path):
     assert training_background(ws).tolist() == [1.0, 1.0, 1.0]
     ws.append_report("import-ply", {"background": [0.0, 0.25, 0.0]}, {}, {})
     assert training_background(ws).tolist() == [0.0, 0.25, 0.0]
+
+
+def test_exposures_keep_a_mean_of_identity_while_each_view_adapts(tmp_path):
+    """A view photographed 30 % darker keeps that in its own exposure; the views' mean stays the identity."""
+    from decoupled_gaussian.io.dataset import load_dataset
+    from decoupled_gaussian.prepare.train import PrepareConfig, Trainer, initial_cloud, load_images
+    from synthetic import plane_dataset
+
+    ds = load_dataset(plane_dataset(tmp_path / "plane", n_views=6, res=32))
+    images = load_images(ds.cameras)
+    images[0] = images[0] * 0.7
+    config = PrepareConfig(iterations=60, exposure=True, background=(0.0, 0.0, 0.0), lr_exposure=0.01)
+    trainer = Trainer(initial_cloud(ds, config), ds.cameras, images, config, densify=False)
+    for _ in range(60):
+        trainer.train_step()
+    e = trainer.exposure.detach()
+    torch.testing.assert_close(e.mean(0), torch.eye(3, 4), atol=1e-5, rtol=0)
+    gains = e[:, :, :3].diagonal(dim1=1, dim2=2).mean(1)
+    assert gains[0] < gains[1:].min() - 0.05  # the dark view's exposure darkens

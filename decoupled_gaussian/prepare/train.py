@@ -182,6 +182,18 @@ def edge_weight(image: torch.Tensor) -> torch.Tensor:
     return (1 - grad) ** 2
 
 
+def hold_exposure_gauge(exposure: torch.Tensor) -> None:
+    """Shift the per-view exposures ``[V, 3, 4]`` so that their mean is the identity, in place.
+
+    A brightness common to every photo can sit in the Gaussians' colours or in every view's exposure
+    alike; the per-view regulariser barely tells the two apart (a 25 % gain costs 0.002), so the
+    colours drifted and the held-out views, rendered without exposure, came out dark (bonsai: a
+    global affine fit of the renders to the photos gained 1.1 dB). With the mean pinned, only how a
+    view differs from the others stays in its exposure; the common part is the scene's colour.
+    """
+    exposure -= exposure.mean(0, keepdim=True) - torch.eye(3, 4, dtype=exposure.dtype, device=exposure.device)
+
+
 class _PhaseClock:
     """Adds the time since the last lap to ``totals[phase]``."""
 
@@ -302,6 +314,8 @@ class Trainer:
         if c.exposure:
             self.exposure_opt.step()
             self.exposure_opt.zero_grad(set_to_none=True)
+            with torch.no_grad():  # the gauge: see hold_exposure_gauge
+                hold_exposure_gauge(self.exposure)
         with torch.no_grad():
             self.params["quats"].div_(self.params["quats"].norm(dim=-1, keepdim=True).clamp_min(1e-12))
         clock.lap("optimizer")
