@@ -146,7 +146,7 @@ def override_size(size: RunSize, path: str | Path) -> RunSize:
 
 
 # --- the stage time model (seconds on the 2-core development CPU; docs/decisions.md "Stage time model")
-_STEP_S = dict(base=0.02, per_megapixel=1.2, per_million_gaussians=1.6)
+_STEP_S = dict(base=0.03, per_megapixel=4.0, per_million_gaussians=1.4)
 """A prepare step: constant + image pixels + the Gaussians it renders (on average ~60 % of the cap)."""
 
 
