@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         check_device(getattr(args, "device", None))
         return int(args.func(args) or 0)
     except UserError as e:
-        log.console.print(f"[red]error:[/red] {e}", highlight=False, soft_wrap=True)
+        log.error(str(e))
         return 2
     except KeyboardInterrupt:
         log.console.print("interrupted")

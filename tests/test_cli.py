@@ -24,6 +24,16 @@ def test_user_error_is_one_line_exit_2(tmp_path, capsys):
     assert "missing.ply" in err and len(err.splitlines()) == 1
 
 
+def test_user_errors_and_warnings_print_brackets_as_written(tmp_path, capsys):
+    from decoupled_gaussian import log
+
+    odd = tmp_path / "scan[/x]" / "[view]" / "missing.ply"
+    assert main(["--quiet", "info", str(odd)]) == 2
+    assert str(odd) in capsys.readouterr().err  # rich markup would crash on [/x] and swallow [view]
+    log.warn("pip install 'decoupled-gaussian[view]'")
+    assert "decoupled-gaussian[view]" in capsys.readouterr().err
+
+
 def test_atomic_write_keeps_old_file_on_failure(tmp_path):
     target = tmp_path / "out.txt"
     target.write_text("old")
