@@ -70,6 +70,8 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     """
     from .io.ply import read_ply
     from .segment.stage import workspace_cameras
+    from .simulate.checks import stable_dt
+    from .simulate.materials import Material
     from .simulate.setup import derive_sim_space
 
     grid_lim = 1.0
@@ -100,9 +102,12 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
         floor_normal = space.R @ torch.tensor(floor[1], dtype=torch.float32)
         bcs.append({"type": "surface_collider", "point": [float(v) for v in point],
                     "normal": [float(v) for v in floor_normal], "surface": "sticky"})
+    material = Material(model="jelly", E=2e5, nu=0.3, density=200.0)
+    substep_dt = min(4e-4, 0.9 * stable_dt(material, grid_lim / size.n_grid))  # finer grids need shorter steps
     return {
-        "material": "jelly", "E": 2e5, "nu": 0.3, "density": 200, "grid_lim": grid_lim,
-        "n_grid": size.n_grid, "substep_dt": 4e-4, "frame_dt": frame_dt, "frame_num": size.frames,
+        "material": material.model, "E": material.E, "nu": material.nu, "density": material.density,
+        "grid_lim": grid_lim, "n_grid": size.n_grid, "substep_dt": substep_dt, "frame_dt": frame_dt,
+        "frame_num": size.frames,
         "boundary_conditions": bcs,
         "init_azimuthm": azimuth, "init_elevation": elevation, "init_radius": radius, "move_camera": True,
         "delta_a": delta_a,

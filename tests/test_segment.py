@@ -136,3 +136,12 @@ def test_click_on_the_background_class_is_a_user_error(scene, capsys):
     rc = main(["segment", str(scene.workspace), "--masks", str(scene.dataset / "masks"),
                "--click", f"1:{x:.1f},{y:.1f}", "--iterations", "20"])
     assert rc == 2 and "background class" in capsys.readouterr().err
+
+
+def test_empty_click_masks_say_how_to_click(scene, capsys, monkeypatch):
+    from decoupled_gaussian.segment.masks import ClickGrabCut
+
+    monkeypatch.setattr(ClickGrabCut, "label_maps", lambda self, inputs: [np.zeros((c.height, c.width), np.int64)
+                                                                          for c in inputs.cameras])
+    assert main(["segment", str(scene.workspace), "--click", "0:5,5", "--iterations", "1"]) == 2
+    assert "click masks are empty" in capsys.readouterr().err

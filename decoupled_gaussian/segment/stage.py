@@ -29,7 +29,7 @@ from ..render.rasterize import rasterize
 from ..workspace import Workspace, write_json
 from .config import SegmentConfig
 from .features import IGNORE, smooth_features, train_affinity
-from .masks import LabelSource, SegmentInputs, drop_unlabelled, write_masks
+from .masks import ClickGrabCut, LabelSource, SegmentInputs, drop_unlabelled, write_masks
 from .select import Click, Selection, select_object
 from .support import SupportPlane, fit_support_plane
 
@@ -103,6 +103,10 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     t = time.time()
     labels = source.label_maps(SegmentInputs(cloud, cameras, images, config))
     timings["labels_s"] = time.time() - t
+    if clicks and isinstance(source, ClickGrabCut) and all(not (m > 0).any() for m in labels):
+        raise UserError(f"the click masks are empty (written to {source.out_dir}): GrabCut found no object around "
+                        "the click; click the object in more places (several --click, e.g. its top, middle and "
+                        "base) and the surface and background beside it (--click-negative)")
     train, test = split_views(cameras, config.test_every)
     t = time.time()
     model = train_affinity(cloud, [cameras[i] for i in train], [labels[i] for i in train], config)
