@@ -79,7 +79,7 @@ def _add_demo(sub) -> None:
         "(COLMAP, transforms.json or our dataset.json), with the sim area and gravity derived from the scene. "
         "VIEW is a view index or camera name; X,Y are pixels of the training images (after --downscale). "
         "Writes OUT/demo.mp4, OUT/contact_sheet.png, OUT/report.json and the stage outputs in OUT/workspace.",
-        epilog="example:\n  dgs run ../shared/data/fox out/fox --downscale 4 --click 0:135,200 --up 0,0,1",
+        epilog="example:\n  dgs run ../shared/data/fox out/fox --downscale 4 --click 0:225,195 --up 0,0,1  # the snout",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     r.add_argument("dataset", type=Path, help="dataset folder or transforms.json")

@@ -7,6 +7,7 @@ user would: at the pixel where the duck's centre projects in the first view.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -103,7 +104,8 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
         bcs.append({"type": "surface_collider", "point": [float(v) for v in point],
                     "normal": [float(v) for v in floor_normal], "surface": "sticky"})
     material = Material(model="jelly", E=2e5, nu=0.3, density=200.0)
-    substep_dt = min(4e-4, 0.9 * stable_dt(material, grid_lim / size.n_grid))  # finer grids need shorter steps
+    # finer grids need shorter steps; a frame holds a whole number of them
+    substep_dt = frame_dt / math.ceil(round(frame_dt / min(4e-4, 0.9 * stable_dt(material, grid_lim / size.n_grid)), 9))
     return {
         "material": material.model, "E": material.E, "nu": material.nu, "density": material.density,
         "grid_lim": grid_lim, "n_grid": size.n_grid, "substep_dt": substep_dt, "frame_dt": frame_dt,
