@@ -67,8 +67,6 @@ class SegmentConfig:
     plane_grow_scale: float = 1.25
     """In the other views, off-plane regions next to the lifted mask grow into it within this times the lifted
     Gaussians' radius of their centre (parts the clicked view never saw); other things off the plane lie farther."""
-    plane_candidates: int = 3
-    """Planes the click-mask prior tries, largest first, for one the click stands above."""
     plane_search_scale: float = 3.0
     """The prior's plane is fitted to the clicked view's surface points within this times the rough object
     radius of the click (the first GrabCut's), so a nearby table wins over a distant floor."""
@@ -87,7 +85,7 @@ class SegmentConfig:
     def validate(self) -> None:
         if not -1.0 <= self.tau <= 1.0:
             raise UserError(f"segment config: tau must be in [-1, 1], got {self.tau}")
-        for name in ("feature_dim", "smooth_k", "outlier_k", "ransac_iterations", "plane_candidates"):
+        for name in ("feature_dim", "smooth_k", "outlier_k", "ransac_iterations"):
             if getattr(self, name) < 1:
                 raise UserError(f"segment config: {name} must be at least 1, got {getattr(self, name)}")
         if not 0.0 < self.plane_tolerance < self.plane_certain_height or not 0 <= self.plane_margin < 0.5 \

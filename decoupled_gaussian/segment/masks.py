@@ -349,24 +349,13 @@ def fit_plane_prior(render: _ViewRender, cam: Camera, clicks: list[Click], rough
     if cand.sum() < 100:
         log.warn("plane prior: too little surface outside the click's rough mask to fit a plane; prior off")
         return None
-    clicked = pts[near_click & covered]
-    heights = []
-    for _ in range(config.plane_candidates):
-        normal, offset, inl = ransac_plane(pts[cand], cam.center, threshold, config.ransac_iterations, config.seed)
-        height = float(np.median(clicked @ normal + offset))
-        if height > 2 * threshold:
-            return PlanePrior(normal, offset, max(config.plane_tolerance * height, threshold), height, len(inl),
-                              int(cand.sum()), threshold)
-        heights.append(f"{height:.3g}")
-        # the largest plane may face the camera in front of the object (a table's draped skirt, with the
-        # object behind it) or pass through it: the surface it stands on is among the next ones
-        idx = np.flatnonzero(cand)
-        cand.reshape(-1)[idx[inl]] = False  # a view of the [H, W] mask
-        if cand.sum() < 100:
-            break
-    log.warn(f"plane prior: the click is not above any of the {len(heights)} largest planes around it "
-             f"(heights {', '.join(heights)}); prior off")
-    return None
+    normal, offset, inl = ransac_plane(pts[cand], cam.center, threshold, config.ransac_iterations, config.seed)
+    height = float(np.median(pts[near_click & covered] @ normal + offset))
+    if height <= 2 * threshold:
+        log.warn(f"plane prior: the click lies on the dominant plane (height {height:.3g}); prior off")
+        return None
+    return PlanePrior(normal, offset, max(config.plane_tolerance * height, threshold), height, len(inl),
+                      int(cand.sum()), threshold)
 
 
 def plane_trimap(seed: np.ndarray, heights: np.ndarray, edges: np.ndarray, plane: PlanePrior,
