@@ -145,3 +145,17 @@ def test_empty_click_masks_say_how_to_click(scene, capsys, monkeypatch):
                                                                           for c in inputs.cameras])
     assert main(["segment", str(scene.workspace), "--click", "0:5,5", "--iterations", "1"]) == 2
     assert "click masks are empty" in capsys.readouterr().err
+
+
+def test_a_failed_support_check_writes_nothing(scene, tmp_path, capsys):
+    import shutil
+
+    ws = tmp_path / "ws"
+    shutil.copytree(scene.workspace, ws, ignore=shutil.ignore_patterns("segment"))
+    cfg = tmp_path / "seg.json"
+    cfg.write_text(json.dumps({"max_contact_gap": 0.0, "feature_iterations": 5}))
+    x, y = click_on_object(scene.cameras[1])
+    assert main(["--quiet", "segment", str(ws), "--masks", str(scene.dataset / "masks"), "--click", f"1:{x:.1f},{y:.1f}",
+                 "--config", str(cfg)]) == 2
+    assert "does not touch the plane" in capsys.readouterr().err
+    assert not (ws / "segment" / "object.ply").exists() and not (ws / "segment" / "support.json").exists()

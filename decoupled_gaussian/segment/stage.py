@@ -124,22 +124,23 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     obj, scene = cloud.subset(sel.mask), cloud.subset(~sel.mask)
     timings["select_s"] = time.time() - t
 
-    t = time.time()
-    out = ws.path(OUT)
-    write_ply(out / "features.ply", cloud)
-    write_ply(out / "object.ply", obj)
-    write_ply(out / "scene.ply", scene)
-    write_json(out / "head.json", model.head_json())
-    masks = [projected_mask(obj, cam, config.mask_threshold) for cam in log.track(cameras, "projected masks")]
-    write_masks(out / "masks", cameras, masks)
-    write_contact_sheet(out / "contact_sheet.png", images, masks)
-    timings["write_s"] = time.time() - t
-
+    # the support is checked before anything is written, and object.ply (what a rerun takes as "segmented")
+    # goes last: a failed segment leaves no half of its outputs for the next stage to pick up
     t = time.time()
     support = fit_scene_support(obj, scene, cameras, config, up)
     obj_pts = obj.means.detach().cpu().numpy().astype(np.float64)
     on_plane = float((np.abs(support.distance(obj_pts)) <= support.threshold).mean())
     height = float((obj_pts @ -support.gravity).max() - (obj_pts @ -support.gravity).min())
+    timings["support_s"] = time.time() - t
+
+    t = time.time()
+    out = ws.path(OUT)
+    write_ply(out / "features.ply", cloud)
+    write_ply(out / "scene.ply", scene)
+    write_json(out / "head.json", model.head_json())
+    masks = [projected_mask(obj, cam, config.mask_threshold) for cam in log.track(cameras, "projected masks")]
+    write_masks(out / "masks", cameras, masks)
+    write_contact_sheet(out / "contact_sheet.png", images, masks)
     write_json(out / "support.json", {
         "plane": {"normal": support.normal.tolist(), "offset": support.offset},
         "gravity": support.gravity.tolist(), "gravity_source": support.gravity_source,
@@ -148,7 +149,8 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
         "ransac": {"inliers": int(len(support.inliers)), "candidates": support.candidates,
                    "threshold": support.threshold},
     })
-    timings["support_s"] = time.time() - t
+    write_ply(out / "object.ply", obj)
+    timings["write_s"] = time.time() - t
 
     q = sel.query_class
     label_iou = {name: _mean_iou(masks, labels, q, idx) for name, idx in (("train", train), ("heldout", test))}
