@@ -7,6 +7,7 @@ exit code 2; anything else is a bug and keeps its traceback.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import json
 import sys
@@ -114,7 +115,7 @@ def _run_demo(args) -> int:
 def _run_capture(args) -> int:
     from .demo import format_summary, run_capture
     from .io.dataset import load_dataset
-    from .presets import CaptureShape, RunSize, estimate_stage_s, format_plan, override_size, size_for_capture
+    from .presets import CaptureShape, estimate_stage_s, format_plan, read_size_overrides, size_for_capture
     from .segment.select import parse_click
     from .segment.support import parse_up
     from .simulate.config import load_config
@@ -124,15 +125,12 @@ def _run_capture(args) -> int:
         load_config(args.config)  # validate before hours of training
         sim = json.loads(args.config.read_text())
     up = parse_up(args.up) if args.up else None
-    if args.settings is not None:
-        override_size(RunSize(), args.settings)  # a bad file fails before the capture is even read
+    overrides = {} if args.settings is None else read_size_overrides(args.settings)  # before the capture is read
     cameras = load_dataset(args.dataset, args.downscale).cameras  # what the clicks refer to (dgs run trains at scale 1)
     picked = ([parse_click(c, cameras) for c in args.click],
               [parse_click(c, cameras, "--click-negative") for c in args.click_negative])  # checked before training
     shape = CaptureShape.of(cameras)
-    size = size_for_capture(shape, args.quality)
-    if args.settings is not None:
-        size = override_size(size, args.settings)
+    size = dataclasses.replace(size_for_capture(shape, args.quality), **overrides)
     estimate = estimate_stage_s(size, shape)
     log.info(format_plan(size, shape, args.quality, estimate))
     if args.plan_only:

@@ -200,10 +200,7 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, 
     (:func:`knock_off_config`).
     """
     from .prepare.stage import prepare, training_background
-    from .prepare.train import PrepareConfig
-    from .restore.config import DecoupleConfig
     from .restore.stage import decouple_workspace
-    from .segment.config import SegmentConfig
     from .segment.masks import ClickGrabCut
     from .segment.stage import segment
     from .simulate.config import parse_config
@@ -211,22 +208,19 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, 
     from .simulate.video import RenderOptions
 
     ws = Workspace(ws_dir)
-    prepare_config = PrepareConfig(iterations=size.prepare_iterations, seed=seed)
-    prepare_config.densify.max_gaussians = size.max_gaussians
-    timer.step("prepare", ws.path("gaussians", "scene.ply"), lambda: prepare(dataset, ws_dir, prepare_config, downscale=downscale,
-                                                                               accept_poses=accept_poses))
+    timer.step("prepare", ws.path("gaussians", "scene.ply"), lambda: prepare(
+        dataset, ws_dir, size.prepare_config(seed), downscale=downscale, accept_poses=accept_poses))
 
     def run_segment():
         clicks, negatives = click_for(ws)
         log.info("clicking " + ", ".join(f"view {c.view} at ({c.x:.1f}, {c.y:.1f})" for c in clicks))
         segment(ws_dir, ClickGrabCut(clicks, negatives, out_dir=ws.path("segment", "click_masks")),
-                SegmentConfig(feature_iterations=size.segment_iterations, seed=seed), clicks=clicks,
+                size.segment_config(seed), clicks=clicks,
                 negatives=negatives, up=up)
 
     timer.step("segment", ws.path("segment", "object.ply"), run_segment)
     timer.step("decouple", ws.path("restore", "object.ply"), lambda: decouple_workspace(
-        ws_dir, DecoupleConfig(object_iterations=size.object_iterations, scene_iterations=size.scene_iterations,
-                               poisson_depth=size.poisson_depth, tsdf_resolution=size.tsdf_resolution, seed=seed)))
+        ws_dir, size.decouple_config(seed)))
     video = ws.path("simulate", "simulation.mp4")
 
     def run_simulate():

@@ -4,7 +4,7 @@ A capture's sizes follow from what it holds, not from the demo: training
 steps from the number of views (passes over the capture), the Gaussian cap from
 the pixels of one view, the Poisson and TSDF grids from the image resolution.
 ``high`` is the paper's settings (3DGS's 30k steps, 3000 carving and 1000 scene
-steps). The demo is one more preset (:meth:`RunSize.demo_size`), small enough
+steps). The demo keeps its own size (``RunSize()``'s defaults), small enough
 for its 10-minute budget.
 
 The time estimates are a throughput model with constants measured on the
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import UserError
@@ -51,6 +51,25 @@ class RunSize:
     """Simulated (and rendered) frames."""
     video_size: int = 160
     """Width of the simulation video (its height keeps the training views' aspect)."""
+
+    def prepare_config(self, seed: int = 0):
+        """The prepare stage's config at these sizes (its other settings at their defaults)."""
+        from .prepare.train import PrepareConfig
+
+        config = PrepareConfig(iterations=self.prepare_iterations, seed=seed)
+        config.densify.max_gaussians = self.max_gaussians
+        return config
+
+    def segment_config(self, seed: int = 0):
+        from .segment.config import SegmentConfig
+
+        return SegmentConfig(feature_iterations=self.segment_iterations, seed=seed)
+
+    def decouple_config(self, seed: int = 0):
+        from .restore.config import DecoupleConfig
+
+        return DecoupleConfig(object_iterations=self.object_iterations, scene_iterations=self.scene_iterations,
+                              poisson_depth=self.poisson_depth, tsdf_resolution=self.tsdf_resolution, seed=seed)
 
     @classmethod
     def tiny(cls) -> "RunSize":
@@ -132,8 +151,9 @@ def workspace_size(workspace: str | Path, quality: str) -> RunSize | None:
     return size_for_capture(CaptureShape.of(workspace_cameras(ws)), quality)
 
 
-def override_size(size: RunSize, path: str | Path) -> RunSize:
-    """``--settings FILE``: single sizes over a preset (keys: the 'size' block of OUT/report.json)."""
+def read_size_overrides(path: str | Path) -> dict:
+    """``--settings FILE``: the single sizes it sets over a preset (keys: the 'size' block of OUT/report.json),
+    checked; apply them with ``dataclasses.replace(size, **overrides)``."""
     from .configs import load_config_file
 
     load_config_file(path, RunSize, "run settings")  # unreadable files, unknown keys, bad types: one line
@@ -142,7 +162,7 @@ def override_size(size: RunSize, path: str | Path) -> RunSize:
     if scene_only:
         raise UserError(f"{path}: run settings: {', '.join(scene_only)} only shape the generated demo scene; "
                         f"a capture keeps its own images (use --downscale)")
-    return replace(size, **given)
+    return given
 
 
 # --- the stage time model (seconds on the 2-core development CPU; docs/decisions.md "Stage time model")

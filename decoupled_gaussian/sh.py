@@ -150,9 +150,10 @@ def rotate_sh(sh: torch.Tensor, rot: torch.Tensor, chunk: int = 65_536) -> torch
         return out
     batched = rot.dim() == 3
     todo = torch.nonzero(sh[:, 1:].flatten(1).abs().amax(1) > 0).flatten()
+    shared = None if batched else sh_rotation_matrices(rot[None], degree)
     for start in range(0, len(todo), chunk):
         idx = todo[start : start + chunk]
-        mats = sh_rotation_matrices(rot[idx] if batched else rot[None], degree)
+        mats = sh_rotation_matrices(rot[idx], degree) if batched else shared
         for l, d in enumerate(mats, start=1):
             block = sh[idx, l * l : (l + 1) * (l + 1)].to(torch.float64)
             rotated = torch.einsum("nkm,nmc->nkc", d, block) if batched else torch.einsum("km,nmc->nkc", d[0], block)

@@ -1,11 +1,12 @@
 """Quality presets: stage sizes follow the capture, --settings overrides single sizes, dgs run prints its plan."""
+import dataclasses
 import json
 
 import pytest
 
 from decoupled_gaussian.cli import main
 from decoupled_gaussian.errors import UserError
-from decoupled_gaussian.presets import (CaptureShape, estimate_stage_s, format_plan, override_size,
+from decoupled_gaussian.presets import (CaptureShape, estimate_stage_s, format_plan, read_size_overrides,
                                         size_for_capture)
 
 
@@ -36,7 +37,7 @@ def test_settings_override_single_sizes(tmp_path):
     f = tmp_path / "s.json"
     f.write_text(json.dumps({"prepare_iterations": 123}))
     base = size_for_capture(CaptureShape(400, 266, 64))
-    size = override_size(base, f)
+    size = dataclasses.replace(base, **read_size_overrides(f))
     assert size.prepare_iterations == 123 and size.max_gaussians == base.max_gaussians
     plan = format_plan(size, CaptureShape(400, 266, 64), "default", estimate_stage_s(size, CaptureShape(400, 266, 64)))
     assert "123 steps" in plan and "64 training views at 400×266" in plan

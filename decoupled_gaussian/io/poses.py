@@ -5,7 +5,7 @@ one point, each turned a little further, as if the photographer had stood
 still and panned (a pure-rotation, panorama-like solution). Every such view
 still reprojects its own points well, so COLMAP reports a normal mean error,
 but the layout is wrong and no Gaussian model can fit it: the shared bonsai
-model had 42 of its 73 views at one point (held-out PSNR 13 dB).
+model had 43 of its 73 views at one point (held-out PSNR 13 dB).
 
 The signature is a pair of views whose optical axes differ by a large angle
 while their centres are much closer than their distance to what they look at.

@@ -19,8 +19,7 @@ def _config_from_args(args) -> PrepareConfig:
         from ..presets import CaptureShape, size_for_capture
 
         size = size_for_capture(CaptureShape.of(load_dataset(args.dataset, args.downscale).cameras), args.quality)
-        config = PrepareConfig(iterations=size.prepare_iterations)
-        config.densify.max_gaussians = size.max_gaussians
+        config = size.prepare_config()
     for name in ("iterations", "resolution_scale", "seed", "init"):
         value = getattr(args, name, None)
         if value is not None:

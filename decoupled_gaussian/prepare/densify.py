@@ -14,7 +14,6 @@ import torch
 from . import densify_ops as ops
 
 
-
 @dataclass
 class DensifyConfig:
     """3DGS densification hyperparameters (defaults from the 3DGS paper's code release)."""

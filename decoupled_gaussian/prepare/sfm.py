@@ -44,18 +44,19 @@ class SfmConfig:
     seed: int = 0
 
 
-def source_images(source: Path) -> tuple[Path, list[Path]]:
-    """The folder of full-size photos (``SOURCE/images`` or ``SOURCE`` itself) and its ``images_N`` siblings."""
+def source_images(source: Path) -> tuple[Path, list[str], list[Path]]:
+    """The folder of full-size photos (``SOURCE/images`` or ``SOURCE`` itself), their file names in order, and the
+    folder's ``images_N`` siblings."""
     source = Path(source)
     if not source.is_dir():
         raise UserError(f"{source}: not a folder of photos or a dataset folder with images/")
     folder = source / "images" if (source / "images").is_dir() else source
-    photos = [p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES]
+    photos = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     if len(photos) < 3:
         raise UserError(f"{folder}: structure from motion needs at least 3 photos, found {len(photos)}")
     siblings = sorted(p for p in folder.parent.glob("images_*") if p.is_dir() and p.name[7:].isdigit()) \
         if folder.name == "images" else []
-    return folder, siblings
+    return folder, photos, siblings
 
 
 def run_sfm(source: str | Path, out: str | Path, config: SfmConfig | None = None) -> dict:
@@ -69,7 +70,7 @@ def run_sfm(source: str | Path, out: str | Path, config: SfmConfig | None = None
     if out.exists():
         raise UserError(f"{out}: already exists; choose a new folder for the dataset")
     pycolmap = import_pycolmap("dgs sfm")
-    images, siblings = source_images(Path(source))
+    images, names, siblings = source_images(Path(source))
     tmp = out.with_name(out.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
     work = tmp / "colmap"
@@ -77,22 +78,16 @@ def run_sfm(source: str | Path, out: str | Path, config: SfmConfig | None = None
     pycolmap.set_random_seed(config.seed)
     pycolmap.logging.minloglevel = 2
     t0 = time.time()
-    names = sorted(p.name for p in images.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = config.camera_model
     extract_and_match(work / "database.db", images, names, config.max_features, config.exhaustive_max_views,
                       config.num_threads, "sfm", reader=reader, camera_mode=pycolmap.CameraMode.SINGLE)
     log.info(f"sfm: {config.mapper} mapping of {len(names)} photos")
-    if config.mapper == "global":
-        options = pycolmap.GlobalPipelineOptions()
-        options.num_threads = config.num_threads
-        options.random_seed = config.seed
-        models = pycolmap.global_mapping(work / "database.db", images, work, options=options)
-    else:
-        options = pycolmap.IncrementalPipelineOptions()
-        options.num_threads = config.num_threads
-        options.random_seed = config.seed
-        models = pycolmap.incremental_mapping(work / "database.db", images, work, options=options)
+    options, mapping = ((pycolmap.GlobalPipelineOptions(), pycolmap.global_mapping) if config.mapper == "global"
+                        else (pycolmap.IncrementalPipelineOptions(), pycolmap.incremental_mapping))
+    options.num_threads = config.num_threads
+    options.random_seed = config.seed
+    models = mapping(work / "database.db", images, work, options=options)
     if not models:
         raise UserError(f"{images}: structure from motion registered no views (too little overlap or texture?)")
     best = max(models.values(), key=lambda m: m.num_reg_images())

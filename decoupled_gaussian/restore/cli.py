@@ -57,10 +57,7 @@ def add_parser(sub) -> None:
 def config_from_args(args, size=None) -> DecoupleConfig:
     """--config as saved, else ``size``'s (the --quality preset's) sizes; flags win over both."""
     if args.config is None:
-        config = DecoupleConfig()
-        if size is not None:
-            config = DecoupleConfig(object_iterations=size.object_iterations, scene_iterations=size.scene_iterations,
-                                    poisson_depth=size.poisson_depth, tsdf_resolution=size.tsdf_resolution)
+        config = DecoupleConfig() if size is None else size.decouple_config()
     else:
         config = load_config_file(args.config, DecoupleConfig, "decouple config", run_keys=("test_every", "device"))
     for flag, name in _OVERRIDES.items():

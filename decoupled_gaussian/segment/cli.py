@@ -52,7 +52,7 @@ def add_parser(sub) -> None:
 def _config(args) -> SegmentConfig:
     if args.config is None:
         size = workspace_size(args.workspace, args.quality)
-        config = SegmentConfig() if size is None else SegmentConfig(feature_iterations=size.segment_iterations)
+        config = SegmentConfig() if size is None else size.segment_config()
     else:
         config = load_config_file(args.config, SegmentConfig, "segment config")
     for flag, name in (("tau", "tau"), ("iterations", "feature_iterations"), ("seed", "seed")):

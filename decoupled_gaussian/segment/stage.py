@@ -103,7 +103,7 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     t = time.time()
     labels = source.label_maps(SegmentInputs(cloud, cameras, images, config))
     timings["labels_s"] = time.time() - t
-    if clicks and isinstance(source, ClickGrabCut) and all(not (m > 0).any() for m in labels):
+    if isinstance(source, ClickGrabCut) and not any((m > 0).any() for m in labels):
         raise UserError(f"the click masks are empty (written to {source.out_dir}): GrabCut found no object around "
                         "the click; click the object in more places (several --click, e.g. its top, middle and "
                         "base) and the surface and background beside it (--click-negative)")
