@@ -3,7 +3,7 @@
 Every Gaussian is evaluated against every pixel (no tiles are *used* for
 speed), in whatever dtype the inputs have (tests use float64), and autograd
 supplies the gradients. It applies exactly the culling and clamping rules of
-:mod:`decoupled_gaussian.render.rasterize` (3DGS semantics, gsplat pixel
+:mod:`decoupled_gaussian.render.kernels` (3DGS semantics, gsplat pixel
 convention), including the rule that a Gaussian reaches only the pixels of the
 16x16 tiles its 3-sigma square touches, so the two must agree to rounding.
 Each ``_name`` here is the twin of the Warp kernel ``name_kernel``.
@@ -15,12 +15,7 @@ import math
 import torch
 
 from ..gaussians import quat_to_rotmat
-
-TILE_SIZE = 16
-LOW_PASS = 0.3  # px² added to the 2D covariance diagonal (EWA anti-aliasing)
-ALPHA_MAX = 0.99
-ALPHA_MIN = 1.0 / 255.0
-T_MIN = 1e-4
+from .constants import ALPHA_MAX, ALPHA_MIN, LOW_PASS, T_MIN, TILE_SIZE
 
 
 def _project(means, quats, scales, viewmat, K, width: int, height: int, near: float, far: float):
@@ -102,6 +97,6 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height
     image, alpha, depth, n_touched, median_ids = _rasterize_pixels(
         means2d, conics, opacities, colors, depths, rects, width, height, background
     )
-    meta = {"means2d": means2d, "conics": conics, "depths": depths, "radii": radii, "depth": depth, "n_touched": n_touched,
-            "median_ids": median_ids}
+    meta = {"means2d": means2d, "conics": conics, "depths": depths, "radii": radii, "depth": depth,
+            "n_touched": n_touched, "median_ids": median_ids}
     return image, alpha, meta

@@ -37,6 +37,7 @@ from decoupled_gaussian.simulate.checks import (
     check_time_step,
 )
 from decoupled_gaussian.simulate.materials import Material, MaterialParams, update_material
+from decoupled_gaussian.warp_interop import WarpLauncher, to_warp
 
 BLOCK = wp.constant(4)
 """Edge of a grid block in nodes; blocks are the unit of sparse update and clearing."""
@@ -321,10 +322,6 @@ def mark_scene_nodes(points: wp.array(dtype=wp.vec3), inv_dx: float, n: int, mas
         mask[i, j, k] = wp.uint8(1)
 
 
-def _wp(t: torch.Tensor, dtype) -> wp.array:
-    return wp.from_torch(t, dtype=dtype)
-
-
 class MPMSolver:
     """Owns the particle and grid buffers of one simulation and advances them by substeps.
 
@@ -335,11 +332,9 @@ class MPMSolver:
 
     def __init__(self, particles: Particles, materials: list[Material], boundary_conditions: list,
                  options: SolverOptions, device: str = "cpu"):
-        wp.init()  # idempotent; from_torch needs the runtime
         self.options, self.device, self.materials = options, device, list(materials)
         dev = torch.device(device)
-        # On CUDA, Warp kernels run on torch's stream so they are ordered with the torch ops between them.
-        self._stream = wp.stream_from_torch(torch.cuda.current_stream(dev)) if dev.type == "cuda" else None
+        self._launch = WarpLauncher(dev)
         self.boundary_conditions = list(boundary_conditions)
         self.time, self.substep = 0.0, 0
         o = options
@@ -404,8 +399,8 @@ class MPMSolver:
             self.scene_mask = torch.zeros(n, n, n, dtype=torch.uint8, device=dev)
             pts = scene.points.to(**f32).contiguous()
             check_finite("scene points", pts)
-            self._launch(mark_scene_nodes, dim=pts.shape[0], inputs=[_wp(pts, wp.vec3), 1.0 / o.dx, n,
-                                                                  _wp(self.scene_mask, wp.uint8)])
+            self._launch(mark_scene_nodes, dim=pts.shape[0], inputs=[to_warp(pts, wp.vec3), 1.0 / o.dx, n,
+                                                                      to_warp(self.scene_mask, wp.uint8)])
 
         self._materials_wp = wp.array([m.to_struct() for m in self.materials], dtype=MaterialParams, device=device)
         gconds = bcm.grid_condition_structs(self.boundary_conditions, o.dt)
@@ -420,25 +415,22 @@ class MPMSolver:
         self._pconds = wp.array(pconds, dtype=bcm.ParticleCondition, device=device)
         self._pwindows = [(c.t0, c.t1) for c in pconds]
 
-        self._wx, self._wv = _wp(self.x, wp.vec3), _wp(self.v, wp.vec3)
-        self._wC, self._wF, self._wtau = (_wp(t, wp.mat33) for t in (self.C, self.F, self.tau))
-        self._wq = _wp(self.q, wp.quat)
-        self._wplastic, self._wdamage = _wp(self.plastic, wp.float32), _wp(self.damage, wp.float32)
-        self._wmass, self._wvol = _wp(self.mass, wp.float32), _wp(self.vol, wp.float32)
-        self._wmat, self._wobj = _wp(self.mat, wp.int32), _wp(self.obj, wp.int32)
-        self._whold = _wp(self.hold_until, wp.float32)
-        self._wgrid = wp.from_torch(self.grid, dtype=wp.vec4)
-        self._wgrid_v = wp.from_torch(self.grid_v, dtype=wp.vec3)
-        self._wflags, self._werr = _wp(self.flags, wp.int32), _wp(self.err, wp.int32)
-        self._wscene = _wp(self.scene_mask, wp.uint8)
+        self._wx, self._wv = to_warp(self.x, wp.vec3), to_warp(self.v, wp.vec3)
+        self._wC, self._wF, self._wtau = (to_warp(t, wp.mat33) for t in (self.C, self.F, self.tau))
+        self._wq = to_warp(self.q, wp.quat)
+        self._wplastic, self._wdamage = to_warp(self.plastic, wp.float32), to_warp(self.damage, wp.float32)
+        self._wmass, self._wvol = to_warp(self.mass, wp.float32), to_warp(self.vol, wp.float32)
+        self._wmat, self._wobj = to_warp(self.mat, wp.int32), to_warp(self.obj, wp.int32)
+        self._whold = to_warp(self.hold_until, wp.float32)
+        self._wgrid = to_warp(self.grid, wp.vec4)
+        self._wgrid_v = to_warp(self.grid_v, wp.vec3)
+        self._wflags, self._werr = to_warp(self.flags, wp.int32), to_warp(self.err, wp.int32)
+        self._wscene = to_warp(self.scene_mask, wp.uint8)
         self.order = torch.arange(n_p, device=dev)
         self._sort()
         R0 = self.rotations().contiguous()
-        self._launch(init_stress, dim=n_p, inputs=[self._materials_wp, self._wmat, o.dt, _wp(R0, wp.mat33), self._wF, self._wtau,
-                                                self._wq, self._wplastic, self._wdamage])
-
-    def _launch(self, kernel, dim: int, inputs: list) -> None:
-        wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=self._stream)
+        self._launch(init_stress, dim=n_p, inputs=[self._materials_wp, self._wmat, o.dt, to_warp(R0, wp.mat33),
+                                                   self._wF, self._wtau, self._wq, self._wplastic, self._wdamage])
 
     @staticmethod
     def _ints(t: torch.Tensor | None, n: int, dev: torch.device) -> torch.Tensor:
@@ -476,7 +468,7 @@ class MPMSolver:
                                     1.0 / o.dx, o.dt, o.n_grid, self._wgrid, self._wflags, self._werr])
             active = torch.nonzero(self.flags.view(-1)).view(-1)
             self._launch(grid_update, active.shape[0] * 64,
-                         [_wp(active.to(torch.int32), wp.int32), self._grid_params(), self._wgrid, self._wscene,
+                         [to_warp(active.to(torch.int32), wp.int32), self._grid_params(), self._wgrid, self._wscene,
                           self._gconds, self._wgrid_v])
             self.flags.view(-1)[active] = 0
             g2p_prm.t, g2p_prm.t_next = t, t + o.dt

@@ -1,0 +1,165 @@
+"""The rasterizer as one ``torch.autograd.Function`` over the Warp kernels of :mod:`.kernels`.
+
+torch only allocates here: fills, gathers and scans are Warp's, which keeps the glue free of
+torch's thread-pool wake-ups on a busy CPU.
+"""
+from __future__ import annotations
+
+import torch
+import warp as wp
+
+from ..warp_interop import WarpLauncher, to_warp
+from .kernels import (
+    ViewParams,
+    block_ranges_kernel,
+    copy_channels_kernel,
+    emit_kernel,
+    gather_counts_kernel,
+    project_backward_kernel,
+    project_kernel,
+    raster_backward_kernel,
+    raster_forward_kernel,
+    vec8,
+)
+
+
+def _to_warp4(t: torch.Tensor) -> wp.array:
+    """[rows, 4·G] float32 (contiguous) as a Warp [rows, G] array of vec4."""
+    return to_warp(t.view(t.shape[0], t.shape[1] // 4, 4), wp.vec4)
+
+
+def _grouped(launch: WarpLauncher, t: torch.Tensor, groups: int) -> torch.Tensor:
+    """[rows, C] → [rows, 4·groups], zero-padded, so channel loops run four at a time."""
+    if t.shape[1] == 4 * groups and t.is_contiguous():
+        return t
+    out = torch.empty(t.shape[0], 4 * groups, dtype=torch.float32, device=t.device)
+    if out.numel():
+        launch(copy_channels_kernel, out.shape[0], [to_warp(t), to_warp(out)])
+    return out
+
+
+def _ungrouped(launch: WarpLauncher, t: torch.Tensor, channels: int) -> torch.Tensor:
+    """Inverse of :func:`_grouped`: the first ``channels`` columns, contiguous."""
+    if t.shape[1] == channels:
+        return t
+    out = torch.empty(t.shape[0], channels, dtype=torch.float32, device=t.device)
+    if out.numel():
+        launch(copy_channels_kernel, out.shape[0], [to_warp(t), to_warp(out)])
+    return out
+
+
+def _cotangent(grad: torch.Tensor | None, shape: tuple, like: torch.Tensor) -> torch.Tensor:
+    """An output's gradient as a (possibly strided, never copied when avoidable) view."""
+    if grad is None:
+        return torch.zeros((), dtype=torch.float32, device=like.device).expand(shape)
+    return grad.float().reshape(shape)
+
+
+def _project(launch: WarpLauncher, means, quats, scales, opacities, means2d, view: ViewParams):
+    """Splats, radii and block rectangles of every Gaussian, and its ids radix-sorted front to back."""
+    n = means.shape[0]
+    f32, i32 = dict(dtype=torch.float32, device=means.device), dict(dtype=torch.int32, device=means.device)
+    splats = torch.empty(n, 8, **f32)
+    depth_keys = torch.empty(2 * n, **f32)
+    order = torch.empty(2 * n, **i32)
+    radii = torch.empty(n, **i32)
+    rects = torch.empty(n, 4, **i32)
+    counts = torch.empty(n, **i32)
+    launch(project_kernel, n, [
+        to_warp(means, wp.vec3), to_warp(quats, wp.vec4), to_warp(scales, wp.vec3), to_warp(opacities), view,
+        to_warp(means2d, wp.vec2), to_warp(splats, vec8), to_warp(depth_keys), to_warp(order), to_warp(radii),
+        to_warp(rects, wp.vec4i), to_warp(counts)])
+    wp.utils.radix_sort_pairs(to_warp(depth_keys), to_warp(order), n)  # Warp's sorts take 2x buffers
+    return splats, radii, rects, counts, order[:n]
+
+
+def _bin(launch: WarpLauncher, order, counts, rects, view: ViewParams):
+    """Pairs sorted by (block, depth), as ``ranges [blocks, 2]`` into ``ids``: each Gaussian emits its
+    blocks in depth order, then a stable radix sort on the block id alone keeps that order per block."""
+    n = order.shape[0]
+    i32 = dict(dtype=torch.int32, device=order.device)
+    sorted_counts = torch.empty(n, **i32)
+    offsets = torch.empty(n, **i32)
+    launch(gather_counts_kernel, n, [to_warp(order), to_warp(counts), to_warp(sorted_counts)])
+    if n:
+        wp.utils.array_scan(to_warp(sorted_counts), to_warp(offsets), inclusive=True)
+    total = int(offsets[-1]) if n else 0
+    n_blocks = view.blocks_x * view.blocks_y
+    ranges = torch.empty(n_blocks, 2, **i32)
+    to_warp(ranges).zero_()
+    keys = torch.empty(2 * total, **i32)
+    ids = torch.empty(2 * total, **i32)
+    if total:
+        launch(emit_kernel, n, [
+            to_warp(order), to_warp(counts), to_warp(offsets), to_warp(rects, wp.vec4i), view.blocks_x,
+            to_warp(keys), to_warp(ids)])
+        wp.utils.radix_sort_pairs(to_warp(keys), to_warp(ids), total, end_bit=max(1, (n_blocks - 1).bit_length()))
+        launch(block_ranges_kernel, total, [to_warp(keys), total, to_warp(ranges)])
+    return ranges, ids
+
+
+class RasterizeFunction(torch.autograd.Function):
+    """Projection + binning + compositing, with the hand-written backward of both."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, opacities, colors, means2d, background, view, width, height):
+        launch = WarpLauncher(means.device)
+        with launch.as_current():
+            nc, npix = colors.shape[1], width * height
+            f32, i32 = dict(dtype=torch.float32, device=means.device), dict(dtype=torch.int32, device=means.device)
+            splats, radii, rects, counts, order = _project(launch, means, quats, scales, opacities, means2d, view)
+            ranges, ids = _bin(launch, order, counts, rects, view)
+            groups = (nc + 3) // 4
+            colors4 = _grouped(launch, colors, groups)
+            background4 = _grouped(launch, background[None], groups)
+            image4 = torch.empty(npix, 4 * groups, **f32)
+            image = torch.empty(npix, nc, **f32)
+            alpha = torch.empty(npix, **f32)
+            depth = torch.empty(npix, **f32)
+            final_t = torch.empty(npix, **f32)
+            last_ids = torch.empty(npix, **i32)
+            n_touched = torch.empty(npix, **i32)
+            median_ids = torch.empty(npix, **i32)
+            launch(raster_forward_kernel, npix, [
+                to_warp(ranges), to_warp(ids), to_warp(splats, vec8), _to_warp4(colors4), _to_warp4(background4)[0],
+                width, view.blocks_x, _to_warp4(image4), to_warp(image), to_warp(alpha), to_warp(depth),
+                to_warp(final_t), to_warp(last_ids), to_warp(n_touched), to_warp(median_ids)])
+            ctx.view, ctx.width, ctx.channels = view, width, nc
+            ctx.set_materialize_grads(False)  # unused outputs read as stride-0 zeros below
+            ctx.save_for_backward(
+                means, quats, scales, colors4, background4, splats, radii, ranges, ids, final_t, last_ids)
+            ctx.mark_non_differentiable(radii, n_touched, median_ids)
+            shape = (height, width)
+            return (image.view(*shape, nc), alpha.view(*shape, 1), depth.view(*shape, 1), radii, n_touched.view(shape),
+                    median_ids.view(shape))
+
+    @staticmethod
+    def backward(ctx, g_image, g_alpha, g_depth, _g_radii, _g_touched, _g_median):
+        means, quats, scales, colors4, background4, splats, radii, ranges, ids, final_t, last_ids = ctx.saved_tensors
+        view, width, nc = ctx.view, ctx.width, ctx.channels
+        launch = WarpLauncher(means.device)
+        with launch.as_current():
+            n, npix, groups = means.shape[0], final_t.shape[0], colors4.shape[1] // 4
+            f32 = dict(dtype=torch.float32, device=means.device)
+            g_means2d, g_conics, g_opacities, g_colors4, g_z = (
+                torch.empty(shape, **f32) for shape in ((n, 2), (n, 3), (n,), (n, 4 * groups), (n,))
+            )
+            for t in (g_means2d, g_conics, g_opacities, g_colors4, g_z):
+                to_warp(t).zero_()
+            grad4 = torch.empty(npix, 4 * groups, **f32)
+            launch(raster_backward_kernel, npix, [
+                to_warp(ranges), to_warp(ids), to_warp(splats, vec8), _to_warp4(colors4), _to_warp4(background4)[0],
+                width, view.blocks_x, to_warp(final_t), to_warp(last_ids),
+                to_warp(_cotangent(g_image, (npix, nc), means)), _to_warp4(grad4),
+                to_warp(_cotangent(g_alpha, (npix,), means)), to_warp(_cotangent(g_depth, (npix,), means)),
+                to_warp(g_means2d, wp.vec2), to_warp(g_conics, wp.vec3), to_warp(g_opacities), _to_warp4(g_colors4),
+                to_warp(g_z)])
+            g_colors = _ungrouped(launch, g_colors4, nc)
+            g_means = torch.empty(n, 3, **f32)
+            g_quats = torch.empty(n, 4, **f32)
+            g_scales = torch.empty(n, 3, **f32)
+            launch(project_backward_kernel, n, [
+                to_warp(means, wp.vec3), to_warp(quats, wp.vec4), to_warp(scales, wp.vec3), view, to_warp(radii),
+                to_warp(splats, vec8), to_warp(g_means2d, wp.vec2), to_warp(g_conics, wp.vec3), to_warp(g_z),
+                to_warp(g_means, wp.vec3), to_warp(g_quats, wp.vec4), to_warp(g_scales, wp.vec3)])
+            return g_means, g_quats, g_scales, g_opacities, g_colors, g_means2d, None, None, None, None
