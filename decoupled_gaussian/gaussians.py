@@ -125,6 +125,11 @@ class GaussianCloud:
             {k: fn(v) for k, v in self.extras.items()},
         )
 
+    def without_extras(self) -> "GaussianCloud":
+        """The same Gaussians with no extra channels: what is rendered and written per frame, and what a cloud
+        from another source concatenates with (:meth:`concat` needs the same channels on every cloud)."""
+        return GaussianCloud(self.means, self.quats, self.log_scales, self.opacity_logits, self.sh)
+
     def subset(self, index: torch.Tensor) -> "GaussianCloud":
         """The Gaussians selected by a boolean mask or an index tensor."""
         return self._map(lambda t: t[index])

@@ -52,6 +52,17 @@ def test_subset_and_concat_pad_sh():
     torch.testing.assert_close(back.extras["label"], b.extras["label"])
 
 
+def test_without_extras_concatenates_with_a_cloud_from_another_source():
+    a = random_cloud(10, seed=1)
+    b = random_cloud(5, seed=2)
+    b.extras.clear()
+    bare = a.without_extras()
+    assert bare.extras == {} and a.extras  # the input keeps its channels
+    for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
+        assert getattr(bare, name) is getattr(a, name)
+    assert len(GaussianCloud.concat([bare, b])) == 15
+
+
 def test_activations():
     c = random_cloud()
     torch.testing.assert_close(c.opacities, 1 / (1 + torch.exp(-c.opacity_logits)))

@@ -26,7 +26,12 @@ P_TRANSLATE = wp.constant(2)
 P_ROTATE = wp.constant(3)
 P_TEAR = wp.constant(4)
 
-SURFACES = {"sticky": 0, "slip": 1, "separate": 2}
+# Planar collider surfaces.
+STICKY = wp.constant(0)
+SLIP = wp.constant(1)
+SEPARATE = wp.constant(2)
+
+SURFACES = {"sticky": STICKY, "slip": SLIP, "separate": SEPARATE}
 
 
 @dataclass
@@ -199,10 +204,11 @@ def grid_condition_structs(bcs: list, dt: float) -> list[GridCondition]:
     for bc in bcs:
         g = GridCondition()
         if isinstance(bc, PlaneCollider):
-            g.kind, g.point, g.normal = 0, wp.vec3(*bc.point), _unit(bc.normal)
+            g.kind, g.point, g.normal = GRID_PLANE, wp.vec3(*bc.point), _unit(bc.normal)
             g.surface, g.friction = SURFACES[bc.surface], bc.friction
         elif isinstance(bc, Cuboid):
-            g.kind, g.point, g.half, g.velocity = 1, wp.vec3(*bc.point), wp.vec3(*bc.size), wp.vec3(*bc.velocity)
+            g.kind, g.point, g.half = GRID_CUBOID, wp.vec3(*bc.point), wp.vec3(*bc.size)
+            g.velocity = wp.vec3(*bc.velocity)
         else:
             continue
         g.t0, g.t1 = bc.start_time - 0.5 * dt, bc.end_time - 0.5 * dt
@@ -221,21 +227,22 @@ def particle_condition_structs(bcs: list, dt: float, object_mass: dict[int, floa
             p.vector = wp.vec3(*bc.force)
             end = bc.start_time + bc.num_dt * dt
             if isinstance(bc, ParticleImpulse):
-                p.kind, p.point, p.half = 0, wp.vec3(*bc.point), wp.vec3(*bc.size)
+                p.kind, p.point, p.half = P_IMPULSE, wp.vec3(*bc.point), wp.vec3(*bc.size)
             else:
-                p.kind, p.object_id = 1, bc.object_id
+                p.kind, p.object_id = P_OBJECT_IMPULSE, bc.object_id
                 p.inv_total_mass = 1.0 / object_mass[bc.object_id]
         elif isinstance(bc, EnforceParticleTranslation):
-            p.kind, p.point, p.half, p.vector = 2, wp.vec3(*bc.point), wp.vec3(*bc.size), wp.vec3(*bc.velocity)
+            p.kind, p.point, p.half = P_TRANSLATE, wp.vec3(*bc.point), wp.vec3(*bc.size)
+            p.vector = wp.vec3(*bc.velocity)
             end = bc.end_time
         elif isinstance(bc, EnforceParticleRotation):
-            p.kind, p.point, p.axis = 3, wp.vec3(*bc.point), _unit(bc.normal)
+            p.kind, p.point, p.axis = P_ROTATE, wp.vec3(*bc.point), _unit(bc.normal)
             h, r = bc.half_height_and_radius
             p.half = wp.vec3(h, r, 0.0)
             p.rotation_scale, p.translation_scale = bc.rotation_scale, bc.translation_scale
             end = bc.end_time
         elif isinstance(bc, TearObject):
-            p.kind, p.point, p.axis = 4, wp.vec3(*bc.point), _unit(bc.normal)
+            p.kind, p.point, p.axis = P_TEAR, wp.vec3(*bc.point), _unit(bc.normal)
             p.half = wp.vec3(0.5 * bc.width, 0.0, 0.0)
             end = bc.start_time + dt
         else:
@@ -255,10 +262,10 @@ def in_box(x: wp.vec3, c: wp.vec3, half: wp.vec3) -> bool:
 def apply_grid_condition(g: GridCondition, xn: wp.vec3, v: wp.vec3) -> wp.vec3:
     if g.kind == GRID_PLANE:
         if wp.dot(xn - g.point, g.normal) < 0.0:
-            if g.surface == 0:
+            if g.surface == STICKY:
                 return wp.vec3(0.0)
             vn = wp.dot(v, g.normal)
-            if vn < 0.0 or g.surface == 1:
+            if vn < 0.0 or g.surface == SLIP:
                 vt = v - vn * g.normal
                 lt = wp.length(vt)
                 if g.friction > 0.0 and lt > 0.0:

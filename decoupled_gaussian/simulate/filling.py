@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -125,14 +125,11 @@ def nearest_copies(source: GaussianCloud, points: torch.Tensor) -> GaussianCloud
     Gaussian of ``source``."""
     _, j = cKDTree(source.means.detach().cpu().numpy()).query(points.detach().cpu().numpy())
     copy = source.detach().subset(torch.as_tensor(np.atleast_1d(j), device=source.device).long())
-    return GaussianCloud(points.to(copy.means), copy.quats, copy.log_scales, copy.opacity_logits, copy.sh,
-                         copy.extras)
+    return replace(copy, means=points.to(copy.means))
 
 
 def flagged(cloud: GaussianCloud, value: float) -> GaussianCloud:
-    extras = dict(cloud.extras)
-    extras[FILLED] = torch.full((len(cloud),), value, device=cloud.device)
-    return GaussianCloud(cloud.means, cloud.quats, cloud.log_scales, cloud.opacity_logits, cloud.sh, extras)
+    return replace(cloud, extras={**cloud.extras, FILLED: torch.full((len(cloud),), value, device=cloud.device)})
 
 
 def with_added(obj: GaussianCloud, added: GaussianCloud) -> GaussianCloud:

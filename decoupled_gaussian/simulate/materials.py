@@ -37,13 +37,13 @@ VISCOPLASTIC = wp.constant(5)
 SNOW = wp.constant(6)
 
 MODEL_IDS = {
-    "fixed_corotated": 0,
-    "stvk": 1,
-    "neo_hookean": 2,
-    "drucker_prager": 3,
-    "von_mises": 4,
-    "viscoplastic": 5,
-    "snow": 6,
+    "fixed_corotated": FIXED_COROTATED,
+    "stvk": STVK,
+    "neo_hookean": NEO_HOOKEAN,
+    "drucker_prager": DRUCKER_PRAGER,
+    "von_mises": VON_MISES,
+    "viscoplastic": VISCOPLASTIC,
+    "snow": SNOW,
 }
 # The PhysGaussian / DecoupledGaussian material names and the model each means.
 MATERIAL_ALIASES = {
