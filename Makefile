@@ -25,8 +25,8 @@ $(STAMP): pyproject.toml scripts/ensure_system_deps.sh
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q $(TORCH_SPEC)
-	$(PY) -m pip install -q -e ".[test]"
-	$(PY) -c "import open3d, warp, torch, pybullet, pycolmap"
+	$(PY) -m pip install -q -e ".[test,view]"
+	$(PY) -c "import open3d, warp, torch, pybullet, pycolmap, viser, playwright, ray"
 	touch $(STAMP)
 
 clean-venv:
