@@ -19,8 +19,9 @@ import torch
 from . import log
 from .cameras import Camera, look_at
 from .errors import UserError
+from .io.atomic import atomic_path, write_json
 from .presets import RunSize
-from .workspace import Workspace, atomic_path, write_json
+from .workspace import Workspace
 
 
 @dataclass

@@ -5,7 +5,8 @@ import sys
 import pytest
 
 from decoupled_gaussian.cli import build_parser, main
-from decoupled_gaussian.workspace import Workspace, atomic_write
+from decoupled_gaussian.io.atomic import atomic_write
+from decoupled_gaussian.workspace import Workspace
 
 
 def test_every_subcommand_has_help_with_an_example(capsys):

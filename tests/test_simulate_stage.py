@@ -266,10 +266,11 @@ def _workspace(tmp_path, n: np.ndarray, d: float):
     import imageio.v2 as imageio
 
     from decoupled_gaussian.cameras import Camera, look_at
+    from decoupled_gaussian.io.atomic import write_json
     from decoupled_gaussian.io.dataset import write_dataset
     from decoupled_gaussian.prepare.stage import write_workspace_info
     from decoupled_gaussian.simulate.setup import rotation_between
-    from decoupled_gaussian.workspace import Workspace, write_json
+    from decoupled_gaussian.workspace import Workspace
 
     R = rotation_between(torch.tensor([0.0, 0.0, 1.0]), torch.tensor(n)).float()
     lift = torch.tensor(-d * n, dtype=torch.float32)  # a point on the plane

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..workspace import atomic_path
+from ..io.atomic import atomic_path
 
 LABELS = {"ours": "**Ours**", "physgaussian": "PhysGaussian", "gic": "GIC", "vrgs": "VR-GS",
           "ours_no_dense": "w/o dense P_O", "ours_no_proxy": "w/o proxy P_O", "ours_no_joint": "w/o joint W",

@@ -32,7 +32,7 @@ from .. import log
 from ..configs import config_from_json
 from ..errors import UserError
 from ..gaussians import GaussianCloud
-from ..workspace import write_json
+from ..io.atomic import write_json
 from . import metrics as M
 from .scenes import SceneConfig, resolve_object
 

@@ -28,8 +28,8 @@ from scipy.spatial.transform import Rotation
 
 from ..cameras import OPENGL_TO_OPENCV, Camera, look_at
 from ..errors import UserError
+from ..io.atomic import atomic_write, write_json
 from ..io.dataset import DATASET_FILE, write_dataset
-from ..workspace import atomic_write, write_json
 
 SUPPORTS = ("plane", "table", "tray")
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..cameras import Camera
 from ..errors import UserError
-from ..workspace import atomic_write, write_json
+from .atomic import atomic_write, write_json
 
 FORMAT_NAME = "decoupled-gaussian-dataset"
 DATASET_FILE = "dataset.json"

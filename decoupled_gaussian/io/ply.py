@@ -25,7 +25,7 @@ import torch
 
 from ..errors import UserError
 from ..gaussians import GaussianCloud
-from ..workspace import atomic_write
+from .atomic import atomic_write
 
 # PLY scalar types and the canonical names plyfile (and so the INRIA code) writes.
 _PLY_TYPES = {

@@ -19,10 +19,11 @@ import torch
 from .. import log
 from ..errors import UserError
 from ..gaussians import GaussianCloud
+from ..io.atomic import write_json
 from ..io.dataset import Dataset, load_dataset
 from ..io.ply import read_ply, write_ply
 from ..io.poses import check_pose_layout
-from ..workspace import Workspace, write_json
+from ..workspace import Workspace
 from .normals import voted_normals
 from .train import (PrepareConfig, Trainer, apply_dataset_defaults, evaluate, initial_cloud, load_images, run_training, scaled_cameras,
                     split_views)

@@ -392,7 +392,7 @@ def run_training(trainer: Trainer, checkpoint: Path | None, description: str = "
 
 
 def save_checkpoint(path: Path, trainer: Trainer) -> None:
-    from ..workspace import atomic_write
+    from ..io.atomic import atomic_write
 
     with atomic_write(path) as f:
         torch.save(trainer.state_dict(), f)

@@ -23,8 +23,8 @@ import numpy as np
 from .. import log
 from ..cameras import Camera
 from ..errors import UserError
+from ..io.atomic import write_json
 from ..io.dataset import Dataset, read_points_ply, write_points_ply
-from ..workspace import write_json
 
 
 @dataclass

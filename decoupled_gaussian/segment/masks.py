@@ -475,7 +475,7 @@ class ClickGrabCut:
         if self.out_dir is not None:
             write_masks(self.out_dir, cams, [m > 0 for m in maps])
             if self.plane is not None:
-                from ..workspace import write_json
+                from ..io.atomic import write_json
 
                 write_json(self.out_dir / "plane_prior.json", self.plane.to_json())
         return maps
@@ -485,7 +485,7 @@ def write_masks(folder: Path, cameras: list[Camera], masks: list[np.ndarray]) ->
     """Binary masks as 0/255 PNGs named by camera (what ``--masks`` reads back)."""
     import cv2
 
-    from ..workspace import atomic_path, write_json
+    from ..io.atomic import atomic_path, write_json
 
     folder.mkdir(parents=True, exist_ok=True)
     for cam, m in zip(cameras, masks):

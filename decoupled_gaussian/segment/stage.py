@@ -21,12 +21,13 @@ from .. import log
 from ..cameras import Camera
 from ..errors import UserError
 from ..gaussians import GaussianCloud
+from ..io.atomic import write_json
 from ..io.ply import read_ply, write_ply
 from ..prepare.stage import SCENE_PLY, open_workspace_dataset
 from ..prepare.train import load_images, scaled_cameras, scene_extent, split_views
 from ..render.helpers import camera_tensors
 from ..render.rasterize import rasterize
-from ..workspace import Workspace, write_json
+from ..workspace import Workspace
 from .config import SegmentConfig
 from .features import IGNORE, smooth_features, train_affinity
 from .masks import ClickGrabCut, LabelSource, SegmentInputs, drop_unlabelled, write_masks
@@ -175,7 +176,7 @@ def write_contact_sheet(path: Path, images: list[torch.Tensor], masks: list[np.n
     """Up to ``views`` evenly spaced views with the projected mask tinted red and outlined, for a quick look."""
     import cv2
 
-    from ..workspace import atomic_path
+    from ..io.atomic import atomic_path
 
     pick = np.unique(np.linspace(0, len(images) - 1, min(views, len(images))).round().astype(int))
     tiles = []

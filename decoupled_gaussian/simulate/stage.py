@@ -33,6 +33,7 @@ from decoupled_gaussian import log
 from decoupled_gaussian.cameras import Camera
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.gaussians import GaussianCloud
+from decoupled_gaussian.io.atomic import write_json
 from decoupled_gaussian.io.ply import read_ply, write_ply
 from decoupled_gaussian.simulate.boundary import BoundingBox
 from decoupled_gaussian.simulate.config import SimConfig, simulate_config
@@ -49,7 +50,7 @@ from decoupled_gaussian.simulate.video import (
     sheet_indices,
     write_png,
 )
-from decoupled_gaussian.workspace import Workspace, write_json
+from decoupled_gaussian.workspace import Workspace
 
 RESTORED = {
     "object": ("restore", "object.ply"),

@@ -20,9 +20,9 @@ import torch
 from decoupled_gaussian.cameras import Camera, look_at
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.gaussians import GaussianCloud
+from decoupled_gaussian.io.atomic import atomic_path
 from decoupled_gaussian.render.helpers import render_sh
 from decoupled_gaussian.simulate.config import CameraConfig
-from decoupled_gaussian.workspace import atomic_path
 
 MAX_ELEVATION = 89.0
 """Elevations are clamped here: straight above the target the orbit has no defined 'up' on screen."""

@@ -28,12 +28,13 @@ from .. import log
 from ..cameras import Camera, look_at
 from ..errors import UserError
 from ..gaussians import GaussianCloud
+from ..io.atomic import write_json
 from ..io.ply import read_ply
 from ..render.helpers import camera_tensors
 from ..render.rasterize import rasterize
 from ..segment.select import Click, Selection, select_object
 from ..sh import C0
-from ..workspace import Workspace, write_json
+from ..workspace import Workspace
 
 VIEWS = ("raw", "segmented", "restored scene", "restored object")
 OUT = "view"
