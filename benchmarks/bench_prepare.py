@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from decoupled_gaussian.bench.scenes import SceneConfig, make_scene
-from decoupled_gaussian.io.dataset import load_dataset
+from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.prepare.stage import prepare
 from decoupled_gaussian.prepare.train import PrepareConfig, scene_extent

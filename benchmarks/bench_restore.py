@@ -35,8 +35,8 @@ import torch
 from decoupled_gaussian import log
 from decoupled_gaussian.bench.metrics import chamfer, masked_psnr, object_chamfer, sample_mesh, support_under
 from decoupled_gaussian.bench.metrics import render_rgb as render
-from decoupled_gaussian.io.dataset import load_dataset
 from decoupled_gaussian.io.images import load_image, load_mask
+from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.render.losses import psnr
 from decoupled_gaussian.restore.config import DecoupleConfig

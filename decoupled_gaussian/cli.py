@@ -49,7 +49,7 @@ def _run_info(args) -> int:
 
         summary = summarize_cloud(read_ply(args.path), args.path)
     else:
-        from .io.dataset import load_dataset
+        from .io.load import load_dataset
 
         summary = summarize_dataset(load_dataset(args.path, args.downscale, args.skip_missing), args.downscale)
     print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
@@ -114,7 +114,7 @@ def _run_demo(args) -> int:
 
 def _run_capture(args) -> int:
     from .demo import format_summary, run_capture
-    from .io.dataset import load_dataset
+    from .io.load import load_dataset
     from .presets import CaptureShape, estimate_stage_s, format_plan, read_size_overrides, size_for_capture
     from .segment.select import parse_click
     from .segment.support import parse_up

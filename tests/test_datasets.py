@@ -9,8 +9,9 @@ import pytest
 
 from decoupled_gaussian.cameras import Camera, closest_point_to_axes, look_at
 from decoupled_gaussian.errors import UserError
-from decoupled_gaussian.io.dataset import load_dataset, write_dataset
+from decoupled_gaussian.io.dataset import write_dataset
 from decoupled_gaussian.io.images import load_image
+from decoupled_gaussian.io.load import load_dataset
 
 
 def ring_c2w_opengl(n=6, radius=3.0, height=1.0):

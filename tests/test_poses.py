@@ -6,7 +6,7 @@ import pytest
 
 from decoupled_gaussian.cameras import Camera, look_at
 from decoupled_gaussian.errors import UserError
-from decoupled_gaussian.io.dataset import load_dataset
+from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.poses import check_pose_layout
 from decoupled_gaussian.prepare.stage import prepare
 from decoupled_gaussian.prepare.train import PrepareConfig

@@ -18,7 +18,7 @@ from decoupled_gaussian.bench.scenes import (SceneConfig, make_scene, novel_pose
                                              settle_scene, training_poses)
 from decoupled_gaussian.cameras import Camera
 from decoupled_gaussian.errors import UserError
-from decoupled_gaussian.io.dataset import load_dataset
+from decoupled_gaussian.io.load import load_dataset
 
 SMALL = dict(resolution=64, views=8, novel_views=4)
 

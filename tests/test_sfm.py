@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from decoupled_gaussian.cameras import Camera, look_at
 from decoupled_gaussian.errors import UserError
-from decoupled_gaussian.io.dataset import load_dataset
+from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.prepare.sfm import SfmConfig, run_sfm
 from synthetic import box_faces, render_photos, splats
 

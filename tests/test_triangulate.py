@@ -15,7 +15,8 @@ import pytest
 from decoupled_gaussian import log
 from decoupled_gaussian.cameras import Camera, look_at
 from decoupled_gaussian.errors import UserError
-from decoupled_gaussian.io.dataset import load_dataset, write_dataset
+from decoupled_gaussian.io.dataset import write_dataset
+from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.prepare import triangulate as tri
 from decoupled_gaussian.prepare.train import PrepareConfig, initial_cloud
 

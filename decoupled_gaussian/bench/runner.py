@@ -399,8 +399,8 @@ def gt_object(case: Case, data: CaseData, out: Path) -> dict:
     """The GT mesh as Gaussians fitted to the gt_object views (module doc)."""
     import open3d as o3d
 
-    from ..io.dataset import load_dataset
     from ..io.images import load_image
+    from ..io.load import load_dataset
     from ..restore.config import DecoupleConfig
     from ..restore.mesh2gaussians import isotropic_remesh, mesh_to_gaussians
     from ..restore.object import carve_with_unce
@@ -457,8 +457,8 @@ def _lpips_mean(lpips, renders, truths, regions=None) -> float:
 
 def scene_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=None) -> dict:
     """Training views against gt_scene: inside the dilated object mask and over the full image; hole Chamfer."""
-    from ..io.dataset import load_dataset
     from ..io.images import load_image
+    from ..io.load import load_dataset
     from ..restore.inpaint import dilate_mask
 
     gt = {c.name: c for c in load_dataset(data.scene_dir / "gt_scene").cameras}
@@ -485,8 +485,8 @@ def scene_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=Non
 
 def object_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=None) -> dict:
     """Novel views against gt_object (pixels of other objects left out); Chamfer to the GT mesh (solid)."""
-    from ..io.dataset import load_dataset
     from ..io.images import load_image
+    from ..io.load import load_dataset
 
     cams = load_dataset(data.scene_dir / "gt_object").cameras
     truths = [torch.from_numpy(load_image(c)) for c in cams]

@@ -9,8 +9,8 @@ Our own folder format, written by the benchmark scenes and later stages::
     images/...     paths in "image"/"mask" are relative to the folder
     points3d.ply   optional x y z red green blue point cloud for initialisation
 
-:func:`load_dataset` also reads COLMAP models and transforms.json, so every
-stage takes any of the three.
+:func:`decoupled_gaussian.io.load.load_dataset` reads this format, COLMAP models
+and transforms.json, so every stage takes any of the three.
 """
 from __future__ import annotations
 
@@ -144,35 +144,3 @@ def read_own_dataset(root: Path, downscale: int = 1) -> Dataset:
     if data.get("points"):
         pts, cols = read_points_ply(root / data["points"])
     return Dataset(root, cams, pts, cols, data.get("meta", {}))
-
-
-def load_dataset(path: str | Path, downscale: int = 1, skip_missing: bool = False) -> Dataset:
-    """Load any supported dataset: our ``dataset.json``, ``transforms.json``, or a COLMAP model.
-
-    ``path`` may be the folder or the JSON file itself.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise UserError(f"{path}: no such file or folder")
-    if downscale < 1:
-        raise UserError(f"--downscale must be a positive integer, got {downscale}")
-    if path.is_file():
-        if path.name == DATASET_FILE:
-            return read_own_dataset(path.parent, downscale)
-        if path.suffix == ".json":
-            from .transforms import read_transforms
-
-            return read_transforms(path, downscale=downscale, skip_missing=skip_missing)
-        raise UserError(f"{path}: not a dataset (expected a folder, dataset.json or transforms.json)")
-    if (path / DATASET_FILE).exists():
-        return read_own_dataset(path, downscale)
-    if (path / "transforms.json").exists():
-        from .transforms import read_transforms
-
-        return read_transforms(path / "transforms.json", downscale=downscale, skip_missing=skip_missing)
-    from .colmap import find_colmap_model, read_colmap
-
-    model = find_colmap_model(path)
-    if model is not None:
-        return read_colmap(path, model, downscale=downscale, skip_missing=skip_missing)
-    raise UserError(f"{path}: not a dataset (no dataset.json, transforms.json or COLMAP sparse model found)")

@@ -15,7 +15,7 @@ def _config_from_args(args) -> PrepareConfig:
     if args.config is not None:
         config = load_config_file(args.config, PrepareConfig, "prepare config")
     else:
-        from ..io.dataset import load_dataset
+        from ..io.load import load_dataset
         from ..presets import CaptureShape, size_for_capture
 
         size = size_for_capture(CaptureShape.of(load_dataset(args.dataset, args.downscale).cameras), args.quality)

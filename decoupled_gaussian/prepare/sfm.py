@@ -61,7 +61,7 @@ def source_images(source: Path) -> tuple[Path, list[str], list[Path]]:
 
 def run_sfm(source: str | Path, out: str | Path, config: SfmConfig | None = None) -> dict:
     """Poses and points for the photos under ``source``, written as a COLMAP dataset at ``out``; returns a summary."""
-    from ..io.dataset import load_dataset
+    from ..io.load import load_dataset
 
     config = config or SfmConfig()
     if config.mapper not in MAPPERS:

@@ -20,7 +20,8 @@ from .. import log
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.atomic import write_json
-from ..io.dataset import Dataset, load_dataset
+from ..io.dataset import Dataset
+from ..io.load import load_dataset
 from ..io.ply import read_ply, write_ply
 from ..io.poses import check_pose_layout
 from ..workspace import Workspace
