@@ -9,7 +9,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from decoupled_gaussian.bench import metrics as M
-from decoupled_gaussian.bench.runner import METHODS, METRICS, cached, load_suite, mean_over_cases, run_suite
+from decoupled_gaussian.bench.runner import cached, load_suite, mean_over_cases, run_suite
+from decoupled_gaussian.bench.schema import METHODS, METRICS
 from decoupled_gaussian.cli import main
 from decoupled_gaussian.errors import UserError
 

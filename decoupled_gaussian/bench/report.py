@@ -12,11 +12,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..io.atomic import atomic_path
+from .schema import ABLATIONS, METRICS
 
 LABELS = {"ours": "**Ours**", "physgaussian": "PhysGaussian", "gic": "GIC", "vrgs": "VR-GS",
           "ours_no_dense": "w/o dense P_O", "ours_no_proxy": "w/o proxy P_O", "ours_no_joint": "w/o joint W",
           "ours_no_unce": "w/o UNCE", "gt_object": "GT object (upper bound)"}
-ABLATION_ROWS = ["ours_no_dense", "ours_no_proxy", "ours_no_joint", "ours_no_unce"]
+ABLATION_ROWS = [m for m in ABLATIONS if m != "ours"]
 BLOCKS = [
     ("Scene Restoration (training views vs gt_scene)", ["vrgs"] + ABLATION_ROWS + ["ours"],
      [("PSNR mask ↑", "scene_psnr_mask"), ("SSIM mask ↑", "scene_ssim_mask"), ("PSNR full ↑", "scene_psnr_full"),
@@ -85,8 +86,6 @@ def plot(results: dict, path: Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from .runner import METRICS
 
     mean = results["mean"]
     keys = [k for k in METRICS if any(v.get(k) is not None for v in mean.values())]

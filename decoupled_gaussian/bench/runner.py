@@ -34,16 +34,10 @@ from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.atomic import write_json
 from . import metrics as M
+from .report import write_report
 from .scenes import SceneConfig, resolve_object
+from .schema import ABLATIONS, BASELINES, LPIPS_METRICS, METHODS, METRICS
 
-METHODS = ("ours", "physgaussian", "gic", "vrgs", "ours_no_dense", "ours_no_proxy", "ours_no_joint", "ours_no_unce")
-METRICS = ("scene_psnr_mask", "scene_ssim_mask", "scene_psnr_full", "scene_cd", "object_psnr", "object_ssim",
-           "object_cd", "sim_psnr", "sim_ssim", "sim_flow_epe", "rest_pos_err", "rest_rot_err_deg", "seconds")
-LPIPS_METRICS = ("scene_lpips_mask", "object_lpips", "sim_lpips")
-ABLATIONS = {"ours": {}, "ours_no_dense": {"dense": False}, "ours_no_proxy": {"proxy": False},
-             "ours_no_joint": {"joint": False}, "ours_no_unce": {"unce": False}}
-"""Our method and its ablations: DecoupleConfig switches (§5.3)."""
-BASELINES = ("physgaussian", "gic", "vrgs")
 STAGE_FILE = "stage.json"
 
 
@@ -692,8 +686,6 @@ def _run_case_entry(args) -> tuple[str, dict | None, str | None]:
 def run_suite(suite_path: str | Path, out: str | Path, workers: int = 1, ray_address: str | None = None,
               lpips_weights: str | None = None, only: list[str] | None = None) -> dict:
     """Run every case (in parallel processes, or as Ray tasks) and write results.json, the table and plots."""
-    from .report import write_report
-
     suite = load_suite(suite_path)
     if lpips_weights is not None:
         load_lpips(lpips_weights)  # fail before hours of work
