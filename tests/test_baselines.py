@@ -22,9 +22,7 @@ from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.gaussians import GaussianCloud
 from decoupled_gaussian.render.helpers import render_sh
 from decoupled_gaussian.render.losses import psnr
-from decoupled_gaussian.restore.config import DecoupleConfig
 from decoupled_gaussian.restore.inpaint import dilate_mask
-from decoupled_gaussian.restore.texture import bare
 from decoupled_gaussian.sh import rgb_to_sh0
 
 from synthetic_objects import sphere_gaussians
@@ -251,7 +249,8 @@ def test_vrgs_fits_every_attribute_and_fills_the_hole(layout):
     new = restored.subset(torch.arange(len(s.scene), len(restored)))
     for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
         assert not torch.allclose(getattr(new, name), getattr(start, name)), f"{name} was not optimised"
-    raw, initial, fitted = (_hole_psnr(c, s) for c in (s.scene, GaussianCloud.concat([bare(s.scene), start]), restored))
+    initial = GaussianCloud.concat([s.scene.without_extras(), start])
+    raw, initial, fitted = (_hole_psnr(c, s) for c in (s.scene, initial, restored))
     assert fitted > raw + 10 and fitted > initial + 1
     assert float(new.means[:, 2].abs().quantile(0.9)) < 0.03  # the fit keeps them near the plane's height
 
@@ -266,10 +265,3 @@ def test_vrgs_checks_its_inputs(layout):
         vrgs_scene(s.scene, s.obj, s.cameras, s.images, s.masks, VRGSConfig(init_opacity=1.0))
     with pytest.raises(UserError, match="scene cloud is empty"):
         vrgs_scene(s.scene.subset(torch.zeros(len(s.scene), dtype=torch.bool)), s.obj, s.cameras, s.images, s.masks)
-
-
-def test_vrgs_config_matches_the_decouple_settings_it_shares():
-    ours = DecoupleConfig(scene_iterations=7, inpaint_dilation=9, lr_sh_dc=0.01, sh_degree=1)
-    config = VRGSConfig.matching(ours, lr_means=0.0)
-    assert (config.iterations, config.inpaint_dilation, config.lr_sh_dc, config.sh_degree) == (7, 9, 0.01, 1)
-    assert config.lr_means == 0.0 and config.lr_scales == VRGSConfig().lr_scales

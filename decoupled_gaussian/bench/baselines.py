@@ -16,6 +16,7 @@ The PhysGaussian filling itself lives in :mod:`decoupled_gaussian.simulate.filli
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
@@ -30,10 +31,10 @@ from ..cameras import Camera
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..render.helpers import render_planar
-from ..restore.config import DecoupleConfig
+from ..restore.config import DecoupleConfig, TextureFitConfig
 from ..restore.inpaint import Inpainter, dilate_mask, make_inpainter
 from ..restore.scene_texture import fine_tune_patch, inpaint_views
-from ..restore.texture import TextureParams, bare
+from ..restore.texture import TextureParams
 from ..sh import num_coeffs, rgb_to_sh0
 from ..simulate.filling import (BaselineObject, Grid, check_field_settings, check_fill_input, flagged,
                                 no_points, box_grid, opacity_field)
@@ -136,35 +137,20 @@ def _isotropic(points: torch.Tensor, scale: float, opacity_logits: torch.Tensor,
 
 
 @dataclass
-class VRGSConfig:
-    """VR-GS-style scene restoration from inpainted views only (the paper's adaptation of Jiang et al. 2024)."""
+class VRGSConfig(TextureFitConfig):
+    """VR-GS-style scene restoration from inpainted views only (the paper's adaptation of Jiang et al. 2024).
+
+    The inpainter, losses, opacity and SH learning rates and SH degree are our decouple stage's
+    (:class:`TextureFitConfig`); the rest is VR-GS's own."""
 
     iterations: int = 1000
     """Optimisation steps of the new Gaussians (one inpainted view each), as ours' scene_iterations."""
-    inpainter: str = "telea"
-    """'telea' (OpenCV) or 'lama' (needs lama_checkpoint): the same 2D inpainter as ours."""
-    lama_checkpoint: str | None = None
-    """Path of a big-lama TorchScript file, for inpainter 'lama'."""
-    inpaint_radius: int = 5
-    """Neighbourhood radius of OpenCV's Telea inpainting."""
-    inpaint_dilation: int = 21
-    """Side of the square kernel that dilates the object masks before inpainting."""
-    lambda_dssim: float = 0.2
-    """Weight of D-SSIM in (1−λ)L1 + λ(1−SSIM)."""
     lr_means: float = 1.6e-4
     """Adam learning rate of the centres, times the longest side of the object's box (3DGS's rate)."""
     lr_scales: float = 0.005
     """Adam learning rate of the log-scales."""
     lr_quats: float = 0.001
     """Adam learning rate of the rotations."""
-    lr_opacity: float = 0.05
-    """Adam learning rate of the opacity logits."""
-    lr_sh_dc: float = 0.0025
-    """Adam learning rate of the SH DC coefficients."""
-    lr_sh_rest: float = 0.0025 / 20
-    """Adam learning rate of the higher SH bands."""
-    sh_degree: int = 3
-    """SH degree of the new Gaussians; bands above 0 start at zero."""
     init_opacity: float = 0.5
     """Opacity of the new Gaussians at initialisation."""
     spacing: float = 1.0
@@ -185,16 +171,6 @@ class VRGSConfig:
     background: tuple[float, float, float] | None = None
     """Colour behind all Gaussians in the fitting renders; None: black. ``dgs bench run`` passes the
     workspace's training background, as our scene texture step uses."""
-
-    @classmethod
-    def matching(cls, decouple: DecoupleConfig, **overrides) -> "VRGSConfig":
-        """The settings this baseline shares with our decouple stage taken from it (a fair comparison)."""
-        shared = dict(iterations=decouple.scene_iterations, inpainter=decouple.inpainter,
-                      lama_checkpoint=decouple.lama_checkpoint, inpaint_radius=decouple.inpaint_radius,
-                      inpaint_dilation=decouple.inpaint_dilation, lambda_dssim=decouple.lambda_dssim,
-                      lr_opacity=decouple.lr_opacity, lr_sh_dc=decouple.lr_sh_dc, lr_sh_rest=decouple.lr_sh_rest,
-                      sh_degree=decouple.sh_degree)
-        return cls(**{**shared, **overrides})
 
     def validate(self) -> None:
         if self.iterations < 0 or self.inpaint_dilation < 1 or self.sh_degree not in (0, 1, 2, 3):
@@ -344,13 +320,13 @@ def vrgs_scene(scene: GaussianCloud, obj: GaussianCloud, cameras: list[Camera], 
     if len(new):
         box = float((obj.means.max(0).values - obj.means.min(0).values).max())
         lrs = {"means": config.lr_means * box, "quats": config.lr_quats, "log_scales": config.lr_scales}
-        fit = DecoupleConfig(scene_iterations=config.iterations, lambda_dssim=config.lambda_dssim,
-                             lr_opacity=config.lr_opacity, lr_sh_dc=config.lr_sh_dc, lr_sh_rest=config.lr_sh_rest,
-                             sh_degree=config.sh_degree, seed=seed)
+        shared = {f.name: getattr(config, f.name) for f in dataclasses.fields(TextureFitConfig)}
+        fit = DecoupleConfig(**shared, scene_iterations=config.iterations, seed=seed)
         device = scene.device
         views.images[:] = [v.to(device) for v in views.images]
         views.masks[:] = [v.to(device) for v in views.masks]
         new = fine_tune_patch(new, scene, cameras, views, fit, background=torch.tensor(config.background or (0.0, 0.0, 0.0)),
                               description="VR-GS hole", make_params=functools.partial(AllAttributes, lrs=lrs))
-    restored = GaussianCloud.concat([bare(scene), bare(new)]) if len(new) else bare(scene)
+    scene = scene.without_extras()
+    restored = GaussianCloud.concat([scene, new.without_extras()]) if len(new) else scene
     return restored, time.perf_counter() - t0

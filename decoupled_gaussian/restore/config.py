@@ -8,8 +8,40 @@ from ..errors import UserError
 
 
 @dataclass
-class DecoupleConfig:
-    """Every threshold of object–scene restoration; defaults are the paper's where it gives one."""
+class TextureFitConfig:
+    """Fitting Gaussians to inpainted training views: the 2D inpainter, the photometric loss, the learning rates
+    of opacity and SH, and the SH degree of the new Gaussians.
+
+    Our restoration and the benchmark's VR-GS baseline both inherit these fields, so the baseline is fitted
+    under the same settings as ours by construction. Inherited, not nested: the fields stay flat in each
+    config's JSON (report.json replays, benchmark suites)."""
+
+    lambda_dssim: float = 0.2
+    """Weight of D-SSIM in (1−λ)L1 + λ(1−SSIM)."""
+    lr_opacity: float = 0.05
+    """Adam learning rate of the opacity logits."""
+    lr_sh_dc: float = 0.0025
+    """Adam learning rate of the SH DC coefficients."""
+    lr_sh_rest: float = 0.0025 / 20
+    """Adam learning rate of the higher SH bands."""
+    sh_degree: int = 3
+    """SH degree of the restored Gaussians; bands above 0 start at zero."""
+    inpaint_dilation: int = 21
+    """Side of the square kernel that dilates the object masks M_O^GT before inpainting."""
+    inpainter: str = "telea"
+    """'telea' (OpenCV) or 'lama' (needs lama_checkpoint)."""
+    lama_checkpoint: str | None = None
+    """Path of a big-lama TorchScript file, for inpainter 'lama'."""
+    inpaint_radius: int = 5
+    """Neighbourhood radius of OpenCV's Telea inpainting."""
+
+
+@dataclass
+class DecoupleConfig(TextureFitConfig):
+    """Every threshold of object–scene restoration; defaults are the paper's where it gives one.
+
+    The losses, learning rates and inpainting of the object (§4.2.3) and scene texture (§4.2.4) steps are
+    :class:`TextureFitConfig`'s."""
 
     # --- proxy points P_O (§4.2.2)
     tsdf_resolution: int = 128
@@ -110,28 +142,10 @@ class DecoupleConfig:
     """Object Gaussians with σ ≤ this are removed ..."""
     prune_every: int = 100
     """... every this many steps."""
-    lambda_dssim: float = 0.2
-    """Weight of D-SSIM in (1−λ)L1 + λ(1−SSIM)."""
-    lr_opacity: float = 0.05
-    """Adam learning rate of opacity logits (object and scene patch)."""
-    lr_sh_dc: float = 0.0025
-    """Adam learning rate of the SH DC coefficients."""
-    lr_sh_rest: float = 0.0025 / 20
-    """Adam learning rate of the higher SH bands."""
-    sh_degree: int = 3
-    """SH degree of the restored Gaussians; bands above 0 start at zero."""
 
     # --- scene texture (§4.2.4)
     scene_iterations: int = 1000
     """Fine-tuning steps of the patch Gaussians' opacity and SH."""
-    inpaint_dilation: int = 21
-    """Side of the square kernel that dilates M_O^GT before inpainting."""
-    inpainter: str = "telea"
-    """'telea' (OpenCV) or 'lama' (needs lama_checkpoint)."""
-    lama_checkpoint: str | None = None
-    """Path of a big-lama TorchScript file, for inpainter 'lama'."""
-    inpaint_radius: int = 5
-    """Neighbourhood radius of OpenCV's Telea inpainting."""
 
     # --- ablations (§5.3)
     proxy: bool = True

@@ -29,7 +29,6 @@ from .poisson import (ConflictReport, Grid, drop_small_components, indicator_fie
 from .proxy import (LayoutView, ProxyPoints, centre_points, object_box, offset_points, proxy_points, render_layout,
                     silhouette_offset, tsdf_voxel)
 from .scene_texture import InpaintedViews, fine_tune_patch, inpaint_views, texture_from_nearest
-from .texture import bare
 
 
 @dataclass
@@ -208,7 +207,7 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     patch = fine_tune_patch(patch.to(device), kept_scene.to(device), cameras, targets, config, background=background)
     lap("scene_texture")
 
-    restored = GaussianCloud.concat([bare(kept_scene.to(device)), bare(patch)])
+    restored = GaussianCloud.concat([kept_scene.to(device).without_extras(), patch.without_extras()])
     interior = carved.cloud.means[carved.cloud.extras["interior"] > 0.5].cpu().numpy()
     meshes = Meshes((np.asarray(mesh_s.vertices), np.asarray(mesh_s.triangles)),
                     (np.asarray(mesh_o.vertices), np.asarray(mesh_o.triangles)), (pv, pf))

@@ -24,7 +24,6 @@ from ..gaussians import GaussianCloud
 from ..render.helpers import camera_tensors, render_planar, sh_colors
 from ..render.rasterize import rasterize
 from .config import DecoupleConfig
-from .texture import bare
 
 
 @dataclass
@@ -49,7 +48,7 @@ def render_layout(obj: GaussianCloud, scene: GaussianCloud, cam: Camera, thresho
                   depth: str = "unbiased") -> LayoutView:
     """RGB and depth of O ∪ S (``depth``: 'unbiased' D of eq. 2 or 'median', see
     :class:`DecoupleConfig`), and M_O^proj (the other Gaussians at zero opacity) for one view."""
-    both = GaussianCloud.concat([bare(obj), bare(scene)])
+    both = GaussianCloud.concat([obj.without_extras(), scene.without_extras()])
     viewmat, K, w, h = camera_tensors(cam, both.device)
     out = render_planar(both.means, both.quats, both.scales, both.opacities,
                         sh_colors(both.means, both.sh, viewmat), cam)

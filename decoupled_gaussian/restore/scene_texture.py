@@ -22,7 +22,7 @@ from ..render.helpers import render_sh
 from ..render.losses import photometric_loss
 from .config import DecoupleConfig
 from .inpaint import Inpainter, dilate_mask
-from .texture import TextureParams, bare
+from .texture import TextureParams
 
 
 def texture_from_nearest(patch: GaussianCloud, scene: GaussianCloud) -> GaussianCloud:
@@ -76,7 +76,7 @@ def fine_tune_patch(patch: GaussianCloud, fixed: GaussianCloud | None, cameras: 
             i = valid[int(torch.randint(len(valid), (1,), generator=gen))]
             c = tex.cloud()
             if fixed is not None:
-                c = GaussianCloud.concat([bare(fixed), bare(c)])
+                c = GaussianCloud.concat([fixed.without_extras(), c.without_extras()])
             img, _, _ = render_sh(c.means, c.quats, c.scales, c.opacities, c.sh, cameras[i], background=bg)
             m = views.masks[i].float()[..., None]
             target = views.images[i]

@@ -14,11 +14,6 @@ from ..runtime import adam
 from .config import DecoupleConfig
 
 
-def bare(cloud: GaussianCloud) -> GaussianCloud:
-    """The cloud without extra channels (clouds from different sources concatenate then)."""
-    return GaussianCloud(cloud.means, cloud.quats, cloud.log_scales, cloud.opacity_logits, cloud.sh)
-
-
 class TextureParams:
     """The trainable texture of a cloud: opacity logits, SH DC, higher SH bands."""
 
