@@ -25,10 +25,11 @@ import numpy as np
 import torch
 
 from decoupled_gaussian.bench.scenes import SceneConfig, make_scene
+from decoupled_gaussian.cameras import scene_extent
 from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.prepare.stage import prepare
-from decoupled_gaussian.prepare.train import PrepareConfig, scene_extent
+from decoupled_gaussian.prepare.train import PrepareConfig
 from decoupled_gaussian.render.helpers import render_planar
 from decoupled_gaussian.runtime import configure_threads
 from decoupled_gaussian.workspace import Workspace
@@ -67,7 +68,9 @@ def step_times(capture: Path, downscale: int, sizes: list[int], steps: int, warm
     import resource
 
     from decoupled_gaussian.prepare.init import cloud_from_points
-    from decoupled_gaussian.prepare.train import PHASES, Trainer, apply_dataset_defaults, load_images, split_views
+    from decoupled_gaussian.cameras import split_views
+    from decoupled_gaussian.io.images import load_images
+    from decoupled_gaussian.prepare.train import PHASES, Trainer, apply_dataset_defaults
 
     dataset = load_dataset(capture, downscale)
     cams = dataset.cameras

@@ -35,13 +35,13 @@ import torch
 from decoupled_gaussian import log
 from decoupled_gaussian.bench.metrics import chamfer, masked_psnr, object_chamfer, sample_mesh, support_under
 from decoupled_gaussian.bench.metrics import render_rgb as render
+from decoupled_gaussian.cameras import split_views
 from decoupled_gaussian.io.images import load_image, load_mask
 from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.render.losses import psnr
 from decoupled_gaussian.restore.config import DecoupleConfig
 from decoupled_gaussian.prepare.stage import training_background
-from decoupled_gaussian.prepare.train import split_views
 from decoupled_gaussian.restore.inpaint import dilate_mask, make_inpainter
 from decoupled_gaussian.restore.scene_texture import fine_tune_patch, inpaint_views
 from decoupled_gaussian.restore.stage import decouple_workspace

@@ -26,9 +26,9 @@ import numpy as np
 
 from decoupled_gaussian import log
 from decoupled_gaussian.bench.metrics import gt_object_gaussians
+from decoupled_gaussian.cameras import split_views
 from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.ply import read_ply
-from decoupled_gaussian.prepare.train import split_views
 from decoupled_gaussian.segment.config import SegmentConfig
 from decoupled_gaussian.segment.masks import ClickGrabCut, MaskDir
 from decoupled_gaussian.segment.stage import OUT, auto_click, iou, segment, workspace_cameras

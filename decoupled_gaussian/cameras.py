@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import UserError
+
 # Flips y and z: OpenGL camera axes (y up, looking down -z) <-> OpenCV (y down, +z).
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -164,3 +166,25 @@ def closest_point_to_axes(cameras: list[Camera]) -> np.ndarray:
         a += p
         b += p @ cam.center
     return np.linalg.solve(a, b)
+
+
+def split_views(cameras: list[Camera], test_every: int) -> tuple[list[int], list[int]]:
+    """(train indices, held-out indices): every ``test_every``-th view is held out."""
+    if len(cameras) < 2 or test_every <= 0:
+        return list(range(len(cameras))), []
+    test = [i for i in range(len(cameras)) if i % test_every == 0]
+    return [i for i in range(len(cameras)) if i % test_every != 0], test
+
+
+def scene_extent(cameras: list[Camera]) -> float:
+    """3DGS's 'cameras extent': 1.1 × the largest distance of a camera centre from their mean."""
+    centres = np.stack([c.center for c in cameras])
+    radius = float(np.linalg.norm(centres - centres.mean(0), axis=1).max())
+    return 1.1 * (radius if radius > 0 else 1.0)
+
+
+def scaled_cameras(cameras: list[Camera], scale: float) -> list[Camera]:
+    """The cameras at ``scale`` of their resolution (the prepare stage's --resolution-scale)."""
+    if not 0 < scale <= 1:
+        raise UserError(f"--resolution-scale must be in (0, 1], got {scale}")
+    return [c.scaled(scale) if scale != 1 else c for c in cameras]

@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from .cameras import split_views
 from .errors import UserError
 
 QUALITIES = ("draft", "default", "high")
@@ -94,8 +95,6 @@ class CaptureShape:
 
     @classmethod
     def of(cls, cameras, test_every: int = 8) -> "CaptureShape":
-        from .prepare.train import split_views
-
         train, _ = split_views(cameras, test_every)
         return cls(max(c.width for c in cameras), max(c.height for c in cameras), len(train))
 

@@ -14,7 +14,7 @@ from decoupled_gaussian.segment.config import SegmentConfig
 from decoupled_gaussian.segment.masks import ClickGrabCut, SegmentInputs, Sam2Video
 from decoupled_gaussian.segment.select import Click
 from decoupled_gaussian.segment.stage import segment
-from decoupled_gaussian.prepare.train import load_images
+from decoupled_gaussian.io.images import load_images
 
 from synthetic_objects import click_on_object, object_scene
 

@@ -305,7 +305,7 @@ def _labels_for(cams, mask_dir: Path) -> list[np.ndarray]:
 
 def load_case_data(scene_dir: Path, ws: Path, label: int, test_every: int, background) -> CaseData:
     from ..io.images import load_image
-    from ..prepare.train import scene_extent, split_views
+    from ..cameras import scene_extent, split_views
     from ..segment.stage import workspace_cameras
     from ..simulate.stage import RESTORED, read_support
     from ..workspace import Workspace

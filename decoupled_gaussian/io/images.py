@@ -7,11 +7,16 @@ distortion coefficients, so every stage sees ideal pinhole images.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .. import log
 from ..cameras import Camera
 from ..errors import UserError
+
+if TYPE_CHECKING:
+    import torch
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 """Photo file types the loaders and ``dgs sfm`` look for (lower case)."""
@@ -50,6 +55,13 @@ def load_image(cam: Camera) -> np.ndarray:
     img = _read(cam.image_path, cv2.IMREAD_COLOR)
     img = _to_camera(img, cam, cv2.INTER_AREA if img.shape[1] > cam.width else cv2.INTER_LINEAR)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+
+
+def load_images(cameras: list[Camera]) -> list[torch.Tensor]:
+    """Every camera's image as a torch tensor ``[H, W, 3]``, with a progress bar."""
+    import torch  # here, not at the top: the dataset loaders read IMAGE_SUFFIXES without needing torch
+
+    return [torch.from_numpy(load_image(c)) for c in log.track(cameras, "loading images")]
 
 
 def load_mask(cam: Camera) -> np.ndarray:

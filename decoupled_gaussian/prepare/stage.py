@@ -17,17 +17,18 @@ from pathlib import Path
 import torch
 
 from .. import log
+from ..cameras import scaled_cameras, split_views
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.atomic import write_json
 from ..io.dataset import Dataset
+from ..io.images import load_images
 from ..io.load import load_dataset
 from ..io.ply import read_ply, write_ply
 from ..io.poses import check_pose_layout
 from ..workspace import Workspace
 from .normals import voted_normals
-from .train import (PrepareConfig, Trainer, apply_dataset_defaults, evaluate, initial_cloud, load_images, run_training, scaled_cameras,
-                    split_views)
+from .train import PrepareConfig, Trainer, apply_dataset_defaults, evaluate, initial_cloud, run_training
 
 SCENE_PLY = ("gaussians", "scene.ply")
 WORKSPACE_FILE = "workspace.json"
@@ -103,7 +104,7 @@ def prepare(dataset_path: str | Path, workspace: str | Path, config: PrepareConf
     ws = Workspace(workspace)
     torch.manual_seed(config.seed)
     apply_dataset_defaults(config, dataset.meta)
-    cameras = scaled_cameras(dataset, config.resolution_scale)
+    cameras = scaled_cameras(dataset.cameras, config.resolution_scale)
     train, test = split_views(cameras, config.test_every)
     images = load_images(cameras)
     init = initial_cloud(dataset, config, ws.root)
@@ -135,7 +136,7 @@ def import_ply(ply_path: str | Path, dataset_path: str | Path, workspace: str | 
     dataset = load_dataset(dataset_path, downscale)
     apply_dataset_defaults(config, dataset.meta)
     ws = Workspace(workspace)
-    cameras = scaled_cameras(dataset, config.resolution_scale)
+    cameras = scaled_cameras(dataset.cameras, config.resolution_scale)
     train, test = split_views(cameras, config.test_every)
     images = load_images(cameras)
     config.iterations = flatten_iterations

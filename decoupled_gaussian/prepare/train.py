@@ -18,12 +18,11 @@ import numpy as np
 import torch
 
 from .. import log
-from ..cameras import Camera
+from ..cameras import Camera, scene_extent
 from ..configs import config_from_json
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.dataset import Dataset
-from ..io.images import load_image
 from ..render.helpers import camera_tensors, render_planar, render_sh, sh_colors
 from ..render.losses import photometric_loss, psnr, ssim
 from ..runtime import adam
@@ -109,21 +108,6 @@ def apply_dataset_defaults(config: PrepareConfig, meta: dict) -> PrepareConfig:
     if config.exposure is None:
         config.exposure = not meta.get("fixed_exposure", False)
     return config
-
-
-def split_views(cameras: list[Camera], test_every: int) -> tuple[list[int], list[int]]:
-    """(train indices, held-out indices): every ``test_every``-th view is held out."""
-    if len(cameras) < 2 or test_every <= 0:
-        return list(range(len(cameras))), []
-    test = [i for i in range(len(cameras)) if i % test_every == 0]
-    return [i for i in range(len(cameras)) if i % test_every != 0], test
-
-
-def scene_extent(cameras: list[Camera]) -> float:
-    """3DGS's 'cameras extent': 1.1 × the largest distance of a camera centre from their mean."""
-    centres = np.stack([c.center for c in cameras])
-    radius = float(np.linalg.norm(centres - centres.mean(0), axis=1).max())
-    return 1.1 * (radius if radius > 0 else 1.0)
 
 
 def initial_cloud(dataset: Dataset, config: PrepareConfig, workspace: Path | None = None) -> GaussianCloud:
@@ -360,16 +344,6 @@ def evaluate(cloud: GaussianCloud, cameras: list[Camera], images: list[torch.Ten
         ps.append(psnr(img, target))
         ss.append(float(ssim(img, target)))
     return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), "views": len(cameras)}
-
-
-def load_images(cameras: list[Camera]) -> list[torch.Tensor]:
-    return [torch.from_numpy(load_image(c)) for c in log.track(cameras, "loading images")]
-
-
-def scaled_cameras(dataset: Dataset, scale: float) -> list[Camera]:
-    if not 0 < scale <= 1:
-        raise UserError(f"--resolution-scale must be in (0, 1], got {scale}")
-    return [c.scaled(scale) if scale != 1 else c for c in dataset.cameras]
 
 
 def run_training(trainer: Trainer, checkpoint: Path | None, description: str = "prepare") -> dict:

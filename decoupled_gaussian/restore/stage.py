@@ -23,14 +23,13 @@ from pathlib import Path
 import numpy as np
 
 from .. import log
-from ..cameras import Camera
+from ..cameras import Camera, split_views
 from ..errors import UserError
 from ..io.atomic import atomic_path
 from ..io.dataset import write_points_ply
-from ..io.images import load_mask
+from ..io.images import load_images, load_mask
 from ..io.ply import read_ply, write_ply
 from ..prepare.stage import training_background
-from ..prepare.train import load_images, split_views
 from ..workspace import Workspace
 from .config import DecoupleConfig
 from .decouple import DecoupleResult, decouple

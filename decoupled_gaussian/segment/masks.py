@@ -412,7 +412,7 @@ class ClickGrabCut:
         Gaussians vetoed) → render into every view → plane trimap → GrabCut."""
         import cv2
 
-        from ..prepare.train import scene_extent
+        from ..cameras import scene_extent
 
         cfg, cams, cloud = inputs.config, inputs.cameras, inputs.cloud
         images = [img.cpu().numpy() for img in inputs.images]

@@ -18,13 +18,13 @@ import numpy as np
 import torch
 
 from .. import log
-from ..cameras import Camera
+from ..cameras import Camera, scaled_cameras, scene_extent, split_views
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.atomic import write_json
+from ..io.images import load_images
 from ..io.ply import read_ply, write_ply
 from ..prepare.stage import SCENE_PLY, open_workspace_dataset
-from ..prepare.train import load_images, scaled_cameras, scene_extent, split_views
 from ..render.helpers import camera_tensors
 from ..render.rasterize import rasterize
 from ..workspace import Workspace
@@ -201,7 +201,7 @@ def write_contact_sheet(path: Path, images: list[torch.Tensor], masks: list[np.n
 def workspace_cameras(ws: Workspace) -> list[Camera]:
     """The cameras of a prepared workspace at its training resolution (what clicks refer to)."""
     dataset, scale = open_workspace_dataset(ws)
-    return scaled_cameras(dataset, scale)
+    return scaled_cameras(dataset.cameras, scale)
 
 
 def fit_scene_support(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], config: SegmentConfig,
