@@ -1,4 +1,15 @@
-"""Workspace folders: atomic outputs and an append-only ``report.json``.
+"""One workspace folder: where every stage's files live, and the readers that several stages share.
+
+Stages take their paths and shared readers from here, never from another
+stage's module, so that each file name is written once. The layout:
+
+    workspace.json, report.json       which dataset (dgs prepare); one entry per stage run
+    gaussians/                        scene.ply (prepared), triangulated.ply (+ .json, cached initial points)
+    prepare/                          checkpoint.pt (while interrupted), colmap/ (the triangulation's)
+    segment/                          see :class:`SegmentFiles`
+    restore/                          see :class:`RestoreFiles`
+    simulate/                         see :class:`SimulateFiles`, plus the sim.json ``dgs run`` used
+    view/                             the browser viewer's sim.json and its simulate/ runs
 
 Every stage writes through :func:`~decoupled_gaussian.io.atomic.atomic_write`
 (temp file in the same folder, then ``os.replace``), so a crash never leaves a
@@ -8,10 +19,223 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
+import numpy as np
+import torch
+
+from .cameras import Camera, scaled_cameras, split_views
+from .errors import UserError
 from .io.atomic import write_json
+from .io.dataset import Dataset
+from .io.load import load_dataset
+
+SIM_CONFIG = "sim.json"
+"""A simulation config kept beside its runs (dgs run's in simulate/, the viewer's in view/)."""
+
+
+def require_file(path: Path, what: str) -> Path:
+    """``path`` if it is a file, else a UserError saying what it should have been."""
+    if not path.is_file():
+        raise UserError(f"{path}: not found ({what})")
+    return path
+
+
+class Support(NamedTuple):
+    """The segment stage's support plane nᵀx + offset = 0 (unit n on the object's side) and unit gravity."""
+
+    normal: np.ndarray
+    offset: float
+    gravity: np.ndarray
+
+
+@dataclass(frozen=True)
+class PrepareFiles:
+    """What ``dgs prepare`` and ``dgs import-ply`` write."""
+
+    root: Path
+
+    @property
+    def info(self) -> Path:
+        """workspace.json: which dataset, at which downscale and resolution scale."""
+        return self.root / "workspace.json"
+
+    @property
+    def scene_ply(self) -> Path:
+        """The planar Gaussians (INRIA layout plus voted normals as ``nx ny nz``)."""
+        return self.root / "gaussians" / "scene.ply"
+
+    @property
+    def triangulated_ply(self) -> Path:
+        """Cached initial points of a dataset without any (a signature .json beside it)."""
+        return self.root / "gaussians" / "triangulated.ply"
+
+    @property
+    def colmap(self) -> Path:
+        """The triangulation's COLMAP database and matches."""
+        return self.root / "prepare" / "colmap"
+
+    @property
+    def checkpoint(self) -> Path:
+        """Training state while a run is interrupted (``--resume``)."""
+        return self.root / "prepare" / "checkpoint.pt"
+
+
+@dataclass(frozen=True)
+class SegmentFiles:
+    """What ``dgs segment`` writes: object O, scene S and the support plane."""
+
+    dir: Path
+
+    @property
+    def features_ply(self) -> Path:
+        """Every Gaussian with its affinity feature as ``affinity_0..31``."""
+        return self.dir / "features.ply"
+
+    @property
+    def object_ply(self) -> Path:
+        """The selection (features included); written last, so its presence means 'segmented'."""
+        return self.dir / "object.ply"
+
+    @property
+    def scene_ply(self) -> Path:
+        """The selection's complement (features included)."""
+        return self.dir / "scene.ply"
+
+    @property
+    def head(self) -> Path:
+        """The class head ζ (JSON)."""
+        return self.dir / "head.json"
+
+    @property
+    def masks(self) -> Path:
+        """Projected object masks M_O^proj, ``<view>.png`` (0/255)."""
+        return self.dir / "masks"
+
+    @property
+    def click_masks(self) -> Path:
+        """The label maps GrabCut made from clicks, when the labels came from clicks."""
+        return self.dir / "click_masks"
+
+    @property
+    def support_json(self) -> Path:
+        """Plane, gravity and object box (read with :meth:`support`)."""
+        return self.dir / "support.json"
+
+    @property
+    def contact_sheet(self) -> Path:
+        return self.dir / "contact_sheet.png"
+
+    def support(self) -> Support:
+        """The support plane and gravity, normalised; UserError naming the file when it is missing or malformed."""
+        path = self.support_json
+        try:
+            d = json.loads(require_file(path, "run dgs segment on this workspace first").read_text())
+            n, off = np.asarray(d["plane"]["normal"], float), float(d["plane"]["offset"])
+            g = np.asarray(d["gravity"], float)
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+            raise UserError(f"{path}: not a support.json of the segment stage ({e})") from None
+        if n.shape != (3,) or g.shape != (3,) or not np.linalg.norm(g) > 0:
+            raise UserError(f"{path}: plane.normal and gravity must be non-zero 3-vectors")
+        return Support(n / np.linalg.norm(n), off / np.linalg.norm(n), g / np.linalg.norm(g))
+
+
+@dataclass(frozen=True)
+class RestoreFiles:
+    """What ``dgs decouple`` writes (and the benchmark's method folders, in the same names)."""
+
+    dir: Path
+
+    @property
+    def object_ply(self) -> Path:
+        """G_O, INRIA layout, extra field ``interior``."""
+        return self.dir / "object.ply"
+
+    @property
+    def interior(self) -> Path:
+        """Dense interior points [M, 3] for simulation (.npy); absent after ``--no-dense``."""
+        return self.dir / "object_interior.npy"
+
+    @property
+    def scene_ply(self) -> Path:
+        """The raw scene S plus the patch."""
+        return self.dir / "scene.ply"
+
+    @property
+    def patch_ply(self) -> Path:
+        return self.dir / "patch.ply"
+
+    @property
+    def proxy_points_ply(self) -> Path:
+        return self.dir / "proxy_points.ply"
+
+    @property
+    def scene_poisson_ply(self) -> Path:
+        return self.dir / "scene_poisson.ply"
+
+    @property
+    def object_poisson_ply(self) -> Path:
+        return self.dir / "object_poisson.ply"
+
+    @property
+    def scene_patch_ply(self) -> Path:
+        return self.dir / "scene_patch.ply"
+
+
+@dataclass(frozen=True)
+class SimulateFiles:
+    """What one simulation run writes to its folder (WORKSPACE/simulate, or any ``--out``)."""
+
+    dir: Path
+
+    @property
+    def video(self) -> Path:
+        return self.dir / "simulation.mp4"
+
+    @property
+    def contact_sheet(self) -> Path:
+        return self.dir / "contact_sheet.png"
+
+    @property
+    def summary(self) -> Path:
+        """simulation.json: metrics, timings and the output names."""
+        return self.dir / "simulation.json"
+
+    @property
+    def frames(self) -> Path:
+        return self.dir / "frames"
+
+    @property
+    def config(self) -> Path:
+        """The config ``dgs run`` simulated with (what the viewer starts from)."""
+        return self.dir / SIM_CONFIG
+
+    def frame_ply(self, index: int) -> Path:
+        """Frame ``index``'s object Gaussians (world frame, INRIA layout; frame 0 = the initial state)."""
+        return self.frames / f"frame_{index:04d}.ply"
+
+    def frame_plys(self) -> list[Path]:
+        """The frame PLYs written so far, in frame order."""
+        return sorted(self.frames.glob("frame_*.ply"))
+
+
+@dataclass(frozen=True)
+class ViewFiles:
+    """The browser viewer's own folder: its saved config and its simulation runs."""
+
+    dir: Path
+
+    @property
+    def config(self) -> Path:
+        return self.dir / SIM_CONFIG
+
+    @property
+    def simulate(self) -> SimulateFiles:
+        return SimulateFiles(self.dir / "simulate")
 
 
 class Workspace:
@@ -20,6 +244,11 @@ class Workspace:
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
+        self.prepare = PrepareFiles(self.root)
+        self.segment = SegmentFiles(self.root / "segment")
+        self.restore = RestoreFiles(self.root / "restore")
+        self.simulate = SimulateFiles(self.root / "simulate")
+        self.view = ViewFiles(self.root / "view")
 
     @property
     def report_path(self) -> Path:
@@ -47,3 +276,51 @@ class Workspace:
             }
         )
         write_json(self.report_path, report)
+
+    def write_dataset_info(self, dataset_path: Path, downscale: int, resolution_scale: float) -> None:
+        """Record which dataset the workspace is prepared from, for :meth:`dataset`."""
+        write_json(self.prepare.info, {"dataset": str(Path(dataset_path).resolve()), "downscale": downscale,
+                                       "resolution_scale": resolution_scale})
+
+    def dataset(self) -> tuple[Dataset, float]:
+        """The dataset a prepared workspace was trained on, and its resolution scale."""
+        path = self.prepare.info
+        if not path.exists():
+            raise UserError(f"{self.root}: not a prepared workspace (no {path.name}); run dgs prepare first")
+        info = json.loads(path.read_text())
+        return load_dataset(info["dataset"], info.get("downscale", 1)), float(info.get("resolution_scale", 1.0))
+
+    def cameras(self, split: str = "all", test_every: int = 8) -> list[Camera]:
+        """The cameras at the training resolution (what clicks refer to): all, or the ``"train"`` or ``"test"``
+        views of :func:`~decoupled_gaussian.cameras.split_views` with ``test_every``."""
+        dataset, scale = self.dataset()
+        cameras = scaled_cameras(dataset.cameras, scale)
+        if split == "all":
+            return cameras
+        train, test = split_views(cameras, test_every)
+        picked = {"train": train, "test": test}.get(split)
+        if picked is None:
+            raise ValueError(f"split must be 'all', 'train' or 'test', got {split!r}")
+        return [cameras[i] for i in picked]
+
+    def background(self) -> torch.Tensor:
+        """The colour the workspace's Gaussians were trained over (its last prepare run's), black if unknown.
+
+        Later stages that compare renders with the captured images must render over the same colour:
+        a benchmark scene's white sky is this background, not Gaussians.
+        """
+        for entry in reversed(self.read_report()["stages"]):
+            if entry["stage"] in ("prepare", "import-ply") and entry["config"].get("background") is not None:
+                return torch.tensor([float(v) for v in entry["config"]["background"]], dtype=torch.float32)
+        return torch.zeros(3)
+
+    def copy_to(self, dst: str | os.PathLike, stages: tuple[str, ...]) -> None:
+        """Copy ``report.json`` and what ``stages`` ("prepare", "segment") wrote into the workspace folder ``dst``,
+        which then continues from there (the benchmark branches every method off one segmented workspace)."""
+        outputs = {"prepare": (self.prepare.info, self.prepare.scene_ply.parent), "segment": (self.segment.dir,)}
+        for src in (self.report_path, *(p for stage in stages for p in outputs[stage])):
+            target = Path(dst) / src.relative_to(self.root)
+            if src.is_dir():
+                shutil.copytree(src, target)
+            elif src.exists():
+                shutil.copy(src, target)
