@@ -24,7 +24,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from decoupled_gaussian.bench.scenes import SceneConfig, make_scene
 from decoupled_gaussian.cameras import scene_extent
 from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.ply import read_ply
@@ -32,6 +31,8 @@ from decoupled_gaussian.prepare.stage import prepare
 from decoupled_gaussian.prepare.train import PrepareConfig
 from decoupled_gaussian.render.helpers import render_planar
 from decoupled_gaussian.runtime import configure_threads
+from decoupled_gaussian.synthetic.config import SceneConfig
+from decoupled_gaussian.synthetic.scene import make_scene
 from decoupled_gaussian.workspace import Workspace
 
 

@@ -16,7 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from decoupled_gaussian.bench.scenes import SceneConfig, make_scene
+from decoupled_gaussian.synthetic.config import SceneConfig
+from decoupled_gaussian.synthetic.scene import make_scene
 
 CASES = [
     ("duck-plane-64", SceneConfig(objects=("duck",), support="plane", resolution=64, views=8, novel_views=4)),

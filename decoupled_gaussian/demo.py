@@ -253,7 +253,8 @@ def finish(out: Path, ws: Workspace, dataset: Path, video: Path, timer: StageTim
 
 def run_demo(out: str | Path, size: RunSize | None = None, force: bool = False, seed: int = 0) -> dict:
     """Generate the duck-on-table scene and run every stage on it; returns the printed summary."""
-    from .bench.scenes import SceneConfig, make_scene
+    from .synthetic.config import SceneConfig
+    from .synthetic.scene import make_scene
 
     size = size or RunSize()
     out = Path(out)

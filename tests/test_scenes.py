@@ -14,11 +14,14 @@ from plyfile import PlyData
 from scipy.spatial.transform import Rotation
 
 from decoupled_gaussian.bench import scene_cli
-from decoupled_gaussian.bench.scenes import (SceneConfig, make_scene, novel_poses, opengl_projection,
-                                             settle_scene, training_poses)
 from decoupled_gaussian.cameras import Camera
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.load import load_dataset
+from decoupled_gaussian.synthetic.config import SceneConfig
+from decoupled_gaussian.synthetic.physics import settle_scene
+from decoupled_gaussian.synthetic.render import opengl_projection
+from decoupled_gaussian.synthetic.rigs import novel_poses, training_poses
+from decoupled_gaussian.synthetic.scene import make_scene
 
 SMALL = dict(resolution=64, views=8, novel_views=4)
 

@@ -1,4 +1,1 @@
-"""Benchmark: synthetic decoupling scenes with ground truth (paper §5.3)."""
-from .scenes import SceneConfig, make_scene
-
-__all__ = ["SceneConfig", "make_scene"]
+"""The decoupling benchmark (paper §5.3, Table 3), run on scenes from :mod:`decoupled_gaussian.synthetic`."""

@@ -33,9 +33,10 @@ from ..configs import config_from_json
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.atomic import write_json
+from ..synthetic.assets import resolve_object
+from ..synthetic.config import SceneConfig
 from . import metrics as M
 from .report import write_report
-from .scenes import SceneConfig, resolve_object
 from .schema import ABLATIONS, BASELINES, LPIPS_METRICS, METHODS, METRICS
 
 STAGE_FILE = "stage.json"
@@ -576,9 +577,8 @@ def run_case(case: Case, out: str | Path, lpips_path: str | None = None, quiet: 
     from ..runtime import configure_threads
     from ..segment.masks import MaskDir
     from ..segment.stage import segment, workspace_cameras
+    from ..synthetic.scene import make_scene
     from ..workspace import Workspace
-
-    from .scenes import make_scene
 
     if quiet is not None:  # worker processes: no interleaved progress bars
         log.set_quiet(quiet)

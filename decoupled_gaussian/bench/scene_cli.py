@@ -15,7 +15,7 @@ gt_geometry/ (object_K.ply, support.ply, meta.json); see README "Benchmark scene
 
 
 def add_parser(subparsers) -> None:
-    from .scenes import SUPPORTS
+    from ..synthetic.config import SUPPORTS
 
     p = subparsers.add_parser(
         "make-scene",
@@ -43,7 +43,8 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
     from .. import log
-    from .scenes import SceneConfig, make_scene
+    from ..synthetic.config import SceneConfig
+    from ..synthetic.scene import make_scene
 
     objects = args.objects.split(",") if args.objects else [args.object]
     config = SceneConfig(objects=tuple(o.strip() for o in objects), support=args.support, views=args.views,
