@@ -22,7 +22,8 @@ import numpy as np
 
 from ..cameras import Camera
 from ..errors import UserError
-from .atomic import atomic_write, write_json
+from .atomic import write_json
+from .ply import read_points_ply, write_points_ply
 
 FORMAT_NAME = "decoupled-gaussian-dataset"
 DATASET_FILE = "dataset.json"
@@ -50,33 +51,6 @@ def check_images_found(source: Path, cameras: list[Camera], missing: list[str], 
         raise UserError(f"{source}: {len(missing)} image file(s) missing: {shown} (use --skip-missing to drop those views)")
     if not cameras:
         raise UserError(f"{source}: no view has an image file")
-
-
-def write_points_ply(path: Path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
-    """A plain coloured point cloud PLY (binary little-endian), written atomically."""
-    from plyfile import PlyData, PlyElement
-
-    points = np.asarray(points, dtype=np.float32)
-    cols = np.zeros((len(points), 3), np.uint8) if colors is None else np.asarray(colors, np.uint8)
-    v = np.empty(len(points), dtype=[(n, "f4") for n in "xyz"] + [(n, "u1") for n in ("red", "green", "blue")])
-    v["x"], v["y"], v["z"] = points.T
-    v["red"], v["green"], v["blue"] = cols.T
-    with atomic_write(path) as f:
-        PlyData([PlyElement.describe(v, "vertex")]).write(f)
-
-
-def read_points_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    from plyfile import PlyData
-
-    try:
-        v = PlyData.read(str(path))["vertex"]
-        pts = np.stack([v["x"], v["y"], v["z"]], -1).astype(np.float32)
-        names = v.data.dtype.names
-        cols = (np.stack([v["red"], v["green"], v["blue"]], -1).astype(np.uint8)
-                if "red" in names else np.full((len(pts), 3), 128, np.uint8))
-    except Exception as e:  # plyfile raises many types on bad input
-        raise UserError(f"{path}: not a readable point cloud PLY ({e})") from None
-    return pts, cols
 
 
 def write_dataset(root: str | Path, cameras: list[Camera], points: np.ndarray | None = None,

@@ -14,6 +14,9 @@ We parse the header ourselves rather than through plyfile so that every
 malformed file (user input) ends in one :class:`UserError` naming the file and
 the problem, and a huge vertex count in a corrupted header is rejected before
 any allocation.
+
+Plain coloured point clouds (a dataset's ``points3d.ply``, restore's proxy points) are PLYs too and are
+read and written here as well, through plyfile.
 """
 from __future__ import annotations
 
@@ -240,3 +243,31 @@ def write_ply(path: str | Path, cloud: GaussianCloud) -> None:
     with atomic_write(path) as f:
         f.write("\n".join(header).encode("ascii"))
         f.write(data.tobytes())
+
+
+def write_points_ply(path: Path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
+    """A plain coloured point cloud PLY (binary little-endian), written atomically."""
+    from plyfile import PlyData, PlyElement
+
+    points = np.asarray(points, dtype=np.float32)
+    cols = np.zeros((len(points), 3), np.uint8) if colors is None else np.asarray(colors, np.uint8)
+    v = np.empty(len(points), dtype=[(n, "f4") for n in "xyz"] + [(n, "u1") for n in ("red", "green", "blue")])
+    v["x"], v["y"], v["z"] = points.T
+    v["red"], v["green"], v["blue"] = cols.T
+    with atomic_write(path) as f:
+        PlyData([PlyElement.describe(v, "vertex")]).write(f)
+
+
+def read_points_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Points ``[N, 3]`` float32 and their colours ``[N, 3]`` uint8 (grey where the file has none)."""
+    from plyfile import PlyData
+
+    try:
+        v = PlyData.read(str(path))["vertex"]
+        pts = np.stack([v["x"], v["y"], v["z"]], -1).astype(np.float32)
+        names = v.data.dtype.names
+        cols = (np.stack([v["red"], v["green"], v["blue"]], -1).astype(np.uint8)
+                if "red" in names else np.full((len(pts), 3), 128, np.uint8))
+    except Exception as e:  # plyfile raises many types on bad input
+        raise UserError(f"{path}: not a readable point cloud PLY ({e})") from None
+    return pts, cols

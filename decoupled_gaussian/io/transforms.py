@@ -18,6 +18,7 @@ from ..cameras import camera_from_opengl_c2w
 from ..errors import UserError
 from .dataset import Dataset, check_images_found
 from .images import IMAGE_SUFFIXES
+from .ply import read_points_ply
 
 _DISTORTION_KEYS = ("k1", "k2", "p1", "p2", "k3")
 _SUPPORTED_MODELS = {None, "OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"}
@@ -102,7 +103,5 @@ def read_transforms(path: str | Path, downscale: int = 1, skip_missing: bool = F
     pts = cols = None
     ply = data.get("ply_file_path")
     if ply and (root / ply).exists():
-        from .dataset import read_points_ply
-
         pts, cols = read_points_ply(root / ply)
     return Dataset(root, cams, pts, cols, {"source": "transforms.json", "skipped": missing, "downscale": downscale})

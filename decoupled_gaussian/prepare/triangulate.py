@@ -24,7 +24,8 @@ from .. import log
 from ..cameras import Camera
 from ..errors import UserError
 from ..io.atomic import write_json
-from ..io.dataset import Dataset, read_points_ply, write_points_ply
+from ..io.dataset import Dataset
+from ..io.ply import read_points_ply, write_points_ply
 
 
 @dataclass

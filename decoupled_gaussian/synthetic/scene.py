@@ -12,11 +12,12 @@ from scipy.spatial.transform import Rotation
 from ..errors import UserError
 from ..io.atomic import write_json
 from ..io.dataset import DATASET_FILE
+from ..io.mesh import write_mesh_ply
 from .config import SceneConfig
 from .physics import GRAVITY, SettledScene, settle_scene
 from .render import FAR, NEAR, points_from_depth, render_view, set_visible
 from .rigs import framing_distance, novel_poses, ring_cameras, training_poses
-from .write import write_mesh_ply, write_view_set
+from .write import write_view_set
 
 OBJECT_BACKGROUND = (0, 0, 0)  # gt_object background colour (3DGS renders on black by default)
 

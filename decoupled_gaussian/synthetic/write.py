@@ -24,18 +24,6 @@ def _write_npy(path: Path, array: np.ndarray) -> None:
         np.save(f, array)
 
 
-def write_mesh_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """A triangle mesh PLY (binary, float32 vertices), written atomically."""
-    from plyfile import PlyData, PlyElement
-
-    v = np.empty(len(vertices), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
-    v["x"], v["y"], v["z"] = np.asarray(vertices, np.float32).T
-    fc = np.empty(len(faces), dtype=[("vertex_indices", "i4", (3,))])
-    fc["vertex_indices"] = faces
-    with atomic_write(path) as f:
-        PlyData([PlyElement.describe(v, "vertex"), PlyElement.describe(fc, "face")]).write(f)
-
-
 def write_view_set(root: Path, cams: list[Camera], renders: list[tuple], labels: dict[int, int] | None,
                    background: tuple[int, int, int] | None, meta: dict, points=None, colors=None) -> None:
     """One dataset under ``root``: images/, depth/, masks/ (when ``labels`` maps body id -> label), dataset.json."""
