@@ -159,3 +159,16 @@ def test_a_failed_support_check_writes_nothing(scene, tmp_path, capsys):
                  "--config", str(cfg)]) == 2
     assert "does not touch the plane" in capsys.readouterr().err
     assert not (ws / "segment" / "object.ply").exists() and not (ws / "segment" / "support.json").exists()
+
+
+def test_contact_sheet_resizes_tiles_into_rows_and_leaves_the_inputs_unlabelled(tmp_path):
+    from decoupled_gaussian.io.images import write_contact_sheet
+
+    small, large = np.full((8, 10, 3), 200, np.uint8), np.full((40, 50, 3), 100, np.uint8)
+    tiles = [small, large, small.copy(), large.copy(), small.copy()]
+    write_contact_sheet(tmp_path / "sheet.png", tiles, [str(i) for i in range(5)], columns=3, tile_size=(20, 16))
+    sheet = cv2.cvtColor(cv2.imread(str(tmp_path / "sheet.png")), cv2.COLOR_BGR2RGB)
+    assert sheet.shape == (2 * 16, 3 * 20, 3)
+    assert (sheet[16:, 40:] == 0).all()  # the sixth cell has no tile
+    assert (sheet[-1, :20] == 100).all() and (sheet[-1, 20:40] == 200).all()  # below the labels: tiles 3 and 4
+    assert (small == 200).all() and (large == 100).all()

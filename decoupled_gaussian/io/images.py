@@ -1,4 +1,4 @@
-"""Loading a camera's image and mask as the camera sees them.
+"""Loading a camera's image and mask as the camera sees them; writing the contact sheets stages leave.
 
 Images are resized to the camera's resolution when a downscaled dataset has no
 ``images_N/`` folder, and undistorted with OpenCV when the camera carries
@@ -14,6 +14,7 @@ import numpy as np
 from .. import log
 from ..cameras import Camera
 from ..errors import UserError
+from .atomic import atomic_path
 
 if TYPE_CHECKING:
     import torch
@@ -74,3 +75,29 @@ def load_mask(cam: Camera) -> np.ndarray:
     if img.ndim == 3:
         img = img[..., 0]
     return _to_camera(img, cam, cv2.INTER_NEAREST).astype(np.int64)
+
+
+def write_contact_sheet(path: Path, tiles: list[np.ndarray], labels: list[str] | None = None, columns: int = 4,
+                        tile_size: tuple[int, int] | None = None) -> Path:
+    """RGB uint8 ``tiles`` in rows of ``columns``, left to right, as one PNG: a stage's output at a glance.
+
+    Tiles are resized to ``tile_size`` (width, height; the first tile's size by default), nearest-neighbour
+    when enlarged so that small renders stay sharp, area-averaged when shrunk. Cells after the last tile stay
+    black. ``labels`` are written in each tile's top-left corner.
+    """
+    import cv2
+
+    w, h = tile_size or (tiles[0].shape[1], tiles[0].shape[0])
+    rows = -(-len(tiles) // columns)
+    sheet = np.zeros((rows * h, min(columns, len(tiles)) * w, 3), np.uint8)
+    for k, tile in enumerate(tiles):
+        if tile.shape[:2] != (h, w):
+            tile = cv2.resize(tile, (w, h), interpolation=cv2.INTER_NEAREST if tile.shape[0] < h else cv2.INTER_AREA)
+        if labels is not None:
+            tile = tile.copy()  # the caller's image stays unlabelled
+            cv2.putText(tile, labels[k], (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+        r, c = divmod(k, columns)
+        sheet[r * h:(r + 1) * h, c * w:(c + 1) * w] = tile
+    with atomic_path(path) as tmp:
+        cv2.imwrite(str(tmp), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+    return path
