@@ -1,4 +1,4 @@
-"""A scene's files: images, depth maps, label masks and meshes, each written atomically."""
+"""A scene's view sets: images, depth maps and label masks beside their dataset.json, each written atomically."""
 from __future__ import annotations
 
 from dataclasses import replace
