@@ -1,5 +1,5 @@
 """`dgs bench run`: metrics against analytic truth, suite validation, the stage cache, and the plumbing
-of one tiny case where every method runs and every metric is finite and in its range."""
+of one tiny case where every method runs and every metric reaches its bound, and that case on Ray."""
 import json
 import math
 
@@ -171,8 +171,23 @@ TINY = {
     },
     "cases": [{"name": "duck_table", "scene": {"objects": ["duck"], "support": "table"}}],
 }
-RANGES = {"psnr": (0.0, 200.0), "ssim": (0.0, 1.0), "cd": (0.0, 1e6), "epe": (0.0, 1e3), "pos": (0.0, 1e3),
-          "deg": (0.0, 180.0), "seconds": (0.0, 1e5)}
+# The (lower, upper) bound every method that reports a metric must reach on the tiny case, with a margin past the
+# worst method. In brackets the span measured over the methods, the worst one named. Units: dB, SSIM, Chamfer in ‰
+# of the scene extent, optical-flow error in px, rest position in scene units, rest rotation in degrees.
+BOUNDS = {
+    "scene_psnr_mask": (25.0, math.inf),  # [27.6 vrgs .. 30.3]
+    "scene_psnr_full": (25.0, math.inf),  # [27.5 vrgs .. 29.1]
+    "scene_ssim_mask": (0.7, 1.0),  # [0.80 vrgs .. 0.89]
+    "scene_cd": (0.0, 10.0),  # [3.2 .. 6.9 vrgs]
+    "object_psnr": (14.0, math.inf),  # [16.7 ours_no_joint .. 20.4]
+    "object_ssim": (0.6, 1.0),  # [0.72 ours_no_joint .. 0.89]
+    "object_cd": (0.0, 25.0),  # [8.8 .. 16.5 ours_no_dense]
+    "sim_psnr": (17.0, math.inf),  # [20.1 ours_no_proxy .. 24.7]
+    "sim_ssim": (0.7, 1.0),  # [0.80 ours_no_joint .. 0.92]
+    "sim_flow_epe": (0.0, 0.4),  # [0.07 .. 0.19 ours_no_joint]
+    "rest_pos_err": (0.0, 0.08),  # [0.010 .. 0.039 ours_no_joint]
+    "rest_rot_err_deg": (0.0, 10.0),  # [1.06 .. 5.35 ours_no_joint]
+}
 SCENE = ("scene_psnr_mask", "scene_ssim_mask", "scene_psnr_full", "scene_cd")
 OBJECT = ("object_psnr", "object_ssim", "object_cd")
 SIM = ("sim_psnr", "sim_ssim", "sim_flow_epe", "rest_pos_err", "rest_rot_err_deg")
@@ -185,10 +200,6 @@ def tiny_run(tmp_path_factory):
     out = root / "out"
     assert main(["--quiet", "bench", "run", str(suite), str(out)]) == 0
     return suite, out
-
-
-def _range(metric):
-    return next(r for k, r in RANGES.items() if k in metric or (k == "deg" and metric.endswith("deg")))
 
 
 def test_every_method_runs_and_every_metric_is_finite_and_in_range(tiny_run):
@@ -204,9 +215,11 @@ def test_every_method_runs_and_every_metric_is_finite_and_in_range(tiny_run):
         assert set(values) >= set(METRICS), m
         for k in METRICS:
             v = values[k]
-            if k in applies[m] or k == "seconds":
-                lo, hi = _range(k)
-                assert v is not None and math.isfinite(v) and lo <= v <= hi, (m, k, v)
+            if k == "seconds":  # a part of the run's wall time
+                assert v is not None and 0 < v <= results["wall_s"], (m, k, v, results["wall_s"])
+            elif k in applies[m]:
+                lo, hi = BOUNDS[k]
+                assert v is not None and lo <= v <= hi, (m, k, v)
             else:
                 assert v is None, (m, k, v)
     assert results["mean"]["ours"]["scene_psnr_mask"] == case["ours"]["scene_psnr_mask"]
@@ -229,12 +242,34 @@ def test_rerun_reuses_every_stage(tiny_run):
     assert not results["errors"] and set(results["cases"]["duck_table"]) == set(METHODS)
 
 
-def test_ray_local_mode_gives_the_same_results(tiny_run):
-    pytest.importorskip("ray")
-    suite, out = tiny_run
-    local = json.loads((out / "results.json").read_text())
-    results = run_suite(suite, out, ray_address="local")
-    assert results["cases"] == local["cases"]
+# our method alone on the tiny case: every kind of stage runs, at a fraction of the eight methods' cost
+TINY_OURS = {**TINY, "name": "tiny_ours", "methods": ["ours"],
+             "defaults": {k: v for k, v in TINY["defaults"].items() if k != "vrgs"}}
+
+
+@pytest.fixture
+def ray_cluster():
+    """A one-CPU local Ray cluster owned by this test process; the runner's ``ray.init`` joins it."""
+    import ray
+
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def test_a_ray_run_gives_the_metrics_of_a_local_run(tmp_path, ray_cluster):
+    """Each run starts from nothing in its own folder, so the Ray task recomputes every stage. The stages are
+    seeded, so every metric agrees to the bit; only the measured seconds differ."""
+    suite = _write(tmp_path / "tiny_ours.json", TINY_OURS)
+    local = run_suite(suite, tmp_path / "local")
+    remote = run_suite(suite, tmp_path / "ray", ray_address="local")
+    assert not local["errors"] and not remote["errors"]
+
+    def untimed(results):
+        case = results["cases"]["duck_table"]
+        return {m: {k: v for k, v in values.items() if k != "seconds"} for m, values in case.items()}
+
+    assert set(untimed(local)) == {"ours"} and untimed(remote) == untimed(local)
 
 
 def test_cli_bad_suite_is_exit_code_2(tmp_path, capsys):
