@@ -188,3 +188,15 @@ def scaled_cameras(cameras: list[Camera], scale: float) -> list[Camera]:
     if not 0 < scale <= 1:
         raise UserError(f"--resolution-scale must be in (0, 1], got {scale}")
     return [c.scaled(scale) if scale != 1 else c for c in cameras]
+
+
+def camera_up(cameras: list[Camera], agreement: float = 0.7) -> np.ndarray | None:
+    """World up as the photographer held the camera: the mean of the views' up axes (−y in OpenCV), or
+    ``None`` when they disagree (its length under ``agreement``, e.g. portrait and landscape mixed).
+
+    Around an orbit the views' downward pitch cancels out; in a forward-facing capture it tilts the estimate
+    by the common pitch, which the callers' angular tolerance absorbs."""
+    ups = np.stack([-c.world_to_camera[1, :3] for c in cameras])
+    mean = ups.mean(0)
+    length = float(np.linalg.norm(mean))
+    return mean / length if length >= agreement else None

@@ -264,6 +264,21 @@ def test_click_seed_floods_up_to_the_depth_edge_of_the_clicked_box():
     assert seed[30, 30] == _cv2.GC_BGD and seed[15, 18] == _cv2.GC_FGD
 
 
+def test_discontinuities_without_creases_keep_depth_jumps_and_drop_a_fold():
+    from decoupled_gaussian.segment.masks import discontinuities
+
+    h = w = 40
+    depth = np.full((h, w), 3.0)
+    depth[10:22, 12:26] = 2.0  # a box in front of a wall
+    normal = np.zeros((h, w, 3))
+    normal[..., 2] = -1.0
+    normal[:, 30:] = [0.0, -0.8, -0.6]  # a 53° fold in the wall at column 30, no depth change
+    creases, jumps = discontinuities(depth, normal, np.ones((h, w))), discontinuities(
+        depth, normal, np.ones((h, w)), angle_deg=None)
+    assert creases[:, 29:31].all() and not jumps[:, 29:31].any()
+    assert (creases[10:22, 11] == jumps[10:22, 11]).all() and jumps[10:22, 11].all()  # the box's edge in both
+
+
 def test_lift_votes_only_for_the_visible_gaussian_on_a_ray():
     from decoupled_gaussian.segment.masks import lift_masks, render_labels
 

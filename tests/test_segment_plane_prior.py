@@ -5,12 +5,14 @@ wallpaper by colour; height above the plane can. Truth is analytic: a pixel
 shows the sphere when its ray passes within the radius of the centre.
 """
 import math
+from dataclasses import replace
 
 import cv2
 import numpy as np
 import pytest
 import torch
 
+from decoupled_gaussian.cameras import camera_up
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.gaussians import GaussianCloud
 from decoupled_gaussian.render.helpers import camera_tensors
@@ -198,3 +200,39 @@ def test_label_veto_drops_visible_gaussians_the_masks_leave_out_and_keeps_hidden
 
 class MaskDirLike:
     name = "masks"
+
+
+def test_camera_up_is_the_orbits_up_and_none_when_views_disagree():
+    cams = ring_cameras(8, 32, radius=2.0, height=1.4)
+    assert np.degrees(np.arccos(camera_up(cams) @ [0.0, 0.0, 1.0])) < 0.5
+    mixed = cams[:4] + [replace(c, world_to_camera=np.diag([1.0, -1.0, -1.0, 1.0]) @ c.world_to_camera)
+                        for c in cams[4:]]  # half of them upside down
+    assert camera_up(mixed) is None
+
+
+@pytest.fixture(scope="module")
+def draped_table_scene():
+    """The sphere on a small table top (z = 0, 1.2 wide) whose front is a cloth falling 1.2 below it, seen from
+    a camera a little above the top: the cloth's face is the view's largest plane, as a draped skirt is
+    from bonsai's low views."""
+    tm, tq, ts, to, _ = checker_plane_gaussians(cells=30, half=0.6)
+    cm, _, cs, co, _ = checker_plane_gaussians(cells=40, half=0.6)
+    cm = torch.stack([torch.full_like(cm[:, 0], 0.6), cm[:, 0], 0.5 * (cm[:, 1] - 0.6) * 2], 1)  # x = 0.6 face
+    cq = torch.tensor([[math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0]]).expand(len(cm), 4)
+    sm, sq, ss = sphere_gaussians(N_SPHERE)
+    means, quats, scales = torch.cat([tm, cm, sm]), torch.cat([tq, cq, sq]), torch.cat([ts, cs, ss])
+    opac = torch.full((len(means),), 0.95)
+    cloud = GaussianCloud(means, quats, torch.log(scales), torch.logit(opac),
+                          rgb_to_sh0(torch.full((len(means), 3), 0.5))[:, None, :])
+    return cloud, ring_cameras(6, 96, radius=2.0, height=0.5, fov_deg=50.0)
+
+
+def test_plane_prior_takes_the_level_table_top_over_a_larger_draped_side(draped_table_scene):
+    cloud, cams = draped_table_scene
+    cam = cams[0]  # at +x, facing the cloth
+    r = render_labels(cloud, torch.zeros(len(cloud)), cam)
+    click, rough = Click(0, *click_on_object(cam)), sphere_silhouette(cam)
+    level = fit_plane_prior(r, cam, [click], rough, SegmentConfig(), 2.2, up=camera_up(cams))
+    assert level is not None and level.normal[2] > math.cos(math.radians(2.0)) and abs(level.offset) < 0.01
+    # without the cameras' up the dominant plane is the cloth, and the click (in front of it) is not above it
+    assert fit_plane_prior(r, cam, [click], rough, SegmentConfig(), 2.2) is None

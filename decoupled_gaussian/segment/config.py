@@ -72,6 +72,11 @@ class SegmentConfig:
     plane_search_scale: float = 3.0
     """The prior's plane is fitted to the clicked view's surface points within this times the rough object
     radius of the click (the first GrabCut's), so a nearby table wins over a distant floor."""
+    plane_level_deg: float = 30.0
+    """The prior first looks for a level plane below the click: surface points whose normal lies within this
+    angle of the cameras' up (:func:`cameras.camera_up`). An object on a table stands on a level surface, and
+    the bigger planes near it may be a cloth's draped sides or a wall; only when no level plane lies under the
+    click (a wall-mounted object) does the dominant plane serve. 0 turns the level search off."""
     test_every: int = 8
     """Views with index % test_every == 0 are held out from feature training (as in prepare)."""
     seed: int = 0
@@ -91,9 +96,9 @@ class SegmentConfig:
             if getattr(self, name) < 1:
                 raise UserError(f"segment config: {name} must be at least 1, got {getattr(self, name)}")
         if not 0.0 < self.plane_tolerance < self.plane_certain_height or not 0 <= self.plane_margin < 0.5 \
-                or min(self.plane_search_scale, self.plane_grow_scale) <= 0:
+                or min(self.plane_search_scale, self.plane_grow_scale) <= 0 or not 0 <= self.plane_level_deg < 90:
             raise UserError("segment config: need 0 < plane_tolerance < plane_certain_height, 0 ≤ plane_margin < 0.5 "
-                            "and plane_search_scale, plane_grow_scale > 0")
+                            "and plane_search_scale, plane_grow_scale > 0, 0 ≤ plane_level_deg < 90")
         if not 0.0 <= self.label_veto <= 0.5:
             raise UserError(f"segment config: label_veto must be in [0, 0.5], got {self.label_veto}")
         if self.feature_iterations < 0 or self.grabcut_rounds < 1:

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from .. import log
-from ..cameras import Camera
+from ..cameras import Camera, camera_up, scene_extent
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.images import load_mask
@@ -126,19 +126,24 @@ def _disc(shape: tuple[int, int], x: float, y: float, r: int) -> np.ndarray:
 
 
 def discontinuities(depth: np.ndarray, normal: np.ndarray, alpha: np.ndarray, rel_depth: float = 0.03,
-                    angle_deg: float = 35.0) -> np.ndarray:
-    """``[H, W]`` bool: pixels next to a depth jump (relative), a normal crease, or the edge of coverage."""
+                    angle_deg: float | None = 35.0) -> np.ndarray:
+    """``[H, W]`` bool: pixels next to a depth jump (relative), a normal crease (unless ``angle_deg`` is
+    None), or the edge of coverage.
+
+    Creases separate an object from its support when nothing else does. With a plane prior the plane does
+    that, and creases inside the object (the duck's neck) would cut the click's region in two."""
     d = np.where(alpha > 0.5, depth, 0.0)
     n = normal / np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-9)
-    cos_max = np.cos(np.radians(angle_deg))
+    cos_max = np.cos(np.radians(angle_deg if angle_deg is not None else 0.0))
     edges = alpha <= 0.5
     for axis in (0, 1):
         a, b = [slice(None)] * 2, [slice(None)] * 2
         a[axis], b[axis] = slice(0, -1), slice(1, None)
         da, db = d[tuple(a)], d[tuple(b)]
         jump = np.abs(da - db) > rel_depth * np.maximum(np.minimum(da, db), 1e-9)
-        crease = (n[tuple(a)] * n[tuple(b)]).sum(-1) < cos_max
-        e = jump | crease
+        e = jump
+        if angle_deg is not None:
+            e = e | ((n[tuple(a)] * n[tuple(b)]).sum(-1) < cos_max)
         edges[tuple(a)] |= e
         edges[tuple(b)] |= e
     return edges
@@ -328,9 +333,12 @@ def drop_unlabelled(selected: torch.Tensor, source: LabelSource) -> torch.Tensor
 
 
 def fit_plane_prior(render: _ViewRender, cam: Camera, clicks: list[Click], rough: np.ndarray,
-                    config: SegmentConfig, extent: float) -> PlanePrior | None:
+                    config: SegmentConfig, extent: float, up: np.ndarray | None = None) -> PlanePrior | None:
     """RANSAC plane of the clicked view's surface outside the rough object mask ``rough`` and within
-    ``plane_search_scale`` × its radius of the click; ``None`` (with a warning) when the click lies on it."""
+    ``plane_search_scale`` × its radius of the click; ``None`` (with a warning) when the click lies on it.
+
+    With ``up`` (the cameras' up), a level plane under the click comes first: fitted to the surface whose
+    normals face up, kept when it is level and the click stands above it. Otherwise the dominant plane."""
     from .support import ransac_plane
 
     pts, covered = backproject(render.median_depth, cam), render.median_depth > 0
@@ -349,13 +357,27 @@ def fit_plane_prior(render: _ViewRender, cam: Camera, clicks: list[Click], rough
     if cand.sum() < 100:
         log.warn("plane prior: too little surface outside the click's rough mask to fit a plane; prior off")
         return None
-    normal, offset, inl = ransac_plane(pts[cand], cam.center, threshold, config.ransac_iterations, config.seed)
-    height = float(np.median(pts[near_click & covered] @ normal + offset))
-    if height <= 2 * threshold:
-        log.warn(f"plane prior: the click lies on the dominant plane (height {height:.3g}); prior off")
+
+    def fit(points: np.ndarray) -> PlanePrior:
+        normal, offset, inl = ransac_plane(points, cam.center, threshold, config.ransac_iterations, config.seed)
+        height = float(np.median(pts[near_click & covered] @ normal + offset))
+        return PlanePrior(normal, offset, max(config.plane_tolerance * height, threshold), height, len(inl),
+                          len(points), threshold)
+
+    if up is not None and config.plane_level_deg > 0:
+        cos_level = np.cos(np.radians(config.plane_level_deg))
+        normals = render.normal @ cam.world_to_camera[:3, :3]  # camera frame to world
+        normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-9)
+        level = cand & (np.abs(normals @ up) >= cos_level)
+        if level.sum() >= 100:
+            plane = fit(pts[level])
+            if abs(plane.normal @ up) >= cos_level and plane.click_height > 2 * threshold:
+                return plane
+    plane = fit(pts[cand])
+    if plane.click_height <= 2 * threshold:
+        log.warn(f"plane prior: the click lies on the dominant plane (height {plane.click_height:.3g}); prior off")
         return None
-    return PlanePrior(normal, offset, max(config.plane_tolerance * height, threshold), height, len(inl),
-                      int(cand.sum()), threshold)
+    return plane
 
 
 def plane_trimap(seed: np.ndarray, heights: np.ndarray, edges: np.ndarray, plane: PlanePrior,
@@ -412,8 +434,6 @@ class ClickGrabCut:
         Gaussians vetoed) → render into every view → plane trimap → GrabCut."""
         import cv2
 
-        from ..cameras import scene_extent
-
         cfg, cams, cloud = inputs.config, inputs.cameras, inputs.cloud
         images = [img.cpu().numpy() for img in inputs.images]
         views = sorted({c.view for c in self.clicks})
@@ -426,12 +446,13 @@ class ClickGrabCut:
         self.plane = None
         if cfg.plane_prior:
             self.plane = fit_plane_prior(renders[views[0]], cams[views[0]], pos[views[0]], masks[views[0]], cfg,
-                                         scene_extent(cams))
+                                         scene_extent(cams), camera_up(cams))
         negatives = {}
         for i in views:
             blocked, fraction = edges[i], 0.25
             if self.plane is not None:  # the plane bounds the click's region: it may be large, it cannot flood
                 heights = self.plane.pixel_heights(renders[i], cams[i])
+                edges[i] = discontinuities(renders[i].depth, renders[i].normal, renders[i].alpha, angle_deg=None)
                 blocked, fraction = edges[i] | (heights <= self.plane.tolerance), 0.5
                 seed = click_seed(blocked.shape, blocked, pos[i], neg[i], cfg.click_radius, fraction)
                 seed = plane_trimap(seed, heights, edges[i], self.plane, cfg)
@@ -459,7 +480,7 @@ class ClickGrabCut:
                 seed = mask_seed(r.mask)
                 if self.plane is not None and chosen.any():
                     reach = np.linalg.norm(backproject(r.median_depth, cam) - centre, axis=-1) <= radius
-                    edges_i = discontinuities(r.depth, r.normal, r.alpha)
+                    edges_i = discontinuities(r.depth, r.normal, r.alpha, angle_deg=None)
                     seed = plane_trimap(seed, self.plane.pixel_heights(r, cam), edges_i, self.plane, cfg, r.mask, reach)
                 if i in negatives:
                     seed[negatives[i]] = cv2.GC_BGD
