@@ -35,17 +35,14 @@ import torch
 from decoupled_gaussian import log
 from decoupled_gaussian.bench.metrics import chamfer, masked_psnr, object_chamfer, sample_mesh, support_under
 from decoupled_gaussian.bench.metrics import render_rgb as render
-from decoupled_gaussian.cameras import split_views
 from decoupled_gaussian.io.images import load_image, load_mask
 from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.render.losses import psnr
 from decoupled_gaussian.restore.config import DecoupleConfig
-from decoupled_gaussian.prepare.stage import training_background
 from decoupled_gaussian.restore.inpaint import dilate_mask, make_inpainter
 from decoupled_gaussian.restore.scene_texture import fine_tune_patch, inpaint_views
 from decoupled_gaussian.restore.stage import decouple_workspace
-from decoupled_gaussian.segment.stage import workspace_cameras
 from decoupled_gaussian.workspace import Workspace
 
 
@@ -84,10 +81,9 @@ def main() -> None:
     height = float(meta["objects"][0]["height"])
 
     # --- scene: training views against gt_scene inside the dilated object masks
-    cams = workspace_cameras(Workspace(args.workspace))
-    bg = training_background(Workspace(args.workspace))  # what the scene was trained over (white sky here)
-    train, _ = split_views(cams, entry["config"].get("test_every", 8))
-    cams = [cams[i] for i in train]
+    ws = Workspace(args.workspace)
+    cams = ws.cameras("train", entry["config"].get("test_every", 8))
+    bg = ws.background()  # what the scene was trained over (white sky here)
     gt_scene = {c.name: c for c in load_dataset(args.scene / "gt_scene").cameras}
     truths = [torch.from_numpy(load_image(replace(c, image_path=gt_scene[c.name].image_path))) for c in cams]
     labels = [load_mask(replace(c, mask_path=args.scene / "masks" / f"{c.name}.png")) for c in cams]

@@ -31,7 +31,7 @@ from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.segment.config import SegmentConfig
 from decoupled_gaussian.segment.masks import ClickGrabCut, MaskDir
-from decoupled_gaussian.segment.stage import OUT, auto_click, iou, segment, workspace_cameras
+from decoupled_gaussian.segment.stage import auto_click, iou, segment
 from decoupled_gaussian.workspace import Workspace
 
 
@@ -47,7 +47,7 @@ def copy_workspace(src: Path, dst: Path) -> Path:
 def projected_ious(ws: Path, cameras, gt_masks, views) -> list[float]:
     out = []
     for i in views:
-        m = cv2.imread(str(ws / OUT / "masks" / f"{cameras[i].name}.png"), cv2.IMREAD_UNCHANGED) > 0
+        m = cv2.imread(str(Workspace(ws).segment.masks / f"{cameras[i].name}.png"), cv2.IMREAD_UNCHANGED) > 0
         out.append(iou(m, gt_masks[i]))
     return out
 
@@ -65,7 +65,7 @@ def main() -> None:
 
     meta = json.loads((args.scene / "gt_geometry" / "meta.json").read_text())
     obj_meta = meta["objects"][0]
-    cameras = workspace_cameras(Workspace(args.workspace))
+    cameras = Workspace(args.workspace).cameras()
     gt_masks = [load_mask_at(c, m) for c, m in zip(cameras, load_dataset(args.scene).cameras)]
     _, heldout = split_views(cameras, SegmentConfig.test_every)
     cfg = SegmentConfig(feature_iterations=args.iterations)
@@ -75,9 +75,9 @@ def main() -> None:
         ws = copy_workspace(args.workspace, args.runs / "masks")
         t0 = time.time()
         r = segment(ws, MaskDir(args.scene / "masks"), cfg, cameras=cameras)
-        full = read_ply(ws / OUT / "features.ply").means.numpy()
+        full = read_ply(Workspace(ws).segment.features_ply).means.numpy()
         selected = np.zeros(len(full), bool)
-        picked = {tuple(p) for p in read_ply(ws / OUT / "object.ply").means.numpy().tolist()}
+        picked = {tuple(p) for p in read_ply(Workspace(ws).segment.object_ply).means.numpy().tolist()}
         selected[[i for i, p in enumerate(full.tolist()) if tuple(p) in picked]] = True
         truth = gt_object_gaussians(full, args.scene / "gt_geometry" / obj_meta["mesh"], obj_meta["height"])
         tp = float((selected & truth).sum())
@@ -98,9 +98,10 @@ def main() -> None:
         ws = copy_workspace(args.workspace, args.runs / "click")
         click = auto_click([m.astype(np.int64) for m in gt_masks], [0])
         t0 = time.time()
-        r = segment(ws, ClickGrabCut([click], out_dir=ws / OUT / "click_masks"), cfg, [click], cameras=cameras)
+        click_masks = Workspace(ws).segment.click_masks
+        r = segment(ws, ClickGrabCut([click], out_dir=click_masks), cfg, [click], cameras=cameras)
         ious = projected_ious(ws, cameras, gt_masks, range(len(cameras)))
-        label_ious = [iou(cv2.imread(str(ws / OUT / "click_masks" / f"{c.name}.png"), cv2.IMREAD_UNCHANGED) > 0, g)
+        label_ious = [iou(cv2.imread(str(click_masks / f"{c.name}.png"), cv2.IMREAD_UNCHANGED) > 0, g)
                       for c, g in zip(cameras, gt_masks)]
         results["click"] = {"click": [click.view, click.x, click.y], "mask_iou": ious,
                             "mean_mask_iou": float(np.mean(ious)), "grabcut_label_mean_iou": float(np.mean(label_ious)),

@@ -45,9 +45,8 @@ class StageTimer:
 def click_on_object(ws: Workspace, centre: np.ndarray):
     """The click a user would make: the object centre's pixel in the first training view that sees it."""
     from .segment.select import Click
-    from .segment.stage import workspace_cameras
 
-    for i, cam in enumerate(workspace_cameras(ws)):
+    for i, cam in enumerate(ws.cameras()):
         uv, z = cam.project(centre[None])
         if z[0] > 0 and 0 <= uv[0, 0] < cam.width and 0 <= uv[0, 1] < cam.height:
             return Click(i, float(uv[0, 0]), float(uv[0, 1]))
@@ -71,7 +70,6 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     the frames are shorter so the fall stays in view for a while.
     """
     from .io.ply import read_ply
-    from .segment.stage import workspace_cameras
     from .simulate.checks import stable_dt
     from .simulate.materials import Material
     from .simulate.setup import derive_sim_space
@@ -85,7 +83,7 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     space = derive_sim_space(obj, torch.from_numpy(up), grid_lim, size.n_grid, fall_depth=FALL_DEPTH)
     velocity = [float(x) for x in (space.R @ torch.from_numpy(push).float()) * space.scale]
     centre = [grid_lim / 2] * 3
-    ref = workspace_cameras(ws)[0].center - obj_centre
+    ref = ws.cameras()[0].center - obj_centre
     if capture:  # azimuth 0 faces the reference camera (video.orbit_cameras)
         radius, azimuth, delta_a, frame_dt = 1.3 * float(np.linalg.norm(ref)), 0.0, 0.5, 0.01
         elevation = float(np.degrees(np.arcsin(np.clip(ref @ up / np.linalg.norm(ref), -1, 1))))
@@ -161,9 +159,8 @@ def write_contact_sheet(ws: Workspace, out: Path, video: Path) -> Path:
 
     from .io.images import load_image
     from .io.ply import read_ply
-    from .segment.stage import workspace_cameras
 
-    cams = workspace_cameras(ws)
+    cams = ws.cameras()
     cam = cams[0]
     size = (cam.width, cam.height)
     image = (load_image(cam) * 255).round().astype(np.uint8)
@@ -200,7 +197,7 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, 
     (the demo computes one, ``dgs run`` takes the user's); ``capture`` picks the default sim's camera
     (:func:`knock_off_config`).
     """
-    from .prepare.stage import prepare, training_background
+    from .prepare.stage import prepare
     from .restore.stage import decouple_workspace
     from .segment.masks import ClickGrabCut
     from .segment.stage import segment
@@ -229,7 +226,7 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, 
         write_json(ws.path("simulate", "sim.json"), cfg_json)
         simulate_stage(parse_config(cfg_json, str(ws.path("simulate", "sim.json"))), workspace=ws_dir,
                        render=RenderOptions(width=size.video_size,  # height: the training views' aspect
-                                            background=tuple(training_background(ws).tolist())),
+                                            background=tuple(ws.background().tolist())),
                        fall_depth=FALL_DEPTH, seed=seed, config_json=cfg_json)
 
     timer.step("simulate", video, run_simulate)
@@ -298,11 +295,10 @@ def restoration_vs_truth(ws: Workspace, scene_dir: Path) -> dict | None:
         return None
     from .bench.runner import EvalConfig, Restored, load_case_data, object_metrics, scene_metrics
     from .io.ply import read_ply
-    from .prepare.stage import training_background
     from .simulate.stage import workspace_inputs
 
     test_every = next((e["config"].get("test_every", 8) for e in ws.read_report()["stages"] if e["stage"] == "prepare"), 8)
-    data = load_case_data(scene_dir, ws.root, 1, test_every, training_background(ws).tolist())
+    data = load_case_data(scene_dir, ws.root, 1, test_every, ws.background().tolist())
     inputs = workspace_inputs(ws.root)
     methods = {"restored": Restored(inputs.objects[0].cloud, inputs.objects[0].interior, inputs.scene),
                "raw": Restored(read_ply(ws.path("segment", "object.ply")), None, read_ply(ws.path("segment", "scene.ply")))}

@@ -140,14 +140,12 @@ def add_quality_flag(parser, what: str) -> None:
 def workspace_size(workspace: str | Path, quality: str) -> RunSize | None:
     """The preset for a prepared workspace's capture (its training views at their training resolution); None
     when ``workspace`` is not prepared, so that the stage itself reports what is missing."""
-    from .prepare.stage import WORKSPACE_FILE
-    from .segment.stage import workspace_cameras
     from .workspace import Workspace
 
     ws = Workspace(workspace)
-    if not ws.path(WORKSPACE_FILE).exists():
+    if not ws.prepare.info.exists():
         return None
-    return size_for_capture(CaptureShape.of(workspace_cameras(ws)), quality)
+    return size_for_capture(CaptureShape.of(ws.cameras()), quality)
 
 
 def read_size_overrides(path: str | Path) -> dict:

@@ -18,7 +18,6 @@ import torch
 from decoupled_gaussian.gaussians import GaussianCloud, rotmat_to_quat
 from decoupled_gaussian.io.dataset import write_dataset
 from decoupled_gaussian.io.ply import write_ply
-from decoupled_gaussian.prepare.stage import SCENE_PLY, write_workspace_info
 from decoupled_gaussian.render.helpers import camera_tensors
 from decoupled_gaussian.render.rasterize import rasterize
 from decoupled_gaussian.sh import rgb_to_sh0
@@ -85,8 +84,8 @@ def object_scene(root: Path, n_views: int = 8, res: int = 64, sphere_points: int
     write_dataset(data, cams, meta={"scene": "green sphere on a checker plane"})
     cloud = GaussianCloud(means, quats, torch.log(scales), torch.logit(opac), rgb_to_sh0(rgb)[:, None, :])
     ws = Workspace(root / "ws")
-    write_workspace_info(ws, data, 1, 1.0)
-    write_ply(ws.path(*SCENE_PLY), cloud)
+    ws.write_dataset_info(data, 1, 1.0)
+    write_ply(ws.prepare.scene_ply, cloud)
     return ObjectScene(ws.root, data, cloud, labels, cams)
 
 

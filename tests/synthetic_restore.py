@@ -112,7 +112,6 @@ def write_workspace(root: Path, s: BallOnPlane) -> Path:
 
     from decoupled_gaussian.io.dataset import write_dataset
     from decoupled_gaussian.io.ply import write_ply
-    from decoupled_gaussian.prepare.stage import write_workspace_info
     from decoupled_gaussian.segment.masks import write_masks
     from decoupled_gaussian.segment.stage import projected_mask
     from decoupled_gaussian.workspace import Workspace
@@ -129,8 +128,8 @@ def write_workspace(root: Path, s: BallOnPlane) -> Path:
     write_dataset(data, s.cameras, meta={"scene": "ball on plane"})
     ws_root = root / "ws"
     ws = Workspace(ws_root)
-    write_workspace_info(ws, data, 1, 1.0)
-    write_ply(ws.path("segment", "object.ply"), s.obj)
-    write_ply(ws.path("segment", "scene.ply"), s.scene)
-    write_masks(ws.path("segment", "masks"), s.cameras, [projected_mask(s.obj, c, 0.5) for c in s.cameras])
+    ws.write_dataset_info(data, 1, 1.0)
+    write_ply(ws.segment.object_ply, s.obj)
+    write_ply(ws.segment.scene_ply, s.scene)
+    write_masks(ws.segment.masks, s.cameras, [projected_mask(s.obj, c, 0.5) for c in s.cameras])
     return ws_root

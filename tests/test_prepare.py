@@ -9,7 +9,7 @@ from decoupled_gaussian import log
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.prepare import train as train_mod
-from decoupled_gaussian.prepare.stage import import_ply, open_workspace_dataset, prepare
+from decoupled_gaussian.prepare.stage import import_ply, prepare
 from decoupled_gaussian.prepare.train import PrepareConfig
 from decoupled_gaussian.render.helpers import render_planar
 from decoupled_gaussian.workspace import Workspace
@@ -25,8 +25,8 @@ def plane(tmp_path_factory):
 def depth_error(ws_path) -> float:
     """Median |unbiased depth − analytic plane depth| over the plane's pixels in every view."""
     ws = Workspace(ws_path)
-    cloud = read_ply(ws.path("gaussians", "scene.ply"))
-    ds, _ = open_workspace_dataset(ws)
+    cloud = read_ply(ws.prepare.scene_ply)
+    ds, _ = ws.dataset()
     errs = []
     for cam in ds.cameras:
         with torch.no_grad():

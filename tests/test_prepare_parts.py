@@ -190,16 +190,15 @@ def test_normal_vote_points_towards_the_cameras():
 
 def test_training_background_is_the_last_prepare_runs(tmp_path):
     """Later stages render over the colour the Gaussians were trained over (white sky of benchmark scenes)."""
-    from decoupled_gaussian.prepare.stage import training_background
     from decoupled_gaussian.workspace import Workspace
 
     ws = Workspace(tmp_path)
-    assert training_background(ws).tolist() == [0.0, 0.0, 0.0]  # nothing recorded: black, as 3DGS
+    assert ws.background().tolist() == [0.0, 0.0, 0.0]  # nothing recorded: black, as 3DGS
     ws.append_report("prepare", {"background": [1.0, 1.0, 1.0]}, {}, {})
     ws.append_report("segment", {"background": [0.5, 0.5, 0.5]}, {}, {})  # not a training stage
-    assert training_background(ws).tolist() == [1.0, 1.0, 1.0]
+    assert ws.background().tolist() == [1.0, 1.0, 1.0]
     ws.append_report("import-ply", {"background": [0.0, 0.25, 0.0]}, {}, {})
-    assert training_background(ws).tolist() == [0.0, 0.25, 0.0]
+    assert ws.background().tolist() == [0.0, 0.25, 0.0]
 
 
 def test_exposures_keep_a_mean_of_identity_while_each_view_adapts(tmp_path):

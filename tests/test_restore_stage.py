@@ -116,14 +116,13 @@ def test_click_masks_are_marked_as_our_estimate(run, tmp_path):
     import shutil
 
     from decoupled_gaussian.restore.stage import gt_object_masks
-    from decoupled_gaussian.segment.stage import workspace_cameras
     from decoupled_gaussian.workspace import Workspace
 
     _, ws, _ = run
     copy = tmp_path / "ws"
     shutil.copytree(ws, copy)
     ws_c = Workspace(copy)
-    cams = workspace_cameras(ws_c)
+    cams = ws_c.cameras()
     shutil.copytree(copy / "segment" / "masks", copy / "segment" / "click_masks")
     projected = [np.ones((c.height, c.width), bool) for c in cams]
     assert gt_object_masks(ws_c, cams, projected, None)[2] is True

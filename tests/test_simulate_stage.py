@@ -268,7 +268,6 @@ def _workspace(tmp_path, n: np.ndarray, d: float):
     from decoupled_gaussian.cameras import Camera, look_at
     from decoupled_gaussian.io.atomic import write_json
     from decoupled_gaussian.io.dataset import write_dataset
-    from decoupled_gaussian.prepare.stage import write_workspace_info
     from decoupled_gaussian.simulate.setup import rotation_between
     from decoupled_gaussian.workspace import Workspace
 
@@ -287,7 +286,7 @@ def _workspace(tmp_path, n: np.ndarray, d: float):
                            image_path=root / "images" / f"{i}.png"))
     write_dataset(root, cams)
     ws = Workspace(tmp_path / "ws")
-    write_workspace_info(ws, root, 1, 1.0)
+    ws.write_dataset_info(root, 1, 1.0)
     write_ply(ws.path("restore", "object.ply"), obj)
     write_ply(ws.path("restore", "scene.ply"), scene)
     np.save(ws.path("restore", "object_interior.npy"), interior)

@@ -29,12 +29,14 @@ import numpy as np
 import torch
 
 from .. import log
+from ..cameras import scene_extent
 from ..configs import config_from_json
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.atomic import write_json
 from ..synthetic.assets import resolve_object
 from ..synthetic.config import SceneConfig
+from ..workspace import RestoreFiles, Workspace
 from . import metrics as M
 from .report import write_report
 from .schema import ABLATIONS, BASELINES, LPIPS_METRICS, METHODS, METRICS
@@ -229,15 +231,6 @@ def cached(stage_dir: Path, key, run: Callable[[Path], dict], timings: dict, nam
     return result
 
 
-def _copy_workspace(src: Path, dst: Path, parts: tuple[str, ...]) -> None:
-    for p in parts:
-        s = src / p
-        if s.is_dir():
-            shutil.copytree(s, dst / p)
-        elif s.exists():
-            shutil.copy(s, dst / p)
-
-
 # --------------------------------------------------------------------------- method outputs
 
 
@@ -252,23 +245,24 @@ class Restored:
     def save(self, folder: Path) -> None:
         from ..io.ply import write_ply
 
+        files = RestoreFiles(folder)
         if self.object is not None:
-            write_ply(folder / "object.ply", self.object)
-            np.save(folder / "object_interior.npy", (self.interior if self.interior is not None
-                                                     else torch.zeros(0, 3)).cpu().numpy().astype(np.float32))
+            write_ply(files.object_ply, self.object)
+            np.save(files.interior, (self.interior if self.interior is not None
+                                     else torch.zeros(0, 3)).cpu().numpy().astype(np.float32))
         if self.scene is not None:
-            write_ply(folder / "scene.ply", self.scene)
+            write_ply(files.scene_ply, self.scene)
 
     @classmethod
     def load(cls, folder: Path) -> "Restored":
         from ..io.ply import read_ply
 
-        r = cls()
-        if (folder / "object.ply").exists():
-            r.object = read_ply(folder / "object.ply")
-            r.interior = torch.from_numpy(np.load(folder / "object_interior.npy"))
-        if (folder / "scene.ply").exists():
-            r.scene = read_ply(folder / "scene.ply")
+        r, files = cls(), RestoreFiles(folder)
+        if files.object_ply.exists():
+            r.object = read_ply(files.object_ply)
+            r.interior = torch.from_numpy(np.load(files.interior))
+        if files.scene_ply.exists():
+            r.scene = read_ply(files.scene_ply)
         return r
 
     def object_points(self) -> np.ndarray:
@@ -306,16 +300,11 @@ def _labels_for(cams, mask_dir: Path) -> list[np.ndarray]:
 
 def load_case_data(scene_dir: Path, ws: Path, label: int, test_every: int, background) -> CaseData:
     from ..io.images import load_image
-    from ..cameras import scene_extent, split_views
-    from ..segment.stage import workspace_cameras
-    from ..simulate.stage import RESTORED, read_support
-    from ..workspace import Workspace
 
-    cams = workspace_cameras(Workspace(ws))
-    train, _ = split_views(cams, test_every)
-    cams = [cams[i] for i in train]
+    workspace = Workspace(ws)
+    cams = workspace.cameras("train", test_every)
     meta = json.loads((scene_dir / "gt_geometry" / "meta.json").read_text())
-    gravity = read_support(Workspace(ws).path(*RESTORED["support"]))[2]
+    gravity = workspace.segment.support().gravity
     return CaseData(scene_dir, ws, label, meta, cams, [torch.from_numpy(load_image(c)) for c in cams],
                     _labels_for(cams, scene_dir / "masks"), torch.tensor(background, dtype=torch.float32),
                     scene_extent(cams), -gravity)
@@ -330,7 +319,7 @@ def restore_ours(case: Case, method: str, data: CaseData, out: Path) -> dict:
 
     ws = out / "workspace"
     ws.mkdir()
-    _copy_workspace(data.workspace, ws, ("workspace.json", "report.json", "gaussians", "segment"))
+    Workspace(data.workspace).copy_to(ws, ("prepare", "segment"))
     cfg = replace(case.config("decouple"), **ABLATIONS[method])
     t = time.time()
     decouple_workspace(ws, cfg, data.scene_dir / "masks", test_every=case.config("prepare").test_every)
@@ -343,7 +332,8 @@ def restore_ours(case: Case, method: str, data: CaseData, out: Path) -> dict:
 def _segmented(data: CaseData) -> tuple[GaussianCloud, GaussianCloud]:
     from ..io.ply import read_ply
 
-    obj, scene = (read_ply(data.workspace / "segment" / f) for f in ("object.ply", "scene.ply"))
+    segmented = Workspace(data.workspace).segment
+    obj, scene = read_ply(segmented.object_ply), read_ply(segmented.scene_ply)
     for c in (obj, scene):
         c.extras.clear()
     return obj, scene
@@ -572,13 +562,12 @@ def _measured(stage_result: dict) -> dict:
 def run_case(case: Case, out: str | Path, lpips_path: str | None = None, quiet: bool | None = None) -> dict:
     """Every stage of one case; returns ``{"metrics": {METHOD: {METRIC: v}}, "reference": {...}, "timings": {...}}``."""
     from ..io.ply import read_ply
-    from ..prepare.stage import prepare, training_background
+    from ..prepare.stage import prepare
     from ..restore.stage import object_label
     from ..runtime import configure_threads
     from ..segment.masks import MaskDir
-    from ..segment.stage import segment, workspace_cameras
+    from ..segment.stage import segment
     from ..synthetic.scene import make_scene
-    from ..workspace import Workspace
 
     if quiet is not None:  # worker processes: no interleaved progress bars
         log.set_quiet(quiet)
@@ -602,14 +591,15 @@ def run_case(case: Case, out: str | Path, lpips_path: str | None = None, quiet: 
     s_prep = cached(root / "prepare", [s_scene["key"], conf["prepare"]], run_prepare, timings, "prepare")
 
     def run_segment(d: Path) -> dict:
-        _copy_workspace(root / "prepare", d, ("workspace.json", "report.json", "gaussians"))
+        Workspace(root / "prepare").copy_to(d, ("prepare",))
         segment(d, MaskDir(scene_dir / "masks"), case.config("segment"))
-        cams = workspace_cameras(Workspace(d))
-        projected = [lab > 0 for lab in _labels_for(cams, d / "segment" / "masks")]
+        ws = Workspace(d)
+        cams = ws.cameras()
+        projected = [lab > 0 for lab in _labels_for(cams, ws.segment.masks)]
         return {"label": object_label(_labels_for(cams, scene_dir / "masks"), projected)}
 
     s_seg = cached(root / "segment", [s_prep["key"], conf["segment"]], run_segment, timings, "segment")
-    background = training_background(Workspace(root / "segment")).tolist()
+    background = Workspace(root / "segment").background().tolist()
     data = load_case_data(scene_dir, root / "segment", int(s_seg["label"]), prep_cfg.test_every, background)
     ev: EvalConfig = case.config("eval")
 
@@ -637,10 +627,11 @@ def run_case(case: Case, out: str | Path, lpips_path: str | None = None, quiet: 
     reference = _measured(ref)
 
     # the interaction: every object onto our restored scene, against the GT object's drop
-    scene = read_ply(root / "methods" / "ours" / "scene.ply")
+    scene = read_ply(RestoreFiles(root / "methods" / "ours").scene_ply)
     seed = case.config("decouple").seed
     drop_cfg: DropConfig = case.config("drop")
-    drops = {m: root / "methods" / m for m in case.methods if (root / "methods" / m / "object.ply").exists()}
+    method_dirs = {m: root / "methods" / m for m in case.methods}
+    drops = {m: d for m, d in method_dirs.items() if RestoreFiles(d).object_ply.exists()}
     drops["gt_object"] = root / "gt_object"
     keys = {**method_keys, "gt_object": g["key"]}
     drop_keys = {}

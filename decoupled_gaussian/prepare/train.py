@@ -26,6 +26,7 @@ from ..io.dataset import Dataset
 from ..render.helpers import camera_tensors, render_planar, render_sh, sh_colors
 from ..render.losses import photometric_loss, psnr, ssim
 from ..runtime import adam
+from ..workspace import PrepareFiles
 from .densify import DensifyConfig, DensifyStrategy
 from .init import cloud_from_points, random_points_in_frusta
 from .triangulate import TriangulateConfig, cached_triangulation
@@ -111,7 +112,7 @@ def apply_dataset_defaults(config: PrepareConfig, meta: dict) -> PrepareConfig:
 
 
 def initial_cloud(dataset: Dataset, config: PrepareConfig, workspace: Path | None = None) -> GaussianCloud:
-    """The Gaussians training starts from; triangulated points are cached in ``workspace/gaussians/triangulated.ply``.
+    """The Gaussians training starts from; triangulated points are cached in the ``workspace`` folder.
 
     A posed capture without points gets triangulated ones under the default
     'points': they are the SfM points COLMAP would have given it, and random
@@ -127,8 +128,9 @@ def initial_cloud(dataset: Dataset, config: PrepareConfig, workspace: Path | Non
     if init == "triangulate":
         if workspace is None:
             raise UserError("--init triangulate needs a workspace folder to cache the points in")
-        points, colors = cached_triangulation(dataset, Path(workspace) / "gaussians" / "triangulated.ply",
-                                              Path(workspace) / "prepare" / "colmap", config.triangulate, config.seed)
+        files = PrepareFiles(Path(workspace))
+        points, colors = cached_triangulation(dataset, files.triangulated_ply, files.colmap, config.triangulate,
+                                              config.seed)
         return cloud_from_points(points, colors, config.sh_degree, flat=config.planar)
     if config.init == "random":
         pts = random_points_in_frusta(dataset.cameras, config.random_init_count, config.seed)

@@ -1,18 +1,17 @@
 """``decouple`` on a segmented workspace: read the segment outputs, restore, write ``restore/``.
 
-Reads (written by :mod:`..segment.stage`): ``segment/object.ply``,
-``segment/scene.ply``, ``segment/masks/<camera>.png`` (M_O^proj). The object
-masks M_O^GT come from ``masks_dir`` when given (label maps, e.g. the
-benchmark's ``masks/`` or SAM2's), else ``segment/click_masks/`` when segment
-made them from clicks, else the dataset's own per-view masks. In a label map
-the object is the label that overlaps M_O^proj most over all views.
+Reads the workspace's :class:`~decoupled_gaussian.workspace.SegmentFiles`:
+object, scene and the projected masks M_O^proj. The object masks M_O^GT come
+from ``masks_dir`` when given (label maps, e.g. the benchmark's ``masks/`` or
+SAM2's), else segment's click masks when segment made them from clicks, else
+the dataset's own per-view masks. In a label map the object is the label that
+overlaps M_O^proj most over all views.
 
-Writes under ``restore/``: ``object.ply`` (G_O, INRIA layout, extra field
-``interior``), ``object_interior.npy`` (dense interior points for simulation; absent with
---no-dense),
-``scene.ply`` (raw S + patch), ``patch.ply``, ``proxy_points.ply``, the meshes
-``scene_poisson.ply``, ``object_poisson.ply``, ``scene_patch.ply``, and a
-``decouple`` entry in ``report.json`` with config, timings per step and counts.
+Writes the workspace's :class:`~decoupled_gaussian.workspace.RestoreFiles`
+(G_O with its ``interior`` field, the dense interior points unless
+--no-dense, the restored scene, the patch, proxy points and the Poisson
+meshes) and a ``decouple`` entry in ``report.json`` with config, timings per
+step and counts.
 """
 from __future__ import annotations
 
@@ -23,22 +22,16 @@ from pathlib import Path
 import numpy as np
 
 from .. import log
-from ..cameras import Camera, split_views
+from ..cameras import Camera
 from ..errors import UserError
 from ..io.atomic import atomic_path
 from ..io.dataset import write_points_ply
 from ..io.images import load_images, load_mask
 from ..io.ply import read_ply, write_ply
-from ..prepare.stage import training_background
 from ..workspace import Workspace
 from .config import DecoupleConfig
 from .decouple import DecoupleResult, decouple
 from .inpaint import make_inpainter
-
-SEGMENT_DIR = "segment"
-SEGMENT_FILES = {"object": "object.ply", "scene": "scene.ply", "projected_masks": "masks"}
-OUT = "restore"
-
 
 @dataclass
 class DecoupleStageResult:
@@ -85,8 +78,8 @@ def gt_object_masks(ws: Workspace, cameras: list[Camera], projected: list[np.nda
         if not Path(masks_dir).is_dir():
             raise UserError(f"--masks {masks_dir}: not a folder")
         maps, source = _read_png_masks(Path(masks_dir), cameras), str(masks_dir)
-    elif ws.path(SEGMENT_DIR, "click_masks").is_dir():
-        folder = ws.path(SEGMENT_DIR, "click_masks")
+    elif ws.segment.click_masks.is_dir():
+        folder = ws.segment.click_masks
         maps, source = _read_png_masks(folder, cameras), str(folder)
         estimated = True
     elif any(c.mask_path is not None for c in cameras):
@@ -114,57 +107,53 @@ def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
 def decouple_workspace(workspace: str | Path, config: DecoupleConfig, masks_dir: Path | None = None,
                        device: str = "cpu", test_every: int = 8) -> DecoupleStageResult:
     """Run :func:`decouple` on a segmented workspace's training views and write ``restore/``."""
-    from ..segment.stage import workspace_cameras
-
     config.validate()
     inpainter = make_inpainter(config.inpainter, config.lama_checkpoint, config.inpaint_radius, device)  # fail early
     t0 = time.time()
     ws = Workspace(workspace)
-    seg = ws.path(SEGMENT_DIR)
-    for key in ("object", "scene"):
-        if not (seg / SEGMENT_FILES[key]).exists():
-            raise UserError(f"{seg / SEGMENT_FILES[key]}: not found; run dgs segment on this workspace first")
-    cameras = workspace_cameras(ws)
-    train, _ = split_views(cameras, test_every)
-    cameras = [cameras[i] for i in train]
-    obj = read_ply(seg / SEGMENT_FILES["object"]).to(device)
-    scene = read_ply(seg / SEGMENT_FILES["scene"]).to(device)
+    seg = ws.segment
+    for path in (seg.object_ply, seg.scene_ply):
+        if not path.exists():
+            raise UserError(f"{path}: not found; run dgs segment on this workspace first")
+    cameras = ws.cameras("train", test_every)
+    obj = read_ply(seg.object_ply).to(device)
+    scene = read_ply(seg.scene_ply).to(device)
     for c in (obj, scene):
         c.extras.pop("affinity", None)
     images = load_images(cameras)
-    proj_maps = _read_png_masks(seg / SEGMENT_FILES["projected_masks"], cameras)
+    proj_maps = _read_png_masks(seg.masks, cameras)
     if any(m is None for m in proj_maps):
-        raise UserError(f"{seg / SEGMENT_FILES['projected_masks']}: projected masks missing for some views; "
+        raise UserError(f"{seg.masks}: projected masks missing for some views; "
                         "rerun dgs segment")
     projected = [m > 0 for m in proj_maps]
     masks, source, estimated = gt_object_masks(ws, cameras, projected, masks_dir)
     load_s = time.time() - t0
 
-    result = decouple(obj, scene, cameras, images, masks, config, inpainter=inpainter, background=training_background(ws),
+    result = decouple(obj, scene, cameras, images, masks, config, inpainter=inpainter, background=ws.background(),
                       masks_estimated=estimated)
 
     t = time.time()
-    out = ws.path(OUT)
-    write_ply(out / "object.ply", result.object)
-    interior_path = out / "object_interior.npy"
+    out = ws.restore
+    write_ply(out.object_ply, result.object)
+    interior_path = out.interior
     if config.dense:
         with atomic_path(interior_path) as tmp:
             np.save(tmp, result.interior.astype(np.float32))
     else:  # --no-dense: no file, which is how dgs simulate knows (a stale one from an earlier run goes)
         interior_path.unlink(missing_ok=True)
-    write_ply(out / "scene.ply", result.scene)
-    write_ply(out / "patch.ply", result.patch)
-    write_points_ply(out / "proxy_points.ply", result.proxy.points, (result.proxy.colors * 255).round().astype(np.uint8))
-    for name, (v, f) in (("scene_poisson.ply", result.meshes.scene_poisson),
-                         ("object_poisson.ply", result.meshes.object_poisson),
-                         ("scene_patch.ply", result.meshes.patch)):
-        write_mesh(out / name, v, f)
+    write_ply(out.scene_ply, result.scene)
+    write_ply(out.patch_ply, result.patch)
+    write_points_ply(out.proxy_points_ply, result.proxy.points, (result.proxy.colors * 255).round().astype(np.uint8))
+    for path, (v, f) in ((out.scene_poisson_ply, result.meshes.scene_poisson),
+                         (out.object_poisson_ply, result.meshes.object_poisson),
+                         (out.scene_patch_ply, result.meshes.patch)):
+        write_mesh(path, v, f)
     timings = {"load_s": load_s, **result.timings, "write_s": time.time() - t, "total_s": time.time() - t0}
     metrics = {**result.metrics, "mask_source": source, "training_views": len(cameras),
-               "outputs": {k: str(out / k) for k in ("object.ply", "object_interior.npy", "scene.ply", "patch.ply",
-                                                     "proxy_points.ply", "scene_poisson.ply", "object_poisson.ply",
-                                                     "scene_patch.ply")}}
+               "outputs": {p.name: str(p) for p in (out.object_ply, out.interior, out.scene_ply, out.patch_ply,
+                                                    out.proxy_points_ply, out.scene_poisson_ply,
+                                                    out.object_poisson_ply, out.scene_patch_ply)}}
     ws.append_report("decouple", {**config.to_json(), "test_every": test_every, "device": device}, timings, metrics)
     log.info(f"decouple: object {len(result.object)} Gaussians ({len(result.interior)} interior), "
-             f"scene patch {len(result.patch)} Gaussians -> {out} in {timings['total_s']:.1f} s")
-    return DecoupleStageResult(out, result, source)
+             f"scene patch {len(result.patch)} Gaussians -> {out.dir} in {timings['total_s']:.1f} s")
+    return DecoupleStageResult(out.dir, result, source)

@@ -65,12 +65,12 @@ def _run(args) -> int:
     from ..workspace import Workspace
     from .masks import ClickGrabCut, MaskDir, Sam2Video
     from .select import parse_click
-    from .stage import OUT, segment, workspace_cameras
+    from .stage import segment
     from .support import parse_up
 
     config = _config(args)
     ws = Workspace(args.workspace)
-    cameras = workspace_cameras(ws)
+    cameras = ws.cameras()
     clicks = [parse_click(c, cameras) for c in args.click]
     negatives = [parse_click(c, cameras, "--click-negative") for c in args.click_negative]
     up = parse_up(args.up) if args.up is not None else None
@@ -83,7 +83,7 @@ def _run(args) -> int:
     elif args.masks is not None:
         source = MaskDir(args.masks)
     elif clicks:
-        source = ClickGrabCut(clicks, negatives, ws.path(OUT, "click_masks"))
+        source = ClickGrabCut(clicks, negatives, ws.segment.click_masks)
     else:
         raise UserError("give --masks DIR, --click VIEW:X,Y or --sam2-checkpoint PATH")
     result = segment(args.workspace, source, config, clicks, negatives, up, args.device, cameras)

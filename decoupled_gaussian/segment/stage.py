@@ -1,12 +1,10 @@
 """The segment stage as one function: a prepared workspace in, object O and scene S out (paper §4.1.2, §4.2).
 
-Workspace files written under ``segment/``: ``features.ply`` (every Gaussian
-with its affinity feature as ``affinity_0..31``), ``object.ply`` and
-``scene.ply`` (the selection and its complement, features included),
-``head.json`` (the class head ζ), ``masks/<view>.png`` (projected object
-masks M_O^proj, 0/255), ``support.json`` (plane, gravity, object box), and
-``click_masks/`` when the labels came from clicks; plus a ``segment`` entry
-in ``report.json``.
+Writes the workspace's :class:`~decoupled_gaussian.workspace.SegmentFiles`
+(the Gaussians with their affinity features, the selection and its
+complement, the class head, projected object masks, the support plane, and
+click masks when the labels came from clicks) and a ``segment`` entry in
+``report.json``.
 """
 from __future__ import annotations
 
@@ -18,13 +16,12 @@ import numpy as np
 import torch
 
 from .. import log
-from ..cameras import Camera, scaled_cameras, scene_extent, split_views
+from ..cameras import Camera, scene_extent, split_views
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.atomic import write_json
 from ..io.images import load_images
 from ..io.ply import read_ply, write_ply
-from ..prepare.stage import SCENE_PLY, open_workspace_dataset
 from ..render.helpers import camera_tensors
 from ..render.rasterize import rasterize
 from ..workspace import Workspace
@@ -33,8 +30,6 @@ from .features import IGNORE, smooth_features, train_affinity
 from .masks import ClickGrabCut, LabelSource, SegmentInputs, drop_unlabelled, write_masks
 from .select import Click, Selection, select_object
 from .support import SupportPlane, fit_support_plane
-
-OUT = "segment"
 
 
 @dataclass
@@ -90,11 +85,11 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     config.validate()
     t0 = time.time()
     ws = Workspace(workspace)
-    scene_path = ws.path(*SCENE_PLY)
+    scene_path = ws.prepare.scene_ply
     if not scene_path.exists():
         raise UserError(f"{scene_path}: not found; run dgs prepare on this workspace first")
     if cameras is None:
-        cameras = workspace_cameras(ws)
+        cameras = ws.cameras()
     images = load_images(cameras)
     cloud = read_ply(scene_path).to(device)
     cloud.extras.pop("affinity", None)
@@ -135,14 +130,14 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     timings["support_s"] = time.time() - t
 
     t = time.time()
-    out = ws.path(OUT)
-    write_ply(out / "features.ply", cloud)
-    write_ply(out / "scene.ply", scene)
-    write_json(out / "head.json", model.head_json())
+    out = ws.segment
+    write_ply(out.features_ply, cloud)
+    write_ply(out.scene_ply, scene)
+    write_json(out.head, model.head_json())
     masks = [projected_mask(obj, cam, config.mask_threshold) for cam in log.track(cameras, "projected masks")]
-    write_masks(out / "masks", cameras, masks)
-    write_contact_sheet(out / "contact_sheet.png", images, masks)
-    write_json(out / "support.json", {
+    write_masks(out.masks, cameras, masks)
+    write_contact_sheet(out.contact_sheet, images, masks)
+    write_json(out.support_json, {
         "plane": {"normal": support.normal.tolist(), "offset": support.offset},
         "gravity": support.gravity.tolist(), "gravity_source": support.gravity_source,
         "object_bbox": {"min": obj_pts.min(0).tolist(), "max": obj_pts.max(0).tolist()},
@@ -150,7 +145,7 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
         "ransac": {"inliers": int(len(support.inliers)), "candidates": support.candidates,
                    "threshold": support.threshold},
     })
-    write_ply(out / "object.ply", obj)
+    write_ply(out.object_ply, obj)
     timings["write_s"] = time.time() - t
 
     q = sel.query_class
@@ -163,12 +158,12 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
         "plane_normal": support.normal.tolist(), "gravity": support.gravity.tolist(),
         "plane_inliers": int(len(support.inliers)), "object_fraction_on_plane": on_plane,
         "clicks": [[c.view, c.x, c.y] for c in clicks], "negative_clicks": [[c.view, c.x, c.y] for c in negatives],
-        "outputs": {name: str(out / name) for name in ("object.ply", "scene.ply", "features.ply", "head.json",
-                                                         "masks", "support.json", "contact_sheet.png")},
+        "outputs": {p.name: str(p) for p in (out.object_ply, out.scene_ply, out.features_ply, out.head, out.masks,
+                                             out.support_json, out.contact_sheet)},
     }
     timings["total_s"] = time.time() - t0
     ws.append_report("segment", config.to_json(), timings, metrics)
-    return SegmentResult(out / "object.ply", out / "scene.ply", support, sel, clicks, metrics)
+    return SegmentResult(out.object_ply, out.scene_ply, support, sel, clicks, metrics)
 
 
 def write_contact_sheet(path: Path, images: list[torch.Tensor], masks: list[np.ndarray], views: int = 8,
@@ -196,12 +191,6 @@ def write_contact_sheet(path: Path, images: list[torch.Tensor], masks: list[np.n
         sheet[r * h : (r + 1) * h, c * w : (c + 1) * w] = cv2.resize(tile, (w, h))
     with atomic_path(path) as tmp:
         cv2.imwrite(str(tmp), sheet)
-
-
-def workspace_cameras(ws: Workspace) -> list[Camera]:
-    """The cameras of a prepared workspace at its training resolution (what clicks refer to)."""
-    dataset, scale = open_workspace_dataset(ws)
-    return scaled_cameras(dataset.cameras, scale)
 
 
 def fit_scene_support(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], config: SegmentConfig,

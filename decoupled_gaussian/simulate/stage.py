@@ -147,8 +147,6 @@ def read_interior(path: Path) -> torch.Tensor:
 
 def workspace_inputs(workspace: str | Path) -> SimInputs:
     """The restored object, its interior, the restored scene, gravity and cameras of a workspace."""
-    from decoupled_gaussian.segment.stage import workspace_cameras
-
     ws = Workspace(workspace)
     obj = read_ply(_require(ws.path(*RESTORED["object"]), "run dgs decouple on this workspace first"))
     scene = read_ply(_require(ws.path(*RESTORED["scene"]), "run dgs decouple on this workspace first"))
@@ -164,7 +162,7 @@ def workspace_inputs(workspace: str | Path) -> SimInputs:
         interior = read_interior(interior_path)
     else:
         log.info(f"{interior_path} not found (restore ran with --no-dense): simulating the object's Gaussians alone")
-    return SimInputs([SimObject(obj, interior, "object")], scene, -gravity, workspace_cameras(ws),
+    return SimInputs([SimObject(obj, interior, "object")], scene, -gravity, ws.cameras(),
                      plane=(normal, offset))
 
 

@@ -240,15 +240,13 @@ class ViewerController:
     """Workspace state and the page's actions; every method is safe to call from viser's callback threads."""
 
     def __init__(self, workspace: str | Path, device: str = "cpu", seed: int = 0, fall_depth: float = 1.0):
-        from ..segment.stage import workspace_cameras
-
         if not Path(workspace).is_dir():
             raise UserError(f"{workspace}: no such workspace folder")
         self.ws = Workspace(workspace)
         if not self.ws.path("gaussians", "scene.ply").is_file():
             raise UserError(f"{self.ws.path('gaussians', 'scene.ply')}: not found; run dgs prepare on this workspace first")
         self.device, self.seed, self.fall_depth = device, seed, fall_depth
-        self.cameras = workspace_cameras(self.ws)
+        self.cameras = self.ws.cameras()
         self.raw = read_ply(self.ws.path("gaussians", "scene.ply")).to(device)
         self.lock = threading.RLock()
         self.segment_config = self._segment_config()
