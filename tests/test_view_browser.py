@@ -1,9 +1,10 @@
-"""``dgs view`` end to end in headless Chromium (issue 10): the page renders the Gaussians and a click selects.
+"""``dgs view`` end to end in headless Chromium: the page renders the Gaussians and a click selects.
 
 Needs the view extra (``pip install -e '.[view]'``: viser, playwright) and
-Debian's Chromium (``apt-get install -y chromium``); Playwright drives that
-binary through ``executable_path``, so no browser download is needed. WebGL
-runs on SwiftShader (software GL). Skips when any of them is absent.
+Debian's Chromium (``apt-get install -y chromium``); the Makefile's set-up
+installs both, Chromium only when run as root. Playwright drives that binary
+through ``executable_path``, so no browser download is needed. WebGL runs on
+SwiftShader (software GL). Skips when any of them is absent.
 """
 import re
 import shutil
@@ -16,6 +17,7 @@ import numpy as np
 import pytest
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+NO_VIEW_EXTRA = "the view extra is not installed: pip install -e '.[view]'"
 W, H = 900, 600
 
 
@@ -48,10 +50,35 @@ def _projected(point, position, target, up, fov) -> tuple[float, float]:
     return W / 2 + f * p[0] / p[2], H / 2 + f * p[1] / p[2]
 
 
+def _sphere_pixels(page, sphere_rgb, timeout: float = 60.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(page [H, W, 3] RGB in [0, 1], its sphere-coloured pixels [H, W])`` once SwiftShader has drawn the splats.
+
+    They arrive and are drawn over several frames, seconds apart on a busy CPU, so one screenshot after a fixed
+    wait can catch a few dozen of the sphere's pixels. Drawn means the count is above zero and two screenshots a
+    second apart agree on it.
+    """
+    import cv2
+
+    def shot():
+        img = cv2.cvtColor(cv2.imdecode(np.frombuffer(page.screenshot(), np.uint8), cv2.IMREAD_COLOR),
+                           cv2.COLOR_BGR2RGB).astype(float) / 255
+        return img, np.linalg.norm(img - np.asarray(sphere_rgb), axis=-1) < 0.2
+
+    img, green = shot()
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        time.sleep(1.0)
+        before = int(green.sum())
+        img, green = shot()
+        if before and int(green.sum()) == before:
+            break
+    return img, green
+
+
 @pytest.mark.skipif(CHROMIUM is None, reason="Chromium is absent (Debian: apt-get install -y chromium)")
 def test_page_renders_and_a_click_on_the_object_selects_it(tmp_path):
-    pytest.importorskip("viser", reason="the view extra is not installed: pip install -e '.[view]'")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="the view extra is not installed: pip install -e '.[view]'")
+    pytest.importorskip("viser", reason=NO_VIEW_EXTRA)
+    sync_api = pytest.importorskip("playwright.sync_api", reason=NO_VIEW_EXTRA)
     from decoupled_gaussian.segment.config import SegmentConfig
     from decoupled_gaussian.segment.masks import MaskDir
     from decoupled_gaussian.segment.select import Click
@@ -61,7 +88,8 @@ def test_page_renders_and_a_click_on_the_object_selects_it(tmp_path):
     from synthetic_objects import SPHERE_RGB, object_scene
 
     scene = object_scene(tmp_path, n_views=6, res=48)
-    segment(scene.workspace, MaskDir(scene.dataset / "masks"), SegmentConfig(feature_iterations=40), [Click(0, 24.0, 24.0)])
+    segment(scene.workspace, MaskDir(scene.dataset / "masks"), SegmentConfig(feature_iterations=40),
+            [Click(0, 24.0, 24.0)])
     n_object = int(scene.labels.sum())
     # where the page's first view (ViewerController.initial_view) puts the object's centre
     c = ViewerController(scene.workspace)
@@ -80,23 +108,17 @@ def test_page_renders_and_a_click_on_the_object_selects_it(tmp_path):
             page = browser.new_page(viewport={"width": W, "height": H})
             page.goto(f"http://127.0.0.1:{port}")
             page.get_by_text("selection: none").wait_for(timeout=30_000)
-            time.sleep(3)  # let SwiftShader draw the splats
-            shot = tmp_path / "page.png"
-            page.screenshot(path=str(shot))
-            import cv2
-
-            img = cv2.cvtColor(cv2.imread(str(shot)), cv2.COLOR_BGR2RGB).astype(float) / 255
-            assert img.std() > 0.05  # not a blank page
-            green = np.linalg.norm(img - np.asarray(SPHERE_RGB), axis=-1) < 0.2
+            img, green = _sphere_pixels(page, SPHERE_RGB)
+            assert img.std() > 0.1  # not a blank page: the panel, the plane and the sphere give 0.19
             ys, xs = np.nonzero(green)
-            assert len(xs) > 200, "the green sphere's Gaussians are not drawn"
-            assert abs(xs.mean() - u) < 0.1 * W and abs(ys.mean() - v) < 0.1 * H  # where the camera puts it
+            assert len(xs) > 1300, "the green sphere's Gaussians are not drawn"  # its disc covers 2680 px
+            assert abs(xs.mean() - u) < 0.02 * W and abs(ys.mean() - v) < 0.02 * H  # where the camera puts it (2 px)
 
             page.mouse.click(u, v)
             info = page.get_by_text(re.compile(r"selection: \d+ of"))
             info.wait_for(timeout=30_000)
             selected = int(re.search(r"selection: (\d+) of", info.inner_text()).group(1))
-            assert 0.8 * n_object < selected < 1.2 * n_object
+            assert 0.9 * n_object < selected < 1.1 * n_object  # 478 of the sphere's 500 Gaussians
             browser.close()
     finally:
         proc.terminate()
