@@ -21,7 +21,20 @@ from .cameras import Camera, look_at
 from .errors import UserError
 from .io.atomic import atomic_path, write_json
 from .presets import RunSize
-from .workspace import Workspace
+from .workspace import InFolder, Workspace
+
+
+@dataclass(frozen=True)
+class RunFolder:
+    """What ``dgs demo`` and ``dgs run`` write to OUT: the workspace, the summary files, and the demo's scene."""
+
+    dir: Path
+    scene = InFolder("scene")
+    """The generated dataset (``dgs demo`` only)."""
+    workspace = InFolder("workspace")
+    video = InFolder("demo.mp4")
+    contact_sheet = InFolder("contact_sheet.png")
+    report = InFolder("report.json")
 
 
 @dataclass
@@ -75,9 +88,9 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     from .simulate.setup import derive_sim_space
 
     grid_lim = 1.0
-    obj = read_ply(ws.path("restore", "object.ply")).means.double()
+    obj = read_ply(ws.restore.object_ply).means.double()
     obj_centre = obj.numpy().mean(0)
-    normal, offset, gravity = _support(ws)
+    normal, offset, gravity = ws.segment.support()
     up = -gravity
     push = _launch_velocity(ws, obj_centre, normal, offset, up)  # world units
     space = derive_sim_space(obj, torch.from_numpy(up), grid_lim, size.n_grid, fall_depth=FALL_DEPTH)
@@ -115,13 +128,6 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     }
 
 
-def _support(ws: Workspace) -> tuple[np.ndarray, float, np.ndarray]:
-    """(plane normal, offset, gravity) of the segment stage's support.json, read as the simulator reads it."""
-    from .simulate.stage import RESTORED, read_support
-
-    return read_support(ws.path(*RESTORED["support"]))
-
-
 def _perpendicular(up: np.ndarray) -> np.ndarray:
     """Some direction perpendicular to ``up`` (not normalised)."""
     return np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 1.0, 0])
@@ -132,7 +138,7 @@ def _launch_velocity(ws: Workspace, obj_centre: np.ndarray, normal: np.ndarray, 
     """World velocity of ``speed`` m/s away from the table centre (or off a wall) plus ``lift`` m/s up."""
     from .io.ply import read_ply
 
-    scene = read_ply(ws.path("segment", "scene.ply")).means.double().numpy()
+    scene = read_ply(ws.segment.scene_ply).means.double().numpy()
     on_plane = scene[np.abs(scene @ normal + offset) < 0.01]
     off_wall = normal - (normal @ up) * up  # a wall-mounted object (support not facing up) is pushed off the wall
     away = off_wall if np.linalg.norm(off_wall) > 0.5 else obj_centre - (on_plane.mean(0) if len(on_plane) else obj_centre)
@@ -164,15 +170,15 @@ def write_contact_sheet(ws: Workspace, out: Path, video: Path) -> Path:
     cam = cams[0]
     size = (cam.width, cam.height)
     image = (load_image(cam) * 255).round().astype(np.uint8)
-    mask_path = sorted(ws.path("segment", "masks").glob("*.png"))[0]
+    mask_path = sorted(ws.segment.masks.glob("*.png"))[0]
     mask = cv2.resize(cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE), size, interpolation=cv2.INTER_NEAREST) > 0
     overlay = image.copy()
     overlay[mask] = (0.5 * overlay[mask] + 0.5 * np.array([255, 40, 40])).astype(np.uint8)
-    scene = _render_cloud(read_ply(ws.path("restore", "scene.ply")), cam)
-    obj = read_ply(ws.path("restore", "object.ply"))
+    scene = _render_cloud(read_ply(ws.restore.scene_ply), cam)
+    obj = read_ply(ws.restore.object_ply)
     pts = obj.means.double().numpy()
     centre, radius = pts.mean(0), float(np.linalg.norm(pts - pts.mean(0), axis=1).max())
-    up = -_support(ws)[2]
+    up = -ws.segment.support().gravity
     side = _perpendicular(up)
     eye = centre - up * 2.5 * radius + side / np.linalg.norm(side) * 1.2 * radius
     below = Camera("below", cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, look_at(eye, centre, side))
@@ -206,25 +212,25 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, 
     from .simulate.video import RenderOptions
 
     ws = Workspace(ws_dir)
-    timer.step("prepare", ws.path("gaussians", "scene.ply"), lambda: prepare(
+    timer.step("prepare", ws.prepare.scene_ply, lambda: prepare(
         dataset, ws_dir, size.prepare_config(seed), downscale=downscale, accept_poses=accept_poses))
 
     def run_segment():
         clicks, negatives = click_for(ws)
         log.info("clicking " + ", ".join(f"view {c.view} at ({c.x:.1f}, {c.y:.1f})" for c in clicks))
-        segment(ws_dir, ClickGrabCut(clicks, negatives, out_dir=ws.path("segment", "click_masks")),
+        segment(ws_dir, ClickGrabCut(clicks, negatives, out_dir=ws.segment.click_masks),
                 size.segment_config(seed), clicks=clicks,
                 negatives=negatives, up=up)
 
-    timer.step("segment", ws.path("segment", "object.ply"), run_segment)
-    timer.step("decouple", ws.path("restore", "object.ply"), lambda: decouple_workspace(
+    timer.step("segment", ws.segment.object_ply, run_segment)
+    timer.step("decouple", ws.restore.object_ply, lambda: decouple_workspace(
         ws_dir, size.decouple_config(seed)))
-    video = ws.path("simulate", "simulation.mp4")
+    video = ws.simulate.video
 
     def run_simulate():
         cfg_json = sim_config or knock_off_config(ws, size, floor, capture)
-        write_json(ws.path("simulate", "sim.json"), cfg_json)
-        simulate_stage(parse_config(cfg_json, str(ws.path("simulate", "sim.json"))), workspace=ws_dir,
+        write_json(ws.simulate.config, cfg_json)
+        simulate_stage(parse_config(cfg_json, str(ws.simulate.config)), workspace=ws_dir,
                        render=RenderOptions(width=size.video_size,  # height: the training views' aspect
                                             background=tuple(ws.background().tolist())),
                        fall_depth=FALL_DEPTH, seed=seed, config_json=cfg_json)
@@ -233,18 +239,18 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, 
     return video
 
 
-def finish(out: Path, ws: Workspace, dataset: Path, video: Path, timer: StageTimer, t0: float, size: RunSize,
+def finish(out: RunFolder, ws: Workspace, dataset: Path, video: Path, timer: StageTimer, t0: float, size: RunSize,
            estimate: dict | None = None) -> dict:
     """Copy the video to OUT, write the contact sheet, report.json, and return the summary."""
     import shutil
 
-    with atomic_path(out / "demo.mp4") as tmp:
+    with atomic_path(out.video) as tmp:
         shutil.copyfile(video, tmp)
-    sheet = write_contact_sheet(ws, out / "contact_sheet.png", video)
+    sheet = write_contact_sheet(ws, out.contact_sheet, video)
     summary = demo_summary(ws, dataset, out, sheet, timer.timings, time.time() - t0, size)
     if estimate is not None:
         summary["estimated_stage_s"] = {k: round(v, 1) for k, v in estimate.items()}
-    write_json(out / "report.json", summary)
+    write_json(out.report, summary)
     return summary
 
 
@@ -254,8 +260,8 @@ def run_demo(out: str | Path, size: RunSize | None = None, force: bool = False, 
     from .synthetic.scene import make_scene
 
     size = size or RunSize()
-    out = Path(out)
-    scene_dir, ws_dir = out / "scene", out / "workspace"
+    out = RunFolder(Path(out))
+    scene_dir, ws_dir = out.scene, out.workspace
     timer = StageTimer(force)
     t0 = time.time()
     scene_cfg = SceneConfig(objects=("duck",), support="table", views=size.views, novel_views=size.novel_views,
@@ -275,12 +281,12 @@ def run_capture(dataset: str | Path, out: str | Path, click, up: np.ndarray | No
                 force: bool = False, seed: int = 0, estimate: dict | None = None, accept_poses: bool = False) -> dict:
     """``dgs run``: the whole pipeline on a user's dataset from clicks (``click(ws) -> (clicks, negatives)``)."""
     size = size or RunSize()
-    out = Path(out)
+    out = RunFolder(Path(out))
     timer = StageTimer(force)
     t0 = time.time()
-    video = run_pipeline(Path(dataset), out / "workspace", size, timer, click, up, sim_config, downscale, seed,
+    video = run_pipeline(Path(dataset), out.workspace, size, timer, click, up, sim_config, downscale, seed,
                          capture=True, accept_poses=accept_poses)
-    return finish(out, Workspace(out / "workspace"), Path(dataset), video, timer, t0, size, estimate)
+    return finish(out, Workspace(out.workspace), Path(dataset), video, timer, t0, size, estimate)
 
 
 def _last_metrics(ws: Workspace, stage: str) -> dict:
@@ -301,12 +307,12 @@ def restoration_vs_truth(ws: Workspace, scene_dir: Path) -> dict | None:
     data = load_case_data(scene_dir, ws.root, 1, test_every, ws.background().tolist())
     inputs = workspace_inputs(ws.root)
     methods = {"restored": Restored(inputs.objects[0].cloud, inputs.objects[0].interior, inputs.scene),
-               "raw": Restored(read_ply(ws.path("segment", "object.ply")), None, read_ply(ws.path("segment", "scene.ply")))}
+               "raw": Restored(read_ply(ws.segment.object_ply), None, read_ply(ws.segment.scene_ply))}
     cfg = EvalConfig()
     return {name: {**scene_metrics(r, data, cfg), **object_metrics(r, data, cfg)} for name, r in methods.items()}
 
 
-def demo_summary(ws: Workspace, scene_dir: Path, out: Path, sheet: Path, timings: dict, wall: float,
+def demo_summary(ws: Workspace, scene_dir: Path, out: RunFolder, sheet: Path, timings: dict, wall: float,
                  size: RunSize) -> dict:
     prep = _last_metrics(ws, "prepare")
     seg = _last_metrics(ws, "segment")
@@ -320,10 +326,10 @@ def demo_summary(ws: Workspace, scene_dir: Path, out: Path, sheet: Path, timings
         "decouple": {k: v for k, v in dec.items() if isinstance(v, (int, float, str)) or v is None},
         "vs_ground_truth": restoration_vs_truth(ws, scene_dir),
         "files": {
-            "video": str(out / "demo.mp4"), "contact_sheet": str(sheet), "report": str(out / "report.json"),
+            "video": str(out.video), "contact_sheet": str(sheet), "report": str(out.report),
             "scene": str(scene_dir), "workspace": str(ws.root),
-            "restored_object": str(ws.path("restore", "object.ply")),
-            "restored_scene": str(ws.path("restore", "scene.ply")),
+            "restored_object": str(ws.restore.object_ply),
+            "restored_scene": str(ws.restore.scene_ply),
         },
     }
 

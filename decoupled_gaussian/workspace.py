@@ -53,36 +53,34 @@ class Support(NamedTuple):
     gravity: np.ndarray
 
 
+class InFolder:
+    """A file or subfolder of a section, declared by its name: ``section.<attribute>`` is ``section.dir / name``.
+
+    Declaring each name once, as a class attribute, keeps a section's layout readable as a table.
+    """
+
+    def __init__(self, *parts: str):
+        self.parts = parts
+
+    def __get__(self, section, owner=None) -> Path:
+        return self if section is None else section.dir.joinpath(*self.parts)
+
+
 @dataclass(frozen=True)
 class PrepareFiles:
-    """What ``dgs prepare`` and ``dgs import-ply`` write."""
+    """What ``dgs prepare`` and ``dgs import-ply`` write (``dir`` is the workspace root)."""
 
-    root: Path
-
-    @property
-    def info(self) -> Path:
-        """workspace.json: which dataset, at which downscale and resolution scale."""
-        return self.root / "workspace.json"
-
-    @property
-    def scene_ply(self) -> Path:
-        """The planar Gaussians (INRIA layout plus voted normals as ``nx ny nz``)."""
-        return self.root / "gaussians" / "scene.ply"
-
-    @property
-    def triangulated_ply(self) -> Path:
-        """Cached initial points of a dataset without any (a signature .json beside it)."""
-        return self.root / "gaussians" / "triangulated.ply"
-
-    @property
-    def colmap(self) -> Path:
-        """The triangulation's COLMAP database and matches."""
-        return self.root / "prepare" / "colmap"
-
-    @property
-    def checkpoint(self) -> Path:
-        """Training state while a run is interrupted (``--resume``)."""
-        return self.root / "prepare" / "checkpoint.pt"
+    dir: Path
+    info = InFolder("workspace.json")
+    """Which dataset, at which downscale and resolution scale."""
+    scene_ply = InFolder("gaussians", "scene.ply")
+    """The planar Gaussians (INRIA layout plus voted normals as ``nx ny nz``)."""
+    triangulated_ply = InFolder("gaussians", "triangulated.ply")
+    """Cached initial points of a dataset without any (a signature .json beside it)."""
+    colmap = InFolder("prepare", "colmap")
+    """The triangulation's COLMAP database and matches."""
+    checkpoint = InFolder("prepare", "checkpoint.pt")
+    """Training state while a run is interrupted (``--resume``)."""
 
 
 @dataclass(frozen=True)
@@ -90,45 +88,21 @@ class SegmentFiles:
     """What ``dgs segment`` writes: object O, scene S and the support plane."""
 
     dir: Path
-
-    @property
-    def features_ply(self) -> Path:
-        """Every Gaussian with its affinity feature as ``affinity_0..31``."""
-        return self.dir / "features.ply"
-
-    @property
-    def object_ply(self) -> Path:
-        """The selection (features included); written last, so its presence means 'segmented'."""
-        return self.dir / "object.ply"
-
-    @property
-    def scene_ply(self) -> Path:
-        """The selection's complement (features included)."""
-        return self.dir / "scene.ply"
-
-    @property
-    def head(self) -> Path:
-        """The class head ζ (JSON)."""
-        return self.dir / "head.json"
-
-    @property
-    def masks(self) -> Path:
-        """Projected object masks M_O^proj, ``<view>.png`` (0/255)."""
-        return self.dir / "masks"
-
-    @property
-    def click_masks(self) -> Path:
-        """The label maps GrabCut made from clicks, when the labels came from clicks."""
-        return self.dir / "click_masks"
-
-    @property
-    def support_json(self) -> Path:
-        """Plane, gravity and object box (read with :meth:`support`)."""
-        return self.dir / "support.json"
-
-    @property
-    def contact_sheet(self) -> Path:
-        return self.dir / "contact_sheet.png"
+    features_ply = InFolder("features.ply")
+    """Every Gaussian with its affinity feature as ``affinity_0..31``."""
+    object_ply = InFolder("object.ply")
+    """The selection (features included); written last, so its presence means 'segmented'."""
+    scene_ply = InFolder("scene.ply")
+    """The selection's complement (features included)."""
+    head = InFolder("head.json")
+    """The class head ζ."""
+    masks = InFolder("masks")
+    """Projected object masks M_O^proj, ``<view>.png`` (0/255)."""
+    click_masks = InFolder("click_masks")
+    """The label maps GrabCut made, when the labels came from clicks."""
+    support_json = InFolder("support.json")
+    """Plane, gravity and object box (read with :meth:`support`)."""
+    contact_sheet = InFolder("contact_sheet.png")
 
     def support(self) -> Support:
         """The support plane and gravity, normalised; UserError naming the file when it is missing or malformed."""
@@ -149,41 +123,17 @@ class RestoreFiles:
     """What ``dgs decouple`` writes (and the benchmark's method folders, in the same names)."""
 
     dir: Path
-
-    @property
-    def object_ply(self) -> Path:
-        """G_O, INRIA layout, extra field ``interior``."""
-        return self.dir / "object.ply"
-
-    @property
-    def interior(self) -> Path:
-        """Dense interior points [M, 3] for simulation (.npy); absent after ``--no-dense``."""
-        return self.dir / "object_interior.npy"
-
-    @property
-    def scene_ply(self) -> Path:
-        """The raw scene S plus the patch."""
-        return self.dir / "scene.ply"
-
-    @property
-    def patch_ply(self) -> Path:
-        return self.dir / "patch.ply"
-
-    @property
-    def proxy_points_ply(self) -> Path:
-        return self.dir / "proxy_points.ply"
-
-    @property
-    def scene_poisson_ply(self) -> Path:
-        return self.dir / "scene_poisson.ply"
-
-    @property
-    def object_poisson_ply(self) -> Path:
-        return self.dir / "object_poisson.ply"
-
-    @property
-    def scene_patch_ply(self) -> Path:
-        return self.dir / "scene_patch.ply"
+    object_ply = InFolder("object.ply")
+    """G_O, INRIA layout, extra field ``interior``."""
+    interior = InFolder("object_interior.npy")
+    """Dense interior points [M, 3] for simulation; absent after ``--no-dense``."""
+    scene_ply = InFolder("scene.ply")
+    """The raw scene S plus the patch."""
+    patch_ply = InFolder("patch.ply")
+    proxy_points_ply = InFolder("proxy_points.ply")
+    scene_poisson_ply = InFolder("scene_poisson.ply")
+    object_poisson_ply = InFolder("object_poisson.ply")
+    scene_patch_ply = InFolder("scene_patch.ply")
 
 
 @dataclass(frozen=True)
@@ -191,28 +141,13 @@ class SimulateFiles:
     """What one simulation run writes to its folder (WORKSPACE/simulate, or any ``--out``)."""
 
     dir: Path
-
-    @property
-    def video(self) -> Path:
-        return self.dir / "simulation.mp4"
-
-    @property
-    def contact_sheet(self) -> Path:
-        return self.dir / "contact_sheet.png"
-
-    @property
-    def summary(self) -> Path:
-        """simulation.json: metrics, timings and the output names."""
-        return self.dir / "simulation.json"
-
-    @property
-    def frames(self) -> Path:
-        return self.dir / "frames"
-
-    @property
-    def config(self) -> Path:
-        """The config ``dgs run`` simulated with (what the viewer starts from)."""
-        return self.dir / SIM_CONFIG
+    video = InFolder("simulation.mp4")
+    contact_sheet = InFolder("contact_sheet.png")
+    summary = InFolder("simulation.json")
+    """Metrics, timings and the output names."""
+    frames = InFolder("frames")
+    config = InFolder(SIM_CONFIG)
+    """The config ``dgs run`` simulated with (what the viewer starts from)."""
 
     def frame_ply(self, index: int) -> Path:
         """Frame ``index``'s object Gaussians (world frame, INRIA layout; frame 0 = the initial state)."""
@@ -228,10 +163,7 @@ class ViewFiles:
     """The browser viewer's own folder: its saved config and its simulation runs."""
 
     dir: Path
-
-    @property
-    def config(self) -> Path:
-        return self.dir / SIM_CONFIG
+    config = InFolder(SIM_CONFIG)
 
     @property
     def simulate(self) -> SimulateFiles:
@@ -253,9 +185,6 @@ class Workspace:
     @property
     def report_path(self) -> Path:
         return self.root / "report.json"
-
-    def path(self, *parts: str) -> Path:
-        return self.root.joinpath(*parts)
 
     def read_report(self) -> dict:
         if not self.report_path.exists():

@@ -55,6 +55,30 @@ def test_report_appends_stages(tmp_path):
     assert report["stages"][0]["metrics"]["psnr"] == 30.0
 
 
+def test_workspace_paths_are_the_layout_existing_workspaces_have(tmp_path):
+    """Renaming a file here would orphan every workspace already on disk, so the layout is spelled out once more."""
+    ws = Workspace(tmp_path)
+    seg, res, sim = ws.segment, ws.restore, ws.simulate
+    layout = [
+        (ws.report_path, "report.json"), (ws.prepare.info, "workspace.json"),
+        (ws.prepare.scene_ply, "gaussians/scene.ply"), (ws.prepare.triangulated_ply, "gaussians/triangulated.ply"),
+        (ws.prepare.colmap, "prepare/colmap"), (ws.prepare.checkpoint, "prepare/checkpoint.pt"),
+        (seg.features_ply, "segment/features.ply"), (seg.object_ply, "segment/object.ply"),
+        (seg.scene_ply, "segment/scene.ply"), (seg.head, "segment/head.json"), (seg.masks, "segment/masks"),
+        (seg.click_masks, "segment/click_masks"), (seg.support_json, "segment/support.json"),
+        (seg.contact_sheet, "segment/contact_sheet.png"),
+        (res.object_ply, "restore/object.ply"), (res.interior, "restore/object_interior.npy"),
+        (res.scene_ply, "restore/scene.ply"), (res.patch_ply, "restore/patch.ply"),
+        (res.proxy_points_ply, "restore/proxy_points.ply"), (res.scene_poisson_ply, "restore/scene_poisson.ply"),
+        (res.object_poisson_ply, "restore/object_poisson.ply"), (res.scene_patch_ply, "restore/scene_patch.ply"),
+        (sim.video, "simulate/simulation.mp4"), (sim.contact_sheet, "simulate/contact_sheet.png"),
+        (sim.summary, "simulate/simulation.json"), (sim.frame_ply(3), "simulate/frames/frame_0003.ply"),
+        (sim.config, "simulate/sim.json"), (ws.view.config, "view/sim.json"),
+        (ws.view.simulate.frame_ply(12), "view/simulate/frames/frame_0012.ply"),
+    ]
+    assert [p.relative_to(tmp_path).as_posix() for p, _ in layout] == [name for _, name in layout]
+
+
 def test_cuda_device_without_cuda_is_a_user_error(tmp_path, capsys):
     import torch
 

@@ -287,11 +287,11 @@ def _workspace(tmp_path, n: np.ndarray, d: float):
     write_dataset(root, cams)
     ws = Workspace(tmp_path / "ws")
     ws.write_dataset_info(root, 1, 1.0)
-    write_ply(ws.path("restore", "object.ply"), obj)
-    write_ply(ws.path("restore", "scene.ply"), scene)
-    np.save(ws.path("restore", "object_interior.npy"), interior)
-    write_json(ws.path("segment", "support.json"), {"plane": {"normal": n.tolist(), "offset": d},
-                                                   "gravity": (-n).tolist(), "object_bbox": {}})
+    write_ply(ws.restore.object_ply, obj)
+    write_ply(ws.restore.scene_ply, scene)
+    np.save(ws.restore.interior, interior)
+    write_json(ws.segment.support_json, {"plane": {"normal": n.tolist(), "offset": d},
+                                         "gravity": (-n).tolist(), "object_bbox": {}})
     return ws, obj, interior, scene, cams
 
 
@@ -306,7 +306,7 @@ def test_workspace_run_uses_support_gravity_interior_points_and_reference_camera
     cfg_path = tmp_path / "sim.json"
     cfg_path.write_text(json.dumps(base_config(default_camera_index=1, g=[0, 0, -G])))
     assert main(["--quiet", "simulate", str(ws.root), "--config", str(cfg_path), "--ply-every", "3"]) == 0
-    out = ws.path("simulate")
+    out = ws.simulate.dir
     summary = json.loads((out / "simulation.json").read_text())["metrics"]
     assert summary["interior_points"] == len(interior) and summary["particles"] == len(obj) + len(interior)
     assert summary["scene_dirichlet_points"] > 0

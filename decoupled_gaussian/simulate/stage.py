@@ -12,15 +12,15 @@ Three ways in, one run:
 
 Every object joins one grid (so objects collide), the scene's Gaussians become
 Dirichlet nodes, and the object Gaussians follow their particles (centre,
-Σ = FΣ₀Fᵀ, SH rotated by F's polar rotation). Outputs are in the input's world
-frame: ``simulation.mp4``, ``contact_sheet.png``, ``frames/frame_NNNN.ply``
-(INRIA layout, ``frame_0000`` = initial state) and ``simulation.json``.
+Σ = FΣ₀Fᵀ, SH rotated by F's polar rotation). Outputs, in the input's world
+frame, are a :class:`~decoupled_gaussian.workspace.SimulateFiles` folder: the
+video, a contact sheet, frame PLYs (INRIA layout, frame 0 = initial state) and
+a JSON summary.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -50,16 +50,8 @@ from decoupled_gaussian.simulate.video import (
     sheet_indices,
     write_png,
 )
-from decoupled_gaussian.workspace import Workspace
+from decoupled_gaussian.workspace import SimulateFiles, Workspace, require_file
 
-RESTORED = {
-    "object": ("restore", "object.ply"),
-    "interior": ("restore", "object_interior.npy"),
-    "scene": ("restore", "scene.ply"),
-    "support": ("segment", "support.json"),
-}
-"""Workspace files this stage reads (written by the restore and segment stages)."""
-OUT = "simulate"
 SCENE_CONTACT_DROP = 1.5
 """Scene points are lowered by this many cells (along gravity) before they mark Dirichlet nodes.
 
@@ -68,7 +60,6 @@ B-spline stencil reaches 1.5 cells). Nodes marked at the surface itself would ho
 1–1.5 cells above the real surface and glue a resting object's bottom layer to it; lowered
 by 1.5 cells, contact starts at the surface and a resting object can still be lifted off.
 """
-VIDEO, SHEET, SUMMARY, FRAMES = "simulation.mp4", "contact_sheet.png", "simulation.json", "frames"
 
 
 @dataclass
@@ -117,24 +108,6 @@ class SimulateResult:
 # --------------------------------------------------------------------------- inputs
 
 
-def _require(path: Path, what: str) -> Path:
-    if not path.is_file():
-        raise UserError(f"{path}: not found ({what})")
-    return path
-
-
-def read_support(path: Path) -> tuple[np.ndarray, float, np.ndarray]:
-    """(plane normal, offset, gravity) from the segment stage's support.json."""
-    try:
-        d = json.loads(_require(path, "run dgs segment on this workspace first").read_text())
-        n, off, g = np.asarray(d["plane"]["normal"], float), float(d["plane"]["offset"]), np.asarray(d["gravity"], float)
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-        raise UserError(f"{path}: not a support.json of the segment stage ({e})") from None
-    if n.shape != (3,) or g.shape != (3,) or not np.linalg.norm(g) > 0:
-        raise UserError(f"{path}: plane.normal and gravity must be non-zero 3-vectors")
-    return n / np.linalg.norm(n), off / np.linalg.norm(n), g / np.linalg.norm(g)
-
-
 def read_interior(path: Path) -> torch.Tensor:
     try:
         pts = np.load(path)
@@ -148,10 +121,10 @@ def read_interior(path: Path) -> torch.Tensor:
 def workspace_inputs(workspace: str | Path) -> SimInputs:
     """The restored object, its interior, the restored scene, gravity and cameras of a workspace."""
     ws = Workspace(workspace)
-    obj = read_ply(_require(ws.path(*RESTORED["object"]), "run dgs decouple on this workspace first"))
-    scene = read_ply(_require(ws.path(*RESTORED["scene"]), "run dgs decouple on this workspace first"))
-    normal, offset, gravity = read_support(ws.path(*RESTORED["support"]))
-    interior_path = ws.path(*RESTORED["interior"])
+    obj = read_ply(require_file(ws.restore.object_ply, "run dgs decouple on this workspace first"))
+    scene = read_ply(require_file(ws.restore.scene_ply, "run dgs decouple on this workspace first"))
+    normal, offset, gravity = ws.segment.support()
+    interior_path = ws.restore.interior
     interior = None
     if "interior" in obj.extras:
         # restore's G_O holds the dense interior P_O as Gaussians flagged 'interior', fine-tuned together with
@@ -175,9 +148,9 @@ def ply_inputs(object_paths: list[Path], scene_path: Path | None, up: np.ndarray
         raise UserError(f"--interior: {len(interior_paths)} files for {len(object_paths)} --object PLYs; give one per object")
     objects = []
     for i, p in enumerate(object_paths):
-        interior = read_interior(_require(Path(interior_paths[i]), "--interior")) if interior_paths else None
-        objects.append(SimObject(read_ply(_require(Path(p), "--object")), interior, Path(p).stem))
-    scene = read_ply(_require(Path(scene_path), "--scene")) if scene_path is not None else None
+        interior = read_interior(require_file(Path(interior_paths[i]), "--interior")) if interior_paths else None
+        objects.append(SimObject(read_ply(require_file(Path(p), "--object")), interior, Path(p).stem))
+    scene = read_ply(require_file(Path(scene_path), "--scene")) if scene_path is not None else None
     return SimInputs(objects, scene, np.asarray(up, dtype=np.float64))
 
 
@@ -272,7 +245,7 @@ def target_scene(into: Path, near: np.ndarray, up_guess: np.ndarray, seed: int =
     from decoupled_gaussian.segment.config import SegmentConfig
     from decoupled_gaussian.segment.support import fit_support_plane
 
-    scene = read_ply(_require(into, "--into: a workspace folder or a scene PLY"))
+    scene = read_ply(require_file(into, "--into: a workspace folder or a scene PLY"))
     pts = scene.means.detach().double().cpu().numpy()
     cfg = SegmentConfig(seed=seed)
     solid = scene.opacities.detach().cpu().numpy() >= cfg.min_plane_opacity
@@ -360,6 +333,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
         raise UserError(f"--fall-depth = {fall_depth} must be >= 0")
     t0 = time.time()
     out_dir = Path(out_dir)
+    files = SimulateFiles(out_dir)
     up = np.asarray(inputs.up, dtype=np.float64)
     up = up / np.linalg.norm(up)
     thr = cfg.opacity_threshold
@@ -412,11 +386,10 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
     bg = tuple(float(c) for c in render.background)
     picks = set(sheet_indices(n_frames, render.contact_frames))
     sheet, plys, com = {}, [], []
-    frames_dir = out_dir / FRAMES
     timings = {"setup_s": time.time() - t0, "simulate_s": 0.0, "render_s": 0.0}
     mass_w = None
 
-    with VideoWriter(out_dir / VIDEO, fps=1.0 / cfg.frame_dt) as video, log.Bar(n_frames, "simulate") as bar:
+    with VideoWriter(files.video, fps=1.0 / cfg.frame_dt) as video, log.Bar(n_frames, "simulate") as bar:
         last = [time.time()]
 
         def on_frame(state: FrameState) -> None:
@@ -434,7 +407,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
             if state.index in picks:
                 sheet[state.index] = img
             if render.ply_every and state.index % render.ply_every == 0:
-                plys.append(frames_dir / f"frame_{state.index:04d}.ply")
+                plys.append(files.frame_ply(state.index))
                 write_ply(plys[-1], world)
             bar.update(info=f"t = {state.time:.3f} s")
             last[0] = time.time()
@@ -443,7 +416,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
         simulate_config(particles, cfg, scene_points=scene_sim, on_frame=on_frame, device=device)
 
     keys = sorted(sheet)
-    write_png(out_dir / SHEET, contact_sheet([sheet[k] for k in keys], [f"frame {k}" for k in keys]))
+    write_png(files.contact_sheet, contact_sheet([sheet[k] for k in keys], [f"frame {k}" for k in keys]))
     com_t = torch.stack(com).numpy()
     metrics = {
         "frames": n_frames, "frame_dt": cfg.frame_dt, "substep_dt": o.dt, "n_grid": o.n_grid,
@@ -460,10 +433,10 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
         n, d = inputs.plane
         metrics["centre_of_mass_height_above_support"] = [float(com_t[0] @ n + d), float(com_t[-1] @ n + d)]
     timings["total_s"] = time.time() - t0
-    write_json(out_dir / SUMMARY, {"metrics": metrics, "timings": timings,
-                                   "outputs": {"video": VIDEO, "contact_sheet": SHEET,
-                                               "frames": [p.name for p in plys]}})
-    return SimulateResult(out_dir, out_dir / VIDEO, out_dir / SHEET, plys, n_frames, {**metrics, "timings": timings})
+    write_json(files.summary, {"metrics": metrics, "timings": timings,
+                               "outputs": {"video": files.video.name, "contact_sheet": files.contact_sheet.name,
+                                           "frames": [p.name for p in plys]}})
+    return SimulateResult(out_dir, files.video, files.contact_sheet, plys, n_frames, {**metrics, "timings": timings})
 
 
 def simulate_stage(cfg: SimConfig, out: str | Path | None = None, workspace: str | Path | None = None,
@@ -507,10 +480,10 @@ def simulate_stage(cfg: SimConfig, out: str | Path | None = None, workspace: str
     if out is None:
         if workspace is None:
             raise UserError("--out DIR is needed without a WORKSPACE")
-        out = Workspace(workspace).path(OUT)
+        out = Workspace(workspace).simulate.dir
     result = run(inputs, cfg, out, render, device, fall_depth)
     if workspace is not None:
         t = result.metrics["timings"]
-        Workspace(workspace).append_report(OUT, config_json or {}, t,
+        Workspace(workspace).append_report("simulate", config_json or {}, t,
                                            {k: v for k, v in result.metrics.items() if k != "timings"})
     return result

@@ -37,8 +37,6 @@ from ..sh import C0
 from ..workspace import Workspace
 
 VIEWS = ("raw", "segmented", "restored scene", "restored object")
-OUT = "view"
-"""The viewer's own workspace folder: sim.json (Save config) and simulate/ (its runs)."""
 
 MATERIALS = {
     "jelly": {"material": "jelly", "E": 2e5, "nu": 0.3, "density": 200.0},
@@ -243,11 +241,12 @@ class ViewerController:
         if not Path(workspace).is_dir():
             raise UserError(f"{workspace}: no such workspace folder")
         self.ws = Workspace(workspace)
-        if not self.ws.path("gaussians", "scene.ply").is_file():
-            raise UserError(f"{self.ws.path('gaussians', 'scene.ply')}: not found; run dgs prepare on this workspace first")
+        scene_ply = self.ws.prepare.scene_ply
+        if not scene_ply.is_file():
+            raise UserError(f"{scene_ply}: not found; run dgs prepare on this workspace first")
         self.device, self.seed, self.fall_depth = device, seed, fall_depth
         self.cameras = self.ws.cameras()
-        self.raw = read_ply(self.ws.path("gaussians", "scene.ply")).to(device)
+        self.raw = read_ply(scene_ply).to(device)
         self.lock = threading.RLock()
         self.segment_config = self._segment_config()
         # the arrow starts pointing left in view 0 and half as much up: a sideways push alone is held by the
@@ -273,7 +272,7 @@ class ViewerController:
         from ..segment.features import AffinityModel
 
         with self.lock:
-            feats, head = self.ws.path("segment", "features.ply"), self.ws.path("segment", "head.json")
+            feats, head = self.ws.segment.features_ply, self.ws.segment.head
             self.model = self.features_cloud = None
             if feats.is_file() and head.is_file():
                 self.features_cloud = read_ply(feats).to(self.device)
@@ -281,11 +280,10 @@ class ViewerController:
                 if f is None:
                     raise UserError(f"{feats}: has no affinity_* fields; rerun dgs segment")
                 self.model = AffinityModel.from_head_json(f, json.loads(head.read_text()))
-            obj = self.ws.path("segment", "object.ply")
+            obj = self.ws.segment.object_ply
             self.segment_object = read_ply(obj) if obj.is_file() else None
             self.restored = {}
-            for name in ("scene", "object"):
-                p = self.ws.path("restore", f"{name}.ply")
+            for name, p in (("scene", self.ws.restore.scene_ply), ("object", self.ws.restore.object_ply)):
                 if p.is_file():
                     cloud = read_ply(p)
                     cloud.extras.pop("interior", None)  # G_O's interior Gaussians render too (simulate.stage)
@@ -294,10 +292,8 @@ class ViewerController:
     @property
     def up(self) -> np.ndarray:
         """World up: against the segment stage's gravity, else the training cameras' mean −y axis."""
-        support = self.ws.path("segment", "support.json")
-        if support.is_file():
-            g = np.asarray(json.loads(support.read_text())["gravity"], dtype=np.float64)
-            return -g / np.linalg.norm(g)
+        if self.ws.segment.support_json.is_file():
+            return -self.ws.segment.support().gravity
         return _unit(-np.mean([c.world_to_camera[1, :3] for c in self.cameras], axis=0))
 
     def view_cloud(self, view: str) -> tuple[GaussianCloud, torch.Tensor | None]:
@@ -402,7 +398,7 @@ class ViewerController:
         c, config = self.last_click[2].click, self.segment_config
 
         def run():  # reads and writes files only: clicks keep working on the old features meanwhile
-            return segment(self.ws.root, ClickGrabCut([c], out_dir=self.ws.path("segment", "click_masks")),
+            return segment(self.ws.root, ClickGrabCut([c], out_dir=self.ws.segment.click_masks),
                            config, clicks=[c], device=self.device, cameras=self.cameras)
 
         def done(_):
@@ -421,7 +417,7 @@ class ViewerController:
     # ---- impulse → simulate
     def base_config(self) -> dict:
         """The workspace's simulate/sim.json (e.g. the demo's, with its colliders), else a default grid."""
-        path = self.ws.path("simulate", "sim.json")
+        path = self.ws.simulate.config
         return json.loads(path.read_text()) if path.is_file() else copy.deepcopy(DEFAULT_SIM)
 
     def suggested_magnitude(self, duration: float, speed: float = 2.0) -> float:
@@ -453,10 +449,10 @@ class ViewerController:
         from ..simulate.config import parse_config
 
         cfg = self.sim_config()
-        path = self.ws.path(OUT, "sim.json")
+        path = self.ws.view.config
         parse_config(cfg, str(path))
         write_json(path, cfg)
-        out = self.ws.path(OUT, "simulate")
+        out = self.ws.view.simulate.dir
         return path, (f"dgs simulate {self.ws.root} --config {path} --out {out} --ply-every 1 "
                       f"--fall-depth {self.fall_depth:g} --seed {self.seed}")
 
@@ -473,20 +469,19 @@ class ViewerController:
         path, _ = self.save_config()
         cfg_json = json.loads(path.read_text())
         cfg = parse_config(cfg_json, str(path))
-        out = self.ws.path(OUT, "simulate")
-        frames = out / "frames"
-        for old in frames.glob("frame_*.ply"):
+        out = self.ws.view.simulate
+        for old in out.frame_plys():
             old.unlink()
         total = cfg.frame_num + 1
 
         def run():
-            return simulate_stage(cfg, out=out, workspace=self.ws.root,
+            return simulate_stage(cfg, out=out.dir, workspace=self.ws.root,
                                   render=RenderOptions(width=render_size, height=render_size, ply_every=1),
                                   device=self.device, fall_depth=self.fall_depth, seed=self.seed, config_json=cfg_json)
 
-        job = self.jobs["simulate"] = Job("simulate", lambda: len(list(frames.glob("frame_*.ply"))) / total)
+        job = self.jobs["simulate"] = Job("simulate", lambda: len(out.frame_plys()) / total)
         return job.start(run)
 
     def frames(self) -> list[GaussianCloud]:
         """The last run's object per frame (world frame), in order."""
-        return [read_ply(p) for p in sorted(self.ws.path(OUT, "simulate", "frames").glob("frame_*.ply"))]
+        return [read_ply(p) for p in self.ws.view.simulate.frame_plys()]
