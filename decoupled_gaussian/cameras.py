@@ -152,6 +152,14 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
     return w2c
 
 
+def perpendicular(v: np.ndarray) -> np.ndarray:
+    """Some direction perpendicular to ``v`` (not normalised): an 'up' for :func:`look_at` when looking along ``v``.
+
+    ``v`` is crossed with the world x axis, or with y when it lies near x (the cross product would vanish).
+    """
+    return np.cross(v, [1.0, 0, 0]) if abs(v[0]) < 0.9 else np.cross(v, [0, 1.0, 0])
+
+
 def closest_point_to_axes(cameras: list[Camera]) -> np.ndarray:
     """The least-squares point nearest to every camera's optical axis ``[3]``.
 

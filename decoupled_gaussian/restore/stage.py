@@ -25,9 +25,9 @@ from .. import log
 from ..cameras import Camera
 from ..errors import UserError
 from ..io.atomic import atomic_path
-from ..io.dataset import write_points_ply
 from ..io.images import load_images, load_mask
-from ..io.ply import read_ply, write_ply
+from ..io.mesh import write_mesh_ply
+from ..io.ply import read_ply, write_ply, write_points_ply
 from ..workspace import Workspace
 from .config import DecoupleConfig
 from .decouple import DecoupleResult, decouple
@@ -94,16 +94,6 @@ def gt_object_masks(ws: Workspace, cameras: list[Camera], projected: list[np.nda
             estimated)
 
 
-def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    import open3d as o3d
-
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
-                                     o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
-    with atomic_path(path) as tmp:
-        if not o3d.io.write_triangle_mesh(str(tmp), mesh):
-            raise UserError(f"{path}: could not write the mesh")
-
-
 def decouple_workspace(workspace: str | Path, config: DecoupleConfig, masks_dir: Path | None = None,
                        device: str = "cpu", test_every: int = 8) -> DecoupleStageResult:
     """Run :func:`decouple` on a segmented workspace's training views and write ``restore/``."""
@@ -147,7 +137,7 @@ def decouple_workspace(workspace: str | Path, config: DecoupleConfig, masks_dir:
     for path, (v, f) in ((out.scene_poisson_ply, result.meshes.scene_poisson),
                          (out.object_poisson_ply, result.meshes.object_poisson),
                          (out.scene_patch_ply, result.meshes.patch)):
-        write_mesh(path, v, f)
+        write_mesh_ply(path, v, f, "f8")
     timings = {"load_s": load_s, **result.timings, "write_s": time.time() - t, "total_s": time.time() - t0}
     metrics = {**result.metrics, "mask_source": source, "training_views": len(cameras),
                "outputs": {p.name: str(p) for p in (out.object_ply, out.interior, out.scene_ply, out.patch_ply,

@@ -20,7 +20,7 @@ from ..cameras import Camera, scene_extent, split_views
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.atomic import write_json
-from ..io.images import load_images
+from ..io.images import load_images, write_contact_sheet
 from ..io.ply import read_ply, write_ply
 from ..render.helpers import camera_tensors
 from ..render.rasterize import rasterize
@@ -136,7 +136,7 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     write_json(out.head, model.head_json())
     masks = [projected_mask(obj, cam, config.mask_threshold) for cam in log.track(cameras, "projected masks")]
     write_masks(out.masks, cameras, masks)
-    write_contact_sheet(out.contact_sheet, images, masks)
+    write_contact_sheet(out.contact_sheet, *mask_overlays(images, masks))
     write_json(out.support_json, {
         "plane": {"normal": support.normal.tolist(), "offset": support.offset},
         "gravity": support.gravity.tolist(), "gravity_source": support.gravity_source,
@@ -166,31 +166,22 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     return SegmentResult(out.object_ply, out.scene_ply, support, sel, clicks, metrics)
 
 
-def write_contact_sheet(path: Path, images: list[torch.Tensor], masks: list[np.ndarray], views: int = 8,
-                        columns: int = 4) -> None:
-    """Up to ``views`` evenly spaced views with the projected mask tinted red and outlined, for a quick look."""
+def mask_overlays(images: list[torch.Tensor], masks: list[np.ndarray],
+                  views: int = 8) -> tuple[list[np.ndarray], list[str]]:
+    """Up to ``views`` evenly spaced views (RGB uint8) with the projected mask tinted red and outlined in cyan,
+    and their view numbers: the contact sheet's tiles and labels."""
     import cv2
-
-    from ..io.atomic import atomic_path
 
     pick = np.unique(np.linspace(0, len(images) - 1, min(views, len(images))).round().astype(int))
     tiles = []
     for i in pick:
-        img = (images[i].cpu().numpy().clip(0, 1) * 255).astype(np.uint8)[..., ::-1].copy()
+        img = (images[i].cpu().numpy().clip(0, 1) * 255).astype(np.uint8)
         m = masks[i].astype(np.uint8)
-        img[m > 0] = (0.5 * img[m > 0] + 0.5 * np.array([0, 0, 255])).astype(np.uint8)
+        img[m > 0] = (0.5 * img[m > 0] + 0.5 * np.array([255, 0, 0])).astype(np.uint8)
         contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        cv2.drawContours(img, contours, -1, (255, 255, 0), 1)
-        cv2.putText(img, str(i), (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+        cv2.drawContours(img, contours, -1, (0, 255, 255), 1)
         tiles.append(img)
-    h, w = tiles[0].shape[:2]
-    rows = -(-len(tiles) // columns)
-    sheet = np.zeros((rows * h, min(columns, len(tiles)) * w, 3), np.uint8)
-    for k, tile in enumerate(tiles):
-        r, c = divmod(k, columns)
-        sheet[r * h : (r + 1) * h, c * w : (c + 1) * w] = cv2.resize(tile, (w, h))
-    with atomic_path(path) as tmp:
-        cv2.imwrite(str(tmp), sheet)
+    return tiles, [str(i) for i in pick]
 
 
 def fit_scene_support(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], config: SegmentConfig,
