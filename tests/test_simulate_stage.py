@@ -57,7 +57,7 @@ def test_byo_plys_write_mp4_and_frame_plys_that_round_trip_and_fall_along_g(tmp_
     reader = imageio.get_reader(out / "simulation.mp4")
     frames = [f for f in reader]
     assert len(frames) == 4 and frames[0].shape == (32, 32, 3)
-    assert max(f.astype(float).std() for f in frames) > 1.0  # something is drawn, not a blank frame
+    assert min(f.astype(float).std() for f in frames) > 30  # object and floor drawn in every frame: 61.6 here
 
     plys = sorted((out / "frames").glob("frame_*.ply"))
     assert [p.name for p in plys] == [f"frame_{i:04d}.ply" for i in range(4)]
@@ -258,7 +258,8 @@ def test_sim_area_maps_into_the_grid_and_two_objects_share_it(tmp_path):
     np.testing.assert_allclose(m["centre_of_mass_start"], expect.numpy(), atol=1e-5)
     swapped = (mass.flip(0)[:, None] * both.double()).sum(0) / mass.sum()
     assert abs(float(swapped[0] - expect[0])) > 0.05  # the check can tell the blocks apart
-    assert math.isfinite(m["centre_of_mass_drop_along_gravity"])
+    n = 10  # one frame of 10 substeps in free fall: x_n = g Δt² n(n+1)/2 (symplectic Euler), at 0.5 sim units/m
+    assert m["centre_of_mass_drop_along_gravity"] == pytest.approx(G * 1e-3**2 * n * (n + 1) / 2 / 0.5, rel=1e-3)
 
 
 def _workspace(tmp_path, n: np.ndarray, d: float):
