@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -87,7 +88,9 @@ def test_rays_see_a_closed_box_shell_all_round_and_an_open_one_not():
 def test_physgaussian_fills_a_closed_sphere_with_inside_particles():
     obj = sphere()
     config = PhysGaussianFill(resolution=32)
+    t0 = time.perf_counter()
     out = physgaussian_object(obj, config)
+    wall = time.perf_counter() - t0
     flag = out.cloud.extras[FILLED] > 0.5
     assert torch.equal(flag[: len(obj)], torch.zeros(len(obj), dtype=torch.bool)) and flag[len(obj):].all()
     assert torch.allclose(out.cloud.means[: len(obj)], obj.means) and len(out.interior) == 0
@@ -99,7 +102,7 @@ def test_physgaussian_fills_a_closed_sphere_with_inside_particles():
     # appearance copied from the nearest surface Gaussian: the red half inside is red
     red = red_side(out.cloud.sh[flag])
     assert red[pts[:, 0] < CENTRE[0] - 2 * cell].all() and not red[pts[:, 0] > CENTRE[0] + 2 * cell].any()
-    assert out.seconds > 0
+    assert 0.5 * wall < out.seconds <= wall  # the fill's own time: 97 % of the call here, the input checks outside
 
 
 def test_physgaussian_fill_can_be_simulation_only():
@@ -242,9 +245,12 @@ def test_vrgs_fits_every_attribute_and_fills_the_hole(layout):
     s = layout
     config = VRGSConfig(iterations=40)
     start = hole_gaussians(s.scene, s.obj, s.cameras, s.scene_images, s.masks, config)
+    t0 = time.perf_counter()
     restored, seconds = vrgs_scene(s.scene, s.obj, s.cameras, s.images, s.masks, config, seed=0,
                                    inpainter=TruthInpainter(s.scene_images))
-    assert seconds > 0 and len(restored) == len(s.scene) + len(start)
+    wall = time.perf_counter() - t0
+    assert 0.5 * wall < seconds <= wall  # the restore's own time: all of the call but its input checks
+    assert len(restored) == len(s.scene) + len(start)
     torch.testing.assert_close(restored.means[: len(s.scene)], s.scene.means)
     new = restored.subset(torch.arange(len(s.scene), len(restored)))
     for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
