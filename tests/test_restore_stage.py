@@ -104,12 +104,15 @@ def test_outputs_and_report(run):
     assert len(scene) == len(out.result.scene)
     entry = json.loads((ws / "report.json").read_text())["stages"][-1]
     assert entry["stage"] == "decouple" and entry["config"]["poisson_depth"] == 5
+    timings = entry["timings"]
     for step in ("proxy_s", "poisson_scene_s", "poisson_object_s", "conflicts_s", "patch_s", "object_carving_s",
-                 "inpainting_s", "scene_texture_s", "total_s"):
-        assert entry["timings"][step] >= 0
+                 "inpainting_s", "scene_texture_s"):
+        assert timings[step] > 0, step
+    steps = sum(t for step, t in timings.items() if step != "total_s")
+    assert 0.9 * timings["total_s"] < steps <= timings["total_s"] + 1e-6  # the steps are the stage: 99.9 % here
     assert entry["metrics"]["mask_source"] == "dataset masks"
     assert entry["metrics"]["carving_mask_width_px"] == 3  # given masks: M_O^proj adds only missed regions
-    assert entry["metrics"]["carving_pixels_added"] >= 0
+    assert entry["metrics"]["carving_pixels_added"] == 0  # none missed: the projected ball lies within its masks
 
 
 def test_click_masks_are_marked_as_our_estimate(run, tmp_path):
