@@ -210,7 +210,7 @@ def test_dataset_layout_and_points_from_depth(duck_scene):
     dist = np.minimum(dist, np.abs(ds.points[:, 2]))  # or on the ground plane
     assert len(ds.points) > 1000
     assert np.quantile(dist, 0.99) < 0.02 * meta["cameras"]["distance"]
-    assert ds.point_colors.std() > 10
+    assert ds.point_colors.std() > 40  # the image colours' spread: 48.5 here, the views' own pixels 48.7
     far = np.linalg.norm(ds.points - target, axis=1) >= 2.0 * meta["cameras"]["distance"]
     assert abs(far.mean() - SceneConfig().far_points) < 0.05 and np.abs(ds.points[far, 2]).max() < 0.02
 
