@@ -236,3 +236,14 @@ def test_plane_prior_takes_the_level_table_top_over_a_larger_draped_side(draped_
     assert level is not None and level.normal[2] > math.cos(math.radians(2.0)) and abs(level.offset) < 0.01
     # without the cameras' up the dominant plane is the cloth, and the click (in front of it) is not above it
     assert fit_plane_prior(r, cam, [click], rough, SegmentConfig(), 2.2) is None
+
+
+def test_a_level_plane_too_small_to_be_a_surface_gives_way_to_the_dominant_one(draped_table_scene):
+    cloud, cams = draped_table_scene
+    cam = cams[0]
+    r = render_labels(cloud, torch.zeros(len(cloud)), cam)
+    click, rough = Click(0, *click_on_object(cam)), sphere_silhouette(cam)
+    # the table top is well under 90 % of the surface searched: at that minimum fraction it counts as a ledge,
+    # and the dominant plane (the cloth, which the click is not above) is all that is left
+    cfg = SegmentConfig(plane_level_min_fraction=0.9)
+    assert fit_plane_prior(r, cam, [click], rough, cfg, 2.2, up=camera_up(cams)) is None

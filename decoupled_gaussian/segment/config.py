@@ -77,6 +77,9 @@ class SegmentConfig:
     angle of the cameras' up (:func:`cameras.camera_up`). An object on a table stands on a level surface, and
     the bigger planes near it may be a cloth's draped sides or a wall; only when no level plane lies under the
     click (a wall-mounted object) does the dominant plane serve. 0 turns the level search off."""
+    plane_level_min_fraction: float = 0.01
+    """A level plane serves only when its inliers are at least this fraction of the surface points searched:
+    a table top under the object, not a ledge or a shelf edge beside a wall-mounted one."""
     test_every: int = 8
     """Views with index % test_every == 0 are held out from feature training (as in prepare)."""
     seed: int = 0
@@ -96,9 +99,11 @@ class SegmentConfig:
             if getattr(self, name) < 1:
                 raise UserError(f"segment config: {name} must be at least 1, got {getattr(self, name)}")
         if not 0.0 < self.plane_tolerance < self.plane_certain_height or not 0 <= self.plane_margin < 0.5 \
-                or min(self.plane_search_scale, self.plane_grow_scale) <= 0 or not 0 <= self.plane_level_deg < 90:
+                or min(self.plane_search_scale, self.plane_grow_scale) <= 0 or not 0 <= self.plane_level_deg < 90 \
+                or not 0 <= self.plane_level_min_fraction <= 1:
             raise UserError("segment config: need 0 < plane_tolerance < plane_certain_height, 0 ≤ plane_margin < 0.5 "
-                            "and plane_search_scale, plane_grow_scale > 0, 0 ≤ plane_level_deg < 90")
+                            "and plane_search_scale, plane_grow_scale > 0, 0 ≤ plane_level_deg < 90, "
+                            "0 ≤ plane_level_min_fraction ≤ 1")
         if not 0.0 <= self.label_veto <= 0.5:
             raise UserError(f"segment config: label_veto must be in [0, 0.5], got {self.label_veto}")
         if self.feature_iterations < 0 or self.grabcut_rounds < 1:

@@ -338,7 +338,8 @@ def fit_plane_prior(render: _ViewRender, cam: Camera, clicks: list[Click], rough
     ``plane_search_scale`` × its radius of the click; ``None`` (with a warning) when the click lies on it.
 
     With ``up`` (the cameras' up), a level plane under the click comes first: fitted to the surface whose
-    normals face up, kept when it is level and the click stands above it. Otherwise the dominant plane."""
+    normals face up, kept when it faces up too, the click stands above it and it is a surface, not a ledge
+    (``plane_level_min_fraction``). Otherwise the dominant plane."""
     from .support import ransac_plane
 
     pts, covered = backproject(render.median_depth, cam), render.median_depth > 0
@@ -368,10 +369,11 @@ def fit_plane_prior(render: _ViewRender, cam: Camera, clicks: list[Click], rough
         cos_level = np.cos(np.radians(config.plane_level_deg))
         normals = render.normal @ cam.world_to_camera[:3, :3]  # camera frame to world
         normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-9)
-        level = cand & (np.abs(normals @ up) >= cos_level)
+        level = cand & (normals @ up >= cos_level)  # facing up: a floor or a table top, not a ceiling
         if level.sum() >= 100:
             plane = fit(pts[level])
-            if abs(plane.normal @ up) >= cos_level and plane.click_height > 2 * threshold:
+            if plane.normal @ up >= cos_level and plane.click_height > 2 * threshold \
+                    and plane.inliers >= config.plane_level_min_fraction * cand.sum():
                 return plane
     plane = fit(pts[cand])
     if plane.click_height <= 2 * threshold:
