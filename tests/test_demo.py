@@ -1,6 +1,5 @@
 """`dgs demo` end to end at a tiny size: every stage runs and every output exists."""
 import json
-import math
 import shutil
 from dataclasses import asdict
 
@@ -22,10 +21,15 @@ def test_tiny_demo_writes_every_output_and_reuses_stages(tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert set(report["stage_s"]) == {"scene", "prepare", "segment", "decouple", "simulate"}
     assert "vs ground truth" in printed
-    for method in ("restored", "raw"):  # the benchmark's metrics, each finite and in its range
-        m = report["vs_ground_truth"][method]
-        assert all(math.isfinite(m[k]) and m[k] > 0 for k in ("scene_psnr_mask", "scene_psnr_full", "object_psnr"))
-        assert all(0 <= m[k] <= 1 for k in ("scene_ssim_mask", "object_ssim")) and m["object_cd"] >= 0
+    # the benchmark's metrics against the ground truth; the comments give what the tiny demo measures
+    restored, raw = report["vs_ground_truth"]["restored"], report["vs_ground_truth"]["raw"]
+    assert restored["scene_psnr_mask"] > 28 and restored["scene_psnr_full"] > 27  # 31.4 and 30.3 dB
+    assert restored["scene_psnr_mask"] > raw["scene_psnr_mask"] + 3  # the hole filled: 24.8 dB for the raw segmented scene
+    assert restored["scene_ssim_mask"] > 0.85 and raw["scene_ssim_mask"] < 0.82  # 0.91 and 0.77
+    assert restored["scene_cd"] < raw["scene_cd"] / 3  # 3.3 and 20.9 ‰ of the scene extent
+    # the object alone: restored 20.1 dB, SSIM 0.82, Chamfer 7.4 ‰; raw 22.2 dB, 0.91, 9.5 ‰
+    for m, (psnr, ssim, cd) in ((restored, (17, 0.75, 12)), (raw, (19, 0.85, 14))):
+        assert m["object_psnr"] > psnr and m["object_ssim"] > ssim and m["object_cd"] < cd
     ws = out / "workspace"
     for f in ("gaussians/scene.ply", "segment/object.ply", "segment/support.json", "restore/object.ply",
               "restore/object_interior.npy", "restore/scene.ply"):
