@@ -24,7 +24,7 @@ def test_tiny_demo_writes_every_output_and_reuses_stages(tmp_path, capsys):
     # the benchmark's metrics against the ground truth; the comments give what the tiny demo measures
     restored, raw = report["vs_ground_truth"]["restored"], report["vs_ground_truth"]["raw"]
     assert restored["scene_psnr_mask"] > 28 and restored["scene_psnr_full"] > 27  # 31.4 and 30.3 dB
-    assert restored["scene_psnr_mask"] > raw["scene_psnr_mask"] + 3  # the hole filled: 24.8 dB for the raw segmented scene
+    assert restored["scene_psnr_mask"] > raw["scene_psnr_mask"] + 3  # the hole filled: 24.8 dB raw (segmented)
     assert restored["scene_ssim_mask"] > 0.85 and raw["scene_ssim_mask"] < 0.82  # 0.91 and 0.77
     assert restored["scene_cd"] < raw["scene_cd"] / 3  # 3.3 and 20.9 ‰ of the scene extent
     # the object alone: restored 20.1 dB, SSIM 0.82, Chamfer 7.4 ‰; raw 22.2 dB, 0.91, 9.5 ‰
