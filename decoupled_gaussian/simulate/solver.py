@@ -333,17 +333,30 @@ class MPMSolver:
     def __init__(self, particles: Particles, materials: list[Material], boundary_conditions: list,
                  options: SolverOptions, device: str = "cpu"):
         self.options, self.device, self.materials = options, device, list(materials)
-        dev = torch.device(device)
-        self._launch = WarpLauncher(dev)
         self.boundary_conditions = list(boundary_conditions)
         self.time, self.substep = 0.0, 0
-        o = options
-        f32 = dict(dtype=torch.float32, device=dev)
+        self._launch = WarpLauncher(torch.device(device))
+        self._check_setup(particles)
+        self._init_particles(particles)
+        self._check_initial_state()
+        self._init_grid()
+        self._init_conditions()
+        self._bind_warp_views()
+        self.order = torch.arange(self.x.shape[0], device=self.x.device)
+        self._sort()
+        self._init_stress()
+
+    @property
+    def _f32(self) -> dict:
+        return dict(dtype=torch.float32, device=torch.device(self.device))
+
+    def _check_setup(self, particles: Particles) -> None:
+        """Reject what no substep could run with: no particles, a tiny grid, unknown or doubled conditions."""
         n_p = particles.x.shape[0]
         if n_p == 0:
             raise UserError("simulation: no particles to simulate")
-        if o.n_grid < 8:
-            raise UserError(f"n_grid = {o.n_grid} must be >= 8")
+        if self.options.n_grid < 8:
+            raise UserError(f"n_grid = {self.options.n_grid} must be >= 8")
         for i, m in enumerate(self.materials):
             m.validate(f"materials[{i}]")
         for bc in self.boundary_conditions:
@@ -355,12 +368,17 @@ class MPMSolver:
         if particles.x.dim() != 2 or particles.x.shape[1] != 3 or particles.vol.shape != (n_p,):
             raise UserError(f"particles: need x [N, 3] and vol [N], got {tuple(particles.x.shape)} and "
                             f"{tuple(particles.vol.shape)}")
+
+    def _init_particles(self, particles: Particles) -> None:
+        """The per-particle state, copied from the caller's tensors (the solver updates it in place)."""
+        f32, dev, n_p = self._f32, torch.device(self.device), particles.x.shape[0]
         self.x = particles.x.to(**f32).contiguous().clone()
         self.vol = particles.vol.to(**f32).contiguous().clone()
         self.mat = self._ints(particles.material, n_p, dev)
         self.obj = self._ints(particles.object_id, n_p, dev)
         if int(self.mat.max()) >= len(self.materials) or int(self.mat.min()) < 0:
-            raise UserError(f"particle material ids must lie in [0, {len(self.materials)}); got up to {int(self.mat.max())}")
+            raise UserError(f"particle material ids must lie in [0, {len(self.materials)}); "
+                            f"got up to {int(self.mat.max())}")
         self.v = (torch.zeros(n_p, 3, **f32) if particles.v is None else particles.v.to(**f32).clone()).contiguous()
         eye = torch.eye(3, **f32).expand(n_p, 3, 3)
         self.F = (eye.clone() if particles.F is None else particles.F.to(**f32).clone()).contiguous()
@@ -377,6 +395,9 @@ class MPMSolver:
             if isinstance(bc, bcm.ReleaseParticlesSequentially):
                 self.hold_until = torch.maximum(self.hold_until, bc.hold_until(self.x)).contiguous()
 
+    def _check_initial_state(self) -> None:
+        """Finite state, positive volumes, every stencil inside the padded grid and a stable Δt, before substep 0."""
+        o = self.options
         bbox = next((bc for bc in self.boundary_conditions if isinstance(bc, bcm.BoundingBox)), None)
         self.padding = max(bbox.padding if bbox else 2, 2)
         for name, t in (("positions", self.x), ("velocities", self.v), ("volumes", self.vol), ("F", self.F)):
@@ -386,7 +407,10 @@ class MPMSolver:
         check_inside_grid(self.x, o.n_grid, o.dx, self.padding)
         check_time_step(o.dt, self.materials, o.dx, self.v, o.cfl_safety)
 
-        n, nb = o.n_grid, -(-o.n_grid // 4)
+    def _init_grid(self) -> None:
+        """The node grids, the block flags of the sparse update, and the scene's Dirichlet nodes when given."""
+        f32, dev = self._f32, torch.device(self.device)
+        n, nb = self.options.n_grid, -(-self.options.n_grid // 4)
         self.blocks_per_axis = nb
         self.grid = torch.zeros(n, n, n, 4, **f32)
         self.grid_v = torch.zeros(n, n, n, 3, **f32)
@@ -399,9 +423,12 @@ class MPMSolver:
             self.scene_mask = torch.zeros(n, n, n, dtype=torch.uint8, device=dev)
             pts = scene.points.to(**f32).contiguous()
             check_finite("scene points", pts)
-            self._launch(mark_scene_nodes, dim=pts.shape[0], inputs=[to_warp(pts, wp.vec3), 1.0 / o.dx, n,
-                                                                      to_warp(self.scene_mask, wp.uint8)])
+            self._launch(mark_scene_nodes, dim=pts.shape[0],
+                         inputs=[to_warp(pts, wp.vec3), 1.0 / self.options.dx, n, to_warp(self.scene_mask, wp.uint8)])
 
+    def _init_conditions(self) -> None:
+        """The materials and the grid and particle conditions as the Warp structs the kernels read."""
+        o, device = self.options, self.device
         self._materials_wp = wp.array([m.to_struct() for m in self.materials], dtype=MaterialParams, device=device)
         gconds = bcm.grid_condition_structs(self.boundary_conditions, o.dt)
         self._gconds = wp.array(gconds, dtype=bcm.GridCondition, device=device)
@@ -415,6 +442,8 @@ class MPMSolver:
         self._pconds = wp.array(pconds, dtype=bcm.ParticleCondition, device=device)
         self._pwindows = [(c.t0, c.t1) for c in pconds]
 
+    def _bind_warp_views(self) -> None:
+        """Zero-copy Warp views of the torch buffers, made once (``_sort`` permutes the buffers in place)."""
         self._wx, self._wv = to_warp(self.x, wp.vec3), to_warp(self.v, wp.vec3)
         self._wC, self._wF, self._wtau = (to_warp(t, wp.mat33) for t in (self.C, self.F, self.tau))
         self._wq = to_warp(self.q, wp.quat)
@@ -426,11 +455,14 @@ class MPMSolver:
         self._wgrid_v = to_warp(self.grid_v, wp.vec3)
         self._wflags, self._werr = to_warp(self.flags, wp.int32), to_warp(self.err, wp.int32)
         self._wscene = to_warp(self.scene_mask, wp.uint8)
-        self.order = torch.arange(n_p, device=dev)
-        self._sort()
+
+    def _init_stress(self) -> None:
+        """The stress the first P2G scatters (later substeps get theirs from G2P), with the polar rotation
+        warm-started from an exact one."""
         R0 = self.rotations().contiguous()
-        self._launch(init_stress, dim=n_p, inputs=[self._materials_wp, self._wmat, o.dt, to_warp(R0, wp.mat33),
-                                                   self._wF, self._wtau, self._wq, self._wplastic, self._wdamage])
+        self._launch(init_stress, dim=self.x.shape[0],
+                     inputs=[self._materials_wp, self._wmat, self.options.dt, to_warp(R0, wp.mat33),
+                             self._wF, self._wtau, self._wq, self._wplastic, self._wdamage])
 
     @staticmethod
     def _ints(t: torch.Tensor | None, n: int, dev: torch.device) -> torch.Tensor:
