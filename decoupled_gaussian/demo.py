@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from . import log
-from .cameras import Camera, look_at
+from .cameras import Camera, look_at, perpendicular
 from .errors import UserError
 from .io.atomic import atomic_path, write_json
 from .presets import RunSize
@@ -128,11 +128,6 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     }
 
 
-def _perpendicular(up: np.ndarray) -> np.ndarray:
-    """Some direction perpendicular to ``up`` (not normalised)."""
-    return np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 1.0, 0])
-
-
 def _launch_velocity(ws: Workspace, obj_centre: np.ndarray, normal: np.ndarray, offset: float, up: np.ndarray,
                      speed: float = 2.5, lift: float = 1.2) -> np.ndarray:
     """World velocity of ``speed`` m/s away from the table centre (or off a wall) plus ``lift`` m/s up."""
@@ -144,7 +139,7 @@ def _launch_velocity(ws: Workspace, obj_centre: np.ndarray, normal: np.ndarray, 
     away = off_wall if np.linalg.norm(off_wall) > 0.5 else obj_centre - (on_plane.mean(0) if len(on_plane) else obj_centre)
     away = away - (away @ up) * up
     if np.linalg.norm(away) < 1e-6:
-        away = _perpendicular(up)
+        away = perpendicular(up)
     away /= np.linalg.norm(away)
     return away * speed + up * lift
 
@@ -158,12 +153,12 @@ def _render_cloud(cloud, cam: Camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:
     return (img.clamp(0, 1).numpy() * 255).round().astype(np.uint8)
 
 
-def write_contact_sheet(ws: Workspace, out: Path, video: Path) -> Path:
+def write_demo_sheet(ws: Workspace, out: Path, video: Path) -> Path:
     """Input view, selection overlay, restored scene, restored object from below, and 4 simulation frames."""
     import cv2
     import imageio.v2 as imageio
 
-    from .io.images import load_image
+    from .io.images import load_image, write_contact_sheet
     from .io.ply import read_ply
 
     cams = ws.cameras()
@@ -179,19 +174,14 @@ def write_contact_sheet(ws: Workspace, out: Path, video: Path) -> Path:
     pts = obj.means.double().numpy()
     centre, radius = pts.mean(0), float(np.linalg.norm(pts - pts.mean(0), axis=1).max())
     up = -ws.segment.support().gravity
-    side = _perpendicular(up)
+    side = perpendicular(up)
     eye = centre - up * 2.5 * radius + side / np.linalg.norm(side) * 1.2 * radius
     below = Camera("below", cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, look_at(eye, centre, side))
     under = _render_cloud(obj, below, (0.0, 0.0, 0.0))
     frames = [f for f in imageio.get_reader(str(video))]
     picks = [frames[int(round(i))] for i in np.linspace(0, len(frames) - 1, 4)]
     tile = (max(picks[0].shape[1], 128), max(picks[0].shape[0], 128))
-    tiles = [cv2.resize(t, tile, interpolation=cv2.INTER_NEAREST if t.shape[0] < tile[1] else cv2.INTER_AREA)
-             for t in [image, overlay, scene, under] + picks]
-    sheet = np.concatenate([np.concatenate(tiles[:4], 1), np.concatenate(tiles[4:], 1)], 0)
-    with atomic_path(out) as tmp:
-        cv2.imwrite(str(tmp), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
-    return out
+    return write_contact_sheet(out, [image, overlay, scene, under] + picks, tile_size=tile)
 
 
 def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, click_for: Callable,
@@ -246,7 +236,7 @@ def finish(out: RunFolder, ws: Workspace, dataset: Path, video: Path, timer: Sta
 
     with atomic_path(out.video) as tmp:
         shutil.copyfile(video, tmp)
-    sheet = write_contact_sheet(ws, out.contact_sheet, video)
+    sheet = write_demo_sheet(ws, out.contact_sheet, video)
     summary = demo_summary(ws, dataset, out, sheet, timer.timings, time.time() - t0, size)
     if estimate is not None:
         summary["estimated_stage_s"] = {k: round(v, 1) for k, v in estimate.items()}

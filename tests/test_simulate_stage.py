@@ -299,7 +299,7 @@ def _workspace(tmp_path, n: np.ndarray, d: float):
 def test_workspace_run_uses_support_gravity_interior_points_and_reference_camera(tmp_path):
     import imageio.v2 as imageio
 
-    from decoupled_gaussian.simulate.video import plain, render_frame
+    from decoupled_gaussian.simulate.video import render_frame
 
     n = np.array([0.3, 0.2, 1.0])
     n /= np.linalg.norm(n)
@@ -322,8 +322,9 @@ def test_workspace_run_uses_support_gravity_interior_points_and_reference_camera
     assert [p.name for p in sorted((out / "frames").glob("*.ply"))] == ["frame_0000.ply", "frame_0003.ply"]
     # No move_camera and no init_radius: every frame is the reference camera's view (camera 1 of the dataset).
     frame0 = imageio.get_reader(out / "simulation.mp4").get_data(0).astype(float)
-    expect = render_frame(GaussianCloud.concat([plain(scene), plain(obj)]), cams[1], (0.0, 0.0, 0.0)).astype(float)
-    other = render_frame(GaussianCloud.concat([plain(scene), plain(obj)]), cams[0], (0.0, 0.0, 0.0)).astype(float)
+    both = GaussianCloud.concat([scene.without_extras(), obj.without_extras()])
+    expect = render_frame(both, cams[1], (0.0, 0.0, 0.0)).astype(float)
+    other = render_frame(both, cams[0], (0.0, 0.0, 0.0)).astype(float)
     assert np.abs(frame0 - expect).mean() < 0.5 * np.abs(frame0 - other).mean()
     assert np.abs(frame0 - expect).mean() < 6.0  # H.264 at quality 8 on a 48×40 frame
 

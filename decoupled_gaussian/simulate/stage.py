@@ -34,6 +34,7 @@ from decoupled_gaussian.cameras import Camera
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.gaussians import GaussianCloud
 from decoupled_gaussian.io.atomic import write_json
+from decoupled_gaussian.io.images import write_contact_sheet
 from decoupled_gaussian.io.ply import read_ply, write_ply
 from decoupled_gaussian.simulate.boundary import BoundingBox
 from decoupled_gaussian.simulate.config import SimConfig, simulate_config
@@ -43,12 +44,9 @@ from decoupled_gaussian.simulate.solver import FrameState
 from decoupled_gaussian.simulate.video import (
     RenderOptions,
     VideoWriter,
-    contact_sheet,
     orbit_cameras,
-    plain,
     render_frame,
     sheet_indices,
-    write_png,
 )
 from decoupled_gaussian.workspace import SimulateFiles, Workspace, require_file
 
@@ -342,7 +340,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
         keep = o.cloud.opacities.detach() > thr
         if not keep.any():
             raise UserError(f"opacity_threshold = {thr}: object {o.name!r} has no Gaussian above it")
-        c = plain(o.cloud.subset(keep)).detach().to("cpu")
+        c = o.cloud.subset(keep).without_extras().detach().to("cpu")
         clouds.append(c)
         ids_g.append(torch.full((len(c),), k, dtype=torch.int32))
         if o.interior is not None and len(o.interior):
@@ -364,7 +362,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
     particles = build_particles(cloud0_sim.means, None if interior is None else space.to_sim(interior), o.dx,
                                 object_id=torch.cat(ids_g + ids_i))
     scene_sim, n_inside_object = None, 0
-    scene = None if inputs.scene is None else plain(inputs.scene).detach().to("cpu")
+    scene = None if inputs.scene is None else inputs.scene.without_extras().detach().to("cpu")
     if scene is not None:
         s = space.to_sim(scene.means[scene.opacities > thr])
         inside = ((s >= 0) & (s <= o.grid_lim)).all(dim=1)
@@ -416,7 +414,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
         simulate_config(particles, cfg, scene_points=scene_sim, on_frame=on_frame, device=device)
 
     keys = sorted(sheet)
-    write_png(files.contact_sheet, contact_sheet([sheet[k] for k in keys], [f"frame {k}" for k in keys]))
+    write_contact_sheet(files.contact_sheet, [sheet[k] for k in keys], [f"frame {k}" for k in keys])
     com_t = torch.stack(com).numpy()
     metrics = {
         "frames": n_frames, "frame_dt": cfg.frame_dt, "substep_dt": o.dt, "n_grid": o.n_grid,

@@ -108,11 +108,6 @@ def _intrinsics(reference: Camera | None, options: RenderOptions) -> tuple[int, 
     return w, h, reference.fx * s, reference.fy * (h / reference.height), reference.cx * s, reference.cy * (h / reference.height)
 
 
-def plain(cloud: GaussianCloud) -> GaussianCloud:
-    """The cloud without extra channels (features, labels): what is rendered and written per frame."""
-    return GaussianCloud(cloud.means, cloud.quats, cloud.log_scales, cloud.opacity_logits, cloud.sh)
-
-
 def render_frame(cloud: GaussianCloud, camera: Camera, background: tuple[float, float, float]) -> np.ndarray:
     """uint8 [H, W, 3] image of the cloud (object and scene in one pass, so occlusion is exact)."""
     bg = torch.tensor(background, dtype=torch.float32, device=cloud.device)
@@ -150,28 +145,6 @@ class VideoWriter:
     def __exit__(self, *exc) -> None:
         self._writer.close()
         self._atomic.__exit__(*exc)
-
-
-def contact_sheet(frames: list[np.ndarray], labels: list[str], columns: int = 4) -> np.ndarray:
-    """Frames tiled left to right, top to bottom, each labelled in its corner (uint8 [H', W', 3])."""
-    import cv2
-
-    h, w = frames[0].shape[:2]
-    rows = -(-len(frames) // columns)
-    sheet = np.zeros((rows * h, min(columns, len(frames)) * w, 3), np.uint8)
-    for k, (img, text) in enumerate(zip(frames, labels)):
-        tile = np.ascontiguousarray(img)
-        cv2.putText(tile, text, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
-        r, c = divmod(k, columns)
-        sheet[r * h:(r + 1) * h, c * w:(c + 1) * w] = tile
-    return sheet
-
-
-def write_png(path: Path, image: np.ndarray) -> None:
-    import imageio.v2 as imageio
-
-    with atomic_path(path) as tmp:
-        imageio.imwrite(tmp, image)
 
 
 def sheet_indices(n_frames: int, count: int) -> list[int]:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from .. import log
-from ..cameras import Camera, look_at
+from ..cameras import Camera, look_at, perpendicular
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.atomic import write_json
@@ -33,7 +33,7 @@ from ..io.ply import read_ply
 from ..render.helpers import camera_tensors
 from ..render.rasterize import rasterize
 from ..segment.select import Click, Selection, select_object
-from ..sh import C0
+from ..sh import sh0_to_rgb
 from ..workspace import Workspace
 
 VIEWS = ("raw", "segmented", "restored scene", "restored object")
@@ -68,16 +68,12 @@ class Splats:
 
 def splats(cloud: GaussianCloud, tint: torch.Tensor | None = None, color=(1.0, 0.15, 0.1)) -> Splats:
     """View-independent (SH band 0) colours, half-way blended to ``color`` where ``tint`` ([N] bool) is set."""
-    rgb = (C0 * cloud.sh[:, 0, :] + 0.5).clamp(0, 1)
+    rgb = sh0_to_rgb(cloud.sh[:, 0, :]).clamp(0, 1)
     if tint is not None:
         rgb = torch.where(tint[:, None], 0.5 * rgb + 0.5 * torch.tensor(color), rgb)
     with torch.no_grad():
         return Splats(cloud.means.cpu().numpy().astype(np.float32), cloud.covariances.cpu().numpy().astype(np.float32),
                       rgb.cpu().numpy(), cloud.opacities.cpu().numpy()[:, None])
-
-
-def _any_perpendicular(d: np.ndarray) -> np.ndarray:
-    return np.cross(d, [1.0, 0, 0]) if abs(d[0]) < 0.9 else np.cross(d, [0, 1.0, 0])
 
 
 def ray_camera(origin, direction, size: int = 16, fov_deg: float = 2.0) -> tuple[Camera, Click]:
@@ -88,7 +84,7 @@ def ray_camera(origin, direction, size: int = 16, fov_deg: float = 2.0) -> tuple
     d = d / np.linalg.norm(d)
     f = 0.5 * size / math.tan(math.radians(fov_deg) / 2)
     c = size // 2 + 0.5
-    cam = Camera("click-ray", f, f, c, c, size, size, look_at(o, o + d, _any_perpendicular(d)))
+    cam = Camera("click-ray", f, f, c, c, size, size, look_at(o, o + d, perpendicular(d)))
     return cam, Click(0, c, c)
 
 
