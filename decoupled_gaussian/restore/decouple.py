@@ -10,8 +10,8 @@ the patch texture from inpainted views (§4.2.4). The workspace wrapper is
 from __future__ import annotations
 
 import math
-import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -20,15 +20,19 @@ from .. import log
 from ..cameras import Camera
 from ..errors import UserError
 from ..gaussians import GaussianCloud
+from ..timing import StepTimer
 from .config import DecoupleConfig
 from .inpaint import Inpainter, make_inpainter
 from .mesh2gaussians import crop_faces, isotropic_remesh, mesh_to_gaussians
-from .object import carve_with_unce, carving_mask, isometric_gaussians
+from .object import CarveResult, carve_with_unce, carving_mask, isometric_gaussians
 from .poisson import (ConflictReport, Grid, drop_small_components, indicator_field, interior_points, logistic_width,
                       map_field, marching_cubes, poisson_mesh, resolve_conflicts, sample_field)
 from .proxy import (LayoutView, ProxyPoints, centre_points, object_box, offset_points, proxy_points, render_layout,
                     silhouette_offset, tsdf_voxel)
 from .scene_texture import InpaintedViews, fine_tune_patch, inpaint_views, texture_from_nearest
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 
 @dataclass
@@ -85,13 +89,71 @@ def scene_patch(x_s: np.ndarray, grid: Grid, lo: np.ndarray, hi: np.ndarray, con
     return crop_faces(verts, faces, c - half, c + half)
 
 
+@dataclass
+class FittedProxy:
+    """P_O, and how far the silhouette fit moved it along its normals (none without the fit)."""
+
+    points: ProxyPoints
+    offset: float = 0.0
+    offset_ious: dict[float, float] | None = None  # silhouette IoU of every offset searched
+
+
+@dataclass
+class PoissonField:
+    """A screened Poisson surface W and its indicator X on a canonical grid."""
+
+    mesh: o3d.geometry.TriangleMesh
+    grid: Grid
+    values: np.ndarray  # X [size]*3, > 0.5 inside
+
+
+@dataclass
+class SceneSelection:
+    """Which raw scene Gaussians feed W_S, and which are object leftovers that the restored scene drops."""
+
+    inputs: np.ndarray  # [N] bool
+    leftovers: np.ndarray  # [N] bool
+
+
+@dataclass
+class JointFields:
+    """X_S and X_O^S on the scene grid after the conflict resolution (the scene wins)."""
+
+    scene: np.ndarray
+    object_in_scene: np.ndarray
+    conflicts: ConflictReport | None  # None when the joint resolution is off
+
+
+@dataclass
+class Patch:
+    """M_S, the surface under the object, and its flattened Gaussians G_S."""
+
+    vertices: np.ndarray  # [V, 3]
+    faces: np.ndarray  # [F, 3]
+    gaussians: GaussianCloud
+
+
+@dataclass
+class CarvingMasks:
+    """The masks UNCE carves with: M_O^GT, widened by M_O^proj when ``carve_keeps_projected``."""
+
+    masks: list[np.ndarray]  # [H, W] bool per view
+    width: int | None  # the band of M_O^proj kept, in pixels (None: M_O^GT alone)
+    pixels_added: int  # pixels the band added to M_O^GT, over all views
+
+
+def _poisson_surface(points: np.ndarray, normals: np.ndarray, config: DecoupleConfig) -> o3d.geometry.TriangleMesh:
+    """The screened Poisson surface of oriented points, without its small stray components."""
+    return drop_small_components(poisson_mesh(points, normals, config.poisson_depth, config.poisson_threads),
+                                 config.min_component_fraction)
+
+
 def fit_to_silhouettes(proxy: ProxyPoints, voxel: float, cameras: list[Camera], object_masks: list[np.ndarray],
                        config: DecoupleConfig) -> tuple[ProxyPoints, float, dict]:
     """P_O moved along its normals by ``silhouette_offset_fraction`` of the offset (searched in TSDF voxels
     of length ``voxel``) at which its Poisson surface's silhouettes best match M_O^GT; with that offset and
     the silhouette IoU of every step searched."""
-    mesh = drop_small_components(poisson_mesh(proxy.points, proxy.normals, config.poisson_depth,
-                                              config.poisson_threads), config.min_component_fraction)
+    mesh = _poisson_surface(proxy.points, proxy.normals, config)
     mesh.compute_vertex_normals()
     r = config.silhouette_offset_voxels
     steps = voxel * np.arange(-r, r + 1e-9, config.silhouette_offset_step)
@@ -101,6 +163,115 @@ def fit_to_silhouettes(proxy: ProxyPoints, voxel: float, cameras: list[Camera], 
     log.info(f"proxy points moved {offset:.4g} along their normals ({config.silhouette_offset_fraction:g} of "
              f"{best:.4g}; silhouette IoU {ious.get(0.0, float('nan')):.4f} -> {ious[best]:.4f} at {best:.4g})")
     return offset_points(proxy, offset), offset, ious
+
+
+def layout_views(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], config: DecoupleConfig,
+                 views: list[LayoutView] | None) -> list[LayoutView] | None:
+    """The layout views (M_O^proj, D) the proxy points and the carving masks need: the given ones, else rendered."""
+    if views is None and (config.proxy or config.carve_keeps_projected):
+        views = [render_layout(obj, scene, c, config.mask_threshold, config.tsdf_depth)
+                 for c in log.track(cameras, "rendering layout")]
+    return views
+
+
+def object_proxy(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], object_masks: list[np.ndarray],
+                 views: list[LayoutView] | None, config: DecoupleConfig) -> FittedProxy:
+    """(1) P_O (§4.2.2): fused from the layout views' depths and fitted to the silhouettes, or (without
+    ``proxy``) the object's Gaussian centres with their voted normals."""
+    if not config.proxy:
+        return FittedProxy(centre_points(obj, gaussian_normals(obj, cameras)))
+    proxy = proxy_points(obj, scene, cameras, config, views)
+    if config.silhouette_offset and any(np.asarray(m).any() for m in object_masks):
+        return FittedProxy(*fit_to_silhouettes(proxy, tsdf_voxel(*object_box(obj), config), cameras, object_masks,
+                                               config))
+    return FittedProxy(proxy)
+
+
+def object_field(proxy: ProxyPoints, config: DecoupleConfig) -> PoissonField:
+    """(2) W_O and X_O in the object's own canonical grid (§4.2.1 (1))."""
+    mesh = _poisson_surface(proxy.points, proxy.normals, config)
+    grid = Grid.around(proxy.points.min(0), proxy.points.max(0), 2 ** config.poisson_depth,
+                       1 + 2 * config.object_grid_pad)
+    return PoissonField(mesh, grid, indicator_field(mesh, grid, config.band_cells, config.band_high))
+
+
+def select_scene_inputs(scene: GaussianCloud, box: tuple[np.ndarray, np.ndarray], w_o: PoissonField,
+                        config: DecoupleConfig) -> SceneSelection:
+    """The visible scene Gaussians around the object that W_S is built from. X_O, built first, tells apart
+    the scene Gaussians deep inside the object (segmentation leftovers of it), which are left out."""
+    s_pts = scene.means.cpu().numpy().astype(np.float64)
+    leftovers = np.zeros(len(s_pts), bool)
+    if config.drop_scene_leftovers:
+        near = 1.0 / (1.0 + math.exp(config.leftover_cells / logistic_width(config.band_cells, config.band_high)))
+        leftovers = sample_field(w_o.values, w_o.grid, s_pts, outside=0.0) > near  # X_O at leftover_cells outside
+    selected = (_in_box(s_pts, *box, config.scene_input_scale)
+                & (scene.opacities.cpu().numpy() >= config.min_scene_opacity) & ~leftovers)
+    if selected.sum() < 10:
+        raise UserError("fewer than 10 visible scene Gaussians around the object: nothing to rebuild the scene from")
+    return SceneSelection(selected, leftovers)
+
+
+def scene_field(scene: GaussianCloud, cameras: list[Camera], selection: SceneSelection,
+                box: tuple[np.ndarray, np.ndarray], config: DecoupleConfig) -> PoissonField:
+    """(2) W_S and X_S in the scene's canonical grid around the object's box (§4.2.1 (1))."""
+    s_pts = scene.means.cpu().numpy().astype(np.float64)[selection.inputs]
+    s_nrm = gaussian_normals(scene, cameras).cpu().numpy()[selection.inputs]
+    mesh = _poisson_surface(s_pts, s_nrm, config)
+    grid = Grid.around(*box, 2 ** config.poisson_depth, config.scene_grid_scale)
+    return PoissonField(mesh, grid, indicator_field(mesh, grid, config.band_cells, config.band_high))
+
+
+def joint_fields(w_s: PoissonField, w_o: PoissonField, config: DecoupleConfig) -> JointFields:
+    """(2') X_O mapped onto the scene grid as X_O^S, and their conflicts resolved, the scene winning
+    (§4.2.1 (2), suppl. steps 1–5)."""
+    x_os = map_field(w_o.values, w_o.grid, w_s.grid)
+    if not config.joint:
+        return JointFields(w_s.values, x_os, None)
+    return JointFields(*resolve_conflicts(w_s.values, x_os, config.curvature_tau, config.conflict_iterations,
+                                          (config.band_low, config.band_high), config.carved_value))
+
+
+def dense_interior(fields: JointFields, grid: Grid, config: DecoupleConfig) -> np.ndarray:
+    """(3) The dense interior points of X_O^S (none without ``dense``)."""
+    return interior_points(fields.object_in_scene, grid) if config.dense else np.zeros((0, 3), np.float32)
+
+
+def patch_under_object(fields: JointFields, grid: Grid, object_points: np.ndarray, kept_scene: GaussianCloud,
+                       config: DecoupleConfig) -> Patch:
+    """(4) M_S under the object's points, as flattened Gaussians coloured from the nearest kept scene Gaussians.
+
+    The patch learns from the scene that will be kept: leftovers of the object would colour it (the demo's
+    table showed a yellow duck print) and, rendered in front of it while fine-tuning, hide it from the loss.
+    """
+    vertices, faces = scene_patch(fields.scene, grid, object_points.min(0), object_points.max(0), config)
+    gaussians = mesh_to_gaussians(vertices, faces, config.flat_scale, config.sh_degree)
+    return Patch(vertices, faces, texture_from_nearest(gaussians, kept_scene))
+
+
+def carving_masks(object_masks: list[np.ndarray], views: list[LayoutView] | None, masks_estimated: bool,
+                  config: DecoupleConfig) -> CarvingMasks:
+    """(5) The masks UNCE carves G_O with (§4.2.3); a view without M_O^GT stays skipped."""
+    masks = [np.asarray(m, bool) for m in object_masks]
+    width = config.carving_mask_width(masks_estimated) if config.carve_keeps_projected else None
+    if width is not None:
+        masks = [carving_mask(m, v.object_mask, width) if m.any() else m for m, v in zip(masks, views)]
+    added = sum(int(c.sum() - np.asarray(m, bool).sum()) for c, m in zip(masks, object_masks))
+    return CarvingMasks(masks, width, added)
+
+
+def inpainted_views(images: list[torch.Tensor], object_masks: list[np.ndarray], inpainter: Inpainter | None,
+                    config: DecoupleConfig) -> InpaintedViews:
+    """(6) The training views with the object inpainted away: the targets of the scene texture (§4.2.4)."""
+    inpainter = inpainter or make_inpainter(config.inpainter, config.lama_checkpoint, config.inpaint_radius)
+    return inpaint_views([im.cpu() for im in images], [np.asarray(m, bool) for m in object_masks], inpainter,
+                         config.inpaint_dilation)
+
+
+def textured_patch(patch: GaussianCloud, kept_scene: GaussianCloud, cameras: list[Camera], targets: InpaintedViews,
+                   config: DecoupleConfig, device: torch.device, background: torch.Tensor | None) -> GaussianCloud:
+    """(6) The patch Gaussians fine-tuned, in front of the kept scene, to the inpainted views (§4.2.4)."""
+    targets = InpaintedViews([t.to(device) for t in targets.images], [m.to(device) for m in targets.masks])
+    return fine_tune_patch(patch.to(device), kept_scene.to(device), cameras, targets, config, background=background)
 
 
 def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor],
@@ -120,108 +291,67 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     torch.manual_seed(config.seed)
     device = obj.device  # the geometry runs on the CPU (Open3D, SciPy); the fine-tuning where the clouds are
     obj, scene = obj.detach().to("cpu"), scene.detach().to("cpu")
-    images_d = [im.to(device) for im in images]
-    timings: dict[str, float] = {}
-    t0 = time.time()
+    box = object_box(obj)
+    clock = StepTimer()
 
-    def lap(name: str) -> None:
-        nonlocal t0
-        timings[f"{name}_s"] = time.time() - t0
-        t0 = time.time()
+    views = layout_views(obj, scene, cameras, config, views)
+    proxy = object_proxy(obj, scene, cameras, object_masks, views, config)
+    clock.lap("proxy")
+    w_o = object_field(proxy.points, config)
+    clock.lap("poisson_object")
+    selection = select_scene_inputs(scene, box, w_o, config)
+    log.info(f"Poisson: scene from {int(selection.inputs.sum())} Gaussians, "
+             f"object from {len(proxy.points.points)} points")
+    w_s = scene_field(scene, cameras, selection, box, config)
+    clock.lap("poisson_scene")
+    fields = joint_fields(w_s, w_o, config)
+    clock.lap("conflicts")
+    dense = dense_interior(fields, w_s.grid, config)
+    kept_scene = scene.subset(torch.from_numpy(~selection.leftovers))
+    object_points = np.concatenate([proxy.points.points, dense]) if len(dense) else proxy.points.points
+    patch = patch_under_object(fields, w_s.grid, object_points, kept_scene, config)
+    clock.lap("patch")
+    g_o = isometric_gaussians(proxy.points.points, proxy.points.colors, dense, w_s.grid.cell, config)
+    masks = carving_masks(object_masks, views, masks_estimated, config)
+    carved = carve_with_unce(g_o.to(device), cameras, [im.to(device) for im in images],
+                             [torch.from_numpy(m).to(device) for m in masks.masks], config)
+    clock.lap("object_carving")
+    targets = inpainted_views(images, object_masks, inpainter, config)
+    clock.lap("inpainting")
+    patch = replace(patch, gaussians=textured_patch(patch.gaussians, kept_scene, cameras, targets, config, device,
+                                                    background))
+    clock.lap("scene_texture")
 
-    # (1) proxy points P_O (§4.2.2)
-    if views is None and (config.proxy or config.carve_keeps_projected):
-        views = [render_layout(obj, scene, c, config.mask_threshold, config.tsdf_depth)
-                 for c in log.track(cameras, "rendering layout")]
-    offset, offset_ious = 0.0, None
-    if config.proxy:
-        proxy = proxy_points(obj, scene, cameras, config, views)
-        if config.silhouette_offset and any(np.asarray(m).any() for m in object_masks):
-            proxy, offset, offset_ious = fit_to_silhouettes(proxy, tsdf_voxel(*object_box(obj), config), cameras,
-                                                            object_masks, config)
-    else:
-        proxy = centre_points(obj, gaussian_normals(obj, cameras))
-    lap("proxy")
-
-    # (2) Poisson fields in their own canonical grids (§4.2.1 (1)); the object's first, so that scene
-    # Gaussians deep inside it (segmentation leftovers of the object) can be told apart
-    n = 2 ** config.poisson_depth
-    lo, hi = object_box(obj)
-    mesh_o = drop_small_components(poisson_mesh(proxy.points, proxy.normals, config.poisson_depth,
-                                                config.poisson_threads), config.min_component_fraction)
-    grid_o = Grid.around(proxy.points.min(0), proxy.points.max(0), n, 1 + 2 * config.object_grid_pad)
-    x_o = indicator_field(mesh_o, grid_o, config.band_cells, config.band_high)
-    lap("poisson_object")
-    s_pts = scene.means.cpu().numpy().astype(np.float64)
-    leftovers = np.zeros(len(s_pts), bool)
-    if config.drop_scene_leftovers:
-        near = 1.0 / (1.0 + math.exp(config.leftover_cells / logistic_width(config.band_cells, config.band_high)))
-        leftovers = sample_field(x_o, grid_o, s_pts, outside=0.0) > near  # X_O at leftover_cells outside
-    s_sel = (_in_box(s_pts, lo, hi, config.scene_input_scale) & (scene.opacities.cpu().numpy() >= config.min_scene_opacity)
-             & ~leftovers)
-    if s_sel.sum() < 10:
-        raise UserError("fewer than 10 visible scene Gaussians around the object: nothing to rebuild the scene from")
-    log.info(f"Poisson: scene from {int(s_sel.sum())} Gaussians, object from {len(proxy.points)} points")
-    s_nrm = gaussian_normals(scene, cameras).cpu().numpy()[s_sel]
-    mesh_s = drop_small_components(poisson_mesh(s_pts[s_sel], s_nrm, config.poisson_depth, config.poisson_threads),
-                                   config.min_component_fraction)
-    grid_s = Grid.around(lo, hi, n, config.scene_grid_scale)
-    x_s = indicator_field(mesh_s, grid_s, config.band_cells, config.band_high)
-    lap("poisson_scene")
-
-    # (2') X_O → X_O^S and conflicts, the scene wins (§4.2.1 (2), suppl. steps 1–5)
-    x_os = map_field(x_o, grid_o, grid_s)
-    conflicts = None
-    if config.joint:
-        x_s, x_os, conflicts = resolve_conflicts(x_s, x_os, config.curvature_tau, config.conflict_iterations,
-                                                 (config.band_low, config.band_high), config.carved_value)
-    lap("conflicts")
-
-    # (3) dense interior points, (4) scene patch and its flattened Gaussians
-    dense = interior_points(x_os, grid_s) if config.dense else np.zeros((0, 3), np.float32)
-    both = np.concatenate([proxy.points, dense]) if len(dense) else proxy.points
-    pv, pf = scene_patch(x_s, grid_s, both.min(0), both.max(0), config)
-    # the patch learns from the scene that will be kept: leftovers of the object would colour it (the demo's
-    # table showed a yellow duck print) and, rendered in front of it while fine-tuning, hide it from the loss
-    kept_scene = scene.subset(torch.from_numpy(~leftovers))
-    patch = texture_from_nearest(mesh_to_gaussians(pv, pf, config.flat_scale, config.sh_degree), kept_scene)
-    lap("patch")
-
-    # (5) object Gaussians carved by UNCE (§4.2.3)
-    g_o = isometric_gaussians(proxy.points, proxy.colors, dense, grid_s.cell, config)
-    carve_masks = [np.asarray(m, bool) for m in object_masks]
-    width = config.carving_mask_width(masks_estimated) if config.carve_keeps_projected else None
-    if width is not None:  # a view with no M_O^GT stays skipped
-        carve_masks = [carving_mask(m, v.object_mask, width) if m.any() else m for m, v in zip(carve_masks, views)]
-    added = sum(int(c.sum() - np.asarray(m, bool).sum()) for c, m in zip(carve_masks, object_masks))
-    masks_t = [torch.from_numpy(m).to(device) for m in carve_masks]
-    carved = carve_with_unce(g_o.to(device), cameras, images_d, masks_t, config)
-    lap("object_carving")
-
-    # (6) scene texture from inpainted views (§4.2.4)
-    inpainter = inpainter or make_inpainter(config.inpainter, config.lama_checkpoint, config.inpaint_radius)
-    targets = inpaint_views([im.cpu() for im in images], [np.asarray(m, bool) for m in object_masks], inpainter,
-                            config.inpaint_dilation)
-    lap("inpainting")
-    targets = InpaintedViews([t.to(device) for t in targets.images], [m.to(device) for m in targets.masks])
-    patch = fine_tune_patch(patch.to(device), kept_scene.to(device), cameras, targets, config, background=background)
-    lap("scene_texture")
-
-    restored = GaussianCloud.concat([kept_scene.to(device).without_extras(), patch.without_extras()])
+    restored = GaussianCloud.concat([kept_scene.to(device).without_extras(), patch.gaussians.without_extras()])
     interior = carved.cloud.means[carved.cloud.extras["interior"] > 0.5].cpu().numpy()
-    meshes = Meshes((np.asarray(mesh_s.vertices), np.asarray(mesh_s.triangles)),
-                    (np.asarray(mesh_o.vertices), np.asarray(mesh_o.triangles)), (pv, pf))
-    metrics = {
-        "proxy_points": len(proxy.points), "proxy_fused_points": proxy.fused, "proxy_offset": offset,
-        "proxy_offset_silhouette_iou": [[d, iou] for d, iou in offset_ious.items()] if offset_ious else None,
-        "scene_poisson_inputs": int(s_sel.sum()), "scene_leftovers_dropped": int(leftovers.sum()),
-        "dense_points": len(dense),
-        "object_gaussians_initial": len(g_o), "object_gaussians": len(carved.cloud), "pruned": carved.pruned,
-        "interior_points_kept": len(interior), "patch_gaussians": len(patch), "patch_faces": len(pf),
-        "scene_gaussians": len(restored), "grid_cell_scene": grid_s.cell, "grid_cell_object": grid_o.cell,
+    meshes = Meshes(_mesh_arrays(w_s.mesh), _mesh_arrays(w_o.mesh), (patch.vertices, patch.faces))
+    metrics = _metrics(proxy, selection, len(dense), len(g_o), carved, masks, interior, patch, restored, w_s, w_o,
+                       fields.conflicts)
+    return DecoupleResult(carved.cloud, interior, patch.gaussians, restored, proxy.points, meshes, w_s.grid, w_o.grid,
+                          fields.conflicts, {"scene": fields.scene, "object_in_scene": fields.object_in_scene},
+                          clock.timings, metrics)
+
+
+def _mesh_arrays(mesh: o3d.geometry.TriangleMesh) -> tuple[np.ndarray, np.ndarray]:
+    return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+
+
+def _metrics(proxy: FittedProxy, selection: SceneSelection, dense_points: int, initial_gaussians: int,
+             carved: CarveResult, masks: CarvingMasks, interior: np.ndarray, patch: Patch, restored: GaussianCloud,
+             w_s: PoissonField, w_o: PoissonField, conflicts: ConflictReport | None) -> dict:
+    """The counts of every step, for the stage's report."""
+    return {
+        "proxy_points": len(proxy.points.points), "proxy_fused_points": proxy.points.fused,
+        "proxy_offset": proxy.offset,
+        "proxy_offset_silhouette_iou": [[d, iou] for d, iou in proxy.offset_ious.items()] if proxy.offset_ious
+        else None,
+        "scene_poisson_inputs": int(selection.inputs.sum()), "scene_leftovers_dropped": int(selection.leftovers.sum()),
+        "dense_points": dense_points,
+        "object_gaussians_initial": initial_gaussians, "object_gaussians": len(carved.cloud), "pruned": carved.pruned,
+        "interior_points_kept": len(interior), "patch_gaussians": len(patch.gaussians), "patch_faces": len(patch.faces),
+        "scene_gaussians": len(restored), "grid_cell_scene": w_s.grid.cell, "grid_cell_object": w_o.grid.cell,
         "isometric_scale": float(carved.cloud.scales[0, 0]) if len(carved.cloud) else None,
-        "carving_final_psnr": carved.final_psnr, "carving_mask_width_px": width, "carving_pixels_added": added,
+        "carving_final_psnr": carved.final_psnr, "carving_mask_width_px": masks.width,
+        "carving_pixels_added": masks.pixels_added,
         "conflicts": conflicts.to_json() if conflicts else None,
     }
-    return DecoupleResult(carved.cloud, interior, patch, restored, proxy, meshes, grid_s, grid_o, conflicts,
-                          {"scene": x_s, "object_in_scene": x_os}, timings, metrics)
