@@ -8,7 +8,6 @@ click masks when the labels came from clicks) and a ``segment`` entry in
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,9 +23,10 @@ from ..io.images import load_images, write_contact_sheet
 from ..io.ply import read_ply, write_ply
 from ..render.helpers import camera_tensors
 from ..render.rasterize import rasterize
-from ..workspace import Workspace
+from ..timing import StepTimer
+from ..workspace import SegmentFiles, Workspace
 from .config import SegmentConfig
-from .features import IGNORE, smooth_features, train_affinity
+from .features import IGNORE, AffinityModel, smooth_features, train_affinity
 from .masks import ClickGrabCut, LabelSource, SegmentInputs, drop_unlabelled, write_masks
 from .select import Click, Selection, select_object
 from .support import SupportPlane, fit_support_plane
@@ -73,6 +73,106 @@ def iou(a: np.ndarray, b: np.ndarray, valid: np.ndarray | None = None) -> float:
     return float(np.logical_and(a, b).sum() / union) if union else 1.0
 
 
+@dataclass
+class ObjectSplit:
+    """The selection, and the Gaussians on either side of it (both keep their affinity features)."""
+
+    selection: Selection
+    clicks: list[Click]
+    object: GaussianCloud
+    scene: GaussianCloud
+
+
+@dataclass
+class ObjectOnSupport:
+    """The support plane, and how the object sits on it."""
+
+    plane: SupportPlane
+    object_points: np.ndarray  # [N, 3] float64 object Gaussian centres
+    fraction_on_plane: float  # of the object's centres within the plane's RANSAC threshold
+    height: float  # the object's extent along gravity
+
+
+def load_prepared(ws: Workspace, cameras: list[Camera] | None, config: SegmentConfig, device: str) -> SegmentInputs:
+    """The prepared Gaussians (without a previous run's affinity features), the cameras and their images."""
+    scene_path = ws.prepare.scene_ply
+    if not scene_path.exists():
+        raise UserError(f"{scene_path}: not found; run dgs prepare on this workspace first")
+    if cameras is None:
+        cameras = ws.cameras()
+    images = load_images(cameras)
+    cloud = read_ply(scene_path).to(device)
+    cloud.extras.pop("affinity", None)
+    return SegmentInputs(cloud, cameras, images, config)
+
+
+def label_maps(source: LabelSource, inputs: SegmentInputs) -> list[np.ndarray]:
+    """The source's label map of every view; click masks with no object in any view are an error."""
+    labels = source.label_maps(inputs)
+    if isinstance(source, ClickGrabCut) and not any((m > 0).any() for m in labels):
+        raise UserError(f"the click masks are empty (written to {source.out_dir}): GrabCut found no object around "
+                        "the click; click the object in more places (several --click, e.g. its top, middle and "
+                        "base) and the surface and background beside it (--click-negative)")
+    return labels
+
+
+def affinity_features(inputs: SegmentInputs, labels: list[np.ndarray], train: list[int]) -> AffinityModel:
+    """ξ_g and ζ fitted to the training views' label maps (§4.1.2), the features smoothed over neighbours."""
+    cfg = inputs.config
+    model = train_affinity(inputs.cloud, [inputs.cameras[i] for i in train], [labels[i] for i in train], cfg)
+    model.features = smooth_features(inputs.cloud.means, model.features, cfg.smooth_k)
+    return model
+
+
+def split_object(inputs: SegmentInputs, model: AffinityModel, source: LabelSource, clicks: list[Click],
+                 negatives: list[Click]) -> ObjectSplit:
+    """The Gaussians the clicks select (less those the label source leaves unlabelled), and the rest."""
+    sel = select_object(inputs.cloud, model, inputs.cameras, clicks, inputs.config, list(negatives))
+    sel.mask = drop_unlabelled(sel.mask, source)
+    if sel.query_class == 0:
+        raise UserError(f"the click {clicks[0].view}:{clicks[0].x:g},{clicks[0].y:g} falls in the background class "
+                        f"of the {source.name} label maps; check the masks (or click elsewhere)")
+    inputs.cloud.extras["affinity"] = model.features
+    return ObjectSplit(sel, clicks, inputs.cloud.subset(sel.mask), inputs.cloud.subset(~sel.mask))
+
+
+def object_on_support(split: ObjectSplit, cameras: list[Camera], config: SegmentConfig,
+                      up: np.ndarray | None) -> ObjectOnSupport:
+    """The contact plane under the object (:func:`fit_scene_support`), the object's share on it and its height."""
+    plane = fit_scene_support(split.object, split.scene, cameras, config, up)
+    obj_pts = split.object.means.detach().cpu().numpy().astype(np.float64)
+    on_plane = float((np.abs(plane.distance(obj_pts)) <= plane.threshold).mean())
+    height = float((obj_pts @ -plane.gravity).max() - (obj_pts @ -plane.gravity).min())
+    return ObjectOnSupport(plane, obj_pts, on_plane, height)
+
+
+def write_outputs(out: SegmentFiles, inputs: SegmentInputs, model: AffinityModel, split: ObjectSplit,
+                  support: ObjectOnSupport) -> list[np.ndarray]:
+    """Every file of :class:`SegmentFiles`; returns the projected masks M_O^proj it wrote.
+
+    object.ply, what a rerun takes as "segmented", goes last: a failed segment leaves no half of its outputs
+    for the next stage to pick up.
+    """
+    plane, obj_pts = support.plane, support.object_points
+    write_ply(out.features_ply, inputs.cloud)
+    write_ply(out.scene_ply, split.scene)
+    write_json(out.head, model.head_json())
+    masks = [projected_mask(split.object, cam, inputs.config.mask_threshold)
+             for cam in log.track(inputs.cameras, "projected masks")]
+    write_masks(out.masks, inputs.cameras, masks)
+    write_contact_sheet(out.contact_sheet, *mask_overlays(inputs.images, masks))
+    write_json(out.support_json, {
+        "plane": {"normal": plane.normal.tolist(), "offset": plane.offset},
+        "gravity": plane.gravity.tolist(), "gravity_source": plane.gravity_source,
+        "object_bbox": {"min": obj_pts.min(0).tolist(), "max": obj_pts.max(0).tolist()},
+        "object_height_along_gravity": support.height, "object_fraction_on_plane": support.fraction_on_plane,
+        "ransac": {"inliers": int(len(plane.inliers)), "candidates": plane.candidates,
+                   "threshold": plane.threshold},
+    })
+    write_ply(out.object_ply, split.object)
+    return masks
+
+
 def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, clicks: list[Click] | None = None,
             negatives: list[Click] = (), up: np.ndarray | None = None, device: str = "cpu",
             cameras: list[Camera] | None = None) -> SegmentResult:
@@ -83,87 +183,47 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     loaded them from the workspace (clicks index into them).
     """
     config.validate()
-    t0 = time.time()
+    clock = StepTimer()
     ws = Workspace(workspace)
-    scene_path = ws.prepare.scene_ply
-    if not scene_path.exists():
-        raise UserError(f"{scene_path}: not found; run dgs prepare on this workspace first")
-    if cameras is None:
-        cameras = ws.cameras()
-    images = load_images(cameras)
-    cloud = read_ply(scene_path).to(device)
-    cloud.extras.pop("affinity", None)
+    inputs = load_prepared(ws, cameras, config, device)
     torch.manual_seed(config.seed)
-    timings = {"load_s": time.time() - t0}
+    clock.lap("load")
+    labels = label_maps(source, inputs)
+    clock.lap("labels")
+    train, test = split_views(inputs.cameras, config.test_every)
+    model = affinity_features(inputs, labels, train)
+    clock.lap("features")
+    split = split_object(inputs, model, source, list(clicks) if clicks else [auto_click(labels, train)], negatives)
+    clock.lap("select")
+    # the support is checked before anything is written
+    support = object_on_support(split, inputs.cameras, config, up)
+    clock.lap("support")
+    masks = write_outputs(ws.segment, inputs, model, split, support)
+    clock.lap("write")
+    label_iou = {name: _mean_iou(masks, labels, split.selection.query_class, idx)
+                 for name, idx in (("train", train), ("heldout", test))}
+    metrics = _metrics(ws.segment, source, inputs.cloud, model, split, support, label_iou, negatives)
+    ws.append_report("segment", config.to_json(), {**clock.timings, "total_s": clock.total()}, metrics)
+    return SegmentResult(ws.segment.object_ply, ws.segment.scene_ply, support.plane, split.selection, split.clicks,
+                         metrics)
 
-    t = time.time()
-    labels = source.label_maps(SegmentInputs(cloud, cameras, images, config))
-    timings["labels_s"] = time.time() - t
-    if isinstance(source, ClickGrabCut) and not any((m > 0).any() for m in labels):
-        raise UserError(f"the click masks are empty (written to {source.out_dir}): GrabCut found no object around "
-                        "the click; click the object in more places (several --click, e.g. its top, middle and "
-                        "base) and the surface and background beside it (--click-negative)")
-    train, test = split_views(cameras, config.test_every)
-    t = time.time()
-    model = train_affinity(cloud, [cameras[i] for i in train], [labels[i] for i in train], config)
-    model.features = smooth_features(cloud.means, model.features, config.smooth_k)
-    timings["features_s"] = time.time() - t
 
-    t = time.time()
-    clicks = list(clicks) if clicks else [auto_click(labels, train)]
-    sel = select_object(cloud, model, cameras, clicks, config, list(negatives))
-    sel.mask = drop_unlabelled(sel.mask, source)
-    if sel.query_class == 0:
-        raise UserError(f"the click {clicks[0].view}:{clicks[0].x:g},{clicks[0].y:g} falls in the background class "
-                        f"of the {source.name} label maps; check the masks (or click elsewhere)")
-    cloud.extras["affinity"] = model.features
-    obj, scene = cloud.subset(sel.mask), cloud.subset(~sel.mask)
-    timings["select_s"] = time.time() - t
-
-    # the support is checked before anything is written, and object.ply (what a rerun takes as "segmented")
-    # goes last: a failed segment leaves no half of its outputs for the next stage to pick up
-    t = time.time()
-    support = fit_scene_support(obj, scene, cameras, config, up)
-    obj_pts = obj.means.detach().cpu().numpy().astype(np.float64)
-    on_plane = float((np.abs(support.distance(obj_pts)) <= support.threshold).mean())
-    height = float((obj_pts @ -support.gravity).max() - (obj_pts @ -support.gravity).min())
-    timings["support_s"] = time.time() - t
-
-    t = time.time()
-    out = ws.segment
-    write_ply(out.features_ply, cloud)
-    write_ply(out.scene_ply, scene)
-    write_json(out.head, model.head_json())
-    masks = [projected_mask(obj, cam, config.mask_threshold) for cam in log.track(cameras, "projected masks")]
-    write_masks(out.masks, cameras, masks)
-    write_contact_sheet(out.contact_sheet, *mask_overlays(images, masks))
-    write_json(out.support_json, {
-        "plane": {"normal": support.normal.tolist(), "offset": support.offset},
-        "gravity": support.gravity.tolist(), "gravity_source": support.gravity_source,
-        "object_bbox": {"min": obj_pts.min(0).tolist(), "max": obj_pts.max(0).tolist()},
-        "object_height_along_gravity": height, "object_fraction_on_plane": on_plane,
-        "ransac": {"inliers": int(len(support.inliers)), "candidates": support.candidates,
-                   "threshold": support.threshold},
-    })
-    write_ply(out.object_ply, obj)
-    timings["write_s"] = time.time() - t
-
-    q = sel.query_class
-    label_iou = {name: _mean_iou(masks, labels, q, idx) for name, idx in (("train", train), ("heldout", test))}
-    metrics = {
-        "label_source": source.name, "gaussians": len(cloud), "object_gaussians": len(obj),
-        "matched_gaussians": sel.matched, "outliers_removed": sel.outliers, "query_class": q,
+def _metrics(out: SegmentFiles, source: LabelSource, cloud: GaussianCloud, model: AffinityModel, split: ObjectSplit,
+             support: ObjectOnSupport, label_iou: dict[str, float | None], negatives: list[Click]) -> dict:
+    """The stage's counts and checks, for its report."""
+    sel, plane = split.selection, support.plane
+    return {
+        "label_source": source.name, "gaussians": len(cloud), "object_gaussians": len(split.object),
+        "matched_gaussians": sel.matched, "outliers_removed": sel.outliers, "query_class": sel.query_class,
         "classes": model.num_classes, "final_feature_loss": model.final_loss,
         "mask_iou_vs_labels_train": label_iou["train"], "mask_iou_vs_labels_heldout": label_iou["heldout"],
-        "plane_normal": support.normal.tolist(), "gravity": support.gravity.tolist(),
-        "plane_inliers": int(len(support.inliers)), "object_fraction_on_plane": on_plane,
-        "clicks": [[c.view, c.x, c.y] for c in clicks], "negative_clicks": [[c.view, c.x, c.y] for c in negatives],
+        "plane_normal": plane.normal.tolist(), "gravity": plane.gravity.tolist(),
+        "plane_inliers": int(len(plane.inliers)), "object_fraction_on_plane": support.fraction_on_plane,
+        "clicks": [[c.view, c.x, c.y] for c in split.clicks],
+        "negative_clicks": [[c.view, c.x, c.y] for c in negatives],
         "outputs": {p.name: str(p) for p in (out.object_ply, out.scene_ply, out.features_ply, out.head, out.masks,
                                              out.support_json, out.contact_sheet)},
     }
-    timings["total_s"] = time.time() - t0
-    ws.append_report("segment", config.to_json(), timings, metrics)
-    return SegmentResult(out.object_ply, out.scene_ply, support, sel, clicks, metrics)
 
 
 def mask_overlays(images: list[torch.Tensor], masks: list[np.ndarray],
