@@ -19,6 +19,7 @@ import argparse
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +28,9 @@ import torch
 from decoupled_gaussian.cameras import scene_extent
 from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.ply import read_ply
+from decoupled_gaussian.prepare.config import PrepareConfig
+from decoupled_gaussian.prepare.densify import DensifyConfig
 from decoupled_gaussian.prepare.stage import prepare
-from decoupled_gaussian.prepare.train import PrepareConfig
 from decoupled_gaussian.render.helpers import render_planar
 from decoupled_gaussian.runtime import configure_threads
 from decoupled_gaussian.synthetic.config import SceneConfig
@@ -71,7 +73,7 @@ def step_times(capture: Path, downscale: int, sizes: list[int], steps: int, warm
     from decoupled_gaussian.prepare.init import cloud_from_points
     from decoupled_gaussian.cameras import split_views
     from decoupled_gaussian.io.images import load_images
-    from decoupled_gaussian.prepare.train import PHASES, Trainer, apply_dataset_defaults
+    from decoupled_gaussian.prepare.train import PHASES, Trainer
 
     dataset = load_dataset(capture, downscale)
     cams = dataset.cameras
@@ -83,10 +85,11 @@ def step_times(capture: Path, downscale: int, sizes: list[int], steps: int, warm
         idx = rng.integers(0, len(dataset.points), n)
         spacing = float(np.median(np.linalg.norm(np.diff(dataset.points[:1000], axis=0), axis=1)))
         points = dataset.points[idx] + rng.normal(0, 0.01 * spacing, (n, 3)).astype(np.float32)
-        config = apply_dataset_defaults(PrepareConfig(iterations=10 ** 6, normal_from_fraction=0.0), dataset.meta)
+        config = PrepareConfig(iterations=10 ** 6, normal_from_fraction=0.0).with_dataset_defaults(dataset.meta)
         trainer = Trainer(cloud_from_points(points, dataset.point_colors[idx], flat=True), [cams[i] for i in train],
                           images, config, densify=True)
-        trainer.strategy.config.start_iter = 10 ** 7  # accumulate gradients as training does, never edit
+        # accumulate gradients as training does, never edit
+        trainer.strategy.config = replace(trainer.strategy.config, start_iter=10 ** 7)
         for _ in range(warmup):
             trainer.train_step()
         trainer.phase_s = dict.fromkeys(PHASES, 0.0)
@@ -138,11 +141,10 @@ def main() -> None:
         cache.unlink(missing_ok=True)  # time the triangulation itself, not a cached rerun
         load_start = os.getloadavg()
         t = time.time()
-        config = PrepareConfig(iterations=args.fox_iterations, init=args.fox_init, resolution_scale=args.fox_resolution_scale)
-        if args.fox_max_gaussians is not None:
-            config.densify.max_gaussians = args.fox_max_gaussians
-        if args.fox_opacity_reset_every is not None:
-            config.densify.reset_every = args.fox_opacity_reset_every
+        densify = {"max_gaussians": args.fox_max_gaussians, "reset_every": args.fox_opacity_reset_every}
+        config = PrepareConfig(iterations=args.fox_iterations, init=args.fox_init,
+                               resolution_scale=args.fox_resolution_scale,
+                               densify=DensifyConfig(**{k: v for k, v in densify.items() if v is not None}))
         res = prepare(fox, ws, config, downscale=4)
         results["fox"] = {**res.metrics, "wall_s": time.time() - t, "iterations": args.fox_iterations,
                           "init": args.fox_init, "resolution_scale": args.fox_resolution_scale,

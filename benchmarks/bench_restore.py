@@ -60,10 +60,8 @@ def main() -> None:
     args = ap.parse_args()
     log.set_quiet(True)
     config = DecoupleConfig.from_json({k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)})
-    if args.object_iterations is not None:
-        config.object_iterations = args.object_iterations
-    if args.scene_iterations is not None:
-        config.scene_iterations = args.scene_iterations
+    steps = {"object_iterations": args.object_iterations, "scene_iterations": args.scene_iterations}
+    config = replace(config, **{k: v for k, v in steps.items() if v is not None})
 
     t0 = time.time()
     if not args.skip_run:

@@ -1,8 +1,14 @@
-"""Stage configs as JSON: one reader for every ``…Config`` dataclass.
+"""Stage configs as JSON: one reader for every ``…Config`` dataclass, and the blocks several configs share.
 
 A config saved in report.json can be replayed with ``--config FILE``; unknown
 keys are errors naming the key (a typo must not silently fall back to a
 default), nested dataclass fields are read recursively.
+
+Configs are frozen: a stage that needs other settings makes a changed copy
+(``dataclasses.replace``), so the config its caller holds, and records, is
+the one that ran. A block of fields that several configs share is a small
+frozen dataclass they inherit, not a nested one: its fields stay flat in each
+config's JSON, so saved report.json entries and benchmark suites keep their keys.
 """
 from __future__ import annotations
 
@@ -15,6 +21,38 @@ from typing import TypeVar
 from .errors import UserError
 
 C = TypeVar("C")
+
+
+@dataclasses.dataclass(frozen=True)
+class PhotometricFit:
+    """Fitting Gaussians' appearance to photos: 3DGS's photometric loss, its Adam learning rates of opacity and
+    SH, and the SH degree fitted. Prepare, the decouple stage's texture fits and the VR-GS baseline all fit with
+    these, so their defaults are one."""
+
+    lambda_dssim: float = 0.2
+    """Weight of D-SSIM in the photometric loss (1−λ)L1 + λ(1−SSIM)."""
+    lr_opacity: float = 0.05
+    """Adam learning rate of the opacity logits."""
+    lr_sh_dc: float = 0.0025
+    """Adam learning rate of the SH DC coefficients."""
+    lr_sh_rest: float = 0.0025 / 20
+    """Adam learning rate of the higher SH bands."""
+    sh_degree: int = 3
+    """SH degree of the fitted Gaussians."""
+
+
+@dataclasses.dataclass(frozen=True)
+class GeometryRates:
+    """3DGS's Adam learning rates of where a Gaussian is and how it is shaped, for the configs that also move
+    Gaussians (prepare, the VR-GS baseline)."""
+
+    lr_means: float = 1.6e-4
+    """Learning rate of the centres, times a length of the scene the config names (prepare: the cameras'
+    extent, and the rate it starts at; VR-GS: the longest side of the object's box)."""
+    lr_scales: float = 0.005
+    """Learning rate of the log-scales."""
+    lr_quats: float = 0.001
+    """Learning rate of the rotations."""
 
 
 def config_from_json(cls: type[C], data: dict, where: str) -> C:

@@ -24,7 +24,7 @@ from .errors import UserError
 QUALITIES = ("draft", "default", "high")
 
 
-@dataclass
+@dataclass(frozen=True)
 class RunSize:
     """How big each stage runs; the defaults are the demo's, which fit its 10-minute budget on a 2-core CPU."""
 
@@ -55,11 +55,11 @@ class RunSize:
 
     def prepare_config(self, seed: int = 0):
         """The prepare stage's config at these sizes (its other settings at their defaults)."""
-        from .prepare.train import PrepareConfig
+        from .prepare.config import PrepareConfig
+        from .prepare.densify import DensifyConfig
 
-        config = PrepareConfig(iterations=self.prepare_iterations, seed=seed)
-        config.densify.max_gaussians = self.max_gaussians
-        return config
+        return PrepareConfig(iterations=self.prepare_iterations, seed=seed,
+                             densify=DensifyConfig(max_gaussians=self.max_gaussians))
 
     def segment_config(self, seed: int = 0):
         from .segment.config import SegmentConfig
@@ -84,7 +84,7 @@ SCENE_ONLY = ("resolution", "views", "novel_views")
 """RunSize fields that only shape the generated demo scene; a capture has its own images."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class CaptureShape:
     """What a capture's stage sizes are derived from."""
 

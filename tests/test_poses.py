@@ -9,7 +9,7 @@ from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.poses import check_pose_layout
 from decoupled_gaussian.prepare.stage import prepare
-from decoupled_gaussian.prepare.train import PrepareConfig
+from decoupled_gaussian.prepare.config import PrepareConfig
 
 from conftest import SHARED
 from synthetic import plane_dataset

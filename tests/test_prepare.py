@@ -9,8 +9,9 @@ from decoupled_gaussian import log
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.prepare import train as train_mod
+from decoupled_gaussian.prepare.config import PrepareConfig
+from decoupled_gaussian.prepare.densify import DensifyConfig
 from decoupled_gaussian.prepare.stage import import_ply, prepare
-from decoupled_gaussian.prepare.train import PrepareConfig
 from decoupled_gaussian.render.helpers import render_planar
 from decoupled_gaussian.workspace import Workspace
 from synthetic import plane_dataset, plane_depth
@@ -38,9 +39,7 @@ def depth_error(ws_path) -> float:
 
 
 def tiny_config(**kw) -> PrepareConfig:
-    cfg = PrepareConfig(iterations=300, **kw)
-    cfg.densify.max_gaussians = 3000
-    return cfg
+    return PrepareConfig(iterations=300, densify=DensifyConfig(max_gaussians=3000), **kw)
 
 
 def test_training_raises_psnr_and_depth_regulariser_helps(plane, tmp_path):

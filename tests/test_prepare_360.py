@@ -14,7 +14,8 @@ from decoupled_gaussian import log
 from decoupled_gaussian.cameras import Camera, look_at
 from decoupled_gaussian.io.dataset import write_dataset
 from decoupled_gaussian.prepare.stage import prepare
-from decoupled_gaussian.prepare.train import PrepareConfig
+from decoupled_gaussian.prepare.config import PrepareConfig
+from decoupled_gaussian.prepare.densify import DensifyConfig
 from synthetic import box_faces, render_photos, splats
 
 W, H = 64, 48
@@ -54,8 +55,7 @@ def test_360_capture_trains_within_5_db_of_forward_facing(tmp_path):
     ahead = capture(tmp_path / "ahead", rig(np.linspace(-45, 45, 24)), points)
     psnr = {}
     for name, root in (("around", around), ("ahead", ahead)):
-        config = PrepareConfig(iterations=800)
-        config.densify.max_gaussians = 30_000
+        config = PrepareConfig(iterations=800, densify=DensifyConfig(max_gaussians=30_000))
         psnr[name] = prepare(root, tmp_path / f"ws_{name}", config).metrics
     assert psnr["around"]["heldout_psnr"] >= psnr["ahead"]["heldout_psnr"] - 5.0
     assert psnr["around"]["heldout_psnr"] >= psnr["around"]["init_heldout_psnr"] + 6.0

@@ -17,7 +17,8 @@ import pytest
 
 from decoupled_gaussian import log
 from decoupled_gaussian.prepare.stage import prepare
-from decoupled_gaussian.prepare.train import PrepareConfig
+from decoupled_gaussian.prepare.config import PrepareConfig
+from decoupled_gaussian.prepare.densify import DensifyConfig
 
 FOX_ITERATIONS = 800
 FOX_MAX_GAUSSIANS = 50_000
@@ -26,9 +27,8 @@ FOX_MAX_GAUSSIANS = 50_000
 @pytest.mark.slow
 def test_fox_heldout_psnr_from_triangulated_init(fox_dir, tmp_path):
     log.set_quiet(True)
-    config = PrepareConfig(iterations=FOX_ITERATIONS)
-    config.densify.max_gaussians = FOX_MAX_GAUSSIANS
-    config.densify.reset_every = 0
+    config = PrepareConfig(iterations=FOX_ITERATIONS,
+                           densify=DensifyConfig(max_gaussians=FOX_MAX_GAUSSIANS, reset_every=0))
     res = prepare(fox_dir, tmp_path / "ws", config, downscale=4)
     print("fox metrics:", res.metrics)  # shown with -s
     assert (tmp_path / "ws" / "gaussians" / "triangulated.ply").exists()

@@ -205,7 +205,8 @@ def test_exposures_keep_a_mean_of_identity_while_each_view_adapts(tmp_path):
     """A view photographed 30 % darker keeps that in its own exposure; the views' mean stays the identity."""
     from decoupled_gaussian.io.load import load_dataset
     from decoupled_gaussian.io.images import load_images
-    from decoupled_gaussian.prepare.train import PrepareConfig, Trainer, initial_cloud
+    from decoupled_gaussian.prepare.config import PrepareConfig
+    from decoupled_gaussian.prepare.train import Trainer, initial_cloud
     from synthetic import plane_dataset
 
     ds = load_dataset(plane_dataset(tmp_path / "plane", n_views=6, res=32))

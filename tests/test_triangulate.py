@@ -18,7 +18,8 @@ from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.dataset import write_dataset
 from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.prepare import triangulate as tri
-from decoupled_gaussian.prepare.train import PrepareConfig, initial_cloud
+from decoupled_gaussian.prepare.config import PrepareConfig
+from decoupled_gaussian.prepare.train import initial_cloud
 
 # (origin, u axis, v axis) of each textured rectangle: points origin + a·u + b·v for a, b in [0, 1].
 PLANES = [
@@ -159,8 +160,7 @@ def test_default_init_triangulates_a_dataset_without_points_and_says_so(scene, t
     assert len(cloud) == len(points)
     np.testing.assert_allclose(cloud.means.numpy(), points)
     # other settings invalidate the cache
-    cfg = PrepareConfig(init="triangulate")
-    cfg.triangulate.max_reprojection_error = 1.0
+    cfg = PrepareConfig(init="triangulate", triangulate=tri.TriangulateConfig(max_reprojection_error=1.0))
     with pytest.raises(AssertionError, match="cached points"):
         initial_cloud(scene, cfg, ws)
 
@@ -176,8 +176,7 @@ def test_triangulate_init_needs_a_workspace_and_pycolmap(scene, monkeypatch):
 
 
 def test_triangulate_settings_replay_from_report_json():
-    cfg = PrepareConfig(init="triangulate")
-    cfg.triangulate.max_features = 512
+    cfg = PrepareConfig(init="triangulate", triangulate=tri.TriangulateConfig(max_features=512))
     back = PrepareConfig.from_json(cfg.to_json())
     assert back.triangulate == cfg.triangulate and back.init == "triangulate"
     with pytest.raises(UserError, match="triangulate"):

@@ -28,6 +28,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..cameras import Camera
+from ..configs import GeometryRates
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..render.helpers import render_planar
@@ -43,7 +44,7 @@ from ..simulate.filling import PhysGaussianFill, physgaussian_object  # noqa: F4
 # --------------------------------------------------------------------------- GIC
 
 
-@dataclass
+@dataclass(frozen=True)
 class GICFill:
     """GIC's coarse-to-fine density field and continuum particles (Cai et al. 2024, §3.2)."""
 
@@ -136,21 +137,16 @@ def _isotropic(points: torch.Tensor, scale: float, opacity_logits: torch.Tensor,
 # --------------------------------------------------------------------------- VR-GS
 
 
-@dataclass
-class VRGSConfig(TextureFitConfig):
+@dataclass(frozen=True)
+class VRGSConfig(TextureFitConfig, GeometryRates):
     """VR-GS-style scene restoration from inpainted views only (the paper's adaptation of Jiang et al. 2024).
 
     The inpainter, losses, opacity and SH learning rates and SH degree are our decouple stage's
-    (:class:`TextureFitConfig`); the rest is VR-GS's own."""
+    (:class:`TextureFitConfig`); the new Gaussians also move, at 3DGS's rates (:class:`GeometryRates`, the
+    centres' rate times the longest side of the object's box); the rest is VR-GS's own."""
 
     iterations: int = 1000
     """Optimisation steps of the new Gaussians (one inpainted view each), as ours' scene_iterations."""
-    lr_means: float = 1.6e-4
-    """Adam learning rate of the centres, times the longest side of the object's box (3DGS's rate)."""
-    lr_scales: float = 0.005
-    """Adam learning rate of the log-scales."""
-    lr_quats: float = 0.001
-    """Adam learning rate of the rotations."""
     init_opacity: float = 0.5
     """Opacity of the new Gaussians at initialisation."""
     spacing: float = 1.0

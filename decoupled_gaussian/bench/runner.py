@@ -44,7 +44,7 @@ from .schema import ABLATIONS, BASELINES, LPIPS_METRICS, METHODS, METRICS
 STAGE_FILE = "stage.json"
 
 
-@dataclass
+@dataclass(frozen=True)
 class DropConfig:
     """The interaction test (GIC's protocol, §5.3): the object dropped from a height onto our restored scene."""
 
@@ -69,7 +69,7 @@ class DropConfig:
                 "frame_num": self.frame_num, "boundary_conditions": [{"type": "bounding_box"}]}
 
 
-@dataclass
+@dataclass(frozen=True)
 class GTObjectConfig:
     """The GT object as Gaussians (module doc)."""
 
@@ -86,7 +86,7 @@ class GTObjectConfig:
     """Interior points per object height (simulation only)."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class EvalConfig:
     """How the metrics look at the results."""
 
@@ -102,7 +102,7 @@ SECTIONS: dict[str, type] = {"scene": SceneConfig, "drop": DropConfig, "gt_objec
 
 
 def _stage_sections() -> dict[str, type]:
-    from ..prepare.train import PrepareConfig
+    from ..prepare.config import PrepareConfig
     from ..restore.config import DecoupleConfig
     from ..segment.config import SegmentConfig
 
@@ -584,7 +584,7 @@ def run_case(case: Case, out: str | Path, lpips_path: str | None = None, quiet: 
         return {}
 
     def run_prepare(d: Path) -> dict:
-        r = prepare(scene_dir, d, copy.deepcopy(prep_cfg))
+        r = prepare(scene_dir, d, prep_cfg)
         return {"heldout_psnr": r.metrics.get("heldout_psnr")}
 
     s_scene = cached(scene_dir, conf["scene"], run_scene, timings, "scene")

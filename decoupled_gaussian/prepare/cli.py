@@ -2,12 +2,13 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 from .. import log
 from ..configs import load_config_file
 from ..presets import add_quality_flag
-from .train import PrepareConfig
+from .config import PrepareConfig
 
 
 def _config_from_args(args) -> PrepareConfig:
@@ -20,13 +21,10 @@ def _config_from_args(args) -> PrepareConfig:
 
         size = size_for_capture(CaptureShape.of(load_dataset(args.dataset, args.downscale).cameras), args.quality)
         config = size.prepare_config()
-    for name in ("iterations", "resolution_scale", "seed", "init"):
-        value = getattr(args, name, None)
-        if value is not None:
-            setattr(config, name, value)
+    flags = {name: getattr(args, name, None) for name in ("iterations", "resolution_scale", "seed", "init")}
     if getattr(args, "no_planar", False):
-        config.planar = False
-    return config
+        flags["planar"] = False
+    return replace(config, **{name: value for name, value in flags.items() if value is not None})
 
 
 def _common(p) -> None:

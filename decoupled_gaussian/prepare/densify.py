@@ -14,7 +14,7 @@ import torch
 from . import densify_ops as ops
 
 
-@dataclass
+@dataclass(frozen=True)
 class DensifyConfig:
     """3DGS densification hyperparameters (defaults from the 3DGS paper's code release)."""
 

@@ -25,22 +25,22 @@ from .. import log
 from ..errors import UserError
 from ..io.images import IMAGE_SUFFIXES
 from ..io.poses import check_pose_layout
-from .triangulate import extract_and_match, import_pycolmap
+from .triangulate import FeatureMatching, extract_and_match, import_pycolmap
 
 MAPPERS = ("global", "incremental")
 
 
-@dataclass
-class SfmConfig:
+@dataclass(frozen=True)
+class SfmConfig(FeatureMatching):
+    """Settings of ``dgs sfm``: its features and matching (:class:`FeatureMatching`, photos in name order), the
+    mapper and the camera model."""
+
+    max_features: int = 8192
+    """SIFT features per image: COLMAP's default, for full-size photos."""
     mapper: str = "global"
     """'global' (GLOMAP, default) or 'incremental' (COLMAP's mapper)."""
     camera_model: str = "SIMPLE_RADIAL"
     """COLMAP camera model shared by every photo (one camera: the photos come from one device)."""
-    max_features: int = 8192
-    """SIFT features per image (COLMAP's default)."""
-    exhaustive_max_views: int = 150
-    """Match all pairs up to this many views; beyond, each view with its 20 neighbours in name order."""
-    num_threads: int = 2
     seed: int = 0
 
 
@@ -80,8 +80,8 @@ def run_sfm(source: str | Path, out: str | Path, config: SfmConfig | None = None
     t0 = time.time()
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = config.camera_model
-    extract_and_match(work / "database.db", images, names, config.max_features, config.exhaustive_max_views,
-                      config.num_threads, "sfm", reader=reader, camera_mode=pycolmap.CameraMode.SINGLE)
+    extract_and_match(work / "database.db", images, names, config, "sfm", reader=reader,
+                      camera_mode=pycolmap.CameraMode.SINGLE)
     log.info(f"sfm: {config.mapper} mapping of {len(names)} photos")
     options, mapping = ((pycolmap.GlobalPipelineOptions(), pycolmap.global_mapping) if config.mapper == "global"
                         else (pycolmap.IncrementalPipelineOptions(), pycolmap.incremental_mapping))

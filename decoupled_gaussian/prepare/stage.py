@@ -8,7 +8,7 @@ timings, held-out PSNR/SSIM and Gaussian counts.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -24,7 +24,8 @@ from ..io.ply import read_ply, write_ply
 from ..io.poses import check_pose_layout
 from ..workspace import Workspace
 from .normals import voted_normals
-from .train import PrepareConfig, Trainer, apply_dataset_defaults, evaluate, initial_cloud, run_training
+from .config import PrepareConfig
+from .train import Trainer, evaluate, initial_cloud, run_training
 
 
 @dataclass
@@ -70,7 +71,7 @@ def prepare(dataset_path: str | Path, workspace: str | Path, config: PrepareConf
     check_poses(dataset, Path(dataset_path), accept_poses)
     ws = Workspace(workspace)
     torch.manual_seed(config.seed)
-    apply_dataset_defaults(config, dataset.meta)
+    config = config.with_dataset_defaults(dataset.meta)
     cameras = scaled_cameras(dataset.cameras, config.resolution_scale)
     train, test = split_views(cameras, config.test_every)
     images = load_images(cameras)
@@ -101,13 +102,12 @@ def import_ply(ply_path: str | Path, dataset_path: str | Path, workspace: str | 
     cloud: GaussianCloud = read_ply(ply_path)
     cloud.extras.pop("normals", None)
     dataset = load_dataset(dataset_path, downscale)
-    apply_dataset_defaults(config, dataset.meta)
+    config = replace(config.with_dataset_defaults(dataset.meta), iterations=flatten_iterations,
+                     normal_from_fraction=0.0)
     ws = Workspace(workspace)
     cameras = scaled_cameras(dataset.cameras, config.resolution_scale)
     train, test = split_views(cameras, config.test_every)
     images = load_images(cameras)
-    config.iterations = flatten_iterations
-    config.normal_from_fraction = 0.0
     trainer = Trainer(GaussianCloud(cloud.means, cloud.quats, cloud.log_scales, cloud.opacity_logits, cloud.sh),
                       [cameras[i] for i in train], [images[i] for i in train], config, densify=False)
     ws.write_dataset_info(Path(dataset_path), downscale, config.resolution_scale)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,6 @@ import torch
 
 from .. import log
 from ..cameras import Camera, scene_extent
-from ..configs import config_from_json
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.dataset import Dataset
@@ -27,88 +25,13 @@ from ..render.helpers import camera_tensors, render_planar, render_sh, sh_colors
 from ..render.losses import photometric_loss, psnr, ssim
 from ..runtime import adam
 from ..workspace import PrepareFiles
-from .densify import DensifyConfig, DensifyStrategy
+from .config import PrepareConfig
+from .densify import DensifyStrategy
 from .init import cloud_from_points, random_points_in_frusta
-from .triangulate import TriangulateConfig, cached_triangulation
+from .triangulate import cached_triangulation
 
 _PARAM_NAMES = ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "sh_rest")
 PHASES = ("render", "losses", "backward", "densify", "optimizer")
-
-
-@dataclass
-class PrepareConfig:
-    """Everything that shapes a prepare run; saved in report.json so a run can be replayed."""
-
-    iterations: int = 3000
-    """Optimisation steps (one training view each)."""
-    seed: int = 0
-    """Seeds the view order, random init and densification sampling."""
-    resolution_scale: float = 1.0
-    """Train at this fraction of the dataset's resolution."""
-    init: str = "points"
-    """'points' (dataset point cloud / COLMAP points3D; a dataset without points is triangulated, and says so),
-    'triangulate' (SIFT matches triangulated with the known poses, even if the dataset has points) or 'random'
-    (uniform in the camera frusta's box)."""
-    triangulate: TriangulateConfig = field(default_factory=TriangulateConfig)
-    """Feature and filtering settings of the triangulated init."""
-    random_init_count: int = 20_000
-    """Number of Gaussians for random init."""
-    sh_degree: int = 3
-    """Final SH degree; training starts at 0 and adds one every `sh_up_every` steps."""
-    sh_up_every: int | None = None
-    """Steps per SH degree increase (default: 3DGS's 1000, or iterations/6 in runs under 6000 steps, so that the
-    full degree is reached at half the run; iterations/30 gave degree 3 by step 300 of 3000, fitting
-    view-dependent colour to a handful of passes over the views)."""
-    background: tuple[float, float, float] | None = None
-    """Colour behind all Gaussians; None takes the dataset's meta 'background' (benchmark scenes: white sky), else black."""
-    lambda_dssim: float = 0.2
-    """Weight of D-SSIM in the photometric loss (1-λ)L1 + λ(1-SSIM)."""
-    lr_means: float = 1.6e-4
-    """Initial position learning rate, times the scene extent (3DGS)."""
-    lr_means_final: float = 1.6e-6
-    """Final position learning rate (exponential decay), times the scene extent."""
-    lr_sh_dc: float = 0.0025
-    lr_sh_rest: float = 0.0025 / 20
-    lr_opacity: float = 0.05
-    lr_scales: float = 0.005
-    lr_quats: float = 0.001
-    planar: bool = True
-    """Enable the planar losses (flattening and depth-normal); --no-planar is plain 3DGS."""
-    lambda_flat: float = 100.0
-    """Weight of mean(min scale) (PGSR's scale loss weight)."""
-    flat_from: int = 0
-    """First step of the flattening loss."""
-    lambda_normal: float = 0.015
-    """Weight of the single-view depth-normal consistency (PGSR)."""
-    normal_from_fraction: float = 7000 / 30000
-    """The depth-normal loss starts at this fraction of the run (PGSR: 7k of 30k)."""
-    exposure: bool | None = None
-    """Learn a per-image affine colour transform (applied to training renders only); None: on, unless the
-    dataset's meta says 'fixed_exposure' (rendered benchmark scenes), where it only absorbs model error
-    (duck/table, 1000 steps: held-out PSNR 27.7 dB without it, 26.5 dB with it)."""
-    lr_exposure: float = 0.001
-    lambda_exposure: float = 0.01
-    """Weight of the regulariser pulling each exposure transform towards identity."""
-    test_every: int = 8
-    """Hold out views with index % test_every == 0 (Mip-NeRF 360 convention)."""
-    densify: DensifyConfig = field(default_factory=DensifyConfig)
-    """Densification hyperparameters of 3DGS's 30k-step schedule; cut to `iterations` (DensifyConfig.for_iterations)."""
-
-    def to_json(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_json(cls, data: dict) -> "PrepareConfig":
-        return config_from_json(cls, data, "prepare config")
-
-
-def apply_dataset_defaults(config: PrepareConfig, meta: dict) -> PrepareConfig:
-    """Fill the settings left to the dataset (None): the background colour and exposure compensation."""
-    if config.background is None:
-        config.background = tuple(float(v) for v in meta.get("background", (0.0, 0.0, 0.0)))
-    if config.exposure is None:
-        config.exposure = not meta.get("fixed_exposure", False)
-    return config
 
 
 def initial_cloud(dataset: Dataset, config: PrepareConfig, workspace: Path | None = None) -> GaussianCloud:
@@ -198,7 +121,7 @@ class Trainer:
 
     def __init__(self, cloud: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor],
                  config: PrepareConfig, densify: bool = True):
-        self.config = apply_dataset_defaults(config, {})  # no-op after prepare() filled them from the dataset
+        config = self.config = config.with_dataset_defaults({})  # as given once prepare() filled them
         self.cameras = cameras
         self.images = images
         self.extent = scene_extent(cameras)

@@ -28,20 +28,26 @@ from ..io.dataset import Dataset
 from ..io.ply import read_points_ply, write_points_ply
 
 
-@dataclass
-class TriangulateConfig:
-    """Feature, matching and filtering settings; small images need few features."""
+@dataclass(frozen=True)
+class FeatureMatching:
+    """SIFT and matching settings of :func:`extract_and_match`, shared by the triangulated init and ``dgs sfm``."""
 
     max_features: int = 2048
-    """SIFT features per image (COLMAP's default 8192 is for full-size photos)."""
+    """SIFT features per image; small images need few (COLMAP's default 8192 is for full-size photos)."""
+    exhaustive_max_views: int = 150
+    """Match all pairs up to this many views; beyond, match each view with its 20 neighbours in capture order."""
+    num_threads: int = 2
+    """Threads for SIFT extraction, matching and the reconstruction after it."""
+
+
+@dataclass(frozen=True)
+class TriangulateConfig(FeatureMatching):
+    """Feature, matching (:class:`FeatureMatching`) and filtering settings of the triangulated init."""
+
     max_reprojection_error: float = 2.0
     """Keep points whose mean reprojection error is at most this many pixels."""
     min_track_length: int = 3
     """Keep points seen in at least this many views."""
-    exhaustive_max_views: int = 150
-    """Match all pairs up to this many views; beyond, match each view with its 20 neighbours in capture order."""
-    num_threads: int = 2
-    """Threads for SIFT extraction, matching and triangulation."""
 
 
 def import_pycolmap(feature: str = "--init triangulate"):
@@ -104,26 +110,26 @@ def _write_database(rec, path: Path) -> None:
             db.write_image(image, use_image_id=True)
 
 
-def extract_and_match(db_path: Path, images_dir: Path, names: list[str], max_features: int, exhaustive_max_views: int,
-                      num_threads: int, step: str, reader=None, camera_mode=None) -> None:
+def extract_and_match(db_path: Path, images_dir: Path, names: list[str], settings: FeatureMatching, step: str,
+                      reader=None, camera_mode=None) -> None:
     """SIFT on ``names`` under ``images_dir`` into the database, then matching: every pair up to
-    ``exhaustive_max_views`` views, beyond that each view with its 20 neighbours in the given order."""
+    ``settings.exhaustive_max_views`` views, beyond that each view with its 20 neighbours in the given order."""
     pycolmap = import_pycolmap()
     cpu = pycolmap.Device.cpu
-    log.info(f"{step}: SIFT on {len(names)} views (≤ {max_features} features each)")
+    log.info(f"{step}: SIFT on {len(names)} views (≤ {settings.max_features} features each)")
     extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = num_threads
-    extraction.sift.max_num_features = max_features
+    extraction.num_threads = settings.num_threads
+    extraction.sift.max_num_features = settings.max_features
     optional = {k: v for k, v in (("reader_options", reader), ("camera_mode", camera_mode)) if v is not None}
     pycolmap.extract_features(db_path, images_dir, image_names=names, extraction_options=extraction, device=cpu,
                               **optional)
     matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = num_threads
-    if len(names) <= exhaustive_max_views:
+    matching.num_threads = settings.num_threads
+    if len(names) <= settings.exhaustive_max_views:
         log.info(f"{step}: matching all {len(names) * (len(names) - 1) // 2} view pairs")
         pycolmap.match_exhaustive(db_path, matching_options=matching, device=cpu)
     else:
-        log.info(f"{step}: {len(names)} views > {exhaustive_max_views}: matching each view with its "
+        log.info(f"{step}: {len(names)} views > {settings.exhaustive_max_views}: matching each view with its "
                  "20 neighbours in capture order")
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = 20
@@ -154,8 +160,7 @@ def triangulate_dataset(dataset: Dataset, work_dir: Path, config: TriangulateCon
     rec = posed_reconstruction(cameras, names)
     _write_database(rec, db_path)
     t0 = time.time()
-    extract_and_match(db_path, images_dir, names, config.max_features, config.exhaustive_max_views,
-                      config.num_threads, "triangulate")
+    extract_and_match(db_path, images_dir, names, config, "triangulate")
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = config.num_threads
     options.random_seed = seed

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 from ..configs import load_config_file
@@ -60,19 +61,17 @@ def config_from_args(args, size=None) -> DecoupleConfig:
         config = DecoupleConfig() if size is None else size.decouple_config()
     else:
         config = load_config_file(args.config, DecoupleConfig, "decouple config", run_keys=("test_every", "device"))
-    for flag, name in _OVERRIDES.items():
-        if getattr(args, flag) is not None:
-            setattr(config, name, getattr(args, flag))
+    flags = {name: getattr(args, flag) for flag, name in _OVERRIDES.items() if getattr(args, flag) is not None}
     if args.inpainter is not None:
-        config.inpainter = args.inpainter
+        flags["inpainter"] = args.inpainter
     if args.lama_checkpoint is not None:
-        config.lama_checkpoint = str(args.lama_checkpoint)
+        flags["lama_checkpoint"] = str(args.lama_checkpoint)
         if args.inpainter is None:
-            config.inpainter = "lama"
+            flags["inpainter"] = "lama"
     for name in ("proxy", "joint", "dense", "unce"):
         if getattr(args, f"no_{name}"):
-            setattr(config, name, False)
-    return config
+            flags[name] = False
+    return replace(config, **flags)
 
 
 def _run(args) -> int:

@@ -3,29 +3,18 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from ..configs import config_from_json
+from ..configs import PhotometricFit, config_from_json
 from ..errors import UserError
 
 
-@dataclass
-class TextureFitConfig:
-    """Fitting Gaussians to inpainted training views: the 2D inpainter, the photometric loss, the learning rates
-    of opacity and SH, and the SH degree of the new Gaussians.
+@dataclass(frozen=True)
+class TextureFitConfig(PhotometricFit):
+    """Fitting Gaussians to inpainted training views: the 2D inpainter, and the photometric loss, learning rates
+    and SH degree of :class:`PhotometricFit` (the restored Gaussians' bands above 0 start at zero).
 
     Our restoration and the benchmark's VR-GS baseline both inherit these fields, so the baseline is fitted
-    under the same settings as ours by construction. Inherited, not nested: the fields stay flat in each
-    config's JSON (report.json replays, benchmark suites)."""
+    under the same settings as ours by construction."""
 
-    lambda_dssim: float = 0.2
-    """Weight of D-SSIM in (1−λ)L1 + λ(1−SSIM)."""
-    lr_opacity: float = 0.05
-    """Adam learning rate of the opacity logits."""
-    lr_sh_dc: float = 0.0025
-    """Adam learning rate of the SH DC coefficients."""
-    lr_sh_rest: float = 0.0025 / 20
-    """Adam learning rate of the higher SH bands."""
-    sh_degree: int = 3
-    """SH degree of the restored Gaussians; bands above 0 start at zero."""
     inpaint_dilation: int = 21
     """Side of the square kernel that dilates the object masks M_O^GT before inpainting."""
     inpainter: str = "telea"
@@ -36,7 +25,7 @@ class TextureFitConfig:
     """Neighbourhood radius of OpenCV's Telea inpainting."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class DecoupleConfig(TextureFitConfig):
     """Every threshold of object–scene restoration; defaults are the paper's where it gives one.
 
@@ -54,15 +43,14 @@ class DecoupleConfig(TextureFitConfig):
     """A fused point farther than this many voxels from every object Gaussian is dropped (silhouette smear)."""
     silhouette_offset: bool = True
     """Move P_O along its normals by the offset whose surface silhouettes best match M_O^GT (see
-    proxy.silhouette_offset). Not in the paper: its unbiased depth is exact at capture resolution, but at
-    128 px the centres sit a splat radius inside (duck/table: fused surface 3.7 mm inside the GT)."""
+    proxy.silhouette_offset). Not in the paper: its unbiased depth is exact at capture resolution, but at low
+    resolution the prepared centres, and the surface fused from their depth, sit about a splat radius inside
+    (``docs/decisions.md``, "The proxy points sit inside the surface")."""
     silhouette_offset_fraction: float = 1.0
     """The part of that offset P_O moves: 1 puts it on the masks' silhouettes (geometry), 0 leaves the fused
     surface. Splats at the true surface render about a blur radius fat at low resolution, so geometry and
-    appearance pull apart. Measured on duck/table at 128 px (1000 carving steps, GT masks), against raw O's
-    34.11 dB and a Chamfer ratio target of 0.5: fraction 1 gives 34.25 dB and 0.20; 0.375 gives 34.45 and
-    0.38. With all of M_O^proj in the carving mask (projected_min_width_px 1), every fraction loses
-    0.2–0.35 dB: 1 gives 33.89; 0.625 34.08 (0.29); 0.5 34.11 (0.33); 0.375 34.15; 0 34.21 (0.54)."""
+    appearance pull apart; the default takes geometry, which the simulation collides with
+    (``docs/decisions.md``, "The silhouette offset fraction")."""
     silhouette_offset_voxels: float = 4.0
     """The offset is searched in ±this many TSDF voxels ..."""
     silhouette_offset_step: float = 0.25
@@ -71,9 +59,9 @@ class DecoupleConfig(TextureFitConfig):
     """Accumulated object opacity above which a pixel is in the projected mask M_O^proj."""
     tsdf_depth: str = "unbiased"
     """Depth fused by the TSDF: 'unbiased' (PGSR eq. 2, blended planes) or 'median' (the plane of the Gaussian
-    that takes transmittance below 0.5, as 2DGS). Measured on duck/table (prepared at 128 px), against GT depth
-    on the duck's pixels: both 5.4 mm too far (median), 'median' spreads more (q10–q90 3.5–8.3 mm against
-    4.1–7.7), so the bias is not see-through blending and 'unbiased' stays the default."""
+    that takes transmittance below 0.5, as 2DGS). On the object both are off by the same, and 'median' spreads
+    more: the bias is not see-through blending, and 'unbiased' stays the default (``docs/decisions.md``,
+    "TSDF depth: unbiased, not median")."""
 
     # --- joint Poisson fields W (§4.2.1, suppl. "Joint Poisson Fields")
     poisson_depth: int = 7
@@ -130,9 +118,10 @@ class DecoupleConfig(TextureFitConfig):
     projected_min_width_px: int | None = None
     """M_O^proj adds to a view's mask only regions at least this many pixels wide (object.carving_mask; 1 adds
     all of it). None picks by where the masks came from: 3 for masks given to us (--masks, the dataset's),
-    which are right at the silhouette where raw O's blur is not (duck/table GT masks at 128 px, 1000 carving
-    steps: 34.25 dB against 33.89 with all of M_O^proj); 1 for our click-GrabCut estimate, which at 64 px
-    falls 1–2 px short of the silhouette all round (demo, 300 steps: 28.90 dB with 1, 27.81 with 3)."""
+    which are right at the silhouette where raw O's blur is not, so the thin band M_O^proj adds round them is
+    the support's colour labelled as object; 1 for our click-GrabCut estimate, which at low resolution falls
+    short of the silhouette all round, so that band is object (``docs/decisions.md``, "The carving mask's
+    rim band")."""
     prune_outside_masks_only: bool = True
     """The prune takes only faint Gaussians outside the masks' visual hull (see object.py); False: every
     faint one, as the paper."""
@@ -156,8 +145,8 @@ class DecoupleConfig(TextureFitConfig):
     """Scene Gaussians inside the object's Poisson surface, or within `leftover_cells` outside it, are
     leftovers of an imperfect selection, not scene: they are kept out of the scene's Poisson input and
     of the restored scene (the patch covers where they were). Not in the paper; without it such leftovers
-    lift the patch off the support and show as a ghost (duck/table: 447 leftovers on the duck's surface,
-    median 0.7 mm from it, patch 5 cm above the table)."""
+    lift the patch off the support and show as a ghost (``docs/decisions.md``, "Segmentation leftovers on
+    the object's surface")."""
     leftover_cells: float = 2.0
     """How far outside the object's surface (in object-grid cells) a scene Gaussian still counts as a leftover."""
     dense: bool = True

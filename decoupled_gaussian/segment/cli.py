@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 from .. import log
@@ -55,10 +56,8 @@ def _config(args) -> SegmentConfig:
         config = SegmentConfig() if size is None else size.segment_config()
     else:
         config = load_config_file(args.config, SegmentConfig, "segment config")
-    for flag, name in (("tau", "tau"), ("iterations", "feature_iterations"), ("seed", "seed")):
-        if getattr(args, flag) is not None:
-            setattr(config, name, getattr(args, flag))
-    return config
+    flags = (("tau", "tau"), ("iterations", "feature_iterations"), ("seed", "seed"))
+    return replace(config, **{name: getattr(args, flag) for flag, name in flags if getattr(args, flag) is not None})
 
 
 def _run(args) -> int:

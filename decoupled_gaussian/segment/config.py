@@ -7,7 +7,7 @@ from ..configs import config_from_json
 from ..errors import UserError
 
 
-@dataclass
+@dataclass(frozen=True)
 class SegmentConfig:
     """Everything that shapes a segment run (paper §4.1.2, §4.2 first paragraph)."""
 
@@ -22,21 +22,23 @@ class SegmentConfig:
     smooth_k: int = 8
     """Neighbours (self included) averaged by the local feature smoothing after training; 1 turns it off."""
     tau: float = 0.5
-    """Cosine similarity a Gaussian's feature needs with the clicked α-blended feature to join the object.
-    Trained object features spread over cos 0.6-0.95 to the click, the rest sit below -0.6 (duck scene)."""
+    """Cosine similarity a Gaussian's feature needs with the clicked α-blended feature to join the object: below
+    the whole spread of the trained object features, far above the rest (``docs/decisions.md``, "Selection
+    thresholds")."""
     outlier_k: int = 16
     """Neighbours of the statistical outlier removal on the selected centres."""
     outlier_std_ratio: float = 4.0
-    """A selected Gaussian whose mean neighbour distance exceeds mean + ratio·std of all of them is dropped.
-    On the duck scene 2.0 dropped only true object Gaussians (surface edges have long-tailed spacing)."""
+    """A selected Gaussian whose mean neighbour distance exceeds mean + ratio·std of all of them is dropped. Wide:
+    the spacing along a surface's edges is long-tailed, and a tight ratio drops object Gaussians there
+    (``docs/decisions.md``, "Selection thresholds")."""
     mask_threshold: float = 0.5
     """Accumulated object opacity above which a pixel belongs to the projected mask M_O^proj."""
     footprint_scale: float = 1.5
     """The support plane is fitted to scene Gaussians within this times the object's radius of its centre."""
     max_contact_gap: float = 0.25
     """The object must touch its support: its closest Gaussian may lie at most this fraction of its size off the plane.
-    Its underside is hidden, so the lowest Gaussians sit above the contact: the demo's duck, correctly selected at
-    64 px after 3DGS's schedule cut to 1000 steps, is 15.0 % of its size off (0.15 refused it)."""
+    Its underside is hidden, so the lowest Gaussians sit above the contact (``docs/decisions.md``, "How far off
+    its support an object may sit")."""
     ransac_distance: float = 0.01
     """RANSAC inlier distance, as a fraction of the scene's camera extent."""
     ransac_iterations: int = 1000
@@ -44,7 +46,8 @@ class SegmentConfig:
     min_plane_opacity: float = 0.1
     """Scene Gaussians fainter than this take no part in the plane fit."""
     grabcut_rounds: int = 2
-    """Lift → render → GrabCut rounds of the click source (the issue asks for two)."""
+    """Lift → render → GrabCut rounds of the click source: the first lifts the clicked views' masks only, the
+    next every view's, so what the clicked views did not see joins the object."""
     grabcut_iterations: int = 5
     """cv2.grabCut iterations per view."""
     lift_depth_tolerance: float = 0.03

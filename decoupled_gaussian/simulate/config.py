@@ -41,12 +41,11 @@ import torch
 
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.simulate import boundary as bcm
-from decoupled_gaussian.simulate.checks import CFL_SAFETY
 from decoupled_gaussian.simulate.materials import Material, Melting
 from decoupled_gaussian.simulate.solver import FrameState, MPMSolver, Particles, SolverOptions, simulate
 
 
-@dataclass
+@dataclass(frozen=True)
 class CameraConfig:
     """The orbiting camera of PhysGaussian configs (degrees; radius in scene units)."""
 
@@ -60,7 +59,7 @@ class CameraConfig:
     delta_r: float = 0.0
 
 
-@dataclass
+@dataclass(frozen=True)
 class SceneTranslation:
     """enforce_scene_translation: the scene's Dirichlet nodes move at `velocity` during the window."""
 
@@ -69,7 +68,7 @@ class SceneTranslation:
     end_time: float = bcm.INF
 
 
-@dataclass
+@dataclass(frozen=True)
 class SimConfig:
     """A parsed, validated simulation config."""
 
@@ -259,60 +258,65 @@ def parse_config(d: dict, where: str = "config") -> SimConfig:
             materials.append(_material(f"{where}.materials[{i}]", {**base, **b}))
     else:
         materials = [_material(where, base)]
-    opt = SolverOptions()
+    opt = {}
     if "n_grid" in d:
-        opt.n_grid = _number(f"{where}.n_grid", d["n_grid"], integer=True, positive=True)
-        if opt.n_grid < 8:
-            raise UserError(f"{where}.n_grid = {opt.n_grid} must be >= 8")
+        opt["n_grid"] = _number(f"{where}.n_grid", d["n_grid"], integer=True, positive=True)
+        if opt["n_grid"] < 8:
+            raise UserError(f"{where}.n_grid = {opt['n_grid']} must be >= 8")
     if "grid_lim" in d:
-        opt.grid_lim = _number(f"{where}.grid_lim", d["grid_lim"], positive=True)
+        opt["grid_lim"] = _number(f"{where}.grid_lim", d["grid_lim"], positive=True)
     if "substep_dt" in d:
-        opt.dt = _number(f"{where}.substep_dt", d["substep_dt"], positive=True)
+        opt["dt"] = _number(f"{where}.substep_dt", d["substep_dt"], positive=True)
     if "g" in d:
-        opt.gravity = _vector(f"{where}.g", d["g"], 3)
+        opt["gravity"] = _vector(f"{where}.g", d["g"], 3)
     if "grid_v_damping_scale" in d:
-        opt.grid_v_damping_scale = _number(f"{where}.grid_v_damping_scale", d["grid_v_damping_scale"], positive=True)
+        opt["grid_v_damping_scale"] = _number(f"{where}.grid_v_damping_scale", d["grid_v_damping_scale"],
+                                              positive=True)
     if "rpic_damping" in d:
-        opt.rpic_damping = _number(f"{where}.rpic_damping", d["rpic_damping"], nonneg=True)
-        if opt.rpic_damping > 1:
-            raise UserError(f"{where}.rpic_damping = {opt.rpic_damping} must be in [0, 1]")
-    opt.cfl_safety = CFL_SAFETY
+        opt["rpic_damping"] = _number(f"{where}.rpic_damping", d["rpic_damping"], nonneg=True)
+        if opt["rpic_damping"] > 1:
+            raise UserError(f"{where}.rpic_damping = {opt['rpic_damping']} must be in [0, 1]")
     if "cfl_safety" in d:
-        opt.cfl_safety = _number(f"{where}.cfl_safety", d["cfl_safety"], positive=True)
-    cfg = SimConfig(materials=materials, options=opt)
+        opt["cfl_safety"] = _number(f"{where}.cfl_safety", d["cfl_safety"], positive=True)
+    options = SolverOptions(**opt)
+    kw = {}
     if "frame_dt" in d:
-        cfg.frame_dt = _number(f"{where}.frame_dt", d["frame_dt"], positive=True)
+        kw["frame_dt"] = _number(f"{where}.frame_dt", d["frame_dt"], positive=True)
     if "frame_num" in d:
-        cfg.frame_num = _number(f"{where}.frame_num", d["frame_num"], integer=True, positive=True)
-    steps = cfg.frame_dt / opt.dt
+        kw["frame_num"] = _number(f"{where}.frame_num", d["frame_num"], integer=True, positive=True)
+    frame_dt = kw.get("frame_dt", SimConfig.frame_dt)
+    steps = frame_dt / options.dt
     if abs(steps - round(steps)) > 1e-6 * steps or round(steps) < 1:
-        raise UserError(f"{where}.frame_dt = {cfg.frame_dt} must be a whole multiple of substep_dt = {opt.dt}")
+        raise UserError(f"{where}.frame_dt = {frame_dt} must be a whole multiple of substep_dt = {options.dt}")
     if "opacity_threshold" in d:
-        cfg.opacity_threshold = _number(f"{where}.opacity_threshold", d["opacity_threshold"], nonneg=True)
+        kw["opacity_threshold"] = _number(f"{where}.opacity_threshold", d["opacity_threshold"], nonneg=True)
     if d.get("sim_area") is not None:
         area = list(_vector(f"{where}.sim_area", d["sim_area"], 6))
         if not all(area[2 * i] < area[2 * i + 1] for i in range(3)):
             raise UserError(f"{where}.sim_area = {area} must be [xmin, xmax, ymin, ymax, zmin, zmax] with min < max")
-        cfg.sim_area = area
+        kw["sim_area"] = area
+    camera = {}
     for key in _CAMERA_KEYS & set(d):
         value = d[key]
         if key == "move_camera":
             if not isinstance(value, bool) and value not in (0, 1):
                 raise UserError(f"{where}.move_camera = {value!r} must be true or false")
-            setattr(cfg.camera, key, bool(value))
+            camera[key] = bool(value)
         else:
-            setattr(cfg.camera, key, _number(f"{where}.{key}", value, integer=key == "default_camera_index"))
-    _compat_keys(where, d, cfg)
+            camera[key] = _number(f"{where}.{key}", value, integer=key == "default_camera_index")
+    kw.update(_compat_keys(where, d))
     bcs = d.get("boundary_conditions", [])
     if not isinstance(bcs, list):
         raise UserError(f"{where}.boundary_conditions must be a list")
+    grid_conditions = []
     for i, b in enumerate(bcs):
         bc = _boundary_condition(f"{where}.boundary_conditions[{i}]", b)
         if isinstance(bc, SceneTranslation):
-            cfg.scene_translation = bc
+            kw["scene_translation"] = bc
         else:
-            cfg.boundary_conditions.append(bc)
-    return cfg
+            grid_conditions.append(bc)
+    return SimConfig(materials=materials, options=options, boundary_conditions=grid_conditions,
+                     camera=CameraConfig(**camera), **kw)
 
 
 def axis_rotation(axis: int, degrees: float) -> torch.Tensor:
@@ -325,8 +329,10 @@ def axis_rotation(axis: int, degrees: float) -> torch.Tensor:
     return R
 
 
-def _compat_keys(where: str, d: dict, cfg: SimConfig) -> None:
-    """The official configs' extra keys (module docstring): rotation, z_offset, filling, viewer settings."""
+def _compat_keys(where: str, d: dict) -> dict:
+    """The official configs' extra keys (module docstring) as SimConfig fields: rotation, z_offset, filling, and
+    the viewer settings, which are checked and listed in ``unused_keys``."""
+    kw = {}
     if "rotation_degree" in d or "rotation_axis" in d:
         degrees, axes = d.get("rotation_degree", []), d.get("rotation_axis", [])
         if not isinstance(degrees, list) or not isinstance(axes, list) or len(degrees) != len(axes):
@@ -338,14 +344,15 @@ def _compat_keys(where: str, d: dict, cfg: SimConfig) -> None:
                 raise UserError(f"{where}.rotation_axis[{i}] = {ax} must be 0, 1 or 2")
             R = axis_rotation(ax, _number(f"{where}.rotation_degree[{i}]", deg)) @ R
         if not torch.allclose(R, torch.eye(3, dtype=torch.float64)):
-            cfg.rotation = tuple(tuple(row) for row in R.tolist())
+            kw["rotation"] = tuple(tuple(row) for row in R.tolist())
     if "z_offset" in d:
-        cfg.z_offset = _number(f"{where}.z_offset", d["z_offset"])
+        kw["z_offset"] = _number(f"{where}.z_offset", d["z_offset"])
+    unused = []
     if d.get("particle_filling") is not None:
         block = d["particle_filling"]
         _check_keys(f"{where}.particle_filling", block, _FILLING_KEYS)
-        cfg.particle_filling = dict(block)
-        cfg.unused_keys += [f"particle_filling.{k}" for k in block if k != "visualize"]
+        kw["particle_filling"] = dict(block)
+        unused += [f"particle_filling.{k}" for k in block if k != "visualize"]
     for key, n in _VIEWER_KEYS.items():
         if key not in d:
             continue
@@ -354,7 +361,8 @@ def _compat_keys(where: str, d: dict, cfg: SimConfig) -> None:
                 raise UserError(f"{where}.{key} = {d[key]!r} must be true or false")
         else:
             _vector(f"{where}.{key}", d[key], n)
-        cfg.unused_keys.append(key)
+        unused.append(key)
+    return {**kw, "unused_keys": unused}
 
 
 def load_config(path: str | Path) -> SimConfig:

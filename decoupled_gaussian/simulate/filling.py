@@ -155,7 +155,7 @@ def check_field_settings(what: str, threshold: float, sigmas: float) -> None:
         raise UserError(f"{what}: threshold and sigmas must be positive, got {threshold} and {sigmas}")
 
 
-@dataclass
+@dataclass(frozen=True)
 class PhysGaussianFill:
     """PhysGaussian's internal filling (Xie et al. 2024, "Internal Filling")."""
 

@@ -9,7 +9,7 @@ from ..errors import UserError
 SUPPORTS = ("plane", "table", "tray")
 
 
-@dataclass
+@dataclass(frozen=True)
 class SceneConfig:
     """One benchmark scene. The defaults make the small duck-on-a-table scene of ``dgs demo``."""
 
@@ -30,13 +30,14 @@ class SceneConfig:
     fov_deg: float = 50.0
     """Horizontal and vertical field of view of every camera."""
     fill: float = 0.4
-    """Fraction of the frame the objects' bounding sphere spans (the issue asks for 30-50%)."""
+    """Fraction of the frame the objects' bounding sphere spans: 0.3–0.5 keeps the objects large in view with
+    their support round them."""
     max_points: int = 20000
     """Size of the initial point cloud sampled from the training depth maps."""
     far_points: float = 0.25
     """Fraction of the initial points drawn from the far ground (beyond twice the orbit radius). Without
     them nothing seeds the checkered floor the low views see up to the horizon, and prepare leaves it
-    white: 97% of the held-out error of the duck/table scene was there."""
+    white (``docs/decisions.md``, "Far ground points in the generated scenes")."""
 
     def validate(self) -> None:
         """Raise :class:`UserError` naming the flag of the first bad field."""
