@@ -1,8 +1,8 @@
 """Renders built on :func:`rasterize`: SH colour for a camera, and PGSR planar depth.
 
-Both put everything they blend into one rasterizer pass as extra channels
-(DESIGN.md, "The rasterizer"), so a colour image, a normal map and a distance
-map cost one sort and one compositing loop.
+Both put everything they blend into one rasterizer pass as extra channels,
+so a colour image, a normal map and a distance map cost one sort and one
+compositing loop.
 """
 from __future__ import annotations
 

@@ -3,8 +3,9 @@
 Screened Poisson reconstruction (Open3D's build of Kazhdan's solver) gives a
 surface for S and for O, each from points with normals. Open3D returns the
 mesh, not its implicit function, so the indicator X of each is evaluated on
-its canonical grid from the mesh (the issue allows any smooth field
-consistent with the reconstructed surface). Our choice, :func:`indicator_field`:
+its canonical grid from the mesh (any smooth field consistent with the
+reconstructed surface serves the conflict resolution). Our choice,
+:func:`indicator_field`:
 
 * the surface cells are those holding dense samples of the mesh; each keeps
   the mean sample position p and mean face normal n there;

@@ -1,4 +1,4 @@
-"""The browser viewer's logic, free of viser so tests can drive it directly (issue 10).
+"""The browser viewer's logic, free of viser so tests can drive it directly.
 
 A click in the viewer is a ray. We turn the ray into a tiny pinhole camera on
 its axis, so the click is that camera's centre pixel, and select the object
