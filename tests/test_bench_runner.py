@@ -10,7 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from decoupled_gaussian.bench import metrics as M
 from decoupled_gaussian.bench.runner import cached, load_suite, mean_over_cases, run_suite
-from decoupled_gaussian.bench.schema import METHODS, METRICS
+from decoupled_gaussian.bench.lpips import WEIGHTS_SHA256
+from decoupled_gaussian.bench.schema import LPIPS_METRICS, METHODS, METRICS
 from decoupled_gaussian.cli import main
 from decoupled_gaussian.errors import UserError
 
@@ -222,6 +223,11 @@ def test_every_method_runs_and_every_metric_is_finite_and_in_range(tiny_run):
                 assert v is not None and lo <= v <= hi, (m, k, v)
             else:
                 assert v is None, (m, k, v)
+    for m, values in case.items():  # LPIPS is on by default, in every image column that applies
+        for k, block in zip(LPIPS_METRICS, (SCENE, OBJECT, SIM)):
+            assert (values[k] is not None and 0 < values[k] < 1) if block[0] in applies[m] else k not in values, \
+                (m, k, values.get(k))
+    assert results["lpips"]["sha256"] == WEIGHTS_SHA256
     assert results["mean"]["ours"]["scene_psnr_mask"] == case["ours"]["scene_psnr_mask"]
     for m in METHODS:  # a method's time is its restore step's, not an evaluation's
         stage = json.loads((out / "cases" / "duck_table" / "methods" / m / "stage.json").read_text())
@@ -276,26 +282,3 @@ def test_cli_bad_suite_is_exit_code_2(tmp_path, capsys):
     path = _write(tmp_path / "bad.json", {"cases": [{"name": "a", "prepare": {"iters": 1}}]})
     assert main(["--quiet", "bench", "run", str(path), str(tmp_path / "out")]) == 2
     assert "iters" in capsys.readouterr().err
-
-
-def test_lpips_weights_load_as_torchscript_and_a_missing_file_is_a_user_error(tmp_path):
-    from decoupled_gaussian.bench.runner import _lpips_mean, load_lpips
-
-    class MeanSquare(torch.nn.Module):  # a stand-in network with LPIPS's call signature
-        def forward(self, x, y):
-            return ((x - y) ** 2).mean()
-
-    path = tmp_path / "lpips.pt"
-    torch.jit.script(MeanSquare()).save(str(path))
-    net = load_lpips(path)
-    a, b = torch.zeros(4, 4, 3), torch.full((4, 4, 3), 0.5)
-    assert _lpips_mean(net, [a], [b]) == pytest.approx(1.0)  # images go to [-1, 1]: a gap of 1
-    mask = torch.zeros(4, 4, dtype=torch.bool)
-    mask[:2] = True  # outside the region the render is replaced by the truth
-    assert _lpips_mean(net, [a], [b], [mask]) == pytest.approx(0.5)
-    assert load_lpips(None) is None
-    with pytest.raises(UserError, match="lpips-weights"):
-        load_lpips(tmp_path / "missing.pt")
-    (tmp_path / "junk.pt").write_text("not a network")
-    with pytest.raises(UserError, match="TorchScript"):
-        load_lpips(tmp_path / "junk.pt")

@@ -53,6 +53,20 @@ def masked_ssim(renders, truths, regions=None) -> float:
     return float(np.clip(total / max(n, 1), 0.0, 1.0)) if n else float("nan")
 
 
+def mean_lpips(net, renders, truths, regions=None) -> float:
+    """Mean LPIPS of each render against its truth; outside ``regions`` the render is replaced by the truth,
+    so only the masked pixels differ (LPIPS has no mask of its own)."""
+    vals = []
+    for i, (r, t) in enumerate(zip(renders, truths)):
+        if regions is not None:
+            m = regions[i][..., None].to(r)
+            r = r * m + t * (1 - m)
+        to = lambda x: x.permute(2, 0, 1)[None] * 2 - 1  # noqa: E731  [H, W, 3] in [0, 1] -> [1, 3, H, W] in [-1, 1]
+        with torch.no_grad():
+            vals.append(float(net(to(r), to(t)).mean()))
+    return float(np.mean(vals))
+
+
 def masked_psnr(cloud: GaussianCloud, cams, truths, regions, background: torch.Tensor | None = None) -> float:
     """PSNR of a cloud's renders (over ``background``) over the union of the masked pixels of all views."""
     keep = [i for i, m in enumerate(regions) if m.any()]

@@ -4,8 +4,9 @@ Table 3 has three blocks: scene restoration (VR-GS vs ours), object
 restoration (PhysGaussian, GIC vs ours) and the object–scene interaction
 (PhysGaussian, GIC, the ablations and ours). We add SSIM, the full-image
 PSNR, the flow error and the rest pose, a time block, and the GT object's
-figures as the upper bound. LPIPS/FID are 'n/a' unless measured (FID never
-is: no Inception weights here).
+figures as the upper bound. LPIPS is measured unless the run turned it off,
+and the table names the network or says it was off; FID is always 'n/a' (no
+Inception weights here).
 """
 from __future__ import annotations
 
@@ -66,10 +67,17 @@ def _mean_reference(reference: dict) -> dict:
     return out
 
 
+def _lpips_note(lpips: dict | None) -> str:
+    if lpips is None:
+        return "LPIPS: n/a, turned off for this run (--no-lpips)."
+    return f"LPIPS: the network in {lpips['weights']} (SHA-256 {lpips['sha256'][:12]}…)."
+
+
 def markdown(results: dict) -> str:
     n = len(results["cases"])
     lines = [f"# Decoupling benchmark: {results.get('suite', '')}", "",
-             f"Mean over {n} case(s): {', '.join(results['cases'])}. Wall time {results.get('wall_s', 0):.0f} s.", ""]
+             f"Mean over {n} case(s): {', '.join(results['cases'])}. Wall time {results.get('wall_s', 0):.0f} s.",
+             "", _lpips_note(results.get("lpips")), ""]
     lines += table_rows(results["mean"], _mean_reference(results.get("reference", {})))
     for name, err in results.get("errors", {}).items():
         lines.append(f"- case {name} failed: {err}")

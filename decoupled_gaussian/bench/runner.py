@@ -38,6 +38,7 @@ from ..synthetic.assets import resolve_object
 from ..synthetic.config import SceneConfig
 from ..workspace import RestoreFiles, Workspace
 from . import metrics as M
+from .lpips import DEFAULT_WEIGHTS, file_sha256, load_lpips
 from .report import write_report
 from .schema import ABLATIONS, BASELINES, LPIPS_METRICS, METHODS, METRICS
 
@@ -427,19 +428,6 @@ def gt_object(case: Case, data: CaseData, out: Path) -> dict:
 # --------------------------------------------------------------------------- metrics
 
 
-def _lpips_mean(lpips, renders, truths, regions=None) -> float:
-    """LPIPS of each render against its truth (outside ``regions`` the render is replaced by the truth)."""
-    vals = []
-    for i, (r, t) in enumerate(zip(renders, truths)):
-        if regions is not None:
-            m = regions[i][..., None].to(r)
-            r = r * m + t * (1 - m)
-        to = lambda x: x.permute(2, 0, 1)[None] * 2 - 1  # noqa: E731
-        with torch.no_grad():
-            vals.append(float(lpips(to(r), to(t)).mean()))
-    return float(np.mean(vals))
-
-
 def scene_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=None) -> dict:
     """Training views against gt_scene: inside the dilated object mask and over the full image; hole Chamfer."""
     from ..io.images import load_image
@@ -456,7 +444,7 @@ def scene_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=Non
            "scene_ssim_mask": M.masked_ssim(sel(renders), sel(truths), sel(regions)),
            "scene_psnr_full": M.pooled_psnr(renders, truths)}
     if lpips is not None:
-        out["scene_lpips_mask"] = _lpips_mean(lpips, sel(renders), sel(truths), sel(regions))
+        out["scene_lpips_mask"] = M.mean_lpips(lpips, sel(renders), sel(truths), sel(regions))
     # geometry: Gaussian centres over the object's footprint against the GT support surface below it (z up)
     om = data.object_meta
     lo, hi = np.asarray(om["bbox_min"]), np.asarray(om["bbox_max"])
@@ -482,7 +470,7 @@ def object_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=No
     out = {"object_psnr": M.pooled_psnr(renders, truths, regions),
            "object_ssim": M.masked_ssim(renders, truths, regions)}
     if lpips is not None:
-        out["object_lpips"] = _lpips_mean(lpips, renders, truths, regions)
+        out["object_lpips"] = M.mean_lpips(lpips, renders, truths, regions)
     mesh, samples = M.sample_mesh(data.scene_dir / "gt_geometry" / data.object_meta["mesh"], cfg.mesh_samples)
     c = M.object_chamfer(restored.object_points(), mesh, samples, 1.0)
     out["object_cd"] = (c["centres_to_solid"] + c["surface_to_centres"]) / 2 / data.extent * 1e3
@@ -530,28 +518,11 @@ def interaction_metrics(drop_dir: Path, gt_dir: Path, lpips=None) -> dict:
            "sim_flow_epe": float(np.mean([M.flow_epe(list(a[v]), list(b[v])) for v in range(len(a))])),
            "rest_pos_err": pos, "rest_rot_err_deg": rot}
     if lpips is not None:
-        out["sim_lpips"] = _lpips_mean(lpips, ra, rb)
+        out["sim_lpips"] = M.mean_lpips(lpips, ra, rb)
     return out
 
 
 # --------------------------------------------------------------------------- one case
-
-
-def load_lpips(path: str | Path | None):
-    """A local LPIPS network as TorchScript (``lpips(x, y)`` on [1, 3, H, W] images in [-1, 1]); None without a path."""
-    if path is None:
-        return None
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"--lpips-weights {path}: file not found")
-    import warnings
-
-    try:
-        with warnings.catch_warnings():  # torch 2.13 marks TorchScript deprecated; it is still the portable format
-            warnings.simplefilter("ignore", DeprecationWarning)
-            return torch.jit.load(str(path), map_location="cpu").eval()
-    except RuntimeError as e:
-        raise UserError(f"--lpips-weights {path}: not a TorchScript LPIPS module ({e})") from None
 
 
 def _measured(stage_result: dict) -> dict:
@@ -559,8 +530,12 @@ def _measured(stage_result: dict) -> dict:
     return {k: v for k, v in stage_result.items() if k != "seconds" and (k in METRICS or k in LPIPS_METRICS)}
 
 
-def run_case(case: Case, out: str | Path, lpips_path: str | None = None, quiet: bool | None = None) -> dict:
-    """Every stage of one case; returns ``{"metrics": {METHOD: {METRIC: v}}, "reference": {...}, "timings": {...}}``."""
+def run_case(case: Case, out: str | Path, lpips_path: str | Path | None = DEFAULT_WEIGHTS,
+             quiet: bool | None = None) -> dict:
+    """Every stage of one case; returns ``{"metrics": {METHOD: {METRIC: v}}, "reference": {...}, "timings": {...}}``.
+
+    LPIPS is measured with the network in ``lpips_path`` (None: not at all); the evaluations are cached on
+    that file's SHA-256, so another network re-evaluates and a moved checkout does not."""
     from ..io.ply import read_ply
     from ..prepare.stage import prepare
     from ..restore.stage import object_label
@@ -572,7 +547,8 @@ def run_case(case: Case, out: str | Path, lpips_path: str | None = None, quiet: 
     if quiet is not None:  # worker processes: no interleaved progress bars
         log.set_quiet(quiet)
     configure_threads()
-    lpips = load_lpips(lpips_path)
+    lpips = None if lpips_path is None else load_lpips(lpips_path)
+    lpips_key = None if lpips_path is None else file_sha256(lpips_path)
     root = Path(out) / "cases" / case.name
     timings: dict[str, float] = {}
     conf = {k: asdict(case.config(k)) for k in case.settings}
@@ -617,12 +593,12 @@ def run_case(case: Case, out: str | Path, lpips_path: str | None = None, quiet: 
             return {**(scene_metrics(r, data, ev, lpips) if r.scene is not None else {}),
                     **(object_metrics(r, data, ev, lpips) if r.object is not None else {})}
 
-        e = cached(root / "eval" / m, [s["key"], conf["eval"], lpips_path], evaluate, timings, f"eval/{m}")
+        e = cached(root / "eval" / m, [s["key"], conf["eval"], lpips_key], evaluate, timings, f"eval/{m}")
         results[m].update(_measured(e))
 
     g = cached(root / "gt_object", [s_scene["key"], s_seg["label"], conf["gt_object"], conf["decouple"]["seed"]],
                lambda d: gt_object(case, data, d), timings, "gt_object")
-    ref = cached(root / "eval" / "gt_object", [g["key"], conf["eval"], lpips_path],
+    ref = cached(root / "eval" / "gt_object", [g["key"], conf["eval"], lpips_key],
                  lambda d: object_metrics(Restored.load(root / "gt_object"), data, ev, lpips), timings, "eval/gt_object")
     reference = _measured(ref)
 
@@ -642,7 +618,7 @@ def run_case(case: Case, out: str | Path, lpips_path: str | None = None, quiet: 
     for m in drops:
         if m == "gt_object":
             continue
-        s = cached(root / "interaction" / m, [drop_keys[m], drop_keys["gt_object"], lpips_path],
+        s = cached(root / "interaction" / m, [drop_keys[m], drop_keys["gt_object"], lpips_key],
                    lambda d, m=m: interaction_metrics(root / "drop" / m, root / "drop" / "gt_object", lpips),
                    timings, f"interaction/{m}")
         results[m].update(_measured(s))
@@ -675,11 +651,16 @@ def _run_case_entry(args) -> tuple[str, dict | None, str | None]:
 
 
 def run_suite(suite_path: str | Path, out: str | Path, workers: int = 1, ray_address: str | None = None,
-              lpips_weights: str | None = None, only: list[str] | None = None) -> dict:
-    """Run every case (in parallel processes, or as Ray tasks) and write results.json, the table and plots."""
+              lpips_weights: str | Path | None = DEFAULT_WEIGHTS, only: list[str] | None = None) -> dict:
+    """Run every case (in parallel processes, or as Ray tasks) and write results.json, the table and plots.
+
+    ``lpips_weights``: the LPIPS network (default: the set-up's AlexNet v0.1); None leaves LPIPS out."""
     suite = load_suite(suite_path)
+    lpips = None
     if lpips_weights is not None:
         load_lpips(lpips_weights)  # fail before hours of work
+        lpips_weights = str(lpips_weights)
+        lpips = {"weights": lpips_weights, "sha256": file_sha256(lpips_weights)}
     cases = suite.cases
     if only:
         unknown = sorted(set(only) - {c.name for c in cases})
@@ -708,7 +689,7 @@ def run_suite(suite_path: str | Path, out: str | Path, workers: int = 1, ray_add
                "reference": {n: r["reference"] for n, r in by_case.items()},
                "timings": {n: r["timings"] for n, r in by_case.items()},
                "errors": {n: e for n, _, e in done if e is not None},
-               "lpips": lpips_weights is not None, "fid": False, "wall_s": round(time.time() - t0, 1)}
+               "lpips": lpips, "fid": False, "wall_s": round(time.time() - t0, 1)}
     write_json(out / "results.json", results)
     write_report(results, out)
     return results

@@ -9,7 +9,7 @@ METHODS = ("ours", "physgaussian", "gic", "vrgs", "ours_no_dense", "ours_no_prox
 METRICS = ("scene_psnr_mask", "scene_ssim_mask", "scene_psnr_full", "scene_cd", "object_psnr", "object_ssim",
            "object_cd", "sim_psnr", "sim_ssim", "sim_flow_epe", "rest_pos_err", "rest_rot_err_deg", "seconds")
 LPIPS_METRICS = ("scene_lpips_mask", "object_lpips", "sim_lpips")
-"""Measured only when LPIPS weights are given (``--lpips-weights``)."""
+"""Measured unless LPIPS is turned off (``--no-lpips``)."""
 ABLATIONS = {"ours": {}, "ours_no_dense": {"dense": False}, "ours_no_proxy": {"proxy": False},
              "ours_no_joint": {"joint": False}, "ours_no_unce": {"unce": False}}
 """Our method and its ablations: DecoupleConfig switches (§5.3)."""
