@@ -10,14 +10,15 @@ from decoupled_gaussian.presets import RunSize
 from decoupled_gaussian.restore.config import DecoupleConfig
 from decoupled_gaussian.segment.config import SegmentConfig
 from decoupled_gaussian.simulate.config import parse_config
+from decoupled_gaussian.simulate.video import RenderOptions
 from decoupled_gaussian.synthetic.config import SceneConfig
 
 
 def test_configs_are_frozen():
-    size = RunSize()
+    size, sim = RunSize(), parse_config({"material": "jelly", "melting": {"start_time": 0, "end_time": 1, "E_end": 1}})
     configs = [size.prepare_config(), size.prepare_config().densify, size.prepare_config().triangulate,
                size.segment_config(), size.decouple_config(), VRGSConfig(), SceneConfig(), size,
-               parse_config({"material": "jelly"}), parse_config({"material": "jelly"}).camera]
+               sim, sim.camera, sim.options, sim.materials[0], sim.materials[0].melting, RenderOptions()]
     for config in configs:
         name = dataclasses.fields(config)[0].name
         with pytest.raises(dataclasses.FrozenInstanceError):

@@ -68,7 +68,7 @@ def drucker_prager_alpha(friction_angle_deg: float) -> float:
     return math.sqrt(2.0 / 3.0) * 2.0 * s / (3.0 - s)
 
 
-@dataclass
+@dataclass(frozen=True)
 class Melting:
     """Material change over time: E and the yield stress ramp linearly from start to end."""
 
@@ -78,7 +78,7 @@ class Melting:
     yield_stress_end: float | None = None
 
 
-@dataclass
+@dataclass(frozen=True)
 class Material:
     """One material block; each particle points at one of these (several objects, several materials)."""
 
@@ -112,8 +112,8 @@ class Material:
     """Stretch beyond the threshold at which damage reaches 1."""
     melting: Melting | None = None
 
-    def __post_init__(self) -> None:
-        self.model = MATERIAL_ALIASES.get(self.model, self.model)
+    def __post_init__(self) -> None:  # a PhysGaussian name stands for our model of it
+        object.__setattr__(self, "model", MATERIAL_ALIASES.get(self.model, self.model))
 
     def validate(self, where: str = "material") -> None:
         """Raise UserError naming the field when a value is out of range."""

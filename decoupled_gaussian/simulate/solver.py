@@ -52,7 +52,7 @@ _ERR_TEXT = {
 }
 
 
-@dataclass
+@dataclass(frozen=True)
 class SolverOptions:
     """Grid and time stepping; the PhysGaussian config keys of the same names map onto these."""
 

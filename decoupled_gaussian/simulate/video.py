@@ -28,7 +28,7 @@ MAX_ELEVATION = 89.0
 """Elevations are clamped here: straight above the target the orbit has no defined 'up' on screen."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class RenderOptions:
     """How frames are rendered; None sizes come from the reference camera (or 320×240 without one)."""
 
