@@ -40,7 +40,7 @@ from decoupled_gaussian.simulate.boundary import BoundingBox
 from decoupled_gaussian.simulate.config import SimConfig, simulate_config
 from decoupled_gaussian.simulate.kinematics import deformed_cloud
 from decoupled_gaussian.simulate.setup import SimSpace, build_particles, derive_sim_space, rotation_between
-from decoupled_gaussian.simulate.solver import FrameState
+from decoupled_gaussian.simulate.solver import FrameState, Particles
 from decoupled_gaussian.simulate.video import (
     RenderOptions,
     VideoWriter,
@@ -322,6 +322,137 @@ def _frame_cloud(cloud0_sim: GaussianCloud, solver, space: SimSpace) -> Gaussian
     return space.cloud_to_world(deformed_cloud(cloud0_sim, x.to(cloud0_sim.means), F.to(cloud0_sim.means)))
 
 
+@dataclass
+class ObjectParticles:
+    """Every object's rendered Gaussians and interior points, as one set of particles (object id = list index)."""
+
+    names: list[str]
+    cloud: GaussianCloud  # the Gaussians above the opacity threshold, without extras, on the CPU
+    interior: torch.Tensor | None  # [M, 3] simulated, not rendered
+    object_id: torch.Tensor  # [N + M] int32, the Gaussians' first
+
+    @property
+    def points(self) -> torch.Tensor:  # [N + M, 3]
+        return self.cloud.means if self.interior is None else torch.cat([self.cloud.means, self.interior])
+
+
+@dataclass
+class SceneBoundary:
+    """The scene: rendered behind the objects, and its points that mark Dirichlet nodes (none without a scene)."""
+
+    cloud: GaussianCloud | None  # without extras, on the CPU
+    points: torch.Tensor | None  # [K, 3] in simulation coordinates
+    inside_object: int = 0  # scene points dropped because the object owns their node
+
+
+def gather_objects(objects: list[SimObject], opacity_threshold: float) -> ObjectParticles:
+    """The objects' Gaussians above ``opacity_threshold`` and their interior points, concatenated."""
+    names, clouds, interiors, ids_g, ids_i = [], [], [], [], []
+    for k, o in enumerate(objects):
+        keep = o.cloud.opacities.detach() > opacity_threshold
+        if not keep.any():
+            raise UserError(f"opacity_threshold = {opacity_threshold}: object {o.name!r} has no Gaussian above it")
+        c = o.cloud.subset(keep).without_extras().detach().to("cpu")
+        clouds.append(c)
+        ids_g.append(torch.full((len(c),), k, dtype=torch.int32))
+        if o.interior is not None and len(o.interior):
+            interiors.append(o.interior.float().cpu())
+            ids_i.append(torch.full((len(o.interior),), k, dtype=torch.int32))
+        names.append(o.name)
+    return ObjectParticles(names, GaussianCloud.concat(clouds), torch.cat(interiors) if interiors else None,
+                           torch.cat(ids_g + ids_i))
+
+
+def _grid_padding(cfg: SimConfig) -> int:
+    """Cells of room between the derived simulation area and the grid's walls: the bounding box's, at least 2."""
+    bbox = next((bc for bc in cfg.boundary_conditions if isinstance(bc, BoundingBox)), None)
+    return max(bbox.padding if bbox else 3, 2)
+
+
+def _gravity_down_z(cfg: SimConfig) -> SimConfig:
+    """The config with its gravity along −z at the same magnitude: the world→grid map turns up into +z."""
+    g = float(np.linalg.norm(cfg.options.gravity))
+    return dataclasses.replace(cfg, options=dataclasses.replace(cfg.options, gravity=(0.0, 0.0, -g)))
+
+
+def scene_boundary(scene: GaussianCloud | None, space: SimSpace, cfg: SimConfig,
+                   object_sim: torch.Tensor) -> SceneBoundary:
+    """The scene's visible Gaussians inside the grid (and the sim_area) as Dirichlet points (§4.3)."""
+    if scene is None:
+        return SceneBoundary(None, None)
+    scene = scene.without_extras().detach().to("cpu")
+    visible = scene.means[scene.opacities > cfg.opacity_threshold]
+    s = space.to_sim(visible)
+    inside = ((s >= 0) & (s <= cfg.options.grid_lim)).all(dim=1)
+    if cfg.sim_area is not None:
+        inside &= in_sim_area(cfg, visible)
+    return SceneBoundary(scene, *scene_dirichlet_points(s[inside], object_sim, cfg.options.dx))
+
+
+def frame_cameras(inputs: SimInputs, cfg: SimConfig, objects: ObjectParticles, up: np.ndarray, n_frames: int,
+                  render: RenderOptions) -> list[Camera]:
+    """One camera per frame on the config's orbit around the objects' centre, at the reference camera's
+    distance (the input's camera ``default_camera_index``), or three object sizes away without cameras."""
+    centre = objects.cloud.means.mean(0).double().numpy()
+    reference = None
+    if inputs.cameras:
+        idx = cfg.camera.default_camera_index
+        if idx >= len(inputs.cameras):
+            raise UserError(f"default_camera_index = {idx} but there are {len(inputs.cameras)} cameras")
+        reference = inputs.cameras[max(idx, 0)]
+    pts = objects.points
+    radius = (np.linalg.norm(reference.center - centre) if reference is not None
+              else 3.0 * float((pts.max(0).values - pts.min(0).values).norm()))
+    return orbit_cameras(cfg.camera, n_frames, centre, up, radius, reference, render)
+
+
+class FrameRecorder:
+    """The run's ``on_frame``: each frame rendered into the video, kept for the contact sheet when picked and
+    written as a PLY every ``ply_every`` frames; with the centre of mass and the seconds spent simulating
+    (between frames) and rendering."""
+
+    def __init__(self, files: SimulateFiles, video: VideoWriter, bar: log.Bar, cloud0_sim: GaussianCloud,
+                 space: SimSpace, scene: GaussianCloud | None, cameras: list[Camera], render: RenderOptions,
+                 device: str):
+        self.files, self.video, self.bar = files, video, bar
+        self.cloud0_sim, self.space, self.scene, self.cameras = cloud0_sim, space, scene, cameras
+        self.render, self.device = render, device
+        self.background = tuple(float(c) for c in render.background)
+        self.picks = set(sheet_indices(len(cameras), render.contact_frames))
+        self.sheet: dict[int, np.ndarray] = {}
+        self.plys: list[Path] = []
+        self.com: list[torch.Tensor] = []
+        self.simulate_s = self.render_s = 0.0
+        self._mass: torch.Tensor | None = None
+        self._last = time.time()
+
+    def __call__(self, state: FrameState) -> None:
+        t = time.time()
+        self.simulate_s += t - self._last
+        solver = state.solver
+        world = _frame_cloud(self.cloud0_sim, solver, self.space)
+        if self._mass is None:
+            self._mass = solver.in_input_order(solver.mass).double().cpu()
+        x_all = self.space.to_world(solver.in_input_order(solver.x).double().cpu())
+        self.com.append((self._mass[:, None] * x_all).sum(0) / self._mass.sum())
+        full = world if self.scene is None else GaussianCloud.concat([self.scene, world])
+        img = render_frame(full.to(self.device) if self.device != "cpu" else full, self.cameras[state.index],
+                           self.background)
+        self.video.append(img)
+        if state.index in self.picks:
+            self.sheet[state.index] = img
+        if self.render.ply_every and state.index % self.render.ply_every == 0:
+            self.plys.append(self.files.frame_ply(state.index))
+            write_ply(self.plys[-1], world)
+        self.bar.update(info=f"t = {state.time:.3f} s")
+        self._last = time.time()
+        self.render_s += self._last - t
+
+    def write_contact_sheet(self) -> None:
+        keys = sorted(self.sheet)
+        write_contact_sheet(self.files.contact_sheet, [self.sheet[k] for k in keys], [f"frame {k}" for k in keys])
+
+
 def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOptions | None = None,
         device: str = "cpu", fall_depth: float = 1.0) -> SimulateResult:
     """Simulate the inputs with a parsed config and write the video, the contact sheet and frame PLYs."""
@@ -334,107 +465,51 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
     files = SimulateFiles(out_dir)
     up = np.asarray(inputs.up, dtype=np.float64)
     up = up / np.linalg.norm(up)
-    thr = cfg.opacity_threshold
-    objects, clouds, interiors, ids_g, ids_i = [], [], [], [], []
-    for k, o in enumerate(inputs.objects):
-        keep = o.cloud.opacities.detach() > thr
-        if not keep.any():
-            raise UserError(f"opacity_threshold = {thr}: object {o.name!r} has no Gaussian above it")
-        c = o.cloud.subset(keep).without_extras().detach().to("cpu")
-        clouds.append(c)
-        ids_g.append(torch.full((len(c),), k, dtype=torch.int32))
-        if o.interior is not None and len(o.interior):
-            interiors.append(o.interior.float().cpu())
-            ids_i.append(torch.full((len(o.interior),), k, dtype=torch.int32))
-        objects.append(o.name)
-    cloud0 = GaussianCloud.concat(clouds)
-    interior = torch.cat(interiors) if interiors else None
-    pts = cloud0.means if interior is None else torch.cat([cloud0.means, interior])
-
-    bbox = next((bc for bc in cfg.boundary_conditions if isinstance(bc, BoundingBox)), None)
-    padding = max(bbox.padding if bbox else 3, 2)
-    space = _sim_area_space(cfg, pts, up, padding, fall_depth)
-    g = float(np.linalg.norm(cfg.options.gravity))
-    cfg = dataclasses.replace(cfg, options=dataclasses.replace(cfg.options, gravity=(0.0, 0.0, -g)))
-    o = cfg.options
-
-    cloud0_sim = space.cloud_to_sim(cloud0)
-    particles = build_particles(cloud0_sim.means, None if interior is None else space.to_sim(interior), o.dx,
-                                object_id=torch.cat(ids_g + ids_i))
-    scene_sim, n_inside_object = None, 0
-    scene = None if inputs.scene is None else inputs.scene.without_extras().detach().to("cpu")
-    if scene is not None:
-        s = space.to_sim(scene.means[scene.opacities > thr])
-        inside = ((s >= 0) & (s <= o.grid_lim)).all(dim=1)
-        if cfg.sim_area is not None:
-            inside &= in_sim_area(cfg, scene.means[scene.opacities > thr])
-        scene_sim, n_inside_object = scene_dirichlet_points(s[inside], particles.x, o.dx)
-
+    objects = gather_objects(inputs.objects, cfg.opacity_threshold)
+    space = _sim_area_space(cfg, objects.points, up, _grid_padding(cfg), fall_depth)
+    cfg = _gravity_down_z(cfg)
+    cloud0_sim = space.cloud_to_sim(objects.cloud)
+    particles = build_particles(cloud0_sim.means, None if objects.interior is None else space.to_sim(objects.interior),
+                                cfg.options.dx, object_id=objects.object_id)
+    scene = scene_boundary(inputs.scene, space, cfg, particles.x)
     n_frames = cfg.frame_num + 1
-    centre = cloud0.means.mean(0).double().numpy()
-    reference = None
-    if inputs.cameras:
-        idx = cfg.camera.default_camera_index
-        if idx >= len(inputs.cameras):
-            raise UserError(f"default_camera_index = {idx} but there are {len(inputs.cameras)} cameras")
-        reference = inputs.cameras[max(idx, 0)]
-    radius = (np.linalg.norm(reference.center - centre) if reference is not None
-              else 3.0 * float((pts.max(0).values - pts.min(0).values).norm()))
-    cameras = orbit_cameras(cfg.camera, n_frames, centre, up, radius, reference, render)
-    bg = tuple(float(c) for c in render.background)
-    picks = set(sheet_indices(n_frames, render.contact_frames))
-    sheet, plys, com = {}, [], []
-    timings = {"setup_s": time.time() - t0, "simulate_s": 0.0, "render_s": 0.0}
-    mass_w = None
+    cameras = frame_cameras(inputs, cfg, objects, up, n_frames, render)
+    setup_s = time.time() - t0
 
     with VideoWriter(files.video, fps=1.0 / cfg.frame_dt) as video, log.Bar(n_frames, "simulate") as bar:
-        last = [time.time()]
+        recorder = FrameRecorder(files, video, bar, cloud0_sim, space, scene.cloud, cameras, render, device)
+        simulate_config(particles, cfg, scene_points=scene.points, on_frame=recorder, device=device)
+    recorder.write_contact_sheet()
 
-        def on_frame(state: FrameState) -> None:
-            nonlocal mass_w
-            t = time.time()
-            timings["simulate_s"] += t - last[0]
-            world = _frame_cloud(cloud0_sim, state.solver, space)
-            if mass_w is None:
-                mass_w = state.solver.in_input_order(state.solver.mass).double().cpu()
-            x_all = space.to_world(state.solver.in_input_order(state.solver.x).double().cpu())
-            com.append((mass_w[:, None] * x_all).sum(0) / mass_w.sum())
-            full = world if scene is None else GaussianCloud.concat([scene, world])
-            img = render_frame(full.to(device) if device != "cpu" else full, cameras[state.index], bg)
-            video.append(img)
-            if state.index in picks:
-                sheet[state.index] = img
-            if render.ply_every and state.index % render.ply_every == 0:
-                plys.append(files.frame_ply(state.index))
-                write_ply(plys[-1], world)
-            bar.update(info=f"t = {state.time:.3f} s")
-            last[0] = time.time()
-            timings["render_s"] += last[0] - t
-
-        simulate_config(particles, cfg, scene_points=scene_sim, on_frame=on_frame, device=device)
-
-    keys = sorted(sheet)
-    write_contact_sheet(files.contact_sheet, [sheet[k] for k in keys], [f"frame {k}" for k in keys])
-    com_t = torch.stack(com).numpy()
-    metrics = {
-        "frames": n_frames, "frame_dt": cfg.frame_dt, "substep_dt": o.dt, "n_grid": o.n_grid,
-        "objects": objects, "particles": int(particles.x.shape[0]), "rendered_gaussians": len(cloud0),
-        "interior_points": 0 if interior is None else int(interior.shape[0]),
-        "scene_dirichlet_points": 0 if scene_sim is None else int(scene_sim.shape[0]),
-        "scene_points_inside_object": n_inside_object,
-        "world_to_sim": {"R": space.R.tolist(), "origin": space.origin.tolist(), "scale": space.scale,
-                         "offset": space.offset.tolist()},
-        "centre_of_mass_start": com_t[0].tolist(), "centre_of_mass_end": com_t[-1].tolist(),
-        "centre_of_mass_drop_along_gravity": float((com_t[0] - com_t[-1]) @ up),
-    }
-    if inputs.plane is not None:
-        n, d = inputs.plane
-        metrics["centre_of_mass_height_above_support"] = [float(com_t[0] @ n + d), float(com_t[-1] @ n + d)]
-    timings["total_s"] = time.time() - t0
+    metrics = _run_metrics(cfg, objects, particles, scene, space, torch.stack(recorder.com).numpy(), up, inputs.plane)
+    timings = {"setup_s": setup_s, "simulate_s": recorder.simulate_s, "render_s": recorder.render_s,
+               "total_s": time.time() - t0}
     write_json(files.summary, {"metrics": metrics, "timings": timings,
                                "outputs": {"video": files.video.name, "contact_sheet": files.contact_sheet.name,
-                                           "frames": [p.name for p in plys]}})
-    return SimulateResult(out_dir, files.video, files.contact_sheet, plys, n_frames, {**metrics, "timings": timings})
+                                           "frames": [p.name for p in recorder.plys]}})
+    return SimulateResult(out_dir, files.video, files.contact_sheet, recorder.plys, n_frames,
+                          {**metrics, "timings": timings})
+
+
+def _run_metrics(cfg: SimConfig, objects: ObjectParticles, particles: Particles, scene: SceneBoundary,
+                 space: SimSpace, com: np.ndarray, up: np.ndarray, plane: tuple[np.ndarray, float] | None) -> dict:
+    """The run's sizes, its world→grid map and the centre of mass ``com`` [frames, 3] at its ends."""
+    o = cfg.options
+    metrics = {
+        "frames": cfg.frame_num + 1, "frame_dt": cfg.frame_dt, "substep_dt": o.dt, "n_grid": o.n_grid,
+        "objects": objects.names, "particles": int(particles.x.shape[0]), "rendered_gaussians": len(objects.cloud),
+        "interior_points": 0 if objects.interior is None else int(objects.interior.shape[0]),
+        "scene_dirichlet_points": 0 if scene.points is None else int(scene.points.shape[0]),
+        "scene_points_inside_object": scene.inside_object,
+        "world_to_sim": {"R": space.R.tolist(), "origin": space.origin.tolist(), "scale": space.scale,
+                         "offset": space.offset.tolist()},
+        "centre_of_mass_start": com[0].tolist(), "centre_of_mass_end": com[-1].tolist(),
+        "centre_of_mass_drop_along_gravity": float((com[0] - com[-1]) @ up),
+    }
+    if plane is not None:
+        n, d = plane
+        metrics["centre_of_mass_height_above_support"] = [float(com[0] @ n + d), float(com[-1] @ n + d)]
+    return metrics
 
 
 def simulate_stage(cfg: SimConfig, out: str | Path | None = None, workspace: str | Path | None = None,
