@@ -8,7 +8,6 @@ from decoupled_gaussian.configs import GeometryRates, PhotometricFit, config_fro
 from decoupled_gaussian.prepare.config import PrepareConfig
 from decoupled_gaussian.presets import RunSize
 from decoupled_gaussian.restore.config import DecoupleConfig
-from decoupled_gaussian.segment.config import SegmentConfig
 from decoupled_gaussian.simulate.config import parse_config
 from decoupled_gaussian.simulate.video import RenderOptions
 from decoupled_gaussian.synthetic.config import SceneConfig
