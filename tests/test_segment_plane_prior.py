@@ -247,3 +247,19 @@ def test_a_level_plane_too_small_to_be_a_surface_gives_way_to_the_dominant_one(d
     # and the dominant plane (the cloth, which the click is not above) is all that is left
     cfg = SegmentConfig(plane_level_min_fraction=0.9)
     assert fit_plane_prior(r, cam, [click], rough, cfg, 2.2, up=camera_up(cams)) is None
+
+
+def test_gaussians_under_the_plane_are_never_the_object_seen_or_not(same_colour_scene):
+    cloud, cams, images = same_colour_scene
+    under = torch.tensor([[0.1, -0.1, -0.3], [0.5, 0.4, -0.6], [SPHERE_CENTRE[0], SPHERE_CENTRE[1], -0.1]],
+                         dtype=torch.float32)
+    k = len(under)
+    extended = GaussianCloud(torch.cat([cloud.means, under]), torch.cat([cloud.quats, cloud.quats[:k]]),
+                             torch.cat([cloud.log_scales, cloud.log_scales[-k:]]),
+                             torch.cat([cloud.opacity_logits, cloud.opacity_logits[-k:]]),
+                             torch.cat([cloud.sh, cloud.sh[-k:]]))
+    source = ClickGrabCut([Click(0, *click_on_object(cams[0]))])
+    source.label_maps(SegmentInputs(extended, cams, images, SegmentConfig(label_veto=0.0)))
+    assert source.plane is not None and source.unlabelled[-k:].all()  # hidden below the table: still out
+    sphere = slice(len(cloud) - N_SPHERE, len(cloud))
+    assert not source.unlabelled[sphere].any()  # the sphere touches the plane but never goes under it

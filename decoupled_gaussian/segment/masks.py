@@ -324,8 +324,9 @@ class PlanePrior:
 def drop_unlabelled(selected: torch.Tensor, source: LabelSource) -> torch.Tensor:
     """``selected [N]`` minus the Gaussians the source's label maps leave out wherever they are seen, when the
     source knows them (``unlabelled``): features trained on 2D labels, smoothed over 3D neighbours, still pick
-    a few wall and frame Gaussians the colour of the object (fox: 116 never inside a click mask). Gaussians
-    no view sees, such as an object's hidden contact cap, stay."""
+    a few wall and frame Gaussians the colour of the object (fox: 116 never inside a click mask), and large
+    Gaussians under the support (bonsai: the cloth's draped side, below the table top). Gaussians no view
+    sees above the support, such as an object's hidden contact cap, stay."""
     unlabelled = getattr(source, "unlabelled", None)
     if unlabelled is None:
         return selected
@@ -428,7 +429,7 @@ class ClickGrabCut:
     out_dir: Path | None = None
     name: str = "click-grabcut"
     plane: PlanePrior | None = None  # the plane prior of the last run (None when off or not found)
-    unlabelled: np.ndarray | None = None  # [N] bool of the last run: seen in some view, rarely inside its masks
+    unlabelled: np.ndarray | None = None  # [N] bool of the last run: seen but rarely inside its masks, or under the plane
 
     def label_maps(self, inputs: SegmentInputs) -> list[np.ndarray]:
         """Clicked views: colour-only GrabCut (the rough mask the plane is fitted around), then again with the
@@ -494,6 +495,9 @@ class ClickGrabCut:
                               cfg.lift_depth_tolerance).numpy() > 0
             inside = lift_masks(cloud, cams, masks, depths, cfg.lift_depth_tolerance).numpy()
             self.unlabelled = seen & (inside < cfg.label_veto)
+        if self.plane is not None:  # nothing of the object lies under the surface it stands out of
+            below = self.plane.height(means) < -self.plane.tolerance
+            self.unlabelled = below if self.unlabelled is None else self.unlabelled | below
         maps = [masks[i].astype(np.int64) for i in range(len(cams))]
         if self.out_dir is not None:
             write_masks(self.out_dir, cams, [m > 0 for m in maps])
