@@ -4,8 +4,10 @@ Per case: make the scene → prepare → segment (the scene's label maps) → ea
 method restores from the same segmented input → scene and object metrics →
 each method's object dropped onto *our* restored scene, against the drop of
 the GT object → interaction metrics. Every step is a cached stage: a folder
-with ``stage.json`` holding the hash of every setting that fed it (its own and
-its inputs'), so a rerun redoes only what changed.
+with ``stage.json`` holding the hash of every setting and of the code that fed
+it (its own and its inputs'), so a rerun redoes only what changed. The stages,
+what each runs after and what its key holds are declared in :mod:`.graph`;
+:class:`CaseRun` walks them.
 
 The GT object of the interaction test is the GT mesh as Gaussians: the mesh
 isotropically remeshed, one flattened Gaussian per triangle
@@ -17,6 +19,7 @@ exact), and a grid of interior points inside the mesh for the simulation.
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import json
 import shutil
@@ -38,6 +41,7 @@ from ..synthetic.assets import resolve_object
 from ..synthetic.config import SceneConfig
 from ..workspace import RestoreFiles, Workspace
 from . import metrics as M
+from .graph import STAGES, Stage
 from .lpips import DEFAULT_WEIGHTS, file_sha256, load_lpips
 from .report import write_report
 from .schema import ABLATIONS, BASELINES, LPIPS_METRICS, METHODS, METRICS
@@ -530,99 +534,151 @@ def _measured(stage_result: dict) -> dict:
     return {k: v for k, v in stage_result.items() if k != "seconds" and (k in METRICS or k in LPIPS_METRICS)}
 
 
+class CaseRun:
+    """One case's walk of the stage graph (:data:`.graph.STAGES`): each stage's result and folder as it ends."""
+
+    def __init__(self, case: Case, root: Path, lpips_path: str | Path | None):
+        self.case, self.root = case, root
+        self.lpips = None if lpips_path is None else load_lpips(lpips_path)
+        self.lpips_key = None if lpips_path is None else file_sha256(lpips_path)
+        self.config = {k: asdict(case.config(k)) for k in case.settings}
+        self.results: dict[str, dict] = {}
+        self.folders: dict[str, Path] = {}
+        self.timings: dict[str, float] = {}
+
+    def runs_of(self, stage: Stage) -> list[Stage]:
+        """The stage itself, or its run for each method that its ``each`` picks (:mod:`.graph`)."""
+        if not stage.each:
+            return [stage]
+        methods = self.case.methods
+        if stage.each == "ablation":
+            methods = [m for m in methods if m in ABLATIONS]
+        elif stage.each == "baseline":
+            methods = [m for m in methods if m in BASELINES]
+        elif stage.each == "dropped":
+            methods = [m for m in methods if RestoreFiles(self.folders[f"restore/{m}"]).object_ply.exists()]
+        elif stage.each != "method":
+            raise ValueError(f"stage {stage.name}: each = {stage.each!r} picks no methods")
+        return [stage.for_method(m) for m in methods]
+
+    def run(self, stage: Stage) -> None:
+        """Run one stage, or reuse its folder when its key is unchanged."""
+        inputs = {"method": stage.method, "lpips": self.lpips_key}
+        if "segment" in self.results:
+            inputs["label"] = self.results["segment"]["label"]
+        key = stage.key({name: self.results[name]["key"] for name in stage.after}, self.config, inputs)
+        folder = self.root / stage.path
+        self.results[stage.name] = cached(folder, key, lambda d: STEPS[stage.step](self, stage, d), self.timings,
+                                          stage.name)
+        self.folders[stage.name] = folder
+
+    def upstream(self, stage: Stage) -> list[Path]:
+        """The folders of the stages ``stage`` runs after, in its order."""
+        return [self.folders[name] for name in stage.after]
+
+    @functools.cached_property
+    def data(self) -> CaseData:
+        """The views and ground truth that the stages after segment share, loaded at the first that needs them."""
+        segmented = self.folders["segment"]
+        return load_case_data(self.folders["scene"], segmented, int(self.results["segment"]["label"]),
+                              self.case.config("prepare").test_every, Workspace(segmented).background().tolist())
+
+    def report(self) -> dict:
+        """``{"metrics": {METHOD: {METRIC: v}}, "reference": {...}, "timings": {...}}``: each method's restore
+        time, its evaluation's and its interaction's metrics; the GT object's evaluation as the reference."""
+        metrics = {}
+        for m in self.case.methods:
+            metrics[m] = {**dict.fromkeys(METRICS), "seconds": self.results[f"restore/{m}"]["seconds"]}
+            for stage in (f"eval/{m}", f"interaction/{m}"):
+                metrics[m].update(_measured(self.results.get(stage, {})))
+        return {"metrics": metrics, "reference": _measured(self.results["eval/gt_object"]), "timings": self.timings}
+
+
+def _make_scene(run: CaseRun, stage: Stage, out: Path) -> dict:
+    from ..synthetic.scene import make_scene
+
+    make_scene(out, run.case.config("scene"), overwrite=True)
+    return {}
+
+
+def _prepare(run: CaseRun, stage: Stage, out: Path) -> dict:
+    from ..prepare.stage import prepare
+
+    (scene_dir,) = run.upstream(stage)
+    r = prepare(scene_dir, out, run.case.config("prepare"))
+    return {"heldout_psnr": r.metrics.get("heldout_psnr")}
+
+
+def _segment(run: CaseRun, stage: Stage, out: Path) -> dict:
+    """Segment with the scene's label maps; the object's label is the one its projected masks match best."""
+    from ..restore.stage import object_label
+    from ..segment.masks import MaskDir
+    from ..segment.stage import segment
+
+    scene_dir, prepared = run.upstream(stage)
+    Workspace(prepared).copy_to(out, ("prepare",))
+    segment(out, MaskDir(scene_dir / "masks"), run.case.config("segment"))
+    ws = Workspace(out)
+    cams = ws.cameras()
+    projected = [lab > 0 for lab in _labels_for(cams, ws.segment.masks)]
+    return {"label": object_label(_labels_for(cams, scene_dir / "masks"), projected)}
+
+
+def _restore(run: CaseRun, stage: Stage, out: Path) -> dict:
+    return restore_method(run.case, stage.method, run.data, out)
+
+
+def _evaluate(run: CaseRun, stage: Stage, out: Path) -> dict:
+    """The scene and object metrics of what the stage it runs after restored."""
+    (restored_dir,) = run.upstream(stage)
+    r, ev = Restored.load(restored_dir), run.case.config("eval")
+    return {**(scene_metrics(r, run.data, ev, run.lpips) if r.scene is not None else {}),
+            **(object_metrics(r, run.data, ev, run.lpips) if r.object is not None else {})}
+
+
+def _gt_object(run: CaseRun, stage: Stage, out: Path) -> dict:
+    return gt_object(run.case, run.data, out)
+
+
+def _drop(run: CaseRun, stage: Stage, out: Path) -> dict:
+    """The object of the first stage it runs after dropped onto the restored scene of the second."""
+    from ..io.ply import read_ply
+
+    object_dir, scene_dir = run.upstream(stage)
+    scene = read_ply(RestoreFiles(scene_dir).scene_ply)
+    return drop(Restored.load(object_dir), scene, run.data, run.case.config("drop"), out,
+                run.case.config("decouple").seed)
+
+
+def _interaction(run: CaseRun, stage: Stage, out: Path) -> dict:
+    """A method's drop against the GT object's."""
+    drop_dir, gt_dir = run.upstream(stage)
+    return interaction_metrics(drop_dir, gt_dir, run.lpips)
+
+
+STEPS: dict[str, Callable[[CaseRun, Stage, Path], dict]] = {
+    "scene": _make_scene, "prepare": _prepare, "segment": _segment, "restore": _restore, "eval": _evaluate,
+    "gt_object": _gt_object, "drop": _drop, "interaction": _interaction}
+"""What each kind of stage of :data:`.graph.STAGES` runs (its name up to the first ``/``): a function of the
+case's run, the stage and its folder, returning the stage's result."""
+
+
 def run_case(case: Case, out: str | Path, lpips_path: str | Path | None = DEFAULT_WEIGHTS,
              quiet: bool | None = None) -> dict:
-    """Every stage of one case; returns ``{"metrics": {METHOD: {METRIC: v}}, "reference": {...}, "timings": {...}}``.
+    """Every stage of one case, as :data:`.graph.STAGES` declares them; returns :meth:`CaseRun.report`.
 
     LPIPS is measured with the network in ``lpips_path`` (None: not at all); the evaluations are cached on
     that file's SHA-256, so another network re-evaluates and a moved checkout does not."""
-    from ..io.ply import read_ply
-    from ..prepare.stage import prepare
-    from ..restore.stage import object_label
     from ..runtime import configure_threads
-    from ..segment.masks import MaskDir
-    from ..segment.stage import segment
-    from ..synthetic.scene import make_scene
 
     if quiet is not None:  # worker processes: no interleaved progress bars
         log.set_quiet(quiet)
     configure_threads()
-    lpips = None if lpips_path is None else load_lpips(lpips_path)
-    lpips_key = None if lpips_path is None else file_sha256(lpips_path)
-    root = Path(out) / "cases" / case.name
-    timings: dict[str, float] = {}
-    conf = {k: asdict(case.config(k)) for k in case.settings}
-    scene_dir = root / "scene"
-    prep_cfg = case.config("prepare")
-
-    def run_scene(d: Path) -> dict:
-        make_scene(d, case.config("scene"), overwrite=True)
-        return {}
-
-    def run_prepare(d: Path) -> dict:
-        r = prepare(scene_dir, d, prep_cfg)
-        return {"heldout_psnr": r.metrics.get("heldout_psnr")}
-
-    s_scene = cached(scene_dir, conf["scene"], run_scene, timings, "scene")
-    s_prep = cached(root / "prepare", [s_scene["key"], conf["prepare"]], run_prepare, timings, "prepare")
-
-    def run_segment(d: Path) -> dict:
-        Workspace(root / "prepare").copy_to(d, ("prepare",))
-        segment(d, MaskDir(scene_dir / "masks"), case.config("segment"))
-        ws = Workspace(d)
-        cams = ws.cameras()
-        projected = [lab > 0 for lab in _labels_for(cams, ws.segment.masks)]
-        return {"label": object_label(_labels_for(cams, scene_dir / "masks"), projected)}
-
-    s_seg = cached(root / "segment", [s_prep["key"], conf["segment"]], run_segment, timings, "segment")
-    background = Workspace(root / "segment").background().tolist()
-    data = load_case_data(scene_dir, root / "segment", int(s_seg["label"]), prep_cfg.test_every, background)
-    ev: EvalConfig = case.config("eval")
-
-    results = {m: dict.fromkeys(METRICS) for m in case.methods}
-    method_keys = {}
-    for m in case.methods:
-        section = "decouple" if m in ABLATIONS else m
-        s = cached(root / "methods" / m, [s_seg["key"], m, conf[section]],
-                   lambda d, m=m: restore_method(case, m, data, d), timings, f"restore/{m}")
-        method_keys[m] = s["key"]
-        results[m]["seconds"] = s["seconds"]
-
-        def evaluate(d: Path, m=m) -> dict:
-            r = Restored.load(root / "methods" / m)
-            return {**(scene_metrics(r, data, ev, lpips) if r.scene is not None else {}),
-                    **(object_metrics(r, data, ev, lpips) if r.object is not None else {})}
-
-        e = cached(root / "eval" / m, [s["key"], conf["eval"], lpips_key], evaluate, timings, f"eval/{m}")
-        results[m].update(_measured(e))
-
-    g = cached(root / "gt_object", [s_scene["key"], s_seg["label"], conf["gt_object"], conf["decouple"]["seed"]],
-               lambda d: gt_object(case, data, d), timings, "gt_object")
-    ref = cached(root / "eval" / "gt_object", [g["key"], conf["eval"], lpips_key],
-                 lambda d: object_metrics(Restored.load(root / "gt_object"), data, ev, lpips), timings, "eval/gt_object")
-    reference = _measured(ref)
-
-    # the interaction: every object onto our restored scene, against the GT object's drop
-    scene = read_ply(RestoreFiles(root / "methods" / "ours").scene_ply)
-    seed = case.config("decouple").seed
-    drop_cfg: DropConfig = case.config("drop")
-    method_dirs = {m: root / "methods" / m for m in case.methods}
-    drops = {m: d for m, d in method_dirs.items() if RestoreFiles(d).object_ply.exists()}
-    drops["gt_object"] = root / "gt_object"
-    keys = {**method_keys, "gt_object": g["key"]}
-    drop_keys = {}
-    for m, src in drops.items():
-        s = cached(root / "drop" / m, [keys[m], method_keys["ours"], conf["drop"]],
-                   lambda d, src=src: drop(Restored.load(src), scene, data, drop_cfg, d, seed), timings, f"drop/{m}")
-        drop_keys[m] = s["key"]
-    for m in drops:
-        if m == "gt_object":
-            continue
-        s = cached(root / "interaction" / m, [drop_keys[m], drop_keys["gt_object"], lpips_key],
-                   lambda d, m=m: interaction_metrics(root / "drop" / m, root / "drop" / "gt_object", lpips),
-                   timings, f"interaction/{m}")
-        results[m].update(_measured(s))
-    return {"metrics": results, "reference": reference, "timings": timings}
+    run = CaseRun(case, Path(out) / "cases" / case.name, lpips_path)
+    for stage in STAGES:
+        for one in run.runs_of(stage):
+            run.run(one)
+    return run.report()
 
 
 # --------------------------------------------------------------------------- the suite
