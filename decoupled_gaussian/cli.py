@@ -144,11 +144,11 @@ def _run_capture(args) -> int:
 
 # Stage modules that register their own subcommands via ``add_parser(subparsers)``.
 SUBCOMMAND_MODULES: list[str] = [
-    "decoupled_gaussian.prepare.cli",
+    "decoupled_gaussian.commands.prepare",
     "decoupled_gaussian.bench.scene_cli",
-    "decoupled_gaussian.segment.cli",
-    "decoupled_gaussian.simulate.cli",
-    "decoupled_gaussian.restore.cli",
+    "decoupled_gaussian.commands.segment",
+    "decoupled_gaussian.commands.simulate",
+    "decoupled_gaussian.commands.restore",
     "decoupled_gaussian.view.cli",
     "decoupled_gaussian.bench.run_cli",
 ]

@@ -58,7 +58,7 @@ def test_dgs_run_prints_the_plan_and_checks_clicks_before_it_starts(tmp_path, ca
 
 def test_stage_flags_win_over_the_preset():
     from decoupled_gaussian.cli import build_parser
-    from decoupled_gaussian.restore.cli import config_from_args
+    from decoupled_gaussian.commands.restore import config_from_args
 
     size = size_for_capture(CaptureShape(400, 266, 64), "draft")
     args = build_parser().parse_args(["decouple", "ws", "--object-iterations", "7"])

@@ -164,7 +164,7 @@ def test_cli_errors_name_the_problem(tmp_path, capsys):
 
 def test_cli_flags_reach_the_config():
     from decoupled_gaussian.cli import build_parser
-    from decoupled_gaussian.restore.cli import config_from_args
+    from decoupled_gaussian.commands.restore import config_from_args
 
     args = build_parser().parse_args(["decouple", "ws", "--no-proxy", "--no-joint", "--no-dense", "--no-unce",
                                       "--object-iterations", "7", "--poisson-depth", "6"])

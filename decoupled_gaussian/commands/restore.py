@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..configs import load_config_file
 from ..presets import add_quality_flag, workspace_size
-from .config import DecoupleConfig
+from ..restore.config import DecoupleConfig
 
 EPILOG = """examples:
   dgs decouple out/duck_ws --masks out/duck/masks          # object masks M_O^GT from label maps
@@ -75,7 +75,7 @@ def config_from_args(args, size=None) -> DecoupleConfig:
 
 
 def _run(args) -> int:
-    from .stage import decouple_workspace
+    from ..restore.stage import decouple_workspace
 
     decouple_workspace(args.workspace, config_from_args(args, workspace_size(args.workspace, args.quality)),
                        args.masks, args.device)

@@ -6,10 +6,10 @@ from dataclasses import replace
 from pathlib import Path
 
 from .. import log
-from ..errors import UserError
 from ..configs import load_config_file
+from ..errors import UserError
 from ..presets import add_quality_flag, workspace_size
-from .config import SegmentConfig
+from ..segment.config import SegmentConfig
 
 EPILOG = """examples:
   dgs segment out/duck_ws --masks out/duck/masks                 # label maps shipped with the scene
@@ -61,11 +61,11 @@ def _config(args) -> SegmentConfig:
 
 
 def _run(args) -> int:
+    from ..segment.masks import ClickGrabCut, MaskDir, Sam2Video
+    from ..segment.select import parse_click
+    from ..segment.stage import segment
+    from ..segment.support import parse_up
     from ..workspace import Workspace
-    from .masks import ClickGrabCut, MaskDir, Sam2Video
-    from .select import parse_click
-    from .stage import segment
-    from .support import parse_up
 
     config = _config(args)
     ws = Workspace(args.workspace)

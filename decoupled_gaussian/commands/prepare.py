@@ -1,4 +1,4 @@
-"""``dgs prepare`` and ``dgs import-ply``."""
+"""``dgs prepare``, ``dgs sfm`` and ``dgs import-ply``."""
 from __future__ import annotations
 
 import argparse
@@ -7,8 +7,8 @@ from pathlib import Path
 
 from .. import log
 from ..configs import load_config_file
-from ..presets import add_quality_flag
-from .config import PrepareConfig
+from ..prepare.config import PrepareConfig
+from ..presets import CaptureShape, add_quality_flag, size_for_capture
 
 
 def _config_from_args(args) -> PrepareConfig:
@@ -17,7 +17,6 @@ def _config_from_args(args) -> PrepareConfig:
         config = load_config_file(args.config, PrepareConfig, "prepare config")
     else:
         from ..io.load import load_dataset
-        from ..presets import CaptureShape, size_for_capture
 
         size = size_for_capture(CaptureShape.of(load_dataset(args.dataset, args.downscale).cameras), args.quality)
         config = size.prepare_config()
@@ -101,14 +100,14 @@ def _print(result) -> None:
 
 
 def _run_prepare(args) -> int:
-    from .stage import prepare
+    from ..prepare.stage import prepare
 
     _print(prepare(args.dataset, args.workspace, _config_from_args(args), args.downscale, args.resume, args.accept_poses))
     return 0
 
 
 def _run_sfm(args) -> int:
-    from .sfm import SfmConfig, run_sfm
+    from ..prepare.sfm import SfmConfig, run_sfm
 
     run_sfm(args.source, args.out, SfmConfig(mapper=args.mapper, camera_model=args.camera_model,
                                             max_features=args.max_features, seed=args.seed))
@@ -116,7 +115,7 @@ def _run_sfm(args) -> int:
 
 
 def _run_import(args) -> int:
-    from .stage import import_ply
+    from ..prepare.stage import import_ply
 
     _print(import_ply(args.ply, args.dataset, args.workspace, _config_from_args(args), args.downscale, args.flatten_iterations))
     return 0

@@ -5,8 +5,8 @@ import argparse
 import json
 from pathlib import Path
 
-from decoupled_gaussian import log
-from decoupled_gaussian.errors import UserError
+from .. import log
+from ..errors import UserError
 
 EPILOG = """examples:
   dgs simulate out/duck_ws --config sim.json                          # workspace: restore + segment outputs
@@ -77,9 +77,9 @@ def parse_pose(text: str) -> tuple[tuple[float, float, float], float]:
 
 
 def _run(args) -> int:
-    from decoupled_gaussian.simulate.config import load_config
-    from decoupled_gaussian.simulate.stage import Placement, simulate_stage
-    from decoupled_gaussian.simulate.video import RenderOptions
+    from ..simulate.config import load_config
+    from ..simulate.stage import Placement, simulate_stage
+    from ..simulate.video import RenderOptions
 
     cfg = load_config(args.config)
     placement = None
