@@ -15,8 +15,12 @@ import torch
 
 from decoupled_gaussian.cameras import Camera, look_at
 from decoupled_gaussian.io.dataset import write_dataset
-from decoupled_gaussian.render.rasterize import rasterize
 from decoupled_gaussian.render.helpers import camera_tensors
+from decoupled_gaussian.render.rasterize import rasterize
+
+
+def _f32(a) -> torch.Tensor:
+    return torch.tensor(a, dtype=torch.float32)
 
 
 def ring_cameras(n: int, res: int, radius: float = 2.2, height: float = 1.6, fov_deg: float = 55.0) -> list[Camera]:
@@ -36,8 +40,7 @@ def checker_plane_gaussians(cells: int = 48, half: float = 1.0):
     step = 2 * half / cells
     scales = np.tile([step * 0.8, step * 0.8, 1e-4], (len(means), 1))
     quats = np.tile([1.0, 0, 0, 0], (len(means), 1))
-    t = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
-    return t(means), t(quats), t(scales), torch.full((len(means),), 0.95), t(rgb)
+    return _f32(means), _f32(quats), _f32(scales), torch.full((len(means),), 0.95), _f32(rgb)
 
 
 def plane_dataset(root: Path, n_views: int = 12, res: int = 48, init_points: int = 1500, noise: float = 0.05,
@@ -51,7 +54,8 @@ def plane_dataset(root: Path, n_views: int = 12, res: int = 48, init_points: int
         with torch.no_grad():
             img, _, _ = rasterize(*gt, viewmat, K, w, h)
         path = root / "images" / f"{cam.name}.png"
-        cv2.imwrite(str(path), cv2.cvtColor((img.clamp(0, 1).numpy() * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR))
+        rgb8 = (img.clamp(0, 1).numpy() * 255).round().astype(np.uint8)
+        cv2.imwrite(str(path), cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR))
         cam.image_path = path
     rng = np.random.default_rng(seed)
     pts = np.c_[rng.uniform(-1, 1, (init_points, 2)), rng.normal(0, noise, init_points)]
@@ -102,10 +106,9 @@ def box_faces(centre, half, spacing: float, open_faces: tuple = ()) -> np.ndarra
 
 def splats(means: np.ndarray, scale: float, seed: int = 0):
     """Opaque isotropic splats at ``means`` with wave colours, as rasterize() takes them."""
-    t = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
     n = len(means)
-    return (t(means), t(np.tile([1.0, 0, 0, 0], (n, 1))), t(np.full((n, 3), scale)), torch.full((n,), 0.95),
-            t(wave_colors(means, seed)))
+    return (_f32(means), _f32(np.tile([1.0, 0, 0, 0], (n, 1))), _f32(np.full((n, 3), scale)), torch.full((n,), 0.95),
+            _f32(wave_colors(means, seed)))
 
 
 def render_photos(folder: Path, cameras: list[Camera], scene, background=(0.5, 0.5, 0.5)) -> None:

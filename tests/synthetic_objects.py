@@ -22,7 +22,6 @@ from decoupled_gaussian.render.helpers import camera_tensors
 from decoupled_gaussian.render.rasterize import rasterize
 from decoupled_gaussian.sh import rgb_to_sh0
 from decoupled_gaussian.workspace import Workspace
-
 from synthetic import checker_plane_gaussians, ring_cameras
 
 SPHERE_CENTRE = np.array([0.1, -0.1, 0.22])

@@ -53,15 +53,19 @@ def _frames(normals: np.ndarray) -> np.ndarray:
     return np.stack([normals, t1, t2], -1)
 
 
-def flat_cloud(points: np.ndarray, normals: np.ndarray, rgb: np.ndarray, size: float, opacity: float = 0.95) -> GaussianCloud:
+def flat_cloud(points: np.ndarray, normals: np.ndarray, rgb: np.ndarray, size: float,
+               opacity: float = 0.95) -> GaussianCloud:
     n = len(points)
-    t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
+
+    def f32(a):
+        return torch.as_tensor(np.asarray(a), dtype=torch.float32)
+
     sh = torch.zeros(n, 1, 3)
-    sh[:, 0] = rgb_to_sh0(t(rgb))
-    log_s = t(np.log(np.tile([1e-3 * size, size, size], (n, 1))))
+    sh[:, 0] = rgb_to_sh0(f32(rgb))
+    log_s = f32(np.log(np.tile([1e-3 * size, size, size], (n, 1))))
     logit = math.log(opacity / (1 - opacity))
-    return GaussianCloud(t(points), rotmat_to_quat(torch.as_tensor(_frames(normals))).float(), log_s,
-                         torch.full((n,), logit), sh, {"normals": t(normals)})
+    return GaussianCloud(f32(points), rotmat_to_quat(torch.as_tensor(_frames(normals))).float(), log_s,
+                         torch.full((n,), logit), sh, {"normals": f32(normals)})
 
 
 def plane(cells: int = 40, half: float = 1.0, hole: float = 0.0) -> GaussianCloud:
@@ -98,7 +102,10 @@ def ball_on_plane(views: int = 10, res: int = 48) -> BallOnPlane:
     layout = GaussianCloud.concat([obj, scene])
     label = torch.cat([torch.ones(len(obj), 1), torch.zeros(len(scene), 1)])
     images, scene_images, masks = [], [], []
-    rgb = lambda c: sh0_to_rgb(c.sh[:, 0]).clamp(0, 1)  # noqa: E731
+
+    def rgb(c):
+        return sh0_to_rgb(c.sh[:, 0]).clamp(0, 1)
+
     for cam in cams:
         images.append(_render(layout, cam, rgb(layout))[0].clamp(0, 1))
         scene_images.append(_render(full, cam, rgb(full))[0].clamp(0, 1))

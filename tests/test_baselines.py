@@ -18,14 +18,20 @@ from decoupled_gaussian.bench.baselines import (
     shown_outside_regions,
     vrgs_scene,
 )
-from decoupled_gaussian.simulate.filling import FILLED, Grid, PhysGaussianFill, box_grid, opacity_field, seen_along_all_axes
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.gaussians import GaussianCloud
 from decoupled_gaussian.render.helpers import render_sh
 from decoupled_gaussian.render.losses import psnr
 from decoupled_gaussian.restore.inpaint import dilate_mask
 from decoupled_gaussian.sh import rgb_to_sh0
-
+from decoupled_gaussian.simulate.filling import (
+    FILLED,
+    Grid,
+    PhysGaussianFill,
+    box_grid,
+    opacity_field,
+    seen_along_all_axes,
+)
 from synthetic_objects import sphere_gaussians
 from synthetic_restore import HOLE, ball_on_plane, plane
 
@@ -177,7 +183,10 @@ def test_gic_coarse_levels_close_a_gappy_shell_that_the_fine_grid_alone_leaks():
     fine_only = gic_object(obj, GICFill(coarse_resolution=32, levels=1))
     coarse_to_fine = gic_object(obj, GICFill(coarse_resolution=8, levels=3))
     cell = box_grid(obj.means, 32).cell
-    volume = lambda o: (len(o.cloud) + len(o.interior)) * cell**3  # noqa: E731
+
+    def volume(o):
+        return (len(o.cloud) + len(o.interior)) * cell**3
+
     assert volume(fine_only) < 0.3 * VOLUME
     assert abs(volume(coarse_to_fine) - VOLUME) < 0.2 * VOLUME
 

@@ -9,8 +9,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from decoupled_gaussian.bench import metrics as M
-from decoupled_gaussian.bench.runner import cached, load_suite, mean_over_cases, run_suite
 from decoupled_gaussian.bench.lpips import WEIGHTS_SHA256
+from decoupled_gaussian.bench.runner import cached, load_suite, mean_over_cases, run_suite
 from decoupled_gaussian.bench.schema import LPIPS_METRICS, METHODS, METRICS
 from decoupled_gaussian.cli import main
 from decoupled_gaussian.errors import UserError
@@ -118,7 +118,8 @@ def test_suite_errors_name_the_file_and_the_field(tmp_path, suite, words):
 
 
 def test_suite_defaults_merge_under_case_settings(tmp_path):
-    path = _write(tmp_path / "s.json", {"methods": ["ours"], "defaults": {"prepare": {"iterations": 5, "densify": {"max_gaussians": 7}}},
+    path = _write(tmp_path / "s.json", {"methods": ["ours"],
+                                        "defaults": {"prepare": {"iterations": 5, "densify": {"max_gaussians": 7}}},
                                         "cases": [{"name": "a", "prepare": {"densify": {"grad_threshold": 0.1}}}]})
     cfg = load_suite(path).cases[0].config("prepare")
     assert (cfg.iterations, cfg.densify.max_gaussians, cfg.densify.grad_threshold) == (5, 7, 0.1)

@@ -86,7 +86,8 @@ def test_distorted_images_are_undistorted_on_load(tmp_path):
     img = np.zeros((60, 80, 3), np.uint8)
     u, v = distorted[0, 0]
     # OpenCV draws with pixel centres at integers; our pixel centres are at +0.5
-    cv2.circle(img, (int(round((u - 0.5) * 16)), int(round((v - 0.5) * 16))), 16, (255, 255, 255), -1, lineType=cv2.LINE_AA, shift=4)
+    cv2.circle(img, (int(round((u - 0.5) * 16)), int(round((v - 0.5) * 16))), 16, (255, 255, 255), -1,
+               lineType=cv2.LINE_AA, shift=4)
     cv2.imwrite(str(tmp_path / "d.png"), img)
     cam = Camera("d", 60, 60, 40, 30, 80, 60, np.eye(4), image_path=tmp_path / "d.png", distortion=tuple(dist))
     out = load_image(cam)[..., 0]
@@ -186,8 +187,8 @@ def test_fox_real_capture(fox_dir):
 
 
 def test_dgs_info_json_on_fox(fox_dir):
-    out = subprocess.run([sys.executable, "-m", "decoupled_gaussian.cli", "info", str(fox_dir), "--downscale", "4", "--json"],
-                         capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "decoupled_gaussian.cli", "info", str(fox_dir), "--downscale", "4",
+                          "--json"], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     s = json.loads(out.stdout)
     assert s["camera_count"] == 50 and s["downscale"] == 4
@@ -198,14 +199,16 @@ def test_dgs_info_json_on_fox(fox_dir):
 
 def test_dgs_info_bad_dataset_exits_2(tmp_path):
     (tmp_path / "dataset.json").write_text("{not json")
-    out = subprocess.run([sys.executable, "-m", "decoupled_gaussian.cli", "info", str(tmp_path)], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "decoupled_gaussian.cli", "info", str(tmp_path)],
+                         capture_output=True, text=True)
     assert out.returncode == 2 and "dataset.json" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_backproject_inverts_project():
     """Camera.backproject puts a pixel centre at a depth back where Camera.project found it."""
     rng = np.random.default_rng(0)
-    cam = Camera("c", 120.0, 95.0, 31.5, 24.0, 64, 48, look_at(np.array([1.0, -2.0, 1.5]), np.zeros(3), np.array([0, 0, 1.0])))
+    cam = Camera("c", 120.0, 95.0, 31.5, 24.0, 64, 48,
+                 look_at(np.array([1.0, -2.0, 1.5]), np.zeros(3), np.array([0, 0, 1.0])))
     pts = rng.uniform(-0.5, 0.5, (50, 3))
     uv, z = cam.project(pts)
     back = cam.backproject(uv[:, 0] - 0.5, uv[:, 1] - 0.5, z)  # project gives centres at integer + 0.5
@@ -218,7 +221,8 @@ def test_backproject_inverts_project():
 def test_pixels_finds_the_pixel_a_point_falls_in_and_flags_the_rest():
     """Camera.pixels: a point back-projected from inside pixel (col, row) comes back to it; points behind the
     camera or off the image are flagged, and their clipped indices still read safely."""
-    cam = Camera("c", 120.0, 95.0, 31.5, 24.0, 64, 48, look_at(np.array([1.0, -2.0, 1.5]), np.zeros(3), np.array([0, 0, 1.0])))
+    cam = Camera("c", 120.0, 95.0, 31.5, 24.0, 64, 48,
+                 look_at(np.array([1.0, -2.0, 1.5]), np.zeros(3), np.array([0, 0, 1.0])))
     cols, rows = np.meshgrid(np.arange(64), np.arange(48))
     # 0.3 px off the centre, towards the pixel's top-left corner: still the same pixel.
     pts = cam.backproject(cols.ravel() - 0.3, rows.ravel() - 0.3, np.full(cols.size, 1.7))

@@ -37,7 +37,8 @@ def test_quaternion_round_trip_covers_all_pivots():
     gen = torch.Generator().manual_seed(3)
     rots = random_rotation(gen, 500)
     # include half-turns, where the w-pivot branch is singular
-    rots = torch.cat([rots, torch.diag_embed(torch.tensor([[1.0, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=torch.float64))])
+    flips = torch.tensor([[1.0, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=torch.float64)
+    rots = torch.cat([rots, torch.diag_embed(flips)])
     torch.testing.assert_close(quat_to_rotmat(rotmat_to_quat(rots)), rots, atol=1e-10, rtol=0)
 
 

@@ -47,7 +47,8 @@ def test_warp_matches_numpy_reference(model, surface):
     gen = torch.Generator().manual_seed(0)
     x = cube((0.35, 0.35, 0.3), (0.65, 0.6, 0.6), dx / 2)
     F0 = torch.eye(3) + 0.03 * torch.randn(x.shape[0], 3, 3, generator=gen)
-    v0 = torch.cross(torch.tensor([0.0, 0.0, 3.0]).expand_as(x), x - 0.5, dim=1) + 0.2 * torch.randn(x.shape, generator=gen)
+    v0 = (torch.cross(torch.tensor([0.0, 0.0, 3.0]).expand_as(x), x - 0.5, dim=1)
+          + 0.2 * torch.randn(x.shape, generator=gen))
     v0[:, 2] -= 2.0 if surface else 0.0  # drive the cube into the collider
     mat = Material(model, E=5e4, nu=0.3, density=300.0)
     opt = SolverOptions(n_grid=n, dt=dt, gravity=(0.0, 0.0, -G))
@@ -198,7 +199,8 @@ def _rest(times: np.ndarray, heights: np.ndarray, tol: float) -> tuple[float, fl
 def test_jelly_drop_matches_pybullet():
     n, dx, dt = 32, 1 / 32, 4e-4
     size, drop, plane = 0.125, 0.25, 0.2
-    x = cube((0.5 - size / 2, 0.5 - size / 2, plane + drop), (0.5 + size / 2, 0.5 + size / 2, plane + drop + size), dx / 2)
+    x = cube((0.5 - size / 2, 0.5 - size / 2, plane + drop), (0.5 + size / 2, 0.5 + size / 2, plane + drop + size),
+             dx / 2)
     s = MPMSolver(particles(x, dx / 2), [Material("jelly", E=1e6, nu=0.3, density=1000.0)],
                   [bc.BoundingBox(), bc.PlaneCollider(point=(0, 0, plane), normal=(0, 0, 1), surface="sticky")],
                   SolverOptions(n_grid=n, dt=dt, gravity=(0.0, 0.0, -G), rpic_damping=0.3))

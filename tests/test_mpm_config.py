@@ -170,7 +170,8 @@ def test_simulate_reports_frames_and_enforced_translation_moves_object():
     x = 0.45 + 0.1 * torch.rand(300, 3, generator=torch.Generator().manual_seed(4))
     p = Particles(x=x, vol=torch.full((300,), 1e-6 / 3))
     u = (0.5, 0.0, 0.0)
-    bcs = [bc.EnforceParticleTranslation(point=(0.5, 0.5, 0.5), size=(1, 1, 1), velocity=u, start_time=0.0, end_time=1.0)]
+    bcs = [bc.EnforceParticleTranslation(point=(0.5, 0.5, 0.5), size=(1, 1, 1), velocity=u,
+                                         start_time=0.0, end_time=1.0)]
     seen = []
     solver = simulate(p, [Material("jelly", E=1e4, nu=0.3, density=100.0)], bcs,
                       SolverOptions(n_grid=16, dt=1e-3, gravity=(0.0, 0.0, 0.0)), frame_dt=0.01, frame_num=4,
@@ -192,7 +193,8 @@ def test_sim_space_aligns_gravity_and_fits_the_object_with_fall_space():
     check_inside_grid(sim, 32, 1 / 32, 3)  # raises if any point is outside the walls
     # Up maps to +z: heights along the world normal become sim z (up to the common scale).
     h_world = pts @ torch.nn.functional.normalize(up, dim=0)
-    torch.testing.assert_close(sim[:, 2] - sim[:, 2].mean(), space.scale * (h_world - h_world.mean()), atol=1e-5, rtol=0)
+    torch.testing.assert_close(sim[:, 2] - sim[:, 2].mean(), space.scale * (h_world - h_world.mean()),
+                               atol=1e-5, rtol=0)
     # There is room below the object to fall into (at least one object height).
     assert float(sim[:, 2].min()) - 4 / 32 >= 0.99 * float(sim[:, 2].max() - sim[:, 2].min())
     torch.testing.assert_close(space.to_world(sim), pts, atol=1e-5, rtol=0)
@@ -229,7 +231,8 @@ def test_melting_lowers_the_yield_stress_over_time():
 
     def dev_norm():
         tau = s.tau.double()
-        return (tau - tau.diagonal(dim1=1, dim2=2).mean(1)[:, None, None] * torch.eye(3, dtype=torch.float64)).norm(dim=(1, 2))
+        mean_stress = tau.diagonal(dim1=1, dim2=2).mean(1)[:, None, None]
+        return (tau - mean_stress * torch.eye(3, dtype=torch.float64)).norm(dim=(1, 2))
 
     assert float(dev_norm().min()) > 2e4  # elastic at t = 0 (yield 1e6 not reached)
     s.step(4)

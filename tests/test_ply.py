@@ -12,17 +12,18 @@ from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.ply import read_ply, write_ply
 from test_gaussians import random_cloud
 
-INRIA_NAMES = lambda k: (  # noqa: E731
-    ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
-    + [f"f_rest_{i}" for i in range(3 * (k - 1))]
-    + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
-)
+
+def inria_names(k: int) -> list[str]:
+    """The INRIA 3DGS PLY's vertex properties for ``k`` SH coefficients per channel, in the file's order."""
+    return (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+            + [f"f_rest_{i}" for i in range(3 * (k - 1))]
+            + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"])
 
 
 def write_inria_with_plyfile(path, n=20, degree=3, seed=0, text=False, extra=()):
     """An independent writer: the INRIA layout through plyfile, as 3DGS's own code does."""
     rng = np.random.default_rng(seed)
-    names = INRIA_NAMES((degree + 1) ** 2) + list(extra)
+    names = inria_names((degree + 1) ** 2) + list(extra)
     data = np.empty(n, dtype=[(name, "f4") for name in names])
     for name in names:
         data[name] = rng.normal(size=n).astype(np.float32)
@@ -128,8 +129,9 @@ def test_mutated_files_raise_only_user_error(tmp_path_factory, good_ply_bytes, d
     elif kind == "header_token":
         lines = bytes(raw[:header_end]).split(b"\n")
         j = data.draw(st.integers(0, len(lines) - 1))
-        lines[j] = data.draw(st.sampled_from([b"element vertex 99999999999", b"format ascii 1.0", b"property list uchar int x",
-                                              b"format binary_big_endian 1.0", b"property float x", b"element face 3", b""]))
+        lines[j] = data.draw(st.sampled_from([b"element vertex 99999999999", b"format ascii 1.0",
+                                              b"property list uchar int x", b"format binary_big_endian 1.0",
+                                              b"property float x", b"element face 3", b""]))
         raw = bytearray(b"\n".join(lines)) + raw[header_end:]
     else:
         raw = raw[: data.draw(st.integers(0, len(raw)))]
@@ -144,10 +146,12 @@ def test_mutated_files_raise_only_user_error(tmp_path_factory, good_ply_bytes, d
 def test_dgs_info_on_inria_ply(tmp_path):
     src = tmp_path / "scene.ply"
     write_inria_with_plyfile(src, n=37, degree=2)
-    out = subprocess.run([sys.executable, "-m", "decoupled_gaussian.cli", "info", str(src)], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "decoupled_gaussian.cli", "info", str(src)],
+                         capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "Gaussians: 37" in out.stdout and "SH degree: 2" in out.stdout
     bad = tmp_path / "bad.ply"
     bad.write_bytes(b"ply\nformat ascii 1.0\nend_header\n")
-    out = subprocess.run([sys.executable, "-m", "decoupled_gaussian.cli", "info", str(bad)], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "decoupled_gaussian.cli", "info", str(bad)],
+                         capture_output=True, text=True)
     assert out.returncode == 2 and "Traceback" not in out.stderr and str(bad) in out.stderr

@@ -4,14 +4,13 @@ import math
 import numpy as np
 import pytest
 
+from conftest import SHARED
 from decoupled_gaussian.cameras import Camera, look_at
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.poses import check_pose_layout
-from decoupled_gaussian.prepare.stage import prepare
 from decoupled_gaussian.prepare.config import PrepareConfig
-
-from conftest import SHARED
+from decoupled_gaussian.prepare.stage import prepare
 from synthetic import plane_dataset
 
 

@@ -31,7 +31,8 @@ def depth_error(ws_path) -> float:
     errs = []
     for cam in ds.cameras:
         with torch.no_grad():
-            out = render_planar(cloud.means, cloud.quats, cloud.scales, cloud.opacities, torch.zeros(len(cloud), 1), cam)
+            out = render_planar(cloud.means, cloud.quats, cloud.scales, cloud.opacities, torch.zeros(len(cloud), 1),
+                                cam)
         gt = plane_depth(cam)
         ok = np.isfinite(gt)
         errs.append(np.abs(out.depth[..., 0].numpy()[ok] - gt[ok]))
@@ -74,7 +75,8 @@ def test_interrupt_saves_checkpoint_and_resume_matches(plane, tmp_path, monkeypa
         prepare(plane, tmp_path / "resumed", PrepareConfig(iterations=30, resolution_scale=0.5))
     assert (tmp_path / "resumed" / "prepare" / "checkpoint.pt").exists()
     monkeypatch.setattr(train_mod.Trainer, "train_step", real_step)
-    resumed = read_ply(prepare(plane, tmp_path / "resumed", PrepareConfig(iterations=30, resolution_scale=0.5), resume=True).scene_ply)
+    resumed = read_ply(prepare(plane, tmp_path / "resumed", PrepareConfig(iterations=30, resolution_scale=0.5),
+                               resume=True).scene_ply)
     assert not (tmp_path / "resumed" / "prepare" / "checkpoint.pt").exists()
     assert len(resumed) == len(straight)
     torch.testing.assert_close(resumed.means, straight.means)

@@ -13,9 +13,9 @@ import numpy as np
 from decoupled_gaussian import log
 from decoupled_gaussian.cameras import Camera, look_at
 from decoupled_gaussian.io.dataset import write_dataset
-from decoupled_gaussian.prepare.stage import prepare
 from decoupled_gaussian.prepare.config import PrepareConfig
 from decoupled_gaussian.prepare.densify import DensifyConfig
+from decoupled_gaussian.prepare.stage import prepare
 from synthetic import box_faces, render_photos, splats
 
 W, H = 64, 48

@@ -9,16 +9,16 @@ training 8.8 min; the same run with resets took 18.1 min at load 3–13).
 
 Two settings are tuned for this short run through PrepareConfig: the
 densification cap (under the default 200k the count was 74k by step 130 and
-still rising, at ~1.5 s/step; capped at 50k, 800 steps fit in 20 minutes) and no opacity reset (compressed to 800 steps the
-schedule resets every 200 steps, and the held-out PSNR was 23.5 dB with resets,
-25.8 dB without).
+still rising, at ~1.5 s/step; capped at 50k, 800 steps fit in 20 minutes) and
+no opacity reset (compressed to 800 steps the schedule resets every 200 steps,
+and the held-out PSNR was 23.5 dB with resets, 25.8 dB without).
 """
 import pytest
 
 from decoupled_gaussian import log
-from decoupled_gaussian.prepare.stage import prepare
 from decoupled_gaussian.prepare.config import PrepareConfig
 from decoupled_gaussian.prepare.densify import DensifyConfig
+from decoupled_gaussian.prepare.stage import prepare
 
 FOX_ITERATIONS = 800
 FOX_MAX_GAUSSIANS = 50_000

@@ -21,7 +21,8 @@ def test_ssim_matches_scikit_image():
     b = np.clip(a + rng.normal(scale=0.1, size=a.shape), 0, 1)
     ours = float(ssim(torch.from_numpy(a), torch.from_numpy(b)))
     # skimage with the same Gaussian window; it crops the border, we zero-pad (as 3DGS), so compare loosely
-    ref = structural_similarity(a, b, channel_axis=2, gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1.0)
+    ref = structural_similarity(a, b, channel_axis=2, gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
+                                data_range=1.0)
     assert ours == pytest.approx(ref, abs=0.02)
     assert float(ssim(torch.from_numpy(a), torch.from_numpy(a))) == pytest.approx(1.0, abs=1e-6)
 
@@ -72,7 +73,8 @@ def test_fused_adam_matches_torchs_foreach_adam_through_prune_and_clone():
     from decoupled_gaussian.runtime import adam
 
     runs = []
-    for make in (lambda groups: torch.optim.Adam(groups, eps=1e-15, foreach=True), lambda groups: adam(groups, eps=1e-15)):
+    for make in (lambda groups: torch.optim.Adam(groups, eps=1e-15, foreach=True),
+                 lambda groups: adam(groups, eps=1e-15)):
         params, _ = make_params(8)
         opt = make([{"params": [p], "name": k, "lr": 0.01} for k, p in params.items()])
         target = torch.linspace(-1, 1, 5)
@@ -181,7 +183,8 @@ def test_normal_vote_points_towards_the_cameras():
     cloud = cloud_from_points(pts, np.full((n, 3), 100))
     q = torch.tensor([0.0, 1.0, 0.0, 0.0]).repeat(n, 1)  # 180° about x flips the axes' signs
     q[: n // 2] = torch.tensor([1.0, 0, 0, 0])
-    cloud = GaussianCloud(cloud.means, q, torch.log(torch.tensor([0.05, 0.05, 0.001])).repeat(n, 1), cloud.opacity_logits, cloud.sh)
+    cloud = GaussianCloud(cloud.means, q, torch.log(torch.tensor([0.05, 0.05, 0.001])).repeat(n, 1),
+                          cloud.opacity_logits, cloud.sh)
     cams = [Camera(str(i), 50, 50, 32, 32, 64, 64, look_at([2 * math.cos(a), 2 * math.sin(a), 2], [0, 0, 0], [0, 0, 1]))
             for i, a in enumerate(np.linspace(0, 2 * math.pi, 6, endpoint=False))]
     normals = voted_normals(cloud, cams)
@@ -203,8 +206,8 @@ def test_training_background_is_the_last_prepare_runs(tmp_path):
 
 def test_exposures_keep_a_mean_of_identity_while_each_view_adapts(tmp_path):
     """A view photographed 30 % darker keeps that in its own exposure; the views' mean stays the identity."""
-    from decoupled_gaussian.io.load import load_dataset
     from decoupled_gaussian.io.images import load_images
+    from decoupled_gaussian.io.load import load_dataset
     from decoupled_gaussian.prepare.config import PrepareConfig
     from decoupled_gaussian.prepare.train import Trainer, initial_cloud
     from synthetic import plane_dataset

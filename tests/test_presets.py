@@ -6,8 +6,13 @@ import pytest
 
 from decoupled_gaussian.cli import main
 from decoupled_gaussian.errors import UserError
-from decoupled_gaussian.presets import (CaptureShape, estimate_stage_s, format_plan, read_size_overrides,
-                                        size_for_capture)
+from decoupled_gaussian.presets import (
+    CaptureShape,
+    estimate_stage_s,
+    format_plan,
+    read_size_overrides,
+    size_for_capture,
+)
 
 
 def test_sizes_follow_the_capture():
@@ -24,7 +29,8 @@ def test_sizes_follow_the_capture():
 def test_qualities_are_ordered_and_high_is_the_papers():
     shape = CaptureShape(400, 266, 64)
     draft, default, high = (size_for_capture(shape, q) for q in ("draft", "default", "high"))
-    for field in ("prepare_iterations", "max_gaussians", "object_iterations", "scene_iterations", "poisson_depth", "n_grid"):
+    for field in ("prepare_iterations", "max_gaussians", "object_iterations", "scene_iterations", "poisson_depth",
+                  "n_grid"):
         assert getattr(draft, field) < getattr(default, field) < getattr(high, field), field
     assert (high.prepare_iterations, high.object_iterations, high.scene_iterations) == (30_000, 3000, 1000)
     est = [sum(estimate_stage_s(s, shape).values()) for s in (draft, default, high)]

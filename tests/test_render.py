@@ -32,7 +32,10 @@ def make_scene(seed: int, n: int, width: int, height: int, channels: int):
     ones behind the camera or nearer than ``near``, flattened ones (min scale 1e-6),
     and an opaque stack in front of everything that triggers early termination."""
     g = torch.Generator().manual_seed(seed)
-    rnd = lambda *s: torch.rand(*s, generator=g, dtype=torch.float64)  # noqa: E731
+
+    def rnd(*s):
+        return torch.rand(*s, generator=g, dtype=torch.float64)
+
     f = 0.9 * width
     K = torch.tensor([[f, 0, width / 2 + 0.3], [0, 1.05 * f, height / 2 - 0.2], [0, 0, 1]], dtype=torch.float64)
     n_stack = 4
@@ -261,7 +264,8 @@ def _oblique_plane(width: int, height: int):
     e2 = torch.linalg.cross(normal, e1)
     origin = torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
     a, b = torch.meshgrid(
-        torch.arange(-2.7, 2.71, 0.15, dtype=torch.float64), torch.arange(-1.7, 4.11, 0.15, dtype=torch.float64), indexing="ij"
+        torch.arange(-2.7, 2.71, 0.15, dtype=torch.float64), torch.arange(-1.7, 4.11, 0.15, dtype=torch.float64),
+        indexing="ij"
     )
     means = origin + a.reshape(-1, 1) * e1 + b.reshape(-1, 1) * e2
     n = means.shape[0]

@@ -5,7 +5,6 @@ import pytest
 import torch
 
 from decoupled_gaussian.render import rasterize
-
 from test_render import NAMES, make_scene
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -13,7 +12,8 @@ pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a C
 
 def _render(params, view, K, width, height, device):
     leaves = {k: v.float().to(device).requires_grad_() for k, v in params.items()}
-    image, alpha, meta = rasterize(*[leaves[k] for k in NAMES], view.float().to(device), K.float().to(device), width, height)
+    image, alpha, meta = rasterize(*[leaves[k] for k in NAMES], view.float().to(device), K.float().to(device),
+                                   width, height)
     g = torch.Generator().manual_seed(1)
     cot = torch.randn(image.shape, generator=g).to(device)
     ((image * cot).sum() + alpha.sum() + meta["depth"].sum()).backward()

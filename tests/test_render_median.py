@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 import torch
-from test_render import NAMES, SIZES, make_scene
 
 from decoupled_gaussian.cameras import Camera
 from decoupled_gaussian.gaussians import rotmat_to_quat
 from decoupled_gaussian.render import rasterize, render_planar
 from decoupled_gaussian.render import reference as ref
+from test_render import NAMES, SIZES, make_scene
 
 
 @pytest.mark.parametrize("seed,n,width,height", SIZES)

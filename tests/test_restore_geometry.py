@@ -9,8 +9,17 @@ import pytest
 import torch
 
 from decoupled_gaussian.restore.mesh2gaussians import crop_faces, isotropic_remesh, mesh_to_gaussians, triangle_frames
-from decoupled_gaussian.restore.poisson import (Grid, indicator_field, interior_points, logistic_width, marching_cubes,
-                                                mean_curvature, poisson_mesh, resolve_conflicts, sample_field)
+from decoupled_gaussian.restore.poisson import (
+    Grid,
+    indicator_field,
+    interior_points,
+    logistic_width,
+    marching_cubes,
+    mean_curvature,
+    poisson_mesh,
+    resolve_conflicts,
+    sample_field,
+)
 
 
 def fibonacci_sphere(n: int, r: float) -> np.ndarray:

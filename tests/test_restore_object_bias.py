@@ -5,9 +5,9 @@ import math
 
 import numpy as np
 import pytest
-from synthetic_restore import ring
 
 from decoupled_gaussian.restore.proxy import ProxyPoints, offset_points, silhouette_offset
+from synthetic_restore import ring
 
 CENTRE = np.array([0.0, 0.0, 0.25])
 RADIUS = 0.3

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import math
 
 import numpy as np
 import open3d as o3d
@@ -19,7 +18,6 @@ from decoupled_gaussian.restore.config import DecoupleConfig
 from decoupled_gaussian.restore.inpaint import dilate_mask
 from decoupled_gaussian.restore.stage import decouple_workspace
 from decoupled_gaussian.sh import sh0_to_rgb
-
 from synthetic_restore import HOLE, RADIUS, ball_on_plane, write_workspace
 
 # silhouette_offset off: this ball's masks are its splats' extent (R + about a splat radius), not the
@@ -169,7 +167,8 @@ def test_cli_flags_reach_the_config():
     args = build_parser().parse_args(["decouple", "ws", "--no-proxy", "--no-joint", "--no-dense", "--no-unce",
                                       "--object-iterations", "7", "--poisson-depth", "6"])
     c = config_from_args(args)
-    assert (c.proxy, c.joint, c.dense, c.unce, c.object_iterations, c.poisson_depth) == (False, False, False, False, 7, 6)
+    assert ((c.proxy, c.joint, c.dense, c.unce, c.object_iterations, c.poisson_depth)
+            == (False, False, False, False, 7, 6))
     assert DecoupleConfig.from_json(c.to_json()) == c
 
 

@@ -13,11 +13,15 @@ from decoupled_gaussian.render.helpers import camera_tensors
 from decoupled_gaussian.render.rasterize import rasterize
 from decoupled_gaussian.restore.config import DecoupleConfig
 from decoupled_gaussian.restore.inpaint import TeleaInpainter, dilate_mask, make_inpainter
-from decoupled_gaussian.restore.object import (blend_colors, carve_with_unce, carving_mask, isometric_gaussians,
-                                               isometric_scale, unce)
+from decoupled_gaussian.restore.object import (
+    blend_colors,
+    carve_with_unce,
+    carving_mask,
+    isometric_gaussians,
+    unce,
+)
 from decoupled_gaussian.restore.scene_texture import texture_from_nearest
 from decoupled_gaussian.sh import sh0_to_rgb
-
 from synthetic_restore import RADIUS, ball_on_plane, plane
 
 
@@ -61,7 +65,8 @@ def test_isometric_gaussians_follow_the_paper():
     np.testing.assert_allclose(rgb[3:].sum(1).numpy(), 1.0, atol=1e-5)
     assert g.extras["interior"].tolist() == [0, 0, 0, 1, 1]
     # equal distances give equal weights
-    np.testing.assert_allclose(blend_colors(np.array([[0.5, 0.5, 0.0]]), surf[1:], cols[1:], 2), [[0, 0.5, 0.5]], atol=1e-9)
+    np.testing.assert_allclose(blend_colors(np.array([[0.5, 0.5, 0.0]]), surf[1:], cols[1:], 2), [[0, 0.5, 0.5]],
+                               atol=1e-9)
 
 
 def _outside_alpha(cloud, cams, masks) -> float:
@@ -87,8 +92,9 @@ def test_unce_lowers_the_opacity_that_renders_outside_the_masks():
     cloud = isometric_gaussians(pts, np.full((len(pts), 3), 0.5, np.float32), np.zeros((0, 3), np.float32), step, cfg)
     masks = [torch.from_numpy(m) for m in s.masks]
     # the random backgrounds alone carve a little; UNCE (the paper's weight, and 10x) carves more
-    out = {w: _outside_alpha(carve_with_unce(cloud, s.cameras, s.images, masks, cfg, iterations=30, unce_weight=w).cloud,
-                             s.cameras, s.masks) for w in (0.0, 1e-4, 1e-3)}
+    out = {w: _outside_alpha(carve_with_unce(cloud, s.cameras, s.images, masks, cfg, iterations=30,
+                                             unce_weight=w).cloud, s.cameras, s.masks)
+           for w in (0.0, 1e-4, 1e-3)}
     assert out[1e-3] < out[1e-4] < out[0.0] < _outside_alpha(cloud, s.cameras, s.masks)
     assert out[1e-3] < 0.92 * out[0.0]
     # pruning: with σ ≤ 0.05 removed every few steps, the carved Gaussians go
@@ -128,7 +134,8 @@ def test_patch_texture_comes_from_the_nearest_scene_gaussian():
     from decoupled_gaussian.restore.mesh2gaussians import mesh_to_gaussians
 
     scene = plane(cells=10)
-    v = np.array([[0.05, 0.05, 0], [0.15, 0.05, 0], [0.05, 0.15, 0], [-0.55, -0.55, 0], [-0.45, -0.55, 0], [-0.55, -0.45, 0.0]])
+    v = np.array([[0.05, 0.05, 0], [0.15, 0.05, 0], [0.05, 0.15, 0],
+                  [-0.55, -0.55, 0], [-0.45, -0.55, 0], [-0.55, -0.45, 0.0]])
     patch = texture_from_nearest(mesh_to_gaussians(v, np.array([[0, 1, 2], [3, 4, 5]]), sh_degree=3), scene)
     d = torch.cdist(patch.means, scene.means)
     j = d.argmin(1)

@@ -271,10 +271,12 @@ def test_object_from_an_obj_path_is_scaled_and_rests(tmp_path):
     corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 2) for z in (0, 0.5)], float)  # a 1 x 2 x 0.5 box
     quads = [(1, 2, 4, 3), (5, 7, 8, 6), (1, 5, 6, 2), (3, 4, 8, 7), (1, 3, 7, 5), (2, 6, 8, 4)]
     path = tmp_path / "box.obj"
-    path.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in corners) + "".join(f"f {a} {b} {c} {d}\n" for a, b, c, d in quads))
+    path.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in corners)
+                    + "".join(f"f {a} {b} {c} {d}\n" for a, b, c, d in quads))
     scene = settle_scene(SceneConfig(objects=(str(path),), support="plane", object_scale=0.5))
     scene.close()
     wv = scene.objects[0].world_vertices
     # Longest side 0.2 m x 0.5; it lies flat, so it is 0.025 m high and touches the ground.
-    np.testing.assert_allclose(np.sort(np.linalg.norm(wv[[0, 1, 2, 4]] - wv[0], axis=1))[1:], [0.025, 0.05, 0.1], rtol=1e-6)
+    np.testing.assert_allclose(np.sort(np.linalg.norm(wv[[0, 1, 2, 4]] - wv[0], axis=1))[1:], [0.025, 0.05, 0.1],
+                               rtol=1e-6)
     assert abs(np.ptp(wv[:, 2]) - 0.025) < 1e-3 and abs(wv[:, 2].min()) < 0.01 * 0.025 + 1e-4

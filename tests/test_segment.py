@@ -9,13 +9,12 @@ import torch
 
 from decoupled_gaussian.cli import main
 from decoupled_gaussian.errors import UserError
+from decoupled_gaussian.io.images import load_images
 from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.segment.config import SegmentConfig
-from decoupled_gaussian.segment.masks import ClickGrabCut, SegmentInputs, Sam2Video
+from decoupled_gaussian.segment.masks import ClickGrabCut, Sam2Video, SegmentInputs
 from decoupled_gaussian.segment.select import Click
 from decoupled_gaussian.segment.stage import segment
-from decoupled_gaussian.io.images import load_images
-
 from synthetic_objects import click_on_object, object_scene
 
 ITERS = "40"
@@ -155,8 +154,8 @@ def test_a_failed_support_check_writes_nothing(scene, tmp_path, capsys):
     cfg = tmp_path / "seg.json"
     cfg.write_text(json.dumps({"max_contact_gap": 0.0, "feature_iterations": 5}))
     x, y = click_on_object(scene.cameras[1])
-    assert main(["--quiet", "segment", str(ws), "--masks", str(scene.dataset / "masks"), "--click", f"1:{x:.1f},{y:.1f}",
-                 "--config", str(cfg)]) == 2
+    assert main(["--quiet", "segment", str(ws), "--masks", str(scene.dataset / "masks"),
+                 "--click", f"1:{x:.1f},{y:.1f}", "--config", str(cfg)]) == 2
     assert "does not touch the plane" in capsys.readouterr().err
     assert not (ws / "segment" / "object.ply").exists() and not (ws / "segment" / "support.json").exists()
 

@@ -6,6 +6,7 @@ import sys
 import cv2
 import numpy as np
 import pytest
+
 from decoupled_gaussian.cameras import Camera, look_at
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.load import load_dataset
@@ -42,7 +43,8 @@ def aligned_centre_error(truth: np.ndarray, found: np.ndarray) -> float:
 def test_sfm_recovers_the_rendering_cameras(tmp_path):
     cams = ring(20)
     render_photos(tmp_path / "capture" / "images", cams, textured_scene())
-    summary = run_sfm(tmp_path / "capture", tmp_path / "posed", SfmConfig(max_features=2048, camera_model="SIMPLE_PINHOLE"))
+    summary = run_sfm(tmp_path / "capture", tmp_path / "posed",
+                      SfmConfig(max_features=2048, camera_model="SIMPLE_PINHOLE"))
     assert summary["registered"] == 20
     ds = load_dataset(tmp_path / "posed")
     found = {c.name: c.center for c in ds.cameras}
@@ -61,6 +63,6 @@ def test_sfm_refuses_bad_sources_and_an_existing_output(tmp_path):
         run_sfm(tmp_path / "two", tmp_path / "out")
     with pytest.raises(UserError, match="already exists"):
         run_sfm(tmp_path / "two", tmp_path / "two")
-    r = subprocess.run([sys.executable, "-m", "decoupled_gaussian.cli", "sfm", str(tmp_path / "missing"), str(tmp_path / "o")],
-                       capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "decoupled_gaussian.cli", "sfm", str(tmp_path / "missing"),
+                        str(tmp_path / "o")], capture_output=True, text=True)
     assert r.returncode == 2 and "not a folder of photos" in r.stderr and "Traceback" not in r.stderr

@@ -29,7 +29,8 @@ def lattice(lo, hi, h) -> torch.Tensor:  # [N, 3] points on a lattice filling th
 def cloud_at(means: torch.Tensor, seed: int, degree: int = 1, log_scale: float = -4.0) -> GaussianCloud:
     gen = torch.Generator().manual_seed(seed)
     n = means.shape[0]
-    return GaussianCloud(means, torch.randn(n, 4, generator=gen), torch.full((n, 3), log_scale) + 0.1 * torch.randn(n, 3, generator=gen),
+    return GaussianCloud(means, torch.randn(n, 4, generator=gen),
+                         torch.full((n, 3), log_scale) + 0.1 * torch.randn(n, 3, generator=gen),
                          torch.full((n,), 3.0), 0.3 * torch.randn(n, (degree + 1) ** 2, 3, generator=gen))
 
 
@@ -112,8 +113,8 @@ def test_particle_filling_fills_a_hollow_object_plys_volume(tmp_path, visualize)
     centre, radius = np.array([0.0, 0.0, 0.3]), 0.1
     m, q, sc = sphere_gaussians(800, centre, radius)
     n = len(m)
-    shell = GaussianCloud(torch.as_tensor(m).float(), torch.as_tensor(q).float(), torch.log(torch.as_tensor(sc).float()),
-                          torch.full((n,), 4.0), torch.zeros(n, 1, 3))
+    shell = GaussianCloud(torch.as_tensor(m).float(), torch.as_tensor(q).float(),
+                          torch.log(torch.as_tensor(sc).float()), torch.full((n,), 4.0), torch.zeros(n, 1, 3))
     write_ply(tmp_path / "shell.ply", shell)
     cfg = base_config(frame_num=1, particle_filling={"n_grid": 128, "density_threshold": 2.0, "visualize": visualize})
     parsed = parse_config(cfg)
@@ -186,7 +187,8 @@ def test_inserted_object_rests_on_target_plane_at_the_pose_with_yaw_and_rotated_
     R = torch.tensor(np.stack([nose[0.0] / 1.5, np.cross(n, nose[0.0] / 1.5), n]).T) @ torch.tensor(
         np.stack([src.double().numpy(), np.cross([0, 0, 1.0], src.double().numpy()), [0, 0, 1.0]]).T).inverse()
     dirs = torch.nn.functional.normalize(torch.randn(len(obj), 3, generator=torch.Generator().manual_seed(0)), dim=1)
-    torch.testing.assert_close(eval_sh(o.cloud.sh, (dirs.double() @ R.T).float()), eval_sh(obj.sh, dirs), atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(eval_sh(o.cloud.sh, (dirs.double() @ R.T).float()), eval_sh(obj.sh, dirs),
+                               atol=1e-4, rtol=1e-4)
 
     # Through the CLI path: RANSAC finds the plane of the target PLY and frame_0000 is the placed object.
     write_ply(tmp_path / "obj.ply", obj)

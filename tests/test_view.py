@@ -23,9 +23,7 @@ from decoupled_gaussian.segment.select import Click, select_object
 from decoupled_gaussian.segment.stage import segment
 from decoupled_gaussian.simulate.config import parse_config
 from decoupled_gaussian.simulate.setup import derive_sim_space
-from decoupled_gaussian.view.controller import (MATERIALS, Impulse, Job, ViewerController, impulse_config,
-                                                ray_camera)
-
+from decoupled_gaussian.view.controller import MATERIALS, Impulse, Job, ViewerController, impulse_config, ray_camera
 from synthetic_objects import SPHERE_CENTRE, SPHERE_RADIUS, object_scene
 
 TINY_SIM = {"n_grid": 16, "substep_dt": 1e-3, "frame_dt": 0.01, "frame_num": 3,

@@ -84,7 +84,6 @@ def test_page_renders_and_a_click_on_the_object_selects_it(tmp_path):
     from decoupled_gaussian.segment.select import Click
     from decoupled_gaussian.segment.stage import segment
     from decoupled_gaussian.view.controller import ViewerController
-
     from synthetic_objects import SPHERE_RGB, object_scene
 
     scene = object_scene(tmp_path, n_views=6, res=48)
