@@ -129,6 +129,38 @@ class Camera:
         return out
 
 
+ROTATION_TOLERANCE = 1e-3
+"""How far ``RᵀR`` of a pose's rotation may stray from the identity: poses written with six or more
+digits (nerfstudio, instant-ngp, COLMAP) are within 1e-5 of it, while a scaled or sheared matrix is far
+outside, and every camera's centre and axes are read assuming ``R⁻¹ = Rᵀ``."""
+
+
+def rigid_pose_problem(pose: np.ndarray) -> str | None:
+    """What keeps a 4x4 pose (world-to-camera or camera-to-world) from being a rigid motion, or ``None``.
+
+    Every loader calls this before it inverts a pose: a scaled, sheared, mirrored or singular matrix would
+    otherwise become a camera whose centre and viewing direction disagree with its projection.
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (4, 4):
+        return f"must be 4x4, got shape {list(pose.shape)}"
+    if not np.isfinite(pose).all():
+        return "has NaN or infinite values"
+    if not np.allclose(pose[3], [0.0, 0.0, 0.0, 1.0], rtol=0.0, atol=1e-9):
+        return f"last row is {pose[3].tolist()}, not [0, 0, 0, 1]"
+    rotation = pose[:3, :3]
+    det = float(np.linalg.det(rotation))
+    if abs(det) < 1e-9:
+        return f"singular (its rotation block's determinant is {det:.3g})"
+    error = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
+    if error > ROTATION_TOLERANCE:
+        return (f"rotation block is not orthonormal (RᵀR differs from the identity by {error:.3g}; "
+                f"poses must be rigid, without scale or shear)")
+    if det < 0:
+        return "rotation block is a reflection (determinant -1), not a rotation"
+    return None
+
+
 def camera_from_opengl_c2w(name: str, c2w: np.ndarray, fx: float, fy: float, cx: float, cy: float,
                            width: int, height: int, **paths) -> Camera:
     """A :class:`Camera` from an OpenGL-axes camera-to-world matrix (instant-ngp, nerfstudio, Blender)."""

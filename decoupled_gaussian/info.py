@@ -64,7 +64,9 @@ def format_summary(s: dict) -> str:
         lines = [
             f"dataset {s['path']} (downscale {s['downscale']})",
             f"  cameras: {s['camera_count']}   resolution(s): {', '.join(f'{w}x{h}' for w, h in s['resolutions'])}",
-            f"  intrinsics{' (shared)' if i['shared'] else ' (first camera)'}: fx={i['fx']:.2f} fy={i['fy']:.2f} cx={i['cx']:.2f} cy={i['cy']:.2f}",
-            f"  distortion: {'yes (undistorted on load)' if s['distorted'] else 'no'}   masks: {'yes' if s['has_masks'] else 'no'}   initial points: {s['points']}",
+            f"  intrinsics{' (shared)' if i['shared'] else ' (first camera)'}: "
+            f"fx={i['fx']:.2f} fy={i['fy']:.2f} cx={i['cx']:.2f} cy={i['cy']:.2f}",
+            f"  distortion: {'yes (undistorted on load)' if s['distorted'] else 'no'}   "
+            f"masks: {'yes' if s['has_masks'] else 'no'}   initial points: {s['points']}",
         ]
     return "\n".join(lines)

@@ -154,10 +154,12 @@ def read_ply(path: str | Path) -> GaussianCloud:
     used = set(_CORE) | set(rest) | ({"nx", "ny", "nz"} if has_normals else set())
 
     def cols(fields: list[str]) -> np.ndarray:
-        a = np.stack([v[f].astype(np.float32) for f in fields], axis=-1) if fields else np.zeros((len(v), 0), np.float32)
+        if not fields:
+            return np.zeros((len(v), 0), np.float32)
+        a = np.stack([v[f].astype(np.float32) for f in fields], axis=-1)
         if not np.isfinite(a).all():
-            bad = next(f for f in fields if not np.isfinite(v[f].astype(np.float64)).all())
-            raise _fail(path, f"field '{bad}' has NaN or infinite values")
+            row, col = _first_row(~np.isfinite(a))
+            raise _fail(path, f"field '{fields[col]}' has NaN or infinite values (in float32), first in row {row}")
         return a
 
     n = len(v)
@@ -166,8 +168,9 @@ def read_ply(path: str | Path) -> GaussianCloud:
     sh_rest = cols(rest).reshape(n, 3, k - 1).transpose(0, 2, 1)
     sh = np.concatenate([dc[:, None, :], sh_rest], axis=1)
     quats = cols(["rot_0", "rot_1", "rot_2", "rot_3"])
-    if (quats == 0).all(axis=-1).any():
-        raise _fail(path, "field 'rot_*' has a zero quaternion")
+    _check_rotations(path, quats)
+    log_scales = cols(["scale_0", "scale_1", "scale_2"])
+    _check_scales(path, log_scales)
     extras: dict[str, torch.Tensor] = {}
     if has_normals:
         normals = cols(["nx", "ny", "nz"])
@@ -176,18 +179,53 @@ def read_ply(path: str | Path) -> GaussianCloud:
     for name, fields in _group_extras([f for f in names if f not in used]).items():
         for f in fields:
             if v.dtype[f].kind == "f" and not np.isfinite(v[f]).all():
-                raise _fail(path, f"field '{f}' has NaN or infinite values")
+                row = _first_row(~np.isfinite(v[f]))[0]
+                raise _fail(path, f"field '{f}' has NaN or infinite values, first in row {row}")
         base = v.dtype[fields[0]].str[1:]
         arr = np.stack([v[f].astype(_TORCH_SAFE.get(base, base)) for f in fields], -1)
         extras[name] = torch.from_numpy(arr if len(fields) > 1 or _INDEXED.match(fields[0]) else arr[:, 0])
     return GaussianCloud(
         means=torch.from_numpy(cols(["x", "y", "z"])),
         quats=torch.from_numpy(quats),
-        log_scales=torch.from_numpy(cols(["scale_0", "scale_1", "scale_2"])),
+        log_scales=torch.from_numpy(log_scales),
         opacity_logits=torch.from_numpy(cols(["opacity"])[:, 0]),
         sh=torch.from_numpy(np.ascontiguousarray(sh)),
         extras=extras,
     )
+
+
+_MAX_LOG_SCALE = 0.5 * float(np.log(np.finfo(np.float32).max / 3))
+"""Above this log-scale a Gaussian's covariance R·diag(exp(2·s))·Rᵀ, a sum of three exp(2·s) terms, overflows
+float32 (43.8: the scale itself stays finite up to 88.7, its square does not)."""
+
+
+def _first_row(bad: np.ndarray) -> tuple[int, int]:
+    """(row, column) of the first true entry of ``bad`` ``[N]`` or ``[N, C]``."""
+    index = np.argwhere(bad.reshape(len(bad), -1))[0]
+    return int(index[0]), int(index[1])
+
+
+def _check_scales(path: Path, log_scales: np.ndarray) -> None:
+    """Every stage uses the covariance built from exp(scale); refuse log-scales whose covariance is inf."""
+    too_large = log_scales > _MAX_LOG_SCALE
+    if too_large.any():
+        row, axis = _first_row(too_large)
+        raise _fail(path, f"field 'scale_{axis}': row {row} has log-scale {log_scales[row, axis]:g}, whose covariance "
+                          f"exp(2 × {log_scales[row, axis]:g}) overflows float32 (log-scales must be at most "
+                          f"{_MAX_LOG_SCALE:.1f})")
+
+
+def _check_rotations(path: Path, quats: np.ndarray) -> None:
+    """Every stage normalises the quaternion in float32: refuse those that do not normalise there (a norm of
+    1e-30 is zero in float32, one of 1e30 overflows)."""
+    with np.errstate(divide="ignore", invalid="ignore", under="ignore", over="ignore"):
+        norms = np.linalg.norm(quats / np.linalg.norm(quats, axis=-1, keepdims=True), axis=-1)
+    unusable = ~(np.abs(norms - 1) <= 1e-3)
+    if unusable.any():
+        row = int(np.flatnonzero(unusable)[0])
+        shown = ", ".join(f"{q:g}" for q in quats[row])
+        raise _fail(path, f"fields 'rot_0..3': row {row} is the quaternion ({shown}), which does not normalise in "
+                          f"float32 (its norm is zero or overflows there): it names no rotation")
 
 
 def _group_extras(fields: list[str]) -> dict[str, list[str]]:

@@ -8,17 +8,16 @@ intrinsics by N.
 """
 from __future__ import annotations
 
-import json
 import math
+import os
 from pathlib import Path
 
-import numpy as np
-
-from ..cameras import camera_from_opengl_c2w
+from ..cameras import camera_from_opengl_c2w, rigid_pose_problem
 from ..errors import UserError
-from .dataset import Dataset, check_images_found
+from .dataset import Dataset, check_images_found, fit_cameras_to_images, image_side
 from .images import IMAGE_SUFFIXES
 from .ply import read_points_ply
+from .validate import json_list, json_object, matrix, number, optional_string, read_json, string
 
 _DISTORTION_KEYS = ("k1", "k2", "p1", "p2", "k3")
 _SUPPORTED_MODELS = {None, "OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"}
@@ -29,79 +28,107 @@ def _image_path(root: Path, file_path: str, downscale: int) -> Path:
     p = (root / file_path).resolve() if not Path(file_path).is_absolute() else Path(file_path)
     if downscale > 1:
         p = p.parent.with_name(f"{p.parent.name}_{downscale}") / p.name
-    if not p.suffix and not p.exists():
+    if not p.suffix and not os.path.exists(p):
         for ext in IMAGE_SUFFIXES:
-            if p.with_suffix(ext).exists():
+            if os.path.exists(p.with_suffix(ext)):
                 return p.with_suffix(ext)
     return p
 
 
-def _intrinsics(src: dict, shared: dict, where: str) -> dict:
-    """fx fy cx cy w h and distortion from a frame, falling back to the shared block."""
-    get = lambda k: src.get(k, shared.get(k))  # noqa: E731
-    w, h = get("w"), get("h")
-    if w is None or h is None:
-        raise UserError(f"{where}: missing field 'w' or 'h' (image size)")
-    fx, fy = get("fl_x"), get("fl_y")
+class _Fields:
+    """A frame's fields, falling back to the document's top level (shared intrinsics), each named for errors
+    where it was found: ``transforms.json: frames[3].fl_x`` or ``transforms.json: fl_x``."""
+
+    def __init__(self, frame: dict, shared: dict, frame_where: str, path: Path):
+        self.frame, self.shared, self.frame_where, self.path = frame, shared, frame_where, path
+
+    def where(self, key: str) -> str:
+        return f"{self.frame_where}.{key}" if self.frame.get(key) is not None else f"{self.path}: {key}"
+
+    def get(self, key: str):
+        """The value, or ``None`` where neither the frame nor the top level sets it (JSON null included)."""
+        value = self.frame.get(key)
+        return self.shared.get(key) if value is None else value
+
+    def number(self, key: str, default=None, **checks):
+        value = self.get(key)
+        return default if value is None else number(self.where(key), value, **checks)
+
+    def focal(self, key: str, angle_key: str, side: int) -> float | None:
+        """``key`` (pixels), else derived from the field of view ``angle_key`` (radians, in (0, π))."""
+        focal = self.number(key, positive=True)
+        if focal is None and self.get(angle_key) is not None:
+            angle = self.number(angle_key, positive=True)
+            if not angle < math.pi:
+                raise UserError(f"{self.where(angle_key)} = {angle} must be below pi (a field of view in radians)")
+            focal = 0.5 * side / math.tan(0.5 * angle)
+        return focal
+
+
+def _intrinsics(fields: _Fields) -> dict:
+    """fx fy cx cy w h and distortion, validated, from a frame and the shared block."""
+    for key in ("w", "h"):
+        if fields.get(key) is None:
+            raise UserError(f"{fields.frame_where}: missing field '{key}' (image size)")
+    w, h = image_side(fields.where("w"), fields.get("w")), image_side(fields.where("h"), fields.get("h"))
+    fx = fields.focal("fl_x", "camera_angle_x", w)
     if fx is None:
-        angle = get("camera_angle_x")
-        if angle is None:
-            raise UserError(f"{where}: missing field 'fl_x' (and no 'camera_angle_x' to derive it)")
-        fx = 0.5 * float(w) / math.tan(0.5 * float(angle))
+        raise UserError(f"{fields.frame_where}: missing field 'fl_x' (and no 'camera_angle_x' to derive it)")
+    # camera_angle_y sets fy only where the focal length itself came from an angle (instant-ngp's rule).
+    fy = fields.number("fl_y", positive=True)
     if fy is None:
-        angle_y = get("camera_angle_y")
-        derive_y = get("fl_x") is None and angle_y is not None
-        fy = 0.5 * float(h) / math.tan(0.5 * float(angle_y)) if derive_y else fx
-    model = get("camera_model")
+        fy = fields.focal("fl_y", "camera_angle_y", h) if fields.get("fl_x") is None else None
+    model = fields.get("camera_model")
     if model not in _SUPPORTED_MODELS:
-        raise UserError(f"{where}: camera_model '{model}' is not supported (pinhole/OpenCV only)")
-    dist = tuple(float(get(k) or 0.0) for k in _DISTORTION_KEYS)
+        raise UserError(f"{fields.where('camera_model')}: camera_model {model!r} is not supported "
+                        f"(pinhole/OpenCV only)")
+    dist = tuple(fields.number(k, default=0.0) for k in _DISTORTION_KEYS)
     return {
-        "fx": float(fx), "fy": float(fy),
-        "cx": float(get("cx") if get("cx") is not None else float(w) / 2),
-        "cy": float(get("cy") if get("cy") is not None else float(h) / 2),
-        "width": int(w), "height": int(h),
+        "fx": fx, "fy": fx if fy is None else fy,
+        "cx": fields.number("cx", default=w / 2), "cy": fields.number("cy", default=h / 2),
+        "width": w, "height": h,
         "distortion": dist if any(dist) else None,
     }
 
 
 def read_transforms(path: str | Path, downscale: int = 1, skip_missing: bool = False) -> Dataset:
-    """Load a ``transforms.json`` dataset; missing images are an error unless ``skip_missing``."""
+    """Load a ``transforms.json`` dataset; missing images are an error unless ``skip_missing``.
+
+    The document is validated field by field before anything is computed from it: each bad value is a
+    :class:`UserError` naming the file and the field (``transforms.json: frames[3].transform_matrix: ...``).
+    """
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise UserError(f"{path}: invalid JSON ({e.msg} at line {e.lineno})") from None
-    frames = data.get("frames")
-    if not frames:
+    data = json_object(str(path), read_json(path))
+    if data.get("frames") is None:
         raise UserError(f"{path}: field 'frames' is missing or empty")
+    frames = json_list(f"{path}: frames", data["frames"], nonempty=True)
     root = path.parent
     cams, missing = [], []
     for i, fr in enumerate(frames):
         where = f"{path}: frames[{i}]"
+        json_object(where, fr)
         if "file_path" not in fr or "transform_matrix" not in fr:
             raise UserError(f"{where}: needs 'file_path' and 'transform_matrix'")
-        try:
-            c2w = np.asarray(fr["transform_matrix"], dtype=np.float64).reshape(4, 4)
-        except ValueError:
-            raise UserError(f"{where}: 'transform_matrix' must be 4x4") from None
-        if not np.isfinite(c2w).all():
-            raise UserError(f"{where}: 'transform_matrix' has non-finite values")
-        intr = _intrinsics(fr, data, where)
-        image = _image_path(root, fr["file_path"], downscale)
-        if not image.exists():
+        file_path = string(f"{where}.file_path", fr["file_path"])
+        c2w = matrix(f"{where}.transform_matrix", fr["transform_matrix"], 4, 4)
+        problem = rigid_pose_problem(c2w)
+        if problem:
+            raise UserError(f"{where}.transform_matrix: {problem}")
+        intr = _intrinsics(_Fields(fr, data, where, path))
+        mask_path = optional_string(f"{where}.mask_path", fr.get("mask_path"))
+        image = _image_path(root, file_path, downscale)
+        if not os.path.isfile(image):
             missing.append(str(image))
             continue
-        mask = None
-        if fr.get("mask_path"):
-            mask = _image_path(root, fr["mask_path"], downscale)
+        mask = _image_path(root, mask_path, downscale) if mask_path else None
         dist = intr.pop("distortion")
-        cam = camera_from_opengl_c2w(Path(fr["file_path"]).stem, c2w, image_path=image, mask_path=mask, **intr)
+        cam = camera_from_opengl_c2w(Path(file_path).stem, c2w, image_path=image, mask_path=mask, **intr)
         cam.distortion = dist
         cams.append(cam.scaled(1.0 / downscale) if downscale > 1 else cam)
     check_images_found(path, cams, missing, skip_missing)
+    cams = fit_cameras_to_images(path, cams)
     pts = cols = None
-    ply = data.get("ply_file_path")
-    if ply and (root / ply).exists():
+    ply = optional_string(f"{path}: ply_file_path", data.get("ply_file_path"))
+    if ply and os.path.isfile(root / ply):
         pts, cols = read_points_ply(root / ply)
     return Dataset(root, cams, pts, cols, {"source": "transforms.json", "skipped": missing, "downscale": downscale})

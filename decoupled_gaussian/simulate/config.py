@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from decoupled_gaussian.errors import UserError
+from decoupled_gaussian.io.validate import check_keys, number, vector
 from decoupled_gaussian.simulate import boundary as bcm
 from decoupled_gaussian.simulate.materials import Material, Melting
 from decoupled_gaussian.simulate.solver import FrameState, MPMSolver, Particles, SolverOptions, simulate
@@ -141,32 +142,6 @@ _BC_TYPES = {
 _BC_KEY_ALIASES = {"object_impulse": {"object": "object_id"}}
 
 
-def _number(where: str, value, *, positive=False, nonneg=False, integer=False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise UserError(f"{where} = {value!r} must be a finite number")
-    if integer and int(value) != value:
-        raise UserError(f"{where} = {value!r} must be an integer")
-    if positive and not value > 0:
-        raise UserError(f"{where} = {value!r} must be > 0")
-    if nonneg and not value >= 0:
-        raise UserError(f"{where} = {value!r} must be >= 0")
-    return int(value) if integer else float(value)
-
-
-def _vector(where: str, value, n: int) -> tuple[float, ...]:
-    if not isinstance(value, (list, tuple)) or len(value) != n:
-        raise UserError(f"{where} = {value!r} must be a list of {n} numbers")
-    return tuple(_number(f"{where}[{i}]", v) for i, v in enumerate(value))
-
-
-def _check_keys(where: str, d: dict, allowed: set) -> None:
-    if not isinstance(d, dict):
-        raise UserError(f"{where} must be a JSON object")
-    for k in d:
-        if k not in allowed:
-            raise UserError(f"{where}: unknown key {k!r}")
-
-
 def _material(where: str, block: dict) -> Material:
     kw = {}
     for key, name in _MATERIAL_KEYS.items():
@@ -178,13 +153,13 @@ def _material(where: str, block: dict) -> Material:
                 raise UserError(f"{where}.material = {value!r} must be a string")
             kw[name] = value
         elif key == "melting":
-            _check_keys(f"{where}.melting", value, {f.name for f in dataclasses.fields(Melting)})
+            check_keys(f"{where}.melting", value, {f.name for f in dataclasses.fields(Melting)})
             for req in ("start_time", "end_time", "E_end"):
                 if req not in value:
                     raise UserError(f"{where}.melting: missing key {req!r}")
-            kw[name] = Melting(**{k: _number(f"{where}.melting.{k}", v) for k, v in value.items()})
+            kw[name] = Melting(**{k: number(f"{where}.melting.{k}", v) for k, v in value.items()})
         else:
-            kw[name] = _number(f"{where}.{key}", value)
+            kw[name] = number(f"{where}.{key}", value)
     m = Material(**kw)
     m.validate(where)
     return m
@@ -198,11 +173,11 @@ def _boundary_condition(where: str, d: dict):
         raise UserError(f"{where}.type: unknown boundary condition {kind!r}; choose one of {', '.join(_BC_TYPES)}")
     body = {k: v for k, v in d.items() if k != "type"}
     if kind == "bounding_box":
-        _check_keys(where, body, {"padding", "surface"})
+        check_keys(where, body, {"padding", "surface"})
         surface = body.get("surface", "slip")
         if surface not in ("slip", "sticky"):
             raise UserError(f"{where}.surface = {surface!r} must be 'slip' or 'sticky'")
-        return bcm.BoundingBox(padding=_number(f"{where}.padding", body.get("padding", 3), integer=True, positive=True),
+        return bcm.BoundingBox(padding=number(f"{where}.padding", body.get("padding", 3), integer=True, positive=True),
                                sticky=surface == "sticky")
     cls = _BC_TYPES[kind]
     aliases = _BC_KEY_ALIASES.get(kind, {})
@@ -224,13 +199,13 @@ def _boundary_condition(where: str, d: dict):
                 raise UserError(f"{w} = {value!r} must be one of {', '.join(bcm.SURFACES)}")
             kw[name] = value
         elif name == "half_height_and_radius":
-            kw[name] = _vector(w, value, 2)
+            kw[name] = vector(w, value, 2)
         elif name in ("point", "normal", "size", "velocity", "force"):
-            kw[name] = _vector(w, value, 3)
+            kw[name] = vector(w, value, 3)
         elif name in ("num_dt", "num_layers", "object_id"):
-            kw[name] = _number(w, value, integer=True, positive=name != "object_id")
+            kw[name] = number(w, value, integer=True, positive=name != "object_id")
         else:
-            kw[name] = _number(w, value, nonneg=name in ("start_time", "end_time", "width", "friction"))
+            kw[name] = number(w, value, nonneg=name in ("start_time", "end_time", "width", "friction"))
     if "normal" in kw and math.hypot(*kw["normal"]) == 0:
         raise UserError(f"{where}.normal must be non-zero")
     if "size" in kw and min(kw["size"]) < 0:
@@ -246,7 +221,7 @@ def _boundary_condition(where: str, d: dict):
 
 def parse_config(d: dict, where: str = "config") -> SimConfig:
     """Validate a config dict (already loaded from JSON) into a SimConfig."""
-    _check_keys(where, d, _TOP_KEYS)
+    check_keys(where, d, _TOP_KEYS)
     base = {k: d[k] for k in _MATERIAL_KEYS if k in d}
     if "materials" in d:
         blocks = d["materials"]
@@ -254,44 +229,44 @@ def parse_config(d: dict, where: str = "config") -> SimConfig:
             raise UserError(f"{where}.materials must be a non-empty list of material blocks")
         materials = []
         for i, b in enumerate(blocks):
-            _check_keys(f"{where}.materials[{i}]", b, set(_MATERIAL_KEYS))
+            check_keys(f"{where}.materials[{i}]", b, set(_MATERIAL_KEYS))
             materials.append(_material(f"{where}.materials[{i}]", {**base, **b}))
     else:
         materials = [_material(where, base)]
     opt = {}
     if "n_grid" in d:
-        opt["n_grid"] = _number(f"{where}.n_grid", d["n_grid"], integer=True, positive=True)
+        opt["n_grid"] = number(f"{where}.n_grid", d["n_grid"], integer=True, positive=True)
         if opt["n_grid"] < 8:
             raise UserError(f"{where}.n_grid = {opt['n_grid']} must be >= 8")
     if "grid_lim" in d:
-        opt["grid_lim"] = _number(f"{where}.grid_lim", d["grid_lim"], positive=True)
+        opt["grid_lim"] = number(f"{where}.grid_lim", d["grid_lim"], positive=True)
     if "substep_dt" in d:
-        opt["dt"] = _number(f"{where}.substep_dt", d["substep_dt"], positive=True)
+        opt["dt"] = number(f"{where}.substep_dt", d["substep_dt"], positive=True)
     if "g" in d:
-        opt["gravity"] = _vector(f"{where}.g", d["g"], 3)
+        opt["gravity"] = vector(f"{where}.g", d["g"], 3)
     if "grid_v_damping_scale" in d:
-        opt["grid_v_damping_scale"] = _number(f"{where}.grid_v_damping_scale", d["grid_v_damping_scale"],
+        opt["grid_v_damping_scale"] = number(f"{where}.grid_v_damping_scale", d["grid_v_damping_scale"],
                                               positive=True)
     if "rpic_damping" in d:
-        opt["rpic_damping"] = _number(f"{where}.rpic_damping", d["rpic_damping"], nonneg=True)
+        opt["rpic_damping"] = number(f"{where}.rpic_damping", d["rpic_damping"], nonneg=True)
         if opt["rpic_damping"] > 1:
             raise UserError(f"{where}.rpic_damping = {opt['rpic_damping']} must be in [0, 1]")
     if "cfl_safety" in d:
-        opt["cfl_safety"] = _number(f"{where}.cfl_safety", d["cfl_safety"], positive=True)
+        opt["cfl_safety"] = number(f"{where}.cfl_safety", d["cfl_safety"], positive=True)
     options = SolverOptions(**opt)
     kw = {}
     if "frame_dt" in d:
-        kw["frame_dt"] = _number(f"{where}.frame_dt", d["frame_dt"], positive=True)
+        kw["frame_dt"] = number(f"{where}.frame_dt", d["frame_dt"], positive=True)
     if "frame_num" in d:
-        kw["frame_num"] = _number(f"{where}.frame_num", d["frame_num"], integer=True, positive=True)
+        kw["frame_num"] = number(f"{where}.frame_num", d["frame_num"], integer=True, positive=True)
     frame_dt = kw.get("frame_dt", SimConfig.frame_dt)
     steps = frame_dt / options.dt
     if abs(steps - round(steps)) > 1e-6 * steps or round(steps) < 1:
         raise UserError(f"{where}.frame_dt = {frame_dt} must be a whole multiple of substep_dt = {options.dt}")
     if "opacity_threshold" in d:
-        kw["opacity_threshold"] = _number(f"{where}.opacity_threshold", d["opacity_threshold"], nonneg=True)
+        kw["opacity_threshold"] = number(f"{where}.opacity_threshold", d["opacity_threshold"], nonneg=True)
     if d.get("sim_area") is not None:
-        area = list(_vector(f"{where}.sim_area", d["sim_area"], 6))
+        area = list(vector(f"{where}.sim_area", d["sim_area"], 6))
         if not all(area[2 * i] < area[2 * i + 1] for i in range(3)):
             raise UserError(f"{where}.sim_area = {area} must be [xmin, xmax, ymin, ymax, zmin, zmax] with min < max")
         kw["sim_area"] = area
@@ -303,7 +278,7 @@ def parse_config(d: dict, where: str = "config") -> SimConfig:
                 raise UserError(f"{where}.move_camera = {value!r} must be true or false")
             camera[key] = bool(value)
         else:
-            camera[key] = _number(f"{where}.{key}", value, integer=key == "default_camera_index")
+            camera[key] = number(f"{where}.{key}", value, integer=key == "default_camera_index")
     kw.update(_compat_keys(where, d))
     bcs = d.get("boundary_conditions", [])
     if not isinstance(bcs, list):
@@ -339,18 +314,18 @@ def _compat_keys(where: str, d: dict) -> dict:
             raise UserError(f"{where}.rotation_degree and rotation_axis must be lists of the same length")
         R = torch.eye(3, dtype=torch.float64)
         for i, (deg, ax) in enumerate(zip(degrees, axes)):
-            ax = _number(f"{where}.rotation_axis[{i}]", ax, integer=True)
+            ax = number(f"{where}.rotation_axis[{i}]", ax, integer=True)
             if ax not in (0, 1, 2):
                 raise UserError(f"{where}.rotation_axis[{i}] = {ax} must be 0, 1 or 2")
-            R = axis_rotation(ax, _number(f"{where}.rotation_degree[{i}]", deg)) @ R
+            R = axis_rotation(ax, number(f"{where}.rotation_degree[{i}]", deg)) @ R
         if not torch.allclose(R, torch.eye(3, dtype=torch.float64)):
             kw["rotation"] = tuple(tuple(row) for row in R.tolist())
     if "z_offset" in d:
-        kw["z_offset"] = _number(f"{where}.z_offset", d["z_offset"])
+        kw["z_offset"] = number(f"{where}.z_offset", d["z_offset"])
     unused = []
     if d.get("particle_filling") is not None:
         block = d["particle_filling"]
-        _check_keys(f"{where}.particle_filling", block, _FILLING_KEYS)
+        check_keys(f"{where}.particle_filling", block, _FILLING_KEYS)
         kw["particle_filling"] = dict(block)
         unused += [f"particle_filling.{k}" for k in block if k != "visualize"]
     for key, n in _VIEWER_KEYS.items():
@@ -360,7 +335,7 @@ def _compat_keys(where: str, d: dict) -> dict:
             if not isinstance(d[key], bool) and d[key] not in (0, 1):
                 raise UserError(f"{where}.{key} = {d[key]!r} must be true or false")
         else:
-            _vector(f"{where}.{key}", d[key], n)
+            vector(f"{where}.{key}", d[key], n)
         unused.append(key)
     return {**kw, "unused_keys": unused}
 

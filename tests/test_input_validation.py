@@ -1,0 +1,530 @@
+"""Every dataset and PLY a user brings is validated where it is read (issue 19, root causes 2-4).
+
+A bad value ends in one :class:`UserError` naming the file and the field, never in another exception, a
+hang, or a silently wrong camera: transforms.json, dataset.json and COLMAP models, the image sizes they
+declare, and the Gaussians of a 3DGS PLY. The fuzz tests generate broken documents and files; the only
+exception allowed out of a reader is ``UserError``, and what a reader accepts is usable (finite, rigid).
+"""
+import copy
+import json
+import math
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from plyfile import PlyData, PlyElement
+
+from decoupled_gaussian import log
+from decoupled_gaussian.cameras import Camera, look_at, rigid_pose_problem
+from decoupled_gaussian.errors import UserError
+from decoupled_gaussian.io.dataset import write_dataset
+from decoupled_gaussian.io.images import load_image
+from decoupled_gaussian.io.load import load_dataset
+from decoupled_gaussian.io.ply import read_ply
+from test_datasets import write_colmap_text, write_transforms
+from test_ply import write_inria_with_plyfile
+
+FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+def raises_user_error(path, *fragments) -> str:
+    """Load ``path`` expecting one UserError, a single line holding every fragment; returns the message."""
+    with pytest.raises(UserError) as e:
+        load_dataset(path)
+    message = str(e.value)
+    assert "\n" not in message
+    for fragment in fragments:
+        assert fragment in message, message
+    return message
+
+
+def assert_usable(ds) -> None:
+    """What a reader returns can be used as is: positive focal lengths, sizes, rigid poses."""
+    assert ds.cameras
+    for cam in ds.cameras:
+        assert cam.fx > 0 and cam.fy > 0 and math.isfinite(cam.cx) and math.isfinite(cam.cy)
+        assert cam.width > 0 and cam.height > 0
+        assert rigid_pose_problem(cam.world_to_camera) is None
+
+
+# ---------------------------------------------------------------------------------------------- transforms.json
+
+def edit_transforms(root, edit):
+    """Rewrite ``root/transforms.json`` through ``edit(doc)`` (which may return a replacement document)."""
+    path = root / "transforms.json"
+    doc = json.loads(path.read_text())
+    new = edit(doc)
+    path.write_text(json.dumps(doc if new is None else new))
+    return path
+
+
+def set_frame(key, value, frame=0):
+    return lambda d: d["frames"][frame].__setitem__(key, value)
+
+
+def set_top(key, value):
+    return lambda d: d.__setitem__(key, value)
+
+
+def set_matrix(matrix):
+    return set_frame("transform_matrix", np.asarray(matrix, dtype=float).tolist())
+
+
+def angle_only(value):
+    """Intrinsics from camera_angle_x alone (no fl_x), the angle set to ``value``."""
+    def edit(d):
+        for k in ("fl_x", "fl_y"):
+            d.pop(k)
+        d["camera_angle_x"] = value
+    return edit
+
+
+SCALED = np.diag([2.0, 1.0, 1.0, 1.0])
+MIRRORED = np.diag([-1.0, 1.0, 1.0, 1.0])
+SINGULAR = np.diag([1.0, 0.0, 1.0, 1.0])
+BAD_ROW = np.vstack([np.eye(4)[:3], [0, 0, 1, 1]])
+
+
+@pytest.mark.parametrize("edit, fragments", [
+    (lambda d: [d], ["must be a JSON object"]),
+    (set_top("frames", [1, 2, 3]), ["frames[0] must be a JSON object"]),
+    (set_top("frames", {"a": 1}), ["frames must be a list"]),
+    (set_top("frames", []), ["frames must not be empty"]),
+    (set_frame("file_path", 17), ["frames[0].file_path = 17"]),
+    (angle_only(0), ["camera_angle_x = 0 must be > 0"]),
+    (angle_only(-1.0), ["camera_angle_x = -1.0 must be > 0"]),
+    (angle_only(3.5), ["camera_angle_x = 3.5 must be below pi"]),
+    (set_top("w", "wide"), ["transforms.json: w = 'wide' must be a finite number"]),
+    (set_top("w", -1080), ["w = -1080 must be > 0"]),
+    (set_top("h", 0), ["h = 0 must be > 0"]),
+    (set_top("w", 64.5), ["w = 64.5 must be an integer"]),
+    (set_top("w", 10**6), ["w = 1000000 exceeds"]),
+    (set_top("fl_x", 0), ["fl_x = 0 must be > 0"]),
+    (set_frame("fl_x", -50.0, frame=2), ["frames[2].fl_x = -50.0 must be > 0"]),
+    (set_top("fl_y", "a"), ["fl_y = 'a' must be a finite number"]),
+    (set_top("cx", [1]), ["cx = [1] must be a finite number"]),
+    (set_top("k1", "x"), ["k1 = 'x' must be a finite number"]),
+    (set_top("camera_model", "OPENCV_FISHEYE"), ["camera_model 'OPENCV_FISHEYE' is not supported"]),
+    (set_matrix(SINGULAR), ["frames[0].transform_matrix: singular"]),
+    (set_matrix(SCALED), ["frames[0].transform_matrix: rotation block is not orthonormal"]),
+    (set_matrix(MIRRORED), ["frames[0].transform_matrix: rotation block is a reflection"]),
+    (set_matrix(BAD_ROW), ["frames[0].transform_matrix: last row"]),
+    (set_frame("transform_matrix", np.eye(4)[:3].tolist()), ["frames[0].transform_matrix must be a 4x4 matrix"]),
+    (set_frame("transform_matrix", [[1, 0, 0, "x"], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
+     ["frames[0].transform_matrix[0][3] = 'x' must be a finite number"]),
+    (set_frame("mask_path", 5), ["frames[0].mask_path = 5"]),
+    (set_top("ply_file_path", 3), ["ply_file_path = 3"]),
+])
+def test_bad_transforms_name_the_file_and_field(tmp_path, edit, fragments):
+    write_transforms(tmp_path)
+    path = edit_transforms(tmp_path, edit)
+    raises_user_error(tmp_path, str(path), *fragments)
+
+
+def test_a_pose_rounded_to_five_digits_is_still_rigid(tmp_path):
+    """The orthonormality tolerance passes poses written with few digits (hand-made, or float32 exports)."""
+    write_transforms(tmp_path)
+
+    def rounded(doc):
+        for frame in doc["frames"]:
+            frame["transform_matrix"] = np.round(frame["transform_matrix"], 5).tolist()
+
+    edit_transforms(tmp_path, rounded)
+    assert_usable(load_dataset(tmp_path))
+
+
+json_scalars = st.one_of(st.none(), st.booleans(), st.integers(-10**20, 10**20), st.text(max_size=8),
+                         st.floats(allow_nan=True, allow_infinity=True),
+                         st.sampled_from([0, -1, 0.0, 1e-300, 1e308, -1e308, 3.2, 4, "images/000.png", ""]))
+json_values = st.recursive(json_scalars, lambda inner: st.one_of(st.lists(inner, max_size=5),
+                                                                  st.dictionaries(st.text(max_size=6), inner,
+                                                                                  max_size=4)), max_leaves=12)
+
+
+def mutate_document(doc, data):
+    """Replace, delete or insert a value somewhere in ``doc`` (a JSON document), or replace the whole of it."""
+    doc = copy.deepcopy(doc)
+    if data.draw(st.integers(0, 19)) == 0:
+        return data.draw(json_values)
+    parent, key = None, None
+    node = doc
+    while isinstance(node, (dict, list)) and node and data.draw(st.booleans()):
+        parent = node
+        key = data.draw(st.sampled_from(sorted(node) if isinstance(node, dict) else range(len(node))))
+        node = node[key]
+    if parent is None:
+        return data.draw(json_values) if not isinstance(doc, dict) else {**doc, data.draw(st.text(max_size=6)):
+                                                                         data.draw(json_values)}
+    if data.draw(st.booleans()) or not isinstance(parent, dict):
+        parent[key] = data.draw(json_values)
+    else:
+        del parent[key]
+    return doc
+
+
+@pytest.fixture(scope="module")
+def transforms_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("transforms")
+    write_transforms(root, n=3)
+    (root / "images" / "000.png").rename(root / "images" / "000")  # file_path without a suffix also resolves
+    return root, json.loads((root / "transforms.json").read_text())
+
+
+@FUZZ
+@given(data=st.data())
+def test_transforms_fuzz_raises_only_user_error(transforms_dataset, data):
+    root, doc = transforms_dataset
+    mutated = mutate_document(doc, data)
+    for _ in range(data.draw(st.integers(0, 2))):
+        mutated = mutate_document(mutated, data)
+    (root / "fuzzed.json").write_text(json.dumps(mutated))
+    try:
+        ds = load_dataset(root / "fuzzed.json")
+    except UserError as e:
+        assert "\n" not in str(e)
+        return
+    assert_usable(ds)
+
+
+# ---------------------------------------------------------------------------------------------- dataset.json
+
+def write_own_dataset(root, n=3):
+    """Our dataset.json with ``n`` 20x16 views."""
+    (root / "images").mkdir()
+    cams = []
+    for i in range(n):
+        image = root / "images" / f"{i}.png"
+        cv2.imwrite(str(image), np.zeros((16, 20, 3), np.uint8))
+        cams.append(Camera(f"{i}", 20, 21, 10, 8, 20, 16, look_at([3, i, 1], [0, 0, 0], [0, 0, 1]), image_path=image))
+    write_dataset(root, cams)
+    return root
+
+
+@pytest.fixture
+def own_dataset(tmp_path):
+    return write_own_dataset(tmp_path)
+
+
+def edit_own(root, edit):
+    path = root / "dataset.json"
+    doc = json.loads(path.read_text())
+    edit(doc)
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def set_camera(key, value):
+    return lambda d: d["cameras"][1].__setitem__(key, value)
+
+
+@pytest.mark.parametrize("edit, fragments", [
+    (set_camera("K", np.zeros((3, 3)).tolist()), ["cameras[1].K: the focal lengths", "must be > 0"]),
+    (set_camera("K", [[-20, 0, 10], [0, 21, 8], [0, 0, 1]]), ["cameras[1].K: the focal lengths K[0][0] = -20"]),
+    (set_camera("K", [[20, 1, 10], [0, 21, 8], [0, 0, 1]]), ["cameras[1].K must be [[fx, 0, cx]"]),
+    (set_camera("K", [[20, 0, 10], [0, 21, 8]]), ["cameras[1].K must be a 3x3 matrix"]),
+    (set_camera("width", -1), ["cameras[1].width = -1 must be > 0"]),
+    (set_camera("height", "a"), ["cameras[1].height = 'a' must be a finite number"]),
+    (set_camera("world_to_camera", SINGULAR.tolist()), ["cameras[1].world_to_camera: singular"]),
+    (set_camera("world_to_camera", SCALED.tolist()), ["cameras[1].world_to_camera: rotation block is not orthonormal"]),
+    (set_camera("name", 5), ["cameras[1].name = 5"]),
+    (set_camera("image", ["a"]), ["cameras[1].image = ['a']"]),
+    (set_camera("distortion", [0.1, 0.2]), ["cameras[1].distortion must be [k1, k2, p1, p2]"]),
+    (lambda d: d.__setitem__("cameras", "all"), ["cameras must be a list"]),
+    (lambda d: d.__setitem__("cameras", [5]), ["cameras[0] must be a JSON object"]),
+    (lambda d: d.__setitem__("version", 99), ["version 99 is not one this dgs reads"]),
+    (lambda d: d.__setitem__("points", 7), ["points = 7"]),
+])
+def test_bad_dataset_json_names_the_file_and_field(own_dataset, edit, fragments):
+    path = edit_own(own_dataset, edit)
+    raises_user_error(own_dataset, str(path), *fragments)
+
+
+@FUZZ
+@given(data=st.data())
+def test_dataset_json_fuzz_raises_only_user_error(tmp_path_factory, data):
+    root = write_own_dataset(tmp_path_factory.mktemp("own"), n=1)
+    doc = json.loads((root / "dataset.json").read_text())
+    (root / "dataset.json").write_text(json.dumps(mutate_document(doc, data)))
+    try:
+        ds = load_dataset(root)
+    except UserError as e:
+        assert "\n" not in str(e)
+        return
+    assert_usable(ds)
+
+
+# ---------------------------------------------------------------------------------------------- image sizes
+
+def write_images(root, size, n=6, folder="images"):
+    for i in range(n):
+        cv2.imwrite(str(root / folder / f"{i:03d}.png"), np.zeros((size[1], size[0], 3), np.uint8))
+
+
+def test_images_of_another_aspect_ratio_are_refused(tmp_path):
+    write_transforms(tmp_path)  # declares 64x48
+    write_images(tmp_path, (64, 64))
+    raises_user_error(tmp_path, "000.png is 64x64 but its camera declares 64x48, another aspect ratio")
+
+
+def test_images_of_the_same_aspect_scale_the_intrinsics_with_a_warning(tmp_path, monkeypatch):
+    write_transforms(tmp_path)  # fl_x 50, fl_y 52, cx 31, cy 23 at 64x48
+    write_images(tmp_path, (32, 24))
+    warnings = []
+    monkeypatch.setattr(log, "warn", warnings.append)
+    cam = load_dataset(tmp_path).cameras[0]
+    assert (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy) == (32, 24, 25.0, 26.0, 15.5, 11.5)
+    assert load_image(cam).shape == (24, 32, 3)  # the image keeps its pixels, no resampling
+    assert len(warnings) == 1 and "6 image(s) are 32x24 where 64x48 is declared" in warnings[0]
+
+
+def test_a_size_within_a_pixel_is_left_to_the_loader(tmp_path):
+    """images_N of a size that rounds the other way (nerfstudio floors, we round) keep the declared camera."""
+    write_transforms(tmp_path, w=65, h=49, downscale_dirs=(2,))  # images_2 are 32x24, the cameras 32x24 or 33x25
+    cam = load_dataset(tmp_path, downscale=2).cameras[0]
+    assert (cam.width, cam.height) == (round(65 / 2), round(49 / 2))
+
+
+def test_masks_of_another_aspect_ratio_are_refused(tmp_path):
+    write_transforms(tmp_path, frames_extra={"mask_path": "masks/m.png"})
+    (tmp_path / "masks").mkdir()
+    cv2.imwrite(str(tmp_path / "masks" / "m.png"), np.zeros((10, 40), np.uint8))
+    raises_user_error(tmp_path, "mask", "m.png is 40x10 but its view is 64x48")
+
+
+def test_own_dataset_images_are_checked_before_the_downscale(own_dataset):
+    """Our format resizes images on load for --downscale: full-size images are right, other shapes are not."""
+    assert load_dataset(own_dataset, downscale=2).cameras[0].width == 10
+    cv2.imwrite(str(own_dataset / "images" / "2.png"), np.zeros((20, 20, 3), np.uint8))
+    raises_user_error(own_dataset, "2.png is 20x20 but its camera declares 20x16")
+
+
+# ---------------------------------------------------------------------------------------------- COLMAP
+
+def ring_w2cs(n=3):
+    return [look_at([3 * math.cos(a), 3 * math.sin(a), 1], [0, 0, 0], [0, 0, 1]) for a in np.arange(n) * 1.0]
+
+
+@pytest.fixture
+def colmap_text(tmp_path):
+    return tmp_path, write_colmap_text(tmp_path, ring_w2cs())
+
+
+def replace_in(path, old, new):
+    text = path.read_text()
+    assert old in text
+    path.write_text(text.replace(old, new, 1))
+
+
+def test_colmap_zero_quaternion_is_refused_not_identity(colmap_text):
+    root, sparse = colmap_text
+    lines = (sparse / "images.txt").read_text().splitlines()
+    tokens = lines[2].split()
+    tokens[1:5] = ["0", "0", "0", "0"]
+    lines[2] = " ".join(tokens)
+    (sparse / "images.txt").write_text("\n".join(lines) + "\n")
+    raises_user_error(root, "image 2 (img1.png): its quaternion QW QX QY QZ is zero")
+
+
+def test_colmap_binary_zero_quaternion_is_refused(colmap_text):
+    import pycolmap
+
+    root, sparse = colmap_text
+    rec = pycolmap.Reconstruction(str(sparse))
+    for f in sparse.iterdir():
+        f.unlink()
+    rec.write_binary(str(sparse))
+    # COLMAP >= 3.12 keeps poses in frames.bin: the first frame's quaternion follows the count, frame and rig ids
+    raw = bytearray((sparse / "frames.bin").read_bytes())
+    raw[16:48] = bytes(32)
+    (sparse / "frames.bin").write_bytes(bytes(raw))
+    raises_user_error(root, "image 1 (img0.png): its quaternion QW QX QY QZ is zero")
+
+
+def test_colmap_unnormalised_quaternion_is_refused(colmap_text):
+    root, sparse = colmap_text
+    lines = (sparse / "images.txt").read_text().splitlines()
+    tokens = lines[0].split()
+    tokens[1:5] = [str(0.5 * float(t)) for t in tokens[1:5]]
+    lines[0] = " ".join(tokens)
+    (sparse / "images.txt").write_text("\n".join(lines) + "\n")
+    raises_user_error(root, "image 1 (img0.png): its quaternion QW QX QY QZ has norm 0.5")
+
+
+def test_images_txt_without_points2d_lines_is_refused(colmap_text):
+    """pycolmap would read every other image of such a file (the first two of three here, silently)."""
+    root, sparse = colmap_text
+    lines = [line for line in (sparse / "images.txt").read_text().splitlines() if line]
+    (sparse / "images.txt").write_text("\n".join(lines) + "\n")
+    raises_user_error(root, "images.txt: line 2: the POINTS2D line of image 1 is not (X, Y, POINT3D_ID) triples")
+
+
+def test_images_txt_ending_after_a_pose_line_is_refused(colmap_text):
+    root, sparse = colmap_text
+    (sparse / "images.txt").write_text((sparse / "images.txt").read_text().rstrip("\n") + "\n")
+    raises_user_error(root, "images.txt: line 5: image 3 has no POINTS2D line after it")
+
+
+@pytest.mark.parametrize("camera, fragments", [
+    ("1 PINHOLE 64 48 0 52 31 23", ["camera 1: focal lengths fx = 0, fy = 52 must be > 0"]),
+    ("1 PINHOLE 64 48 50 -52 31 23", ["fy = -52 must be > 0"]),
+    ("1 PINHOLE 0 48 50 52 31 23", ["camera 1 width = 0 must be > 0"]),
+    ("1 PINHOLE 64 48 50 52 31", ["cameras.txt: line 1: model PINHOLE takes 4 parameters, the line has 3"]),
+    ("1 PINHOLE 64 48 50 52 31 x", ["cameras.txt: line 1: camera: 'x' is not a finite number"]),
+    ("1 FISHEYE 64 48 50 52 31 23", ["camera 1 uses model FISHEYE; supported"]),
+    ("7 PINHOLE 64 48 50 52 31 23", ["images.txt: damaged COLMAP file: image 1 names camera 1, which cameras.txt"]),
+])
+def test_colmap_bad_cameras_are_refused(colmap_text, camera, fragments):
+    root, sparse = colmap_text
+    (sparse / "cameras.txt").write_text(camera + "\n")
+    raises_user_error(root, *fragments)
+
+
+def test_truncated_colmap_binaries_name_the_damaged_file(colmap_text):
+    """Each file cut at several places: one line naming that file, fast (pycolmap hung on an empty
+    points3D.bin, and read a cameras.bin cut short as a model). In a subprocess, so a hang fails the test."""
+    import pycolmap
+
+    root, sparse = colmap_text
+    (sparse / "images.txt").write_text((sparse / "images.txt").read_text().replace("img0.png\n\n",
+                                                                                    "img0.png\n10 10 1 20 20 -1\n"))
+    (sparse / "points3D.txt").write_text("1 0.1 0.2 0.3 255 0 0 0.5 1 0\n2 -0.1 0.0 0.4 0 255 0 0.5\n")
+    rec = pycolmap.Reconstruction(str(sparse))
+    for f in sparse.iterdir():
+        f.unlink()
+    rec.write_binary(str(sparse))
+    script = """
+import shutil, sys
+from pathlib import Path
+from decoupled_gaussian.errors import UserError
+from decoupled_gaussian.io.load import load_dataset
+root = Path(sys.argv[1]); sparse = root / "sparse" / "0"
+for f in sorted(sparse.iterdir()):
+    whole = f.read_bytes()
+    for cut in sorted({0, 4, 12, len(whole) // 2, len(whole) - 1}):
+        f.write_bytes(whole[:cut])
+        try:
+            load_dataset(root)
+            print(f.name, cut, "LOADED")
+        except UserError as e:
+            print(f.name, cut, str(e).replace(chr(10), " "))
+    f.write_bytes(whole)
+"""
+    out = subprocess.run([sys.executable, "-c", script, str(root)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert {line.split()[0] for line in lines} == {f.name for f in sparse.iterdir()} and len(lines) >= 20
+    for line in lines:
+        name, _, message = line.split(" ", 2)
+        assert message.startswith(str(sparse / name) + ": damaged or truncated COLMAP file"), line
+
+
+@pytest.fixture(scope="module")
+def colmap_models(tmp_path_factory):
+    """A text model and the same model in binary, with a 2D point in a track."""
+    import pycolmap
+
+    text = tmp_path_factory.mktemp("colmap_text")
+    sparse = write_colmap_text(text, ring_w2cs())
+    (sparse / "images.txt").write_text((sparse / "images.txt").read_text().replace("img0.png\n\n",
+                                                                                    "img0.png\n10 10 1 20 20 -1\n"))
+    (sparse / "points3D.txt").write_text("1 0.1 0.2 0.3 255 0 0 0.5 1 0\n2 -0.1 0.0 0.4 0 255 0 0.5\n")
+    binary = tmp_path_factory.mktemp("colmap_binary")
+    shutil.copytree(text / "images", binary / "images")
+    (binary / "sparse" / "0").mkdir(parents=True)
+    pycolmap.Reconstruction(str(sparse)).write_binary(str(binary / "sparse" / "0"))
+    return {"text": text, "binary": binary}
+
+
+@FUZZ
+@given(data=st.data())
+def test_colmap_fuzz_raises_only_user_error(colmap_models, data):
+    kind = data.draw(st.sampled_from(["text", "binary"]))
+    root = colmap_models[kind]
+    files = sorted((root / "sparse" / "0").iterdir())
+    f = data.draw(st.sampled_from(files))
+    whole = f.read_bytes()
+    if kind == "binary":
+        raw = bytearray(whole)
+        for _ in range(data.draw(st.integers(1, 4))):
+            raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
+    else:
+        tokens = whole.decode().split(" ")
+        i = data.draw(st.integers(0, len(tokens) - 1))
+        tokens[i] = data.draw(st.sampled_from(["0", "-1", "1e308", "x", "", "\n", "99", "3.5", "nan", "0 0", "-0"]))
+        raw = " ".join(tokens).encode()
+    f.write_bytes(bytes(raw))
+    try:
+        ds = load_dataset(root)
+    except UserError as e:
+        assert "\n" not in str(e)
+        return
+    finally:
+        f.write_bytes(whole)
+    assert_usable(ds)
+
+
+# ---------------------------------------------------------------------------------------------- PLY values
+
+def ply_with(path, row, **values):
+    """A small INRIA PLY (20 Gaussians, SH degree 1) with ``values`` (field: value) written into ``row``."""
+    write_inria_with_plyfile(path, n=20, degree=1)
+    data = PlyData.read(str(path))["vertex"].data.copy()
+    for field, value in values.items():
+        data[field][row] = value
+    PlyData([PlyElement.describe(data, "vertex")]).write(str(path))
+    return path
+
+
+@pytest.mark.parametrize("values, fragments", [
+    ({"scale_1": 200.0}, ["field 'scale_1': row 3 has log-scale 200", "overflows float32"]),
+    ({"scale_0": 45.0}, ["field 'scale_0': row 3 has log-scale 45"]),
+    ({f"rot_{k}": 1e-30 for k in range(4)}, ["fields 'rot_0..3': row 3 is the quaternion (1e-30, 1e-30",
+                                              "does not normalise in float32"]),
+    ({"rot_2": 1e30}, ["fields 'rot_0..3': row 3"]),
+    ({"opacity": np.inf}, ["field 'opacity' has NaN or infinite values (in float32), first in row 3"]),
+])
+def test_ply_values_a_stage_cannot_use_are_refused(tmp_path, values, fragments):
+    path = ply_with(tmp_path / "bad.ply", 3, **values)
+    with pytest.raises(UserError) as e:
+        read_ply(path)
+    for fragment in [str(path), *fragments]:
+        assert fragment in str(e.value), str(e.value)
+
+
+def test_ply_log_scales_just_below_the_limit_are_kept(tmp_path):
+    assert np.isfinite(read_ply(ply_with(tmp_path / "big.ply", 3, scale_2=43.0)).covariances.numpy()).all()
+
+
+@FUZZ
+@given(values=st.lists(st.floats(width=32, allow_nan=False, allow_infinity=False), min_size=7, max_size=7))
+def test_ply_value_fuzz_reads_only_usable_gaussians(tmp_path_factory, values):
+    """Any finite float32 scale and rotation: refused with a UserError, or the covariances are finite."""
+    names = ["scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    path = ply_with(tmp_path_factory.mktemp("v") / "v.ply", 1, **dict(zip(names, values)))
+    try:
+        cloud = read_ply(path)
+    except UserError:
+        return
+    assert np.isfinite(cloud.covariances.numpy()).all() and np.isfinite(cloud.rotations.numpy()).all()
+
+
+def dgs(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "decoupled_gaussian.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_dgs_info_and_import_ply_refuse_unusable_gaussians(tmp_path):
+    """Both report the file, the field and the row; import-ply writes nothing (no all-NaN scene.ply)."""
+    bad = ply_with(tmp_path / "bad.ply", 7, scale_1=200.0)
+    out = dgs("info", bad)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert str(bad) in out.stderr and "scale_1" in out.stderr and "row 7" in out.stderr
+    write_transforms(tmp_path / "data")
+    out = dgs("import-ply", bad, tmp_path / "data", tmp_path / "ws")
+    assert out.returncode == 2 and "Traceback" not in out.stderr and "row 7" in out.stderr, out.stderr
+    assert not list((tmp_path / "ws").rglob("*.ply")) if (tmp_path / "ws").exists() else True
