@@ -296,6 +296,14 @@ def test_masks_of_another_aspect_ratio_are_refused(tmp_path):
     raises_user_error(tmp_path, "mask", "m.png is 40x10 but its view is 64x48")
 
 
+def test_initial_points_must_be_finite(tmp_path):
+    from decoupled_gaussian.io.ply import write_points_ply
+
+    write_transforms(tmp_path, top={"fl_x": 50.0, "ply_file_path": "points.ply"})
+    write_points_ply(tmp_path / "points.ply", np.array([[0, 0, 0], [1, np.nan, 0]], np.float32))
+    raises_user_error(tmp_path, "points.ply: point 1 has coordinates that are not finite")
+
+
 def test_own_dataset_images_are_checked_before_the_downscale(own_dataset):
     """Our format resizes images on load for --downscale: full-size images are right, other shapes are not."""
     assert load_dataset(own_dataset, downscale=2).cameras[0].width == 10

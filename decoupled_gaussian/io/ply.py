@@ -308,4 +308,6 @@ def read_points_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
                 if "red" in names else np.full((len(pts), 3), 128, np.uint8))
     except Exception as e:  # plyfile raises many types on bad input
         raise UserError(f"{path}: not a readable point cloud PLY ({e})") from None
+    if not np.isfinite(pts).all():
+        raise _fail(path, f"point {_first_row(~np.isfinite(pts))[0]} has coordinates that are not finite (in float32)")
     return pts, cols
