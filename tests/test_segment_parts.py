@@ -206,6 +206,20 @@ def test_ransac_finds_the_contact_plane_not_the_bigger_wall():
     assert (np.abs(sp.distance(scene[sp.inliers])) <= sp.threshold + 1e-9).all()
 
 
+def test_a_prior_plane_keeps_the_support_search_on_a_small_top_beside_larger_draped_sides():
+    rng = np.random.default_rng(4)
+    top = np.c_[rng.uniform(-0.2, 0.2, (300, 2)), rng.normal(0, 0.002, 300)]  # a small table top, z = 0
+    sides = [np.c_[np.full(6000, x), rng.uniform(-0.2, 0.2, 6000), rng.uniform(-1.5, 0, 6000)] for x in (-0.2, 0.2)]
+    scene = np.concatenate([top, *sides])  # a cloth's two sides hang 1.5 below it, denser than the top
+    blob = np.c_[rng.normal(0, 0.05, (400, 2)), rng.uniform(0.0, 1.0, 400)]  # a tall object standing on the top
+    cams = np.array([[2.0, 0.3, 0.4], [-2.0, 0.1, 0.5], [0.2, 2.0, 0.4], [0.1, -2.0, 0.6]])
+    cfg = SegmentConfig(ransac_distance=0.005)
+    assert abs(fit_support_plane(scene, blob, cams, 3.0, cfg).normal[0]) > 0.99  # the search alone: a side
+    rough = np.array([0.02, 0.0, 1.0]) / np.hypot(0.02, 1.0)  # the click masks' plane, 1.1° off
+    sp = fit_support_plane(scene, blob, cams, 3.0, cfg, prior=(rough, 0.01, 0.05))
+    assert sp.normal[2] > math.cos(math.radians(1.5)) and abs(sp.offset) < 0.01
+
+
 def test_up_overrides_gravity_and_bad_up_is_rejected():
     rng = np.random.default_rng(1)
     _, scene, blob, cams = _plane_scene([1.0, 0.0, 0.0], rng)  # a wall-mounted object

@@ -249,10 +249,10 @@ def test_a_level_plane_too_small_to_be_a_surface_gives_way_to_the_dominant_one(d
     assert fit_plane_prior(r, cam, [click], rough, cfg, 2.2, up=camera_up(cams)) is None
 
 
-def test_gaussians_under_the_plane_are_never_the_object_seen_or_not(same_colour_scene):
+def test_gaussians_under_the_plane_or_far_from_the_masks_object_are_never_the_object(same_colour_scene):
     cloud, cams, images = same_colour_scene
-    under = torch.tensor([[0.1, -0.1, -0.3], [0.5, 0.4, -0.6], [SPHERE_CENTRE[0], SPHERE_CENTRE[1], -0.1]],
-                         dtype=torch.float32)
+    under = torch.tensor([[0.1, -0.1, -0.3], [0.5, 0.4, -0.6], [SPHERE_CENTRE[0], SPHERE_CENTRE[1], -0.1],
+                          [3.0, 3.0, 2.0]], dtype=torch.float32)  # three under the plane, a floater far above
     k = len(under)
     extended = GaussianCloud(torch.cat([cloud.means, under]), torch.cat([cloud.quats, cloud.quats[:k]]),
                              torch.cat([cloud.log_scales, cloud.log_scales[-k:]]),
@@ -260,6 +260,6 @@ def test_gaussians_under_the_plane_are_never_the_object_seen_or_not(same_colour_
                              torch.cat([cloud.sh, cloud.sh[-k:]]))
     source = ClickGrabCut([Click(0, *click_on_object(cams[0]))])
     source.label_maps(SegmentInputs(extended, cams, images, SegmentConfig(label_veto=0.0)))
-    assert source.plane is not None and source.unlabelled[-k:].all()  # hidden below the table: still out
+    assert source.plane is not None and source.unlabelled[-k:].all()  # hidden below the table or far: out
     sphere = slice(len(cloud) - N_SPHERE, len(cloud))
     assert not source.unlabelled[sphere].any()  # the sphere touches the plane but never goes under it

@@ -72,6 +72,10 @@ class SegmentConfig:
     plane_grow_scale: float = 1.25
     """In the other views, off-plane regions next to the lifted mask grow into it within this times the lifted
     Gaussians' radius of their centre (parts the clicked view never saw); other things off the plane lie farther."""
+    selection_reach: float = 2.0
+    """Selected Gaussians farther from the click masks' object than this times its radius (the 95th percentile
+    of the lifted Gaussians' distances from their median) are floaters, not the object: bonsai's selection held
+    Gaussians 15 units out, which made the support search span the room."""
     plane_search_scale: float = 3.0
     """The prior's plane is fitted to the clicked view's surface points within this times the rough object
     radius of the click (the first GrabCut's), so a nearby table wins over a distant floor."""
@@ -102,10 +106,10 @@ class SegmentConfig:
             if getattr(self, name) < 1:
                 raise UserError(f"segment config: {name} must be at least 1, got {getattr(self, name)}")
         if not 0.0 < self.plane_tolerance < self.plane_certain_height or not 0 <= self.plane_margin < 0.5 \
-                or min(self.plane_search_scale, self.plane_grow_scale) <= 0 or not 0 <= self.plane_level_deg < 90 \
+                or min(self.plane_search_scale, self.plane_grow_scale, self.selection_reach) <= 0 or not 0 <= self.plane_level_deg < 90 \
                 or not 0 <= self.plane_level_min_fraction <= 1:
             raise UserError("segment config: need 0 < plane_tolerance < plane_certain_height, 0 ≤ plane_margin < 0.5 "
-                            "and plane_search_scale, plane_grow_scale > 0, 0 ≤ plane_level_deg < 90, "
+                            "and plane_search_scale, plane_grow_scale, selection_reach > 0, 0 ≤ plane_level_deg < 90, "
                             "0 ≤ plane_level_min_fraction ≤ 1")
         if not 0.0 <= self.label_veto <= 0.5:
             raise UserError(f"segment config: label_veto must be in [0, 0.5], got {self.label_veto}")

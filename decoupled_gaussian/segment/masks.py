@@ -32,6 +32,7 @@ from .. import log
 from ..cameras import Camera, camera_up, scene_extent
 from ..errors import UserError
 from ..gaussians import GaussianCloud
+from ..io.atomic import atomic_path, write_json
 from ..io.images import load_mask
 from ..render.helpers import render_planar
 from .config import SegmentConfig
@@ -324,9 +325,9 @@ class PlanePrior:
 def drop_unlabelled(selected: torch.Tensor, source: LabelSource) -> torch.Tensor:
     """``selected [N]`` minus the Gaussians the source's label maps leave out wherever they are seen, when the
     source knows them (``unlabelled``): features trained on 2D labels, smoothed over 3D neighbours, still pick
-    a few wall and frame Gaussians the colour of the object (fox: 116 never inside a click mask), and large
-    Gaussians under the support (bonsai: the cloth's draped side, below the table top). Gaussians no view
-    sees above the support, such as an object's hidden contact cap, stay."""
+    a few wall and frame Gaussians the colour of the object (fox: 116 never inside a click mask), large
+    Gaussians under the support (bonsai: the cloth's draped side, below the table top) and far floaters.
+    Gaussians no view sees near the object, such as its hidden contact cap, stay."""
     unlabelled = getattr(source, "unlabelled", None)
     if unlabelled is None:
         return selected
@@ -429,19 +430,34 @@ class ClickGrabCut:
     out_dir: Path | None = None
     name: str = "click-grabcut"
     plane: PlanePrior | None = None  # the plane prior of the last run (None when off or not found)
-    unlabelled: np.ndarray | None = None  # [N] bool of the last run: seen but rarely inside its masks, or under the plane
+    unlabelled: np.ndarray | None = None  # [N] bool of the last run: seen but rarely in its masks, under the plane
+    # or beyond the lifted object's reach
 
     def label_maps(self, inputs: SegmentInputs) -> list[np.ndarray]:
         """Clicked views: colour-only GrabCut (the rough mask the plane is fitted around), then again with the
         plane prior; negative clicks' regions veto their Gaussians. Then ``grabcut_rounds`` of lift (on-plane
         Gaussians vetoed) → render into every view → plane trimap → GrabCut."""
+        images = [img.cpu().numpy() for img in inputs.images]
+        pos = {i: [c for c in self.clicks if c.view == i] for i in range(len(inputs.cameras))}
+        neg = {i: [c for c in self.negatives if c.view == i] for i in range(len(inputs.cameras))}
+        clicked = self._clicked_views(inputs, images, pos, neg)
+        masks, depths, chosen = self._lift_rounds(inputs, images, pos, neg, clicked)
+        self.unlabelled = self._left_out(inputs, masks, depths, chosen)
+        maps = [masks[i].astype(np.int64) for i in range(len(inputs.cameras))]
+        if self.out_dir is not None:
+            write_masks(self.out_dir, inputs.cameras, [m > 0 for m in maps])
+            if self.plane is not None:
+                write_json(self.out_dir / "plane_prior.json", self.plane.to_json())
+        return maps
+
+    def _clicked_views(self, inputs: SegmentInputs, images: list[np.ndarray], pos: dict[int, list[Click]],
+                       neg: dict[int, list[Click]]) -> "_ClickedViews":
+        """GrabCut in each clicked view, the plane prior fitted around the first one's rough mask (``self.plane``),
+        and the regions the negative clicks rule out."""
         import cv2
 
         cfg, cams, cloud = inputs.config, inputs.cameras, inputs.cloud
-        images = [img.cpu().numpy() for img in inputs.images]
         views = sorted({c.view for c in self.clicks})
-        pos = {i: [c for c in self.clicks if c.view == i] for i in range(len(cams))}
-        neg = {i: [c for c in self.negatives if c.view == i] for i in range(len(cams))}
         renders = {i: render_labels(cloud, torch.zeros(len(cloud)), cams[i]) for i in views}
         edges = {i: discontinuities(r.depth, r.normal, r.alpha) for i, r in renders.items()}
         masks = {i: grabcut(images[i], click_seed(edges[i].shape, edges[i], pos[i], neg[i], cfg.click_radius),
@@ -465,7 +481,17 @@ class ClickGrabCut:
             negatives[i] = negative_regions(labels, pos[i], neg[i], fraction)
             for c in neg[i]:
                 negatives[i] |= _disc(labels.shape, c.x, c.y, cfg.click_radius)
-        depths = {i: renders[i].depth for i in views}
+        return _ClickedViews(masks, {i: renders[i].depth for i in views}, negatives)
+
+    def _lift_rounds(self, inputs: SegmentInputs, images: list[np.ndarray], pos: dict[int, list[Click]],
+                     neg: dict[int, list[Click]], clicked: "_ClickedViews"
+                     ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], np.ndarray]:
+        """``grabcut_rounds`` of lift → render into every view → GrabCut: every view's mask and depth, and the
+        Gaussians the last round lifted ``[N]``."""
+        import cv2
+
+        cfg, cams, cloud = inputs.config, inputs.cameras, inputs.cloud
+        masks, depths, negatives = clicked.masks, clicked.depths, clicked.negatives
         means = cloud.means.detach().cpu().numpy().astype(np.float64)
         vetoed = lift_masks(cloud, cams, negatives, depths, cfg.lift_depth_tolerance).numpy() > 0
         if self.plane is not None:
@@ -489,30 +515,42 @@ class ClickGrabCut:
                     seed[negatives[i]] = cv2.GC_BGD
                 masks[i] = grabcut(images[i], mark_clicks(seed, pos[i], neg[i], cfg.click_radius),
                                    cfg.grabcut_iterations, cfg.seed)
-        self.unlabelled = None
+        return masks, depths, chosen
+
+    def _left_out(self, inputs: SegmentInputs, masks: dict[int, np.ndarray], depths: dict[int, np.ndarray],
+                  chosen: np.ndarray) -> np.ndarray | None:
+        """``[N]`` bool, the Gaussians the masks rule out (see :func:`drop_unlabelled`), or None when none."""
+        cfg, cams, cloud = inputs.config, inputs.cameras, inputs.cloud
+        means = cloud.means.detach().cpu().numpy().astype(np.float64)
+        unlabelled = None
         if cfg.label_veto > 0:
             seen = lift_masks(cloud, cams, {i: np.ones_like(m) for i, m in masks.items()}, depths,
                               cfg.lift_depth_tolerance).numpy() > 0
             inside = lift_masks(cloud, cams, masks, depths, cfg.lift_depth_tolerance).numpy()
-            self.unlabelled = seen & (inside < cfg.label_veto)
+            unlabelled = seen & (inside < cfg.label_veto)
+        out = np.zeros(len(means), bool)
         if self.plane is not None:  # nothing of the object lies under the surface it stands out of
-            below = self.plane.height(means) < -self.plane.tolerance
-            self.unlabelled = below if self.unlabelled is None else self.unlabelled | below
-        maps = [masks[i].astype(np.int64) for i in range(len(cams))]
-        if self.out_dir is not None:
-            write_masks(self.out_dir, cams, [m > 0 for m in maps])
-            if self.plane is not None:
-                from ..io.atomic import write_json
+            out |= self.plane.height(means) < -self.plane.tolerance
+        if chosen.any():  # nor far from what the masks lifted: floaters the colour of the object
+            centre, radius = object_ball(means[chosen], cfg.selection_reach)
+            out |= np.linalg.norm(means - centre, axis=1) > radius
+        if out.any():
+            unlabelled = out if unlabelled is None else unlabelled | out
+        return unlabelled
 
-                write_json(self.out_dir / "plane_prior.json", self.plane.to_json())
-        return maps
+
+@dataclass
+class _ClickedViews:
+    """The clicked views' masks and depth maps, and the regions their negative clicks rule out."""
+
+    masks: dict[int, np.ndarray]
+    depths: dict[int, np.ndarray]
+    negatives: dict[int, np.ndarray]
 
 
 def write_masks(folder: Path, cameras: list[Camera], masks: list[np.ndarray]) -> None:
     """Binary masks as 0/255 PNGs named by camera (what ``--masks`` reads back)."""
     import cv2
-
-    from ..io.atomic import atomic_path, write_json
 
     folder.mkdir(parents=True, exist_ok=True)
     for cam, m in zip(cameras, masks):

@@ -27,7 +27,7 @@ from ..timing import StepTimer
 from ..workspace import SegmentFiles, Workspace
 from .config import SegmentConfig
 from .features import IGNORE, AffinityModel, smooth_features, train_affinity
-from .masks import ClickGrabCut, LabelSource, SegmentInputs, drop_unlabelled, write_masks
+from .masks import ClickGrabCut, LabelSource, PlanePrior, SegmentInputs, drop_unlabelled, write_masks
 from .select import Click, Selection, select_object
 from .support import SupportPlane, fit_support_plane
 
@@ -136,10 +136,11 @@ def split_object(inputs: SegmentInputs, model: AffinityModel, source: LabelSourc
     return ObjectSplit(sel, clicks, inputs.cloud.subset(sel.mask), inputs.cloud.subset(~sel.mask))
 
 
-def object_on_support(split: ObjectSplit, cameras: list[Camera], config: SegmentConfig,
-                      up: np.ndarray | None) -> ObjectOnSupport:
-    """The contact plane under the object (:func:`fit_scene_support`), the object's share on it and its height."""
-    plane = fit_scene_support(split.object, split.scene, cameras, config, up)
+def object_on_support(split: ObjectSplit, cameras: list[Camera], config: SegmentConfig, up: np.ndarray | None,
+                      source: LabelSource) -> ObjectOnSupport:
+    """The contact plane under the object (:func:`fit_scene_support`, near the plane the label source stood the
+    object on when it has one), the object's share on it and its height."""
+    plane = fit_scene_support(split.object, split.scene, cameras, config, up, getattr(source, "plane", None))
     obj_pts = split.object.means.detach().cpu().numpy().astype(np.float64)
     on_plane = float((np.abs(plane.distance(obj_pts)) <= plane.threshold).mean())
     height = float((obj_pts @ -plane.gravity).max() - (obj_pts @ -plane.gravity).min())
@@ -196,7 +197,7 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     split = split_object(inputs, model, source, list(clicks) if clicks else [auto_click(labels, train)], negatives)
     clock.lap("select")
     # the support is checked before anything is written
-    support = object_on_support(split, inputs.cameras, config, up)
+    support = object_on_support(split, inputs.cameras, config, up, source)
     clock.lap("support")
     masks = write_outputs(ws.segment, inputs, model, split, support)
     clock.lap("write")
@@ -245,13 +246,14 @@ def mask_overlays(images: list[torch.Tensor], masks: list[np.ndarray],
 
 
 def fit_scene_support(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], config: SegmentConfig,
-                      up: np.ndarray | None) -> SupportPlane:
-    """The RANSAC contact plane among the visible scene Gaussians near the object."""
+                      up: np.ndarray | None, prior: PlanePrior | None = None) -> SupportPlane:
+    """The RANSAC contact plane among the visible scene Gaussians near the object (near ``prior`` when given)."""
     solid = (scene.opacities >= config.min_plane_opacity).cpu().numpy()
     scene_pts = scene.means.detach().cpu().numpy().astype(np.float64)[solid]
     centres = np.stack([c.center for c in cameras])
+    band = None if prior is None else (prior.normal, prior.offset, prior.tolerance)
     return fit_support_plane(scene_pts, obj.means.detach().cpu().numpy().astype(np.float64), centres,
-                             scene_extent(cameras), config, up)
+                             scene_extent(cameras), config, up, band)
 
 
 def _mean_iou(masks: list[np.ndarray], labels: list[np.ndarray], cls: int | None, views: list[int]) -> float | None:

@@ -66,11 +66,16 @@ def ransac_plane(points: np.ndarray, camera_centres: np.ndarray, threshold: floa
 
 
 def fit_support_plane(scene_points: np.ndarray, object_points: np.ndarray, camera_centres: np.ndarray,
-                      extent: float, config: SegmentConfig, up: np.ndarray | None = None) -> SupportPlane:
+                      extent: float, config: SegmentConfig, up: np.ndarray | None = None,
+                      prior: tuple[np.ndarray, float, float] | None = None) -> SupportPlane:
     """RANSAC plane of ``scene_points [M, 3]`` around ``object_points [K, 3]``; ``extent`` sets the scale.
 
     The object's radius is the 95th percentile of its centres' distances from
     their median, so a few stray Gaussians do not inflate the search region.
+    ``prior`` (unit normal, offset, band), the plane the click masks stood the
+    object on, keeps the search to the scene points within ``band`` of it:
+    near an object on a draped table the cloth's sides are larger planes than
+    its top, and only the prior knows which one the object stands on.
     """
     if len(object_points) == 0:
         raise UserError("the selection is empty: no object to find a support for")
@@ -81,6 +86,10 @@ def fit_support_plane(scene_points: np.ndarray, object_points: np.ndarray, camer
         raise UserError(f"only {len(near)} scene Gaussians within {config.footprint_scale}x the object's radius: "
                         "no support surface to fit (raise footprint_scale)")
     threshold = config.ransac_distance * extent
+    if prior is not None:
+        prior_normal, prior_offset, band = prior
+        on_prior = near[np.abs(scene_points[near] @ prior_normal + prior_offset) <= max(band, threshold)]
+        near = on_prior if len(on_prior) >= 10 else near
     normal, offset, inl = ransac_plane(scene_points[near], camera_centres, threshold, config.ransac_iterations,
                                        config.seed)
     gap, size = float(np.min(np.abs(object_points @ normal + offset))), 2 * max(radius, 1e-9)
