@@ -13,9 +13,17 @@ import json
 import sys
 from pathlib import Path
 
-from .errors import UserError
 from . import log
-from .presets import add_quality_flag
+from .errors import UserError
+from .presets import (
+    CaptureShape,
+    add_quality_flag,
+    estimate_stage_s,
+    format_plan,
+    read_size_overrides,
+    size_for_capture,
+)
+from .runtime import configure_threads
 
 EPILOG = """examples:
   dgs make-scene out/duck --object duck --support table   # a benchmark scene with ground truth
@@ -36,8 +44,10 @@ def _add_info(sub) -> None:
     )
     p.add_argument("path", type=Path, help="a .ply file, a dataset folder, or a dataset.json/transforms.json file")
     p.add_argument("--json", action="store_true", help="print the summary as JSON (datasets include every camera)")
-    p.add_argument("--downscale", type=int, default=1, help="dataset downscale factor N (reads images_N/, divides intrinsics)")
-    p.add_argument("--skip-missing", action="store_true", help="drop frames whose image file is missing instead of failing")
+    p.add_argument("--downscale", type=int, default=1,
+                   help="dataset downscale factor N (reads images_N/, divides intrinsics)")
+    p.add_argument("--skip-missing", action="store_true",
+                   help="drop frames whose image file is missing instead of failing")
     p.set_defaults(func=_run_info)
 
 
@@ -115,7 +125,6 @@ def _run_demo(args) -> int:
 def _run_capture(args) -> int:
     from .demo import format_summary, run_capture
     from .io.load import load_dataset
-    from .presets import CaptureShape, estimate_stage_s, format_plan, read_size_overrides, size_for_capture
     from .segment.select import parse_click
     from .segment.support import parse_up
     from .simulate.config import load_config
@@ -136,8 +145,8 @@ def _run_capture(args) -> int:
     if args.plan_only:
         return 0
 
-    summary = run_capture(args.dataset, args.out, lambda ws: picked, up, sim, args.downscale, size, args.force, args.seed,
-                          estimate=estimate, accept_poses=args.accept_poses)
+    summary = run_capture(args.dataset, args.out, lambda ws: picked, up, sim, args.downscale, size, args.force,
+                          args.seed, estimate=estimate, accept_poses=args.accept_poses)
     print(format_summary(summary))
     return 0
 
@@ -189,8 +198,6 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     log.set_quiet(args.quiet)
-    from .runtime import configure_threads
-
     configure_threads()
     try:
         check_device(getattr(args, "device", None))

@@ -8,19 +8,39 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import cv2
+import imageio.v2 as imageio
 import numpy as np
 import torch
 
 from . import log
+from .bench.runner import EvalConfig, Restored, load_case_data, object_metrics, scene_metrics
 from .cameras import Camera, look_at, perpendicular
 from .errors import UserError
 from .io.atomic import atomic_path, write_json
+from .io.images import load_image, write_contact_sheet
+from .io.ply import read_ply
+from .prepare.stage import prepare
 from .presets import RunSize
+from .render.helpers import render_sh
+from .restore.stage import decouple_workspace
+from .segment.masks import ClickGrabCut
+from .segment.select import Click
+from .segment.stage import segment
+from .simulate.checks import stable_dt
+from .simulate.config import parse_config
+from .simulate.materials import Material
+from .simulate.setup import derive_sim_space
+from .simulate.stage import simulate_stage, workspace_inputs
+from .simulate.video import RenderOptions
+from .synthetic.config import SceneConfig
+from .synthetic.scene import make_scene
 from .workspace import InFolder, Workspace
 
 
@@ -57,8 +77,6 @@ class StageTimer:
 
 def click_on_object(ws: Workspace, centre: np.ndarray):
     """The click a user would make: the object centre's pixel in the first training view that sees it."""
-    from .segment.select import Click
-
     for i, cam in enumerate(ws.cameras()):
         uv, z = cam.project(centre[None])
         if z[0] > 0 and 0 <= uv[0, 0] < cam.width and 0 <= uv[0, 1] < cam.height:
@@ -82,11 +100,6 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     view's direction, elevation and distance (a little farther, to see the fall) and turns slowly, and
     the frames are shorter so the fall stays in view for a while.
     """
-    from .io.ply import read_ply
-    from .simulate.checks import stable_dt
-    from .simulate.materials import Material
-    from .simulate.setup import derive_sim_space
-
     grid_lim = 1.0
     obj = read_ply(ws.restore.object_ply).means.double()
     obj_centre = obj.numpy().mean(0)
@@ -131,12 +144,11 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
 def _launch_velocity(ws: Workspace, obj_centre: np.ndarray, normal: np.ndarray, offset: float, up: np.ndarray,
                      speed: float = 2.5, lift: float = 1.2) -> np.ndarray:
     """World velocity of ``speed`` m/s away from the table centre (or off a wall) plus ``lift`` m/s up."""
-    from .io.ply import read_ply
-
     scene = read_ply(ws.segment.scene_ply).means.double().numpy()
     on_plane = scene[np.abs(scene @ normal + offset) < 0.01]
     off_wall = normal - (normal @ up) * up  # a wall-mounted object (support not facing up) is pushed off the wall
-    away = off_wall if np.linalg.norm(off_wall) > 0.5 else obj_centre - (on_plane.mean(0) if len(on_plane) else obj_centre)
+    table_centre = on_plane.mean(0) if len(on_plane) else obj_centre
+    away = off_wall if np.linalg.norm(off_wall) > 0.5 else obj_centre - table_centre
     away = away - (away @ up) * up
     if np.linalg.norm(away) < 1e-6:
         away = perpendicular(up)
@@ -145,8 +157,6 @@ def _launch_velocity(ws: Workspace, obj_centre: np.ndarray, normal: np.ndarray, 
 
 
 def _render_cloud(cloud, cam: Camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:
-    from .render.helpers import render_sh
-
     with torch.no_grad():
         img, _, _ = render_sh(cloud.means, cloud.quats, cloud.scales, cloud.opacities, cloud.sh, cam,
                               background=torch.tensor(background, dtype=torch.float32))
@@ -155,12 +165,6 @@ def _render_cloud(cloud, cam: Camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:
 
 def write_demo_sheet(ws: Workspace, out: Path, video: Path) -> Path:
     """Input view, selection overlay, restored scene, restored object from below, and 4 simulation frames."""
-    import cv2
-    import imageio.v2 as imageio
-
-    from .io.images import load_image, write_contact_sheet
-    from .io.ply import read_ply
-
     cams = ws.cameras()
     cam = cams[0]
     size = (cam.width, cam.height)
@@ -193,14 +197,6 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, 
     (the demo computes one, ``dgs run`` takes the user's); ``capture`` picks the default sim's camera
     (:func:`knock_off_config`).
     """
-    from .prepare.stage import prepare
-    from .restore.stage import decouple_workspace
-    from .segment.masks import ClickGrabCut
-    from .segment.stage import segment
-    from .simulate.config import parse_config
-    from .simulate.stage import simulate_stage
-    from .simulate.video import RenderOptions
-
     ws = Workspace(ws_dir)
     timer.step("prepare", ws.prepare.scene_ply, lambda: prepare(
         dataset, ws_dir, size.prepare_config(seed), downscale=downscale, accept_poses=accept_poses))
@@ -232,8 +228,6 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, 
 def finish(out: RunFolder, ws: Workspace, dataset: Path, video: Path, timer: StageTimer, t0: float, size: RunSize,
            estimate: dict | None = None) -> dict:
     """Copy the video to OUT, write the contact sheet, report.json, and return the summary."""
-    import shutil
-
     with atomic_path(out.video) as tmp:
         shutil.copyfile(video, tmp)
     sheet = write_demo_sheet(ws, out.contact_sheet, video)
@@ -246,9 +240,6 @@ def finish(out: RunFolder, ws: Workspace, dataset: Path, video: Path, timer: Sta
 
 def run_demo(out: str | Path, size: RunSize | None = None, force: bool = False, seed: int = 0) -> dict:
     """Generate the duck-on-table scene and run every stage on it; returns the printed summary."""
-    from .synthetic.config import SceneConfig
-    from .synthetic.scene import make_scene
-
     size = size or RunSize()
     out = RunFolder(Path(out))
     scene_dir, ws_dir = out.scene, out.workspace
@@ -289,11 +280,8 @@ def restoration_vs_truth(ws: Workspace, scene_dir: Path) -> dict | None:
     clouds, when the dataset is a benchmark scene with ground truth; None for a user's capture."""
     if not (scene_dir / "gt_geometry" / "meta.json").exists():
         return None
-    from .bench.runner import EvalConfig, Restored, load_case_data, object_metrics, scene_metrics
-    from .io.ply import read_ply
-    from .simulate.stage import workspace_inputs
-
-    test_every = next((e["config"].get("test_every", 8) for e in ws.read_report()["stages"] if e["stage"] == "prepare"), 8)
+    test_every = next((e["config"].get("test_every", 8) for e in ws.read_report()["stages"]
+                       if e["stage"] == "prepare"), 8)
     data = load_case_data(scene_dir, ws.root, 1, test_every, ws.background().tolist())
     inputs = workspace_inputs(ws.root)
     methods = {"restored": Restored(inputs.objects[0].cloud, inputs.objects[0].interior, inputs.scene),
@@ -333,7 +321,8 @@ def format_summary(s: dict) -> str:
         lines.append(f"  held-out PSNR (prepare): {s['heldout_psnr']:.2f} dB")
     for key in ("segment", "decouple"):
         if s[key]:
-            shown = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in list(s[key].items())[:8])
+            shown = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                              for k, v in list(s[key].items())[:8])
             lines.append(f"  {key}: {shown}")
     gt = s.get("vs_ground_truth")
     if gt:

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .cameras import split_views
+from .configs import load_config_file
 from .errors import UserError
 
 QUALITIES = ("draft", "default", "high")
@@ -75,9 +76,9 @@ class RunSize:
     @classmethod
     def tiny(cls) -> "RunSize":
         """The end-to-end test's size: every stage runs, nothing converges."""
-        return cls(resolution=40, views=10, novel_views=4, prepare_iterations=60, max_gaussians=10_000, segment_iterations=30,
-                   object_iterations=20, scene_iterations=10, poisson_depth=5, tsdf_resolution=32,
-                   n_grid=24, frames=6, video_size=48)
+        return cls(resolution=40, views=10, novel_views=4, prepare_iterations=60, max_gaussians=10_000,
+                   segment_iterations=30, object_iterations=20, scene_iterations=10, poisson_depth=5,
+                   tsdf_resolution=32, n_grid=24, frames=6, video_size=48)
 
 
 SCENE_ONLY = ("resolution", "views", "novel_views")
@@ -123,7 +124,7 @@ def size_for_capture(shape: CaptureShape, quality: str = "default") -> RunSize:
     depth = int(min(p["max_depth"], max(5, round(math.log2(max(shape.width, shape.height))) - p["depth_below"])))
     return RunSize(
         prepare_iterations=iterations,
-        max_gaussians=int(max(50_000, p["per_pixel"] * pixels) if quality != "high" else max(1_000_000, p["per_pixel"] * pixels)),
+        max_gaussians=int(max(50_000 if quality != "high" else 1_000_000, p["per_pixel"] * pixels)),
         segment_iterations=int(max(200, p["segment_passes"] * shape.views)),
         object_iterations=p["object"], scene_iterations=p["scene"],
         poisson_depth=depth, tsdf_resolution=2 ** depth,
@@ -151,8 +152,6 @@ def workspace_size(workspace: str | Path, quality: str) -> RunSize | None:
 def read_size_overrides(path: str | Path) -> dict:
     """``--settings FILE``: the single sizes it sets over a preset (keys: the 'size' block of OUT/report.json),
     checked; apply them with ``dataclasses.replace(size, **overrides)``."""
-    from .configs import load_config_file
-
     load_config_file(path, RunSize, "run settings")  # unreadable files, unknown keys, bad types: one line
     given = json.loads(Path(path).read_text())
     scene_only = sorted(k for k in SCENE_ONLY if k in given)
@@ -187,7 +186,9 @@ def estimate_stage_s(size: RunSize, shape: CaptureShape) -> dict:
 
 def format_plan(size: RunSize, shape: CaptureShape, quality: str, estimate: dict) -> str:
     """The plan ``dgs run`` prints before it starts."""
-    mins = lambda s: f"{s / 60:.0f} min" if s >= 90 else f"{s:.0f} s"  # noqa: E731
+    def mins(s):
+        return f"{s / 60:.0f} min" if s >= 90 else f"{s:.0f} s"
+
     rows = [
         ("prepare", f"{size.prepare_iterations} steps, ≤ {size.max_gaussians:,} Gaussians"),
         ("segment", f"{size.segment_iterations} feature steps"),

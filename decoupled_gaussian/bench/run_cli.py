@@ -4,6 +4,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .. import log
+from .report import markdown
+
 EXAMPLE = """examples:
   dgs bench run benchmarks/suites/smoke.json out/bench_smoke
   dgs bench run benchmarks/suites/default.json out/bench --workers 2
@@ -47,9 +50,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from .. import log
     from .lpips import DEFAULT_WEIGHTS
-    from .report import markdown
     from .runner import run_suite
 
     only = [c.strip() for c in args.cases.split(",") if c.strip()] if args.cases else None

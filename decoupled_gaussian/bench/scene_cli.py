@@ -4,6 +4,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .. import log
+from ..synthetic.config import SUPPORTS, SceneConfig
+
 EXAMPLE = """example:
   dgs make-scene out/duck --object duck --support table --views 48 --res 128 --seed 0
   dgs make-scene out/pair --objects duck,teddy --support tray --novel-views 16
@@ -15,8 +18,6 @@ gt_geometry/ (object_K.ply, support.ply, meta.json); see README "Benchmark scene
 
 
 def add_parser(subparsers) -> None:
-    from ..synthetic.config import SUPPORTS
-
     p = subparsers.add_parser(
         "make-scene",
         help="make a synthetic benchmark scene with ground truth (PyBullet)",
@@ -42,8 +43,6 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from .. import log
-    from ..synthetic.config import SceneConfig
     from ..synthetic.scene import make_scene
 
     objects = args.objects.split(",") if args.objects else [args.object]

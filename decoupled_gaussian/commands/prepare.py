@@ -65,7 +65,8 @@ def add_parser(sub) -> None:
         "beside the source's), sparse/0. Fails if the model has views posed turning on the spot, the signature "
         "of a failed reconstruction that dgs prepare also refuses. Use it when a capture has no poses or when "
         "dgs prepare reports degenerate ones.",
-        epilog="example:\n  dgs sfm ../shared/data/bonsai out/bonsai_sfm && dgs prepare out/bonsai_sfm out/ws --downscale 2",
+        epilog="example:\n"
+        "  dgs sfm ../shared/data/bonsai out/bonsai_sfm && dgs prepare out/bonsai_sfm out/ws --downscale 2",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     s.add_argument("source", type=Path, help="folder of photos, or a dataset folder holding images/")
@@ -102,7 +103,8 @@ def _print(result) -> None:
 def _run_prepare(args) -> int:
     from ..prepare.stage import prepare
 
-    _print(prepare(args.dataset, args.workspace, _config_from_args(args), args.downscale, args.resume, args.accept_poses))
+    _print(prepare(args.dataset, args.workspace, _config_from_args(args), args.downscale, args.resume,
+                   args.accept_poses))
     return 0
 
 
@@ -117,5 +119,6 @@ def _run_sfm(args) -> int:
 def _run_import(args) -> int:
     from ..prepare.stage import import_ply
 
-    _print(import_ply(args.ply, args.dataset, args.workspace, _config_from_args(args), args.downscale, args.flatten_iterations))
+    _print(import_ply(args.ply, args.dataset, args.workspace, _config_from_args(args), args.downscale,
+                      args.flatten_iterations))
     return 0

@@ -43,9 +43,11 @@ def add_parser(sub) -> None:
     p.add_argument("--poisson-depth", type=int, help="screened Poisson octree depth (default: --quality's)")
     p.add_argument("--tsdf-resolution", type=int, help="TSDF voxels along the object's cube (default: --quality's)")
     p.add_argument("--inpainter", choices=("telea", "lama"), help="2D inpainting (default telea)")
-    p.add_argument("--lama-checkpoint", type=Path, metavar="PATH", help="big-lama TorchScript weights for --inpainter lama")
+    p.add_argument("--lama-checkpoint", type=Path, metavar="PATH",
+                   help="big-lama TorchScript weights for --inpainter lama")
     p.add_argument("--no-proxy", action="store_true", help="ablation: Poisson on object Gaussian centres, not P_O")
-    p.add_argument("--no-joint", action="store_true", help="ablation: independent Poisson fields, no conflicts resolved")
+    p.add_argument("--no-joint", action="store_true",
+                   help="ablation: independent Poisson fields, no conflicts resolved")
     p.add_argument("--no-dense", action="store_true", help="ablation: no dense interior points")
     p.add_argument("--no-unce", action="store_true", help="ablation: no UNCE carving and no opacity pruning")
     p.add_argument("--seed", type=int, help="random seed (default 0)")

@@ -15,7 +15,8 @@ EPILOG = """examples:
   dgs segment out/duck_ws --masks out/duck/masks                 # label maps shipped with the scene
   dgs segment out/duck_ws --click 0:64,70                        # SAM-free: GrabCut from one click
   dgs segment out/fox_ws --click 0:130,260 --up 0,0,1            # wall-mounted: gravity is not the wall normal
-  dgs segment out/ws --sam2-checkpoint sam2.1_hiera_tiny.pt --sam2-config configs/sam2.1/sam2.1_hiera_t.yaml --click 0:64,70
+  dgs segment out/ws --sam2-checkpoint sam2.1_hiera_tiny.pt \
+--sam2-config configs/sam2.1/sam2.1_hiera_t.yaml --click 0:64,70
 """
 
 
@@ -88,5 +89,6 @@ def _run(args) -> int:
     result = segment(args.workspace, source, config, clicks, negatives, up, args.device, cameras)
     m = result.metrics
     log.info(f"object: {m['object_gaussians']} of {m['gaussians']} Gaussians -> {result.object_ply}; "
-             f"support normal {[round(v, 3) for v in m['plane_normal']]}, gravity {[round(v, 3) for v in m['gravity']]}")
+             f"support normal {[round(v, 3) for v in m['plane_normal']]}, "
+             f"gravity {[round(v, 3) for v in m['gravity']]}")
     return 0

@@ -12,7 +12,8 @@ EPILOG = """examples:
   dgs simulate out/duck_ws --config sim.json                          # workspace: restore + segment outputs
   dgs simulate --object obj.ply --scene scene.ply --config sim.json --out out/sim --ply-every 5
   dgs simulate --object a.ply --object b.ply --config two.json --out out/pair   # one grid: they collide
-  dgs simulate --object_path obj.ply --scene_path scene.ply --config sim.json --output_path out/sim  # gs_simulation.py flags
+  dgs simulate --object_path obj.ply --scene_path scene.ply --config sim.json --output_path out/sim \
+ # gs_simulation.py flags
   dgs simulate out/truck_ws --into out/bicycle_ws --object-pose 0.2,0.1,0,45 --config sim.json --out out/ins
 
 sim.json (PhysGaussian / DecoupledGaussian keys; boundary-condition coordinates are in simulation space
@@ -42,8 +43,10 @@ def add_parser(sub) -> None:
     p.add_argument("workspace", nargs="?", type=Path, help="a workspace with restore and segment outputs")
     p.add_argument("--config", type=Path, required=True, help="simulation config JSON")
     p.add_argument("--object", "--object_path", action="append", default=[], type=Path, metavar="PLY",
-                   help="object Gaussians (repeatable: several objects on one grid; config 'materials' block k is object k)")
-    p.add_argument("--scene", "--scene_path", type=Path, metavar="PLY", help="scene Gaussians (rendered, and Dirichlet boundary)")
+                   help="object Gaussians (repeatable: several objects on one grid; "
+                   "config 'materials' block k is object k)")
+    p.add_argument("--scene", "--scene_path", type=Path, metavar="PLY",
+                   help="scene Gaussians (rendered, and Dirichlet boundary)")
     p.add_argument("--interior", action="append", default=[], type=Path, metavar="NPY",
                    help="dense interior points [M,3] of each --object, in order (simulated, not rendered)")
     p.add_argument("--into", type=Path, metavar="WORKSPACE_OR_PLY", help="insert the object(s) into this scene")
@@ -52,7 +55,8 @@ def add_parser(sub) -> None:
     p.add_argument("--object-scale", type=float, default=1.0, help="with --into: uniform scale of the object")
     p.add_argument("--keep-height", action="store_true",
                    help="with --into: keep the pose's height instead of resting the object on the support plane")
-    p.add_argument("--out", "--output_path", type=Path, metavar="DIR", help="output folder (default WORKSPACE/simulate)")
+    p.add_argument("--out", "--output_path", type=Path, metavar="DIR",
+                   help="output folder (default WORKSPACE/simulate)")
     p.add_argument("--ply-every", type=int, default=0, metavar="K", help="write frames/frame_NNNN.ply every K frames")
     p.add_argument("--width", type=int, help="render width (default: the reference camera's, or 320)")
     p.add_argument("--height", type=int, help="render height (default: keeps the aspect, or 240)")

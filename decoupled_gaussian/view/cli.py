@@ -5,6 +5,7 @@ import argparse
 from pathlib import Path
 
 from .. import log
+from ..errors import UserError
 
 EPILOG = """examples:
   dgs view out/demo/workspace                       # then open http://localhost:8080
@@ -39,7 +40,6 @@ def add_parser(sub) -> None:
 
 
 def _run(args) -> int:
-    from ..errors import UserError
     from .server import serve
 
     if not 0 < args.port < 65536:
