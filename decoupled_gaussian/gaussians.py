@@ -32,9 +32,12 @@ def rotmat_to_quat(r: torch.Tensor) -> torch.Tensor:
     cands = torch.stack(
         [
             torch.stack([1 + t, m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], -1),
-            torch.stack([m[:, 2, 1] - m[:, 1, 2], 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0]], -1),
-            torch.stack([m[:, 0, 2] - m[:, 2, 0], m[:, 0, 1] + m[:, 1, 0], 1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2], m[:, 1, 2] + m[:, 2, 1]], -1),
-            torch.stack([m[:, 1, 0] - m[:, 0, 1], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1], 1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1),
+            torch.stack([m[:, 2, 1] - m[:, 1, 2], 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
+                         m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0]], -1),
+            torch.stack([m[:, 0, 2] - m[:, 2, 0], m[:, 0, 1] + m[:, 1, 0],
+                         1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2], m[:, 1, 2] + m[:, 2, 1]], -1),
+            torch.stack([m[:, 1, 0] - m[:, 0, 1], m[:, 0, 2] + m[:, 2, 0],
+                         m[:, 1, 2] + m[:, 2, 1], 1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1),
         ],
         dim=1,
     )  # [N, 4 branches, 4]
@@ -153,14 +156,16 @@ class GaussianCloud:
             {n: torch.cat([c.extras[n] for c in clouds]) for n in names},
         )
 
-    def transform(self, rotation: torch.Tensor, translation: torch.Tensor | None = None, scale: float = 1.0) -> "GaussianCloud":
+    def transform(self, rotation: torch.Tensor, translation: torch.Tensor | None = None,
+                  scale: float = 1.0) -> "GaussianCloud":
         """Apply x ↦ s·R·x + t: means move, covariances become s²·R Σ Rᵀ, SH rotate by R.
 
         Used to align gravity (paper §4.3), to insert objects into other scenes,
         and to undo the simulator's normalisation.
         """
         rot = rotation.to(self.means)
-        t = torch.zeros(3, dtype=self.means.dtype, device=self.device) if translation is None else translation.to(self.means)
+        t = (torch.zeros(3, dtype=self.means.dtype, device=self.device) if translation is None
+             else translation.to(self.means))
         means = scale * self.means @ rot.T + t
         new_rot = rot[None] @ self.rotations
         quats = rotmat_to_quat(new_rot)

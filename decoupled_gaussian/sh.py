@@ -129,8 +129,8 @@ def sh_rotation_matrices(rot: torch.Tensor, degree: int) -> list[torch.Tensor]:
     rotated = torch.einsum("bji,sj->bsi", rot, e)  # Rᵀ e_i, [B, S, 3]
     basis_r = sh_basis(rotated, degree)  # [B, S, K]
     mats = []
-    for l in range(1, degree + 1):
-        sl = slice(l * l, (l + 1) * (l + 1))
+    for band in range(1, degree + 1):
+        sl = slice(band * band, (band + 1) * (band + 1))
         pinv = torch.linalg.pinv(basis_e[:, sl])  # [2l+1, S]
         mats.append(torch.einsum("ks,bsm->bkm", pinv, basis_r[:, :, sl]))
     return mats
@@ -154,8 +154,8 @@ def rotate_sh(sh: torch.Tensor, rot: torch.Tensor, chunk: int = 65_536) -> torch
     for start in range(0, len(todo), chunk):
         idx = todo[start : start + chunk]
         mats = sh_rotation_matrices(rot[idx], degree) if batched else shared
-        for l, d in enumerate(mats, start=1):
-            block = sh[idx, l * l : (l + 1) * (l + 1)].to(torch.float64)
+        for band, d in enumerate(mats, start=1):
+            block = sh[idx, band * band : (band + 1) * (band + 1)].to(torch.float64)
             rotated = torch.einsum("nkm,nmc->nkc", d, block) if batched else torch.einsum("km,nmc->nkc", d[0], block)
-            out[idx, l * l : (l + 1) * (l + 1)] = rotated.to(sh.dtype)
+            out[idx, band * band : (band + 1) * (band + 1)] = rotated.to(sh.dtype)
     return out

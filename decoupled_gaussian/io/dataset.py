@@ -19,7 +19,9 @@ from collections import Counter
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
+from PIL import Image
 
 from .. import log
 from ..cameras import Camera, rigid_pose_problem
@@ -81,8 +83,6 @@ def _loaded_size(path: Path, oriented: bool) -> tuple[int, int]:
     Read from the file's header, without decoding the pixels, so that a dataset's every view is checked when
     it is opened. ``oriented``: the colour loader's EXIF rotation applies (masks are read unrotated).
     """
-    from PIL import Image
-
     try:
         with Image.open(path) as im:
             width, height = im.size
@@ -90,8 +90,6 @@ def _loaded_size(path: Path, oriented: bool) -> tuple[int, int]:
                 width, height = height, width
         return width, height
     except Exception:  # a format Pillow does not know, or a damaged header: OpenCV decodes it or says so
-        import cv2
-
         img = cv2.imread(str(path), cv2.IMREAD_COLOR if oriented else cv2.IMREAD_UNCHANGED)
         if img is None:
             raise UserError(f"{path}: not a readable image") from None

@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
 
 from .. import log
@@ -24,8 +25,6 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
 def _read(path: Path, flags: int) -> np.ndarray:
-    import cv2
-
     if not Path(path).exists():
         raise UserError(f"{path}: image file not found")
     img = cv2.imread(str(path), flags)
@@ -35,22 +34,19 @@ def _read(path: Path, flags: int) -> np.ndarray:
 
 
 def _to_camera(img: np.ndarray, cam: Camera, interpolation: int) -> np.ndarray:
-    import cv2
-
     if img.shape[1] != cam.width or img.shape[0] != cam.height:
         img = cv2.resize(img, (cam.width, cam.height), interpolation=interpolation)
     if cam.distortion is not None:
         # OpenCV puts pixel centres at integer coordinates; ours (COLMAP, gsplat) at +0.5.
         k = cam.K - np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
-        map1, map2 = cv2.initUndistortRectifyMap(k, np.asarray(cam.distortion), None, k, (cam.width, cam.height), cv2.CV_32FC1)
+        map1, map2 = cv2.initUndistortRectifyMap(k, np.asarray(cam.distortion), None, k, (cam.width, cam.height),
+                                                 cv2.CV_32FC1)
         img = cv2.remap(img, map1, map2, interpolation, borderMode=cv2.BORDER_REPLICATE)
     return img
 
 
 def load_image(cam: Camera) -> np.ndarray:
     """RGB float32 image ``[H, W, 3]`` in [0, 1]."""
-    import cv2
-
     if cam.image_path is None:
         raise UserError(f"camera '{cam.name}' has no image")
     img = _read(cam.image_path, cv2.IMREAD_COLOR)
@@ -67,8 +63,6 @@ def load_images(cameras: list[Camera]) -> list[torch.Tensor]:
 
 def load_mask(cam: Camera) -> np.ndarray:
     """Integer label map ``[H, W]`` (0 = background); nearest-neighbour resampled."""
-    import cv2
-
     if cam.mask_path is None:
         raise UserError(f"camera '{cam.name}' has no mask")
     img = _read(cam.mask_path, cv2.IMREAD_UNCHANGED)
@@ -85,8 +79,6 @@ def write_contact_sheet(path: Path, tiles: list[np.ndarray], labels: list[str] |
     when enlarged so that small renders stay sharp, area-averaged when shrunk. Cells after the last tile stay
     black. ``labels`` are written in each tile's top-left corner.
     """
-    import cv2
-
     w, h = tile_size or (tiles[0].shape[1], tiles[0].shape[0])
     rows = -(-len(tiles) // columns)
     sheet = np.zeros((rows * h, min(columns, len(tiles)) * w, 3), np.uint8)

@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from plyfile import PlyData, PlyElement
 
 from .atomic import atomic_write
 
@@ -17,8 +18,6 @@ def write_mesh_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, vertex_t
     ``vertex_type`` is the numpy type the coordinates are stored as: ``"f4"`` for geometry built in float32,
     ``"f8"`` for meshes computed in double precision (Poisson), which keep every digit.
     """
-    from plyfile import PlyData, PlyElement
-
     v = np.empty(len(vertices), dtype=[("x", vertex_type), ("y", vertex_type), ("z", vertex_type)])
     v["x"], v["y"], v["z"] = np.asarray(vertices, vertex_type).T
     fc = np.empty(len(faces), dtype=[("vertex_indices", "i4", (3,))])

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from plyfile import PlyData, PlyElement
 
 from ..errors import UserError
 from ..gaussians import GaussianCloud
@@ -243,7 +244,10 @@ def _group_extras(fields: list[str]) -> dict[str, list[str]]:
 def ply_fields(cloud: GaussianCloud) -> list[tuple[str, np.ndarray]]:
     """Field names and ``[N]`` columns in INRIA order, then the extras."""
     n = len(cloud)
-    np32 = lambda t: t.detach().cpu().numpy().astype(np.float32)  # noqa: E731
+
+    def np32(t):
+        return t.detach().cpu().numpy().astype(np.float32)
+
     normals = np32(cloud.extras["normals"]) if "normals" in cloud.extras else np.zeros((n, 3), np.float32)
     sh = np32(cloud.sh)
     rest = sh[:, 1:].transpose(0, 2, 1).reshape(n, -1)
@@ -285,8 +289,6 @@ def write_ply(path: str | Path, cloud: GaussianCloud) -> None:
 
 def write_points_ply(path: Path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
     """A plain coloured point cloud PLY (binary little-endian), written atomically."""
-    from plyfile import PlyData, PlyElement
-
     points = np.asarray(points, dtype=np.float32)
     cols = np.zeros((len(points), 3), np.uint8) if colors is None else np.asarray(colors, np.uint8)
     v = np.empty(len(points), dtype=[(n, "f4") for n in "xyz"] + [(n, "u1") for n in ("red", "green", "blue")])
@@ -298,8 +300,6 @@ def write_points_ply(path: Path, points: np.ndarray, colors: np.ndarray | None =
 
 def read_points_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Points ``[N, 3]`` float32 and their colours ``[N, 3]`` uint8 (grey where the file has none)."""
-    from plyfile import PlyData
-
     try:
         v = PlyData.read(str(path))["vertex"]
         pts = np.stack([v["x"], v["y"], v["z"]], -1).astype(np.float32)

@@ -38,7 +38,8 @@ class PoseLayout:
         return len(self.stationary) >= max(3, int(np.ceil(0.1 * self.views)))
 
     def summary(self, source: str) -> str:
-        shown = ", ".join(self.stationary[:4]) + (f" and {len(self.stationary) - 4} more" if len(self.stationary) > 4 else "")
+        more = len(self.stationary) - 4
+        shown = ", ".join(self.stationary[:4]) + (f" and {more} more" if more > 0 else "")
         return (f"{source}: {len(self.stationary)} of {self.views} views ({shown}) are posed turning on the spot "
                 f"(views more than {self.min_angle_deg:g}° apart within {self.max_baseline * self.depth:.3g} units "
                 f"of each other, at a scene depth of {self.depth:.3g})")

@@ -4,7 +4,15 @@
 3DGS view-dependent colour for a camera; ``render_planar`` adds PGSR normal,
 distance and unbiased-depth maps (paper eq. 2) in the same pass.
 """
-from .helpers import PlanarRender, camera_center, camera_tensors, plane_normals_distances, render_planar, render_sh, sh_colors
+from .helpers import (
+    PlanarRender,
+    camera_center,
+    camera_tensors,
+    plane_normals_distances,
+    render_planar,
+    render_sh,
+    sh_colors,
+)
 from .rasterize import rasterize
 
 __all__ = [

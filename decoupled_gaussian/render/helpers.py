@@ -111,7 +111,8 @@ def render_planar(
         bg = torch.cat([background.to(stacked), torch.zeros(4, dtype=stacked.dtype, device=stacked.device)])
     out, alpha, meta = rasterize(means, quats, scales, opacities, stacked, viewmat, K, width, height, bg)
     n_map, d_map = out[..., nc : nc + 3], out[..., nc + 3 :]
-    v, u = torch.meshgrid(torch.arange(height, device=means.device), torch.arange(width, device=means.device), indexing="ij")
+    v, u = torch.meshgrid(torch.arange(height, device=means.device), torch.arange(width, device=means.device),
+                          indexing="ij")
     pix = torch.stack([u + 0.5, v + 0.5, torch.ones_like(u, dtype=torch.float32)], -1).float()  # p̃ at pixel centres
     rays = pix @ torch.linalg.inv(K).T  # K⁻¹p̃, z = 1
     depth = _ray_plane_depth(n_map, d_map, rays)

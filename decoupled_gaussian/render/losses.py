@@ -27,7 +27,10 @@ def ssim_map(a: torch.Tensor, b: torch.Tensor, size: int = 11, sigma: float = 1.
     c = a.shape[-1]
     x, y = a.permute(2, 0, 1)[None], b.permute(2, 0, 1)[None]
     w = _window(size, sigma, c, a)
-    conv = lambda t: F.conv2d(t, w, padding=size // 2, groups=c)  # noqa: E731
+
+    def conv(t):
+        return F.conv2d(t, w, padding=size // 2, groups=c)
+
     mx, my = conv(x), conv(y)
     sxx = conv(x * x) - mx * mx
     syy = conv(y * y) - my * my
