@@ -95,7 +95,8 @@ class DensifyStrategy:
             return state
         self.accumulate(state, means2d_grad, radii, width, height)
         if step >= c.start_iter and step % c.interval == 0:
-            state = self._densify_and_prune(params, optimizer, state, after_reset=bool(c.reset_every) and step > c.reset_every)
+            state = self._densify_and_prune(params, optimizer, state,
+                                            after_reset=bool(c.reset_every) and step > c.reset_every)
         if c.reset_every and step % c.reset_every == 0:
             ops.reset_opacity(params, optimizer, 0.01)
         return state

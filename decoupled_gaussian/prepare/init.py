@@ -63,7 +63,8 @@ def cloud_from_points(points: np.ndarray, colors: np.ndarray, sh_degree: int = 3
     return GaussianCloud(pts, quats, log_s, torch.full((m,), logit), sh)
 
 
-def random_points_in_frusta(cameras: list[Camera], count: int, seed: int, depth_range: tuple[float, float] | None = None) -> np.ndarray:
+def random_points_in_frusta(cameras: list[Camera], count: int, seed: int,
+                            depth_range: tuple[float, float] | None = None) -> np.ndarray:
     """``count`` points uniform in the bounding box of the cameras' view frusta.
 
     The frustum depth defaults to [0.1, 2] × the mean distance of the camera

@@ -24,6 +24,7 @@ from pathlib import Path
 from .. import log
 from ..errors import UserError
 from ..io.images import IMAGE_SUFFIXES
+from ..io.load import load_dataset
 from ..io.poses import check_pose_layout
 from .triangulate import FeatureMatching, extract_and_match, import_pycolmap
 
@@ -61,8 +62,6 @@ def source_images(source: Path) -> tuple[Path, list[str], list[Path]]:
 
 def run_sfm(source: str | Path, out: str | Path, config: SfmConfig | None = None) -> dict:
     """Poses and points for the photos under ``source``, written as a COLMAP dataset at ``out``; returns a summary."""
-    from ..io.load import load_dataset
-
     config = config or SfmConfig()
     if config.mapper not in MAPPERS:
         raise UserError(f"--mapper must be one of {', '.join(MAPPERS)}, got '{config.mapper}'")

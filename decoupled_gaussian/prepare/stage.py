@@ -18,13 +18,13 @@ from ..cameras import scaled_cameras, split_views
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.dataset import Dataset
-from ..io.load import load_dataset
 from ..io.images import load_images
+from ..io.load import load_dataset
 from ..io.ply import read_ply, write_ply
 from ..io.poses import check_pose_layout
 from ..workspace import Workspace
-from .normals import voted_normals
 from .config import PrepareConfig
+from .normals import voted_normals
 from .train import Trainer, evaluate, initial_cloud, run_training
 
 

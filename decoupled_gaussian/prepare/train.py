@@ -20,6 +20,7 @@ from .. import log
 from ..cameras import Camera, scene_extent
 from ..errors import UserError
 from ..gaussians import GaussianCloud
+from ..io.atomic import atomic_write
 from ..io.dataset import Dataset
 from ..render.helpers import camera_tensors, render_planar, render_sh, sh_colors
 from ..render.losses import photometric_loss, psnr, ssim
@@ -154,7 +155,8 @@ class Trainer:
 
     def cloud(self) -> GaussianCloud:
         p = {k: v.detach() for k, v in self.params.items()}
-        return GaussianCloud(p["means"], p["quats"], p["log_scales"], p["opacity_logits"], torch.cat([p["sh_dc"], p["sh_rest"]], 1))
+        return GaussianCloud(p["means"], p["quats"], p["log_scales"], p["opacity_logits"],
+                             torch.cat([p["sh_dc"], p["sh_rest"]], 1))
 
     def render(self, camera: Camera, degree: int | None = None):
         p = self.params
@@ -216,7 +218,8 @@ class Trainer:
             means2d = out.meta["means2d"]
             grad = means2d.grad if means2d.grad is not None else torch.zeros_like(means2d)
             self.densify_state = self.strategy.step_post_backward(
-                self.params, self.optimizer, self.densify_state, self.step, grad, out.meta["radii"], cam.width, cam.height)
+                self.params, self.optimizer, self.densify_state, self.step, grad, out.meta["radii"], cam.width,
+                cam.height)
         clock.lap("densify")
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
@@ -281,17 +284,17 @@ def run_training(trainer: Trainer, checkpoint: Path | None, description: str = "
                 terms = trainer.train_step()
                 if trainer.step % 10 == 0 or trainer.step == c.iterations:
                     bar.update(10 if trainer.step % 10 == 0 else trainer.step % 10,
-                               info=f"loss {terms['loss']:.4f}  PSNR {terms['psnr']:.2f}  N {trainer.params['means'].shape[0]}")
+                               info=f"loss {terms['loss']:.4f}  PSNR {terms['psnr']:.2f}  "
+                               f"N {trainer.params['means'].shape[0]}")
         except KeyboardInterrupt:
             if checkpoint is not None:
                 save_checkpoint(checkpoint, trainer)
-                log.console.print(f"interrupted at step {trainer.step}; checkpoint saved to {checkpoint} (rerun with --resume)")
+                log.console.print(f"interrupted at step {trainer.step}; checkpoint saved to {checkpoint} "
+                                  "(rerun with --resume)")
             raise
     return {"train_s": time.time() - t0}
 
 
 def save_checkpoint(path: Path, trainer: Trainer) -> None:
-    from ..io.atomic import atomic_write
-
     with atomic_write(path) as f:
         torch.save(trainer.state_dict(), f)

@@ -18,6 +18,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from .. import log
@@ -25,6 +26,7 @@ from ..cameras import Camera
 from ..errors import UserError
 from ..io.atomic import write_json
 from ..io.dataset import Dataset
+from ..io.images import load_image
 from ..io.ply import read_points_ply, write_points_ply
 
 
@@ -86,10 +88,6 @@ def posed_reconstruction(cameras: list[Camera], names: list[str]):
 
 def _write_images(cameras: list[Camera], names: list[str], folder: Path) -> None:
     """The undistorted, resized images our loader gives training, as 8-bit PNGs for COLMAP."""
-    import cv2
-
-    from ..io.images import load_image
-
     folder.mkdir(parents=True, exist_ok=True)
     for cam, name in zip(log.track(cameras, "triangulate: images"), names):
         rgb = (load_image(cam) * 255).round().astype(np.uint8)
@@ -166,7 +164,8 @@ def triangulate_dataset(dataset: Dataset, work_dir: Path, config: TriangulateCon
     options.random_seed = seed
     result = pycolmap.triangulate_points(rec, db_path, images_dir, sparse_dir, options=options)
     points = list(result.points3D.values())
-    keep = [p for p in points if p.error <= config.max_reprojection_error and p.track.length() >= config.min_track_length]
+    keep = [p for p in points
+            if p.error <= config.max_reprojection_error and p.track.length() >= config.min_track_length]
     log.info(f"triangulate: {len(keep)} of {len(points)} points kept (error ≤ {config.max_reprojection_error} px, "
              f"≥ {config.min_track_length} views) in {time.time() - t0:.0f} s")
     xyz = np.array([p.xyz for p in keep], np.float32).reshape(-1, 3)

@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
+import imageio.v3 as iio
 import numpy as np
 
 from ..cameras import Camera
@@ -13,8 +14,6 @@ from .render import SKY
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:
-    import imageio.v3 as iio
-
     with atomic_write(path) as f:
         f.write(iio.imwrite("<bytes>", image, extension=".png"))
 

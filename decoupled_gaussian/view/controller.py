@@ -32,8 +32,16 @@ from ..io.atomic import write_json
 from ..io.ply import read_ply
 from ..render.helpers import camera_tensors
 from ..render.rasterize import rasterize
+from ..segment.config import SegmentConfig
+from ..segment.features import AffinityModel
+from ..segment.masks import ClickGrabCut
 from ..segment.select import Click, Selection, select_object
+from ..segment.stage import segment
 from ..sh import sh0_to_rgb
+from ..simulate.config import parse_config
+from ..simulate.setup import build_particles, derive_sim_space, rotation_between
+from ..simulate.stage import simulate_stage, workspace_inputs
+from ..simulate.video import RenderOptions
 from ..workspace import Workspace
 
 VIEWS = ("raw", "segmented", "restored scene", "restored object")
@@ -150,8 +158,6 @@ def impulse_config(base: dict, impulse: Impulse, up: np.ndarray) -> dict:
     shifted (``simulate.setup.derive_sim_space``): a world direction maps to
     ``rotation_between(up, z) @ d``; the scale is in the force's units.
     """
-    from ..simulate.setup import rotation_between
-
     if impulse.material not in MATERIALS:
         raise UserError(f"material {impulse.material!r}: choose one of {', '.join(MATERIALS)}")
     d = np.asarray(impulse.direction, dtype=np.float64)
@@ -258,15 +264,11 @@ class ViewerController:
     # ---- workspace files
     def _segment_config(self):
         """The workspace's last segment config (report.json), so Accept replays its settings; else the defaults."""
-        from ..segment.config import SegmentConfig
-
         runs = [s for s in self.ws.read_report().get("stages", []) if s.get("stage") == "segment"]
         return SegmentConfig.from_json(runs[-1]["config"]) if runs else SegmentConfig(seed=self.seed)
 
     def reload(self) -> None:
         """(Re)read the segment and restore outputs that exist."""
-        from ..segment.features import AffinityModel
-
         with self.lock:
             feats, head = self.ws.segment.features_ply, self.ws.segment.head
             self.model = self.features_cloud = None
@@ -385,9 +387,6 @@ class ViewerController:
 
     def accept(self) -> Job:
         """Run the segment stage from the clicked training-view pixel (``dgs segment --click``) in the background."""
-        from ..segment.masks import ClickGrabCut
-        from ..segment.stage import segment
-
         if self.last_click is None:
             raise UserError("click the object first")
         self._check_idle()
@@ -423,9 +422,6 @@ class ViewerController:
         map built by the simulate stage's own functions (the derived sim area,
         as without a ``sim_area`` key); the default without restore outputs.
         """
-        from ..simulate.setup import build_particles, derive_sim_space
-        from ..simulate.stage import workspace_inputs
-
         cfg = self.sim_config()
         if "object" not in self.restored or not duration > 0:
             return Impulse.magnitude
@@ -442,8 +438,6 @@ class ViewerController:
 
     def save_config(self) -> tuple[Path, str]:
         """Write view/sim.json and return it with the command line that reproduces the run."""
-        from ..simulate.config import parse_config
-
         cfg = self.sim_config()
         path = self.ws.view.config
         parse_config(cfg, str(path))
@@ -454,10 +448,6 @@ class ViewerController:
 
     def simulate(self, render_size: int = 160) -> Job:
         """The simulate stage on the restored object with the arrow's impulse, writing a frame PLY per frame."""
-        from ..simulate.config import parse_config
-        from ..simulate.stage import simulate_stage
-        from ..simulate.video import RenderOptions
-
         self._check_idle()
         for key in ("scene", "object"):
             if key not in self.restored:

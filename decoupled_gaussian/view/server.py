@@ -16,6 +16,7 @@ import numpy as np
 
 from .. import log
 from ..errors import UserError
+from ..gaussians import GaussianCloud
 from .controller import MATERIALS, VIEWS, ViewerController, splats
 
 
@@ -231,7 +232,8 @@ class ViewerPage:
 
     def _impulse_fields(self) -> None:
         imp = self.c.impulse
-        imp.magnitude, imp.start_time, imp.duration = float(self.magnitude.value), float(self.start.value), float(self.duration.value)
+        imp.magnitude, imp.start_time = float(self.magnitude.value), float(self.start.value)
+        imp.duration = float(self.duration.value)
         imp.material = str(self.material.value)
         self.arrow_info.content = self._arrow_text()
 
@@ -247,8 +249,6 @@ class ViewerPage:
     def _show_frame(self) -> None:
         if not self.frames:
             return
-        from ..gaussians import GaussianCloud
-
         scene = self.c.restored.get("scene")
         obj = self.frames[int(self.frame.value)]
         self._put_splats(obj if scene is None else GaussianCloud.concat([scene, obj]))
@@ -300,7 +300,8 @@ def serve(workspace: str | Path, host: str = "127.0.0.1", port: int = 8080, devi
     """Serve the page until interrupted."""
     import_viser()
     page = ViewerPage(ViewerController(workspace, device, seed, fall_depth), host, port)
-    log.info(f"dgs view: open http://{'localhost' if host == '127.0.0.1' else host}:{page.server.get_port()} (Ctrl-C stops)")
+    shown_host = "localhost" if host == "127.0.0.1" else host
+    log.info(f"dgs view: open http://{shown_host}:{page.server.get_port()} (Ctrl-C stops)")
     try:
         while True:
             time.sleep(3600)
