@@ -20,15 +20,36 @@ from .. import log
 from ..cameras import Camera
 from ..errors import UserError
 from ..gaussians import GaussianCloud
+from ..prepare.normals import voted_normals
 from ..timing import StepTimer
 from .config import DecoupleConfig
 from .inpaint import Inpainter, make_inpainter
 from .mesh2gaussians import crop_faces, isotropic_remesh, mesh_to_gaussians
 from .object import CarveResult, carve_with_unce, carving_mask, isometric_gaussians
-from .poisson import (ConflictReport, Grid, drop_small_components, indicator_field, interior_points, logistic_width,
-                      map_field, marching_cubes, poisson_mesh, resolve_conflicts, sample_field)
-from .proxy import (LayoutView, ProxyPoints, centre_points, object_box, offset_points, proxy_points, render_layout,
-                    silhouette_offset, tsdf_voxel)
+from .poisson import (
+    ConflictReport,
+    Grid,
+    drop_small_components,
+    indicator_field,
+    interior_points,
+    logistic_width,
+    map_field,
+    marching_cubes,
+    poisson_mesh,
+    resolve_conflicts,
+    sample_field,
+)
+from .proxy import (
+    LayoutView,
+    ProxyPoints,
+    centre_points,
+    object_box,
+    offset_points,
+    proxy_points,
+    render_layout,
+    silhouette_offset,
+    tsdf_voxel,
+)
 from .scene_texture import InpaintedViews, fine_tune_patch, inpaint_views, texture_from_nearest
 
 if TYPE_CHECKING:
@@ -64,8 +85,6 @@ def gaussian_normals(scene: GaussianCloud, cameras: list[Camera]) -> torch.Tenso
     """View-voted normals of flattened Gaussians (suppl. "Normals Disambiguities"), from the PLY when present."""
     if "normals" in scene.extras:
         return scene.extras["normals"]
-    from ..prepare.normals import voted_normals
-
     return voted_normals(scene, cameras)
 
 

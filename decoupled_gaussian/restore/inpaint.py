@@ -9,7 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Protocol
 
+import cv2
 import numpy as np
+import torch
 
 from ..errors import UserError
 
@@ -24,8 +26,6 @@ class Inpainter(Protocol):
 
 def dilate_mask(mask: np.ndarray, size: int) -> np.ndarray:
     """``mask`` dilated by a ``size``×``size`` square (the paper's 21×21 against boundary artifacts)."""
-    import cv2
-
     return cv2.dilate(mask.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
 
 
@@ -38,8 +38,6 @@ class TeleaInpainter:
         self.radius = radius
 
     def inpaint(self, image: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        import cv2
-
         img8 = (np.clip(image, 0, 1) * 255).round().astype(np.uint8)
         out = cv2.inpaint(img8, mask.astype(np.uint8), self.radius, cv2.INPAINT_TELEA)
         return out.astype(np.float32) / 255.0
@@ -55,8 +53,6 @@ class LamaInpainter:
         if not path.is_file():
             raise UserError(f"--lama-checkpoint {path}: file not found (a big-lama TorchScript .pt is needed; "
                             "no weights can be downloaded here)")
-        import torch
-
         try:
             self.model = torch.jit.load(str(path), map_location=device).eval()
         except (RuntimeError, ValueError) as e:
@@ -64,8 +60,6 @@ class LamaInpainter:
         self.device = device
 
     def inpaint(self, image: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        import torch
-
         h, w = mask.shape
         ph, pw = (-h) % 8, (-w) % 8  # LaMa works on sides divisible by 8
         img = np.pad(image, ((0, ph), (0, pw), (0, 0)), mode="reflect")

@@ -17,7 +17,8 @@ from ..gaussians import GaussianCloud, rotmat_to_quat
 from ..sh import num_coeffs
 
 
-def triangle_frames(vertices: np.ndarray, faces: np.ndarray, eps: float = 1e-8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def triangle_frames(vertices: np.ndarray, faces: np.ndarray,
+                    eps: float = 1e-8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Centres ``[F, 3]``, rotations ``[F, 3, 3]`` (columns r1 r2 r3, proper) and scales ``[F, 3]``."""
     v = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]  # [F, 3, 3]
     k = v.mean(1)
@@ -49,18 +50,23 @@ def mesh_to_gaussians(vertices: np.ndarray, faces: np.ndarray, eps: float = 1e-8
         raise UserError("the scene patch mesh has no triangles")
     k, rot, scales = triangle_frames(vertices, faces, eps)
     n = len(k)
-    t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
-    return GaussianCloud(t(k), rotmat_to_quat(torch.as_tensor(rot)).float(), t(np.log(scales)),
+
+    def f32(a):
+        return torch.as_tensor(np.asarray(a), dtype=torch.float32)
+
+    return GaussianCloud(f32(k), rotmat_to_quat(torch.as_tensor(rot)).float(), f32(np.log(scales)),
                          torch.zeros(n), torch.zeros(n, num_coeffs(sh_degree), 3),
-                         {"normals": t(rot[:, :, 0])})
+                         {"normals": f32(rot[:, :, 0])})
 
 
-def isotropic_remesh(vertices: np.ndarray, faces: np.ndarray, edge: float, iterations: int = 5) -> tuple[np.ndarray, np.ndarray]:
+def isotropic_remesh(vertices: np.ndarray, faces: np.ndarray, edge: float,
+                     iterations: int = 5) -> tuple[np.ndarray, np.ndarray]:
     """pymeshlab's isotropic explicit remeshing to target edge length ``edge`` (world units)."""
     try:
         import pymeshlab
     except ImportError as e:
-        raise UserError(f"the scene patch needs pymeshlab for isotropic remeshing (pip install pymeshlab): {e}") from None
+        raise UserError("the scene patch needs pymeshlab for isotropic remeshing (pip install pymeshlab): "
+                        f"{e}") from None
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int32)))
     ms.meshing_isotropic_explicit_remeshing(iterations=iterations, targetlen=pymeshlab.PureValue(edge))
@@ -68,7 +74,8 @@ def isotropic_remesh(vertices: np.ndarray, faces: np.ndarray, edge: float, itera
     return m.vertex_matrix().copy(), m.face_matrix().astype(np.int64).copy()
 
 
-def crop_faces(vertices: np.ndarray, faces: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def crop_faces(vertices: np.ndarray, faces: np.ndarray, lo: np.ndarray,
+               hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The faces whose centroid lies in box [lo, hi], with their vertices re-indexed."""
     c = np.asarray(vertices)[faces].mean(1)
     keep = faces[((c >= lo) & (c <= hi)).all(1)]

@@ -80,7 +80,8 @@ def isometric_gaussians(surface: np.ndarray, surface_colors: np.ndarray, interio
                          torch.full((n,), logit), sh, {"interior": flag})
 
 
-def outside_masks(means: torch.Tensor, cameras: list[Camera], masks: list[torch.Tensor], tolerance: int) -> torch.Tensor:
+def outside_masks(means: torch.Tensor, cameras: list[Camera], masks: list[torch.Tensor],
+                  tolerance: int) -> torch.Tensor:
     """``[N]`` bool: the centre projects, in some view, into the image but farther than ``tolerance`` pixels
     from that view's mask: a view says it is not the object (outside the masks' visual hull)."""
     points = means.detach().cpu().double().numpy()
@@ -121,7 +122,8 @@ class CarveResult:
 
 
 def carve_with_unce(cloud: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor], masks: list[torch.Tensor],
-                    config: DecoupleConfig, iterations: int | None = None, unce_weight: float | None = None) -> CarveResult:
+                    config: DecoupleConfig, iterations: int | None = None,
+                    unce_weight: float | None = None) -> CarveResult:
     """Fine-tune G_O's opacity and SH on mask-cut views with UNCE (module doc); --no-unce: no UNCE, no pruning."""
     iterations = config.object_iterations if iterations is None else iterations
     w = (config.unce_weight if config.unce else 0.0) if unce_weight is None else unce_weight

@@ -25,12 +25,14 @@ This costs about as much as occupancy plus a distance transform, against
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
+from skimage import measure
 
 from ..errors import UserError
 
@@ -94,8 +96,6 @@ def drop_small_components(mesh, min_fraction: float = 0.01):
     would flip the sign of the field around them (PGSR's mesh clean-up also
     keeps only the large clusters).
     """
-    import copy
-
     clusters, counts, _ = mesh.cluster_connected_triangles()
     clusters, counts = np.asarray(clusters), np.asarray(counts)
     if len(counts) <= 1:
@@ -111,7 +111,8 @@ def logistic_width(band_cells: float, band_high: float = 0.6) -> float:
     return band_cells / math.log(band_high / (1 - band_high))
 
 
-def signed_distance(vertices: np.ndarray, triangles: np.ndarray, grid: Grid, samples_per_cell: float = 8.0) -> np.ndarray:
+def signed_distance(vertices: np.ndarray, triangles: np.ndarray, grid: Grid,
+                    samples_per_cell: float = 8.0) -> np.ndarray:
     """Signed distance ``[size]*3`` (world units, > 0 outside) of a triangle mesh on ``grid`` (see module doc)."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(triangles, np.int64)
@@ -269,8 +270,6 @@ def interior_points(field: np.ndarray, grid: Grid) -> np.ndarray:
 
 def marching_cubes(field: np.ndarray, grid: Grid, level: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """World vertices ``[V, 3]`` and faces ``[F, 3]`` of the level set X = ``level`` (outward normals)."""
-    from skimage import measure
-
     if not (field.min() < level < field.max()):
         raise UserError("the scene field has no surface inside its grid; is the object on a visible surface?")
     verts, faces, _, _ = measure.marching_cubes(field, level)

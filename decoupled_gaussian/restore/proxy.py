@@ -23,6 +23,7 @@ from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..render.helpers import camera_tensors, render_planar, sh_colors
 from ..render.rasterize import rasterize
+from ..sh import sh0_to_rgb
 from .config import DecoupleConfig
 
 
@@ -175,8 +176,6 @@ def offset_points(proxy: ProxyPoints, delta: float) -> ProxyPoints:
 
 def centre_points(obj: GaussianCloud, normals: torch.Tensor) -> ProxyPoints:
     """The --no-proxy ablation: object Gaussian centres, their voted normals and DC colours."""
-    from ..sh import sh0_to_rgb
-
     rgb = sh0_to_rgb(obj.sh[:, 0].detach()).clamp(0, 1).cpu().numpy()
     p = obj.means.detach().cpu().numpy()
     return ProxyPoints(p.astype(np.float32), normals.detach().cpu().numpy().astype(np.float32),

@@ -28,10 +28,12 @@ from ..io.atomic import atomic_path
 from ..io.images import load_images, load_mask
 from ..io.mesh import write_mesh_ply
 from ..io.ply import read_ply, write_ply, write_points_ply
+from ..segment.masks import MaskDir
 from ..workspace import Workspace
 from .config import DecoupleConfig
 from .decouple import DecoupleResult, decouple
 from .inpaint import make_inpainter
+
 
 @dataclass
 class DecoupleStageResult:
@@ -41,8 +43,6 @@ class DecoupleStageResult:
 
 
 def _read_png_masks(folder: Path, cameras: list[Camera]) -> list[np.ndarray | None]:
-    from ..segment.masks import MaskDir
-
     md = MaskDir(folder)
     undistorted = md.undistorted()
     out = []
