@@ -198,11 +198,6 @@ def test_sim_space_aligns_gravity_and_fits_the_object_with_fall_space():
     # There is room below the object to fall into (at least one object height).
     assert float(sim[:, 2].min()) - 4 / 32 >= 0.99 * float(sim[:, 2].max() - sim[:, 2].min())
     torch.testing.assert_close(space.to_world(sim), pts, atol=1e-5, rtol=0)
-    L = torch.randn(500, 3, 3, generator=gen)
-    cov = L @ L.transpose(1, 2)
-    torch.testing.assert_close(space.covariance_to_world(space.covariance_to_sim(cov)), cov, atol=1e-4, rtol=1e-4)
-    sh = torch.randn(500, 9, 3, generator=gen)
-    torch.testing.assert_close(space.sh_to_world(space.sh_to_sim(sh)), sh, atol=1e-4, rtol=1e-4)
 
 
 def _block(lo, hi, h):

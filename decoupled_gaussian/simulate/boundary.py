@@ -84,7 +84,8 @@ class Cuboid:
 
 @dataclass
 class ParticleImpulse:
-    """Force on each particle in the box (centre `point`, half extents `size`) for `num_dt` substeps: Δv = f Δt / m_p."""
+    """Force on each particle in the box (centre `point`, half extents `size`) for `num_dt` substeps:
+    Δv = f Δt / m_p."""
 
     force: tuple[float, float, float]
     point: tuple[float, float, float]

@@ -63,7 +63,8 @@ def check_time_step(dt: float, materials: list[Material], dx: float, v: torch.Te
         if dt > limit:
             raise UserError(
                 f"substep_dt = {dt:.3g} exceeds the elastic CFL bound of material {i} "
-                f"(E = {max(m.E, m.melting.E_end if m.melting else 0):.3g}, nu = {m.nu}, density = {m.density:.3g}, dx = {dx:.4g}): "
+                f"(E = {max(m.E, m.melting.E_end if m.melting else 0):.3g}, nu = {m.nu}, "
+                f"density = {m.density:.3g}, dx = {dx:.4g}): "
                 f"the largest stable substep_dt is {limit:.3g} "
                 f"(= {safety} * dx * sqrt(density / (lambda + 2 mu)); lower substep_dt or E, or use a coarser grid)"
             )

@@ -230,17 +230,17 @@ def fixed_corotated_kirchhoff(F: wp.mat33, R: wp.mat33, mu: float, lam: float) -
 
 @wp.func
 def stvk_kirchhoff(F: wp.mat33, mu: float, lam: float) -> wp.mat33:
-    I = wp.identity(n=3, dtype=float)
-    E = 0.5 * (wp.transpose(F) * F - I)
-    S = 2.0 * mu * E + I * (lam * wp.trace(E))
+    identity = wp.identity(n=3, dtype=float)
+    E = 0.5 * (wp.transpose(F) * F - identity)
+    S = 2.0 * mu * E + identity * (lam * wp.trace(E))
     return F * S * wp.transpose(F)
 
 
 @wp.func
 def neo_hookean_kirchhoff(F: wp.mat33, mu: float, lam: float) -> wp.mat33:
-    I = wp.identity(n=3, dtype=float)
+    identity = wp.identity(n=3, dtype=float)
     J = wp.max(wp.determinant(F), 1.0e-6)
-    return mu * (F * wp.transpose(F) - I) + I * (lam * wp.log(J))
+    return mu * (F * wp.transpose(F) - identity) + identity * (lam * wp.log(J))
 
 
 @wp.func

@@ -22,15 +22,15 @@ def polar_rotation(F: np.ndarray) -> np.ndarray:  # [N,3,3]
 
 def kirchhoff(model: str, F: np.ndarray, mu: float, lam: float) -> np.ndarray:
     """τ = P Fᵀ of the elastic models (same formulas as materials.py, independently written)."""
-    I = np.eye(3)
+    identity = np.eye(3)
     J = np.linalg.det(F)[:, None, None]
     Ft = np.swapaxes(F, 1, 2)
     if model == "fixed_corotated":
         R = polar_rotation(F)
         P = 2 * mu * (F - R) + lam * (J - 1) * J * np.linalg.inv(Ft)
     elif model == "stvk":
-        E = 0.5 * (Ft @ F - I)
-        P = F @ (2 * mu * E + lam * np.trace(E, axis1=1, axis2=2)[:, None, None] * I)
+        E = 0.5 * (Ft @ F - identity)
+        P = F @ (2 * mu * E + lam * np.trace(E, axis1=1, axis2=2)[:, None, None] * identity)
     elif model == "neo_hookean":
         Finv_t = np.linalg.inv(Ft)
         P = mu * (F - Finv_t) + lam * np.log(J) * Finv_t

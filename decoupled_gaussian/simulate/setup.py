@@ -17,7 +17,6 @@ import torch
 
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.gaussians import GaussianCloud
-from decoupled_gaussian.sh import rotate_sh
 from decoupled_gaussian.simulate.solver import Particles, estimate_particle_volumes
 
 
@@ -50,23 +49,6 @@ class SimSpace:
     def to_world(self, x: torch.Tensor) -> torch.Tensor:  # [N, 3]
         R, o, off = (t.to(x) for t in (self.R, self.origin, self.offset))
         return (x - off) @ R / self.scale + o
-
-    def covariance_to_sim(self, cov: torch.Tensor) -> torch.Tensor:  # [N, 3, 3]
-        R = self.R.to(cov)
-        return self.scale**2 * R @ cov @ R.T
-
-    def covariance_to_world(self, cov: torch.Tensor) -> torch.Tensor:
-        R = self.R.to(cov)
-        return R.T @ cov @ R / self.scale**2
-
-    def sh_to_sim(self, sh: torch.Tensor) -> torch.Tensor:  # [N, K, 3]
-        return rotate_sh(sh, self.R.to(sh))
-
-    def sh_to_world(self, sh: torch.Tensor) -> torch.Tensor:
-        return rotate_sh(sh, self.R.T.to(sh))
-
-    def length_to_sim(self, length: float) -> float:
-        return self.scale * length
 
     def cloud_to_sim(self, cloud: GaussianCloud) -> GaussianCloud:
         R, o, off = self.R.to(cloud.means), self.origin.to(cloud.means), self.offset.to(cloud.means)

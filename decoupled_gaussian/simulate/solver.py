@@ -36,6 +36,7 @@ from decoupled_gaussian.simulate.checks import (
     check_inside_grid,
     check_time_step,
 )
+from decoupled_gaussian.simulate.kinematics import polar_rotation
 from decoupled_gaussian.simulate.materials import Material, MaterialParams, update_material
 from decoupled_gaussian.warp_interop import WarpLauncher, to_warp
 
@@ -548,8 +549,6 @@ class MPMSolver:
 
     def rotations(self) -> torch.Tensor:  # [N, 3, 3]
         """Rotation of each particle's polar decomposition of F (for Gaussian kinematics)."""
-        from decoupled_gaussian.simulate.kinematics import polar_rotation
-
         return polar_rotation(self.F)
 
 

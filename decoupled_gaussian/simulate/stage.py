@@ -36,6 +36,8 @@ from decoupled_gaussian.gaussians import GaussianCloud
 from decoupled_gaussian.io.atomic import write_json
 from decoupled_gaussian.io.images import write_contact_sheet
 from decoupled_gaussian.io.ply import read_ply, write_ply
+from decoupled_gaussian.segment.config import SegmentConfig
+from decoupled_gaussian.segment.support import fit_support_plane
 from decoupled_gaussian.simulate.boundary import BoundingBox
 from decoupled_gaussian.simulate.config import SimConfig, simulate_config
 from decoupled_gaussian.simulate.kinematics import deformed_cloud
@@ -143,7 +145,8 @@ def ply_inputs(object_paths: list[Path], scene_path: Path | None, up: np.ndarray
     if not object_paths:
         raise UserError("--object: give at least one object PLY")
     if interior_paths and len(interior_paths) != len(object_paths):
-        raise UserError(f"--interior: {len(interior_paths)} files for {len(object_paths)} --object PLYs; give one per object")
+        raise UserError(f"--interior: {len(interior_paths)} files for {len(object_paths)} --object PLYs; "
+                        "give one per object")
     objects = []
     for i, p in enumerate(object_paths):
         interior = read_interior(require_file(Path(interior_paths[i]), "--interior")) if interior_paths else None
@@ -199,7 +202,8 @@ def insert_objects(objects: list[SimObject], src_up: np.ndarray, plane: tuple[np
     Rt, tt = torch.tensor(R, dtype=torch.float32), torch.tensor(t, dtype=torch.float32)
     out = []
     for o in objects:
-        interior = None if o.interior is None else (s * o.interior.double() @ torch.tensor(R).T + torch.tensor(t)).float()
+        interior = (None if o.interior is None
+                    else (s * o.interior.double() @ torch.tensor(R).T + torch.tensor(t)).float())
         out.append(SimObject(o.cloud.transform(Rt, tt, s), interior, o.name))
     return out
 
@@ -224,7 +228,8 @@ def fill_objects(objects: list[SimObject], render_fill: bool) -> list[SimObject]
 def offset_objects(objects: list[SimObject], offset: tuple[float, float, float]) -> list[SimObject]:
     """The objects (and their interior points) translated in world coordinates (config key z_offset)."""
     t = torch.tensor(offset, dtype=torch.float32)
-    return [SimObject(dataclasses.replace(o.cloud, means=o.cloud.means + t.to(o.cloud.means)), None if o.interior is None else o.interior + t, o.name)
+    return [SimObject(dataclasses.replace(o.cloud, means=o.cloud.means + t.to(o.cloud.means)),
+                      None if o.interior is None else o.interior + t, o.name)
             for o in objects]
 
 
@@ -240,9 +245,6 @@ def target_scene(into: Path, near: np.ndarray, up_guess: np.ndarray, seed: int =
     if into.is_dir():
         inputs = workspace_inputs(into)
         return inputs.scene, inputs.plane, inputs.cameras
-    from decoupled_gaussian.segment.config import SegmentConfig
-    from decoupled_gaussian.segment.support import fit_support_plane
-
     scene = read_ply(require_file(into, "--into: a workspace folder or a scene PLY"))
     pts = scene.means.detach().double().cpu().numpy()
     cfg = SegmentConfig(seed=seed)
@@ -534,7 +536,8 @@ def simulate_stage(cfg: SimConfig, out: str | Path | None = None, workspace: str
         log.warn(f"config keys not used here: {', '.join(cfg.unused_keys)} (the orbit camera looks at the object's "
                  "centre with up = -g; particle filling uses its own grid over the object)")
     if cfg.particle_filling is not None:
-        inputs = dataclasses.replace(inputs, objects=fill_objects(inputs.objects, bool(cfg.particle_filling.get("visualize"))))
+        filled = fill_objects(inputs.objects, bool(cfg.particle_filling.get("visualize")))
+        inputs = dataclasses.replace(inputs, objects=filled)
     if cfg.z_offset:
         inputs = dataclasses.replace(inputs, objects=offset_objects(inputs.objects, (0.0, 0.0, cfg.z_offset)))
     if into is not None:

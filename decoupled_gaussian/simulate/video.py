@@ -58,7 +58,8 @@ class RenderOptions:
 def horizontal_axis(up: np.ndarray, toward: np.ndarray | None = None) -> np.ndarray:
     """A unit vector ⟂ up: `toward` projected onto the horizontal plane, else the world axis least along up."""
     up = up / np.linalg.norm(up)
-    for v in ([] if toward is None else [np.asarray(toward, dtype=np.float64)]) + [np.eye(3)[int(np.argmin(np.abs(up)))]]:
+    least_up_axis = np.eye(3)[int(np.argmin(np.abs(up)))]
+    for v in ([] if toward is None else [np.asarray(toward, dtype=np.float64)]) + [least_up_axis]:
         h = v - (v @ up) * up
         if np.linalg.norm(h) > 1e-6 * max(np.linalg.norm(v), 1e-12):
             return h / np.linalg.norm(h)
@@ -105,7 +106,8 @@ def _intrinsics(reference: Camera | None, options: RenderOptions) -> tuple[int, 
     w = options.width or int(reference.width)
     s = w / reference.width
     h = options.height or int(round(reference.height * s))
-    return w, h, reference.fx * s, reference.fy * (h / reference.height), reference.cx * s, reference.cy * (h / reference.height)
+    sy = h / reference.height
+    return w, h, reference.fx * s, reference.fy * sy, reference.cx * s, reference.cy * sy
 
 
 def render_frame(cloud: GaussianCloud, camera: Camera, background: tuple[float, float, float]) -> np.ndarray:
@@ -124,7 +126,8 @@ class VideoWriter:
             import imageio.v2 as imageio
             import imageio_ffmpeg  # noqa: F401  (the backend; fail here with its name, not inside imageio)
         except ImportError as e:
-            raise UserError(f"writing the MP4 needs imageio and imageio-ffmpeg ({e}); pip install imageio-ffmpeg") from None
+            raise UserError(f"writing the MP4 needs imageio and imageio-ffmpeg ({e}); "
+                            "pip install imageio-ffmpeg") from None
         self._imageio, self.path, self.fps = imageio, Path(path), fps
         self.frames = 0
 
