@@ -106,8 +106,8 @@ class SegmentConfig:
             if getattr(self, name) < 1:
                 raise UserError(f"segment config: {name} must be at least 1, got {getattr(self, name)}")
         if not 0.0 < self.plane_tolerance < self.plane_certain_height or not 0 <= self.plane_margin < 0.5 \
-                or min(self.plane_search_scale, self.plane_grow_scale, self.selection_reach) <= 0 or not 0 <= self.plane_level_deg < 90 \
-                or not 0 <= self.plane_level_min_fraction <= 1:
+                or min(self.plane_search_scale, self.plane_grow_scale, self.selection_reach) <= 0 \
+                or not 0 <= self.plane_level_deg < 90 or not 0 <= self.plane_level_min_fraction <= 1:
             raise UserError("segment config: need 0 < plane_tolerance < plane_certain_height, 0 ≤ plane_margin < 0.5 "
                             "and plane_search_scale, plane_grow_scale, selection_reach > 0, 0 ≤ plane_level_deg < 90, "
                             "0 ≤ plane_level_min_fraction ≤ 1")

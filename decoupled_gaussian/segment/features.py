@@ -50,7 +50,8 @@ class AffinityModel:
 
     @classmethod
     def from_head_json(cls, features: torch.Tensor, data: dict) -> "AffinityModel":
-        return cls(features, torch.tensor(data["weight"], dtype=torch.float32), torch.tensor(data["bias"], dtype=torch.float32))
+        return cls(features, torch.tensor(data["weight"], dtype=torch.float32),
+                   torch.tensor(data["bias"], dtype=torch.float32))
 
 
 def render_features(cloud: GaussianCloud, features: torch.Tensor, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:

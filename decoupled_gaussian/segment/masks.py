@@ -25,6 +25,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
 
+import cv2
 import numpy as np
 import torch
 
@@ -38,6 +39,7 @@ from ..render.helpers import render_planar
 from .config import SegmentConfig
 from .features import IGNORE
 from .select import Click
+from .support import ransac_plane
 
 MARKER = "masks.json"  # written next to our own masks
 MASK_SUFFIXES = (".png", ".PNG", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg")
@@ -156,8 +158,6 @@ def click_seed(shape: tuple[int, int], edges: np.ndarray, clicks: list[Click], n
     discontinuity is probable foreground (a window round the clicks if that region floods the image, or is
     smaller than a quarter of the window, as noisy depth makes it),
     the clicks are certain foreground, negative clicks' regions and the image border certain background."""
-    import cv2
-
     gc = np.full(shape, cv2.GC_PR_BGD, np.uint8)
     free = (~edges).astype(np.uint8)
     _, labels = cv2.connectedComponents(free, connectivity=4)
@@ -195,8 +195,6 @@ def negative_regions(labels: np.ndarray, clicks: list[Click], negatives: list[Cl
 
 def mark_clicks(seed: np.ndarray, clicks: list[Click], negatives: list[Click], radius: int) -> np.ndarray:
     """The trimap with discs round the clicks set to certain foreground, round negative clicks to background."""
-    import cv2
-
     for group, value in ((clicks, cv2.GC_FGD), (negatives, cv2.GC_BGD)):
         for c in group:
             seed[_disc(seed.shape, c.x, c.y, radius)] = value
@@ -210,8 +208,6 @@ def mask_seed(rendered: np.ndarray, inner: int = 2, band: int | None = None) -> 
     lifted from views on one side covers only part of the object seen from the
     other side, and GrabCut may only grow it into the uncertain band.
     """
-    import cv2
-
     m = rendered.astype(np.uint8)
     if band is None:
         band = max(6, int(round(np.sqrt(m.sum() / np.pi))))
@@ -227,8 +223,6 @@ def mask_seed(rendered: np.ndarray, inner: int = 2, band: int | None = None) -> 
 def grabcut(image: np.ndarray, seed: np.ndarray, iterations: int, seed_rng: int = 0) -> np.ndarray:
     """Foreground ``[H, W]`` bool of OpenCV GrabCut from a trimap; the components touching a certain or
     probable foreground seed pixel only. A trimap without foreground gives an empty mask."""
-    import cv2
-
     fg_seed = (seed == cv2.GC_FGD) | (seed == cv2.GC_PR_FGD)
     if not fg_seed.any():
         return np.zeros(seed.shape, bool)
@@ -342,8 +336,6 @@ def fit_plane_prior(render: _ViewRender, cam: Camera, clicks: list[Click], rough
     With ``up`` (the cameras' up), a level plane under the click comes first: fitted to the surface whose
     normals face up, kept when it faces up too, the click stands above it and it is a surface, not a ledge
     (``plane_level_min_fraction``). Otherwise the dominant plane."""
-    from .support import ransac_plane
-
     pts, covered = backproject(render.median_depth, cam), render.median_depth > 0
     near_click = np.zeros(covered.shape, bool)
     for c in clicks:
@@ -396,8 +388,6 @@ def plane_trimap(seed: np.ndarray, heights: np.ndarray, edges: np.ndarray, plane
     ``reach``: parts the clicked view never saw (the fox's chest, a ball's far side) stick out of the plane
     too, where colour alone would give them to the wallpaper.
     """
-    import cv2
-
     on_plane = heights <= plane.tolerance
     free = ~on_plane & ~edges
     out = seed.copy()
@@ -454,8 +444,6 @@ class ClickGrabCut:
                        neg: dict[int, list[Click]]) -> "_ClickedViews":
         """GrabCut in each clicked view, the plane prior fitted around the first one's rough mask (``self.plane``),
         and the regions the negative clicks rule out."""
-        import cv2
-
         cfg, cams, cloud = inputs.config, inputs.cameras, inputs.cloud
         views = sorted({c.view for c in self.clicks})
         renders = {i: render_labels(cloud, torch.zeros(len(cloud)), cams[i]) for i in views}
@@ -488,8 +476,6 @@ class ClickGrabCut:
                      ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], np.ndarray]:
         """``grabcut_rounds`` of lift → render into every view → GrabCut: every view's mask and depth, and the
         Gaussians the last round lifted ``[N]``."""
-        import cv2
-
         cfg, cams, cloud = inputs.config, inputs.cameras, inputs.cloud
         masks, depths, negatives = clicked.masks, clicked.depths, clicked.negatives
         means = cloud.means.detach().cpu().numpy().astype(np.float64)
@@ -550,8 +536,6 @@ class _ClickedViews:
 
 def write_masks(folder: Path, cameras: list[Camera], masks: list[np.ndarray]) -> None:
     """Binary masks as 0/255 PNGs named by camera (what ``--masks`` reads back)."""
-    import cv2
-
     folder.mkdir(parents=True, exist_ok=True)
     for cam, m in zip(cameras, masks):
         with atomic_path(folder / f"{cam.name}.png") as tmp:
@@ -586,14 +570,14 @@ class Sam2Video:
         if problems:
             raise UserError("; ".join(problems) + "; without SAM2 use --click (GrabCut) or --masks")
         try:
-            return build_sam2_video_predictor(self.config_name, None if self.checkpoint is None else str(self.checkpoint),
+            return build_sam2_video_predictor(self.config_name,
+                                              None if self.checkpoint is None else str(self.checkpoint),
                                               device=self.device)
         except Exception as e:  # Hydra raises its own types for an unknown config name
-            raise UserError(f"--sam2-config {self.config_name}: SAM2 could not build it ({type(e).__name__}: {e})") from None
+            raise UserError(f"--sam2-config {self.config_name}: SAM2 could not build it "
+                            f"({type(e).__name__}: {e})") from None
 
     def label_maps(self, inputs: SegmentInputs, predictor=None) -> list[np.ndarray]:
-        import cv2
-
         predictor = predictor if predictor is not None else self.build()
         cams = inputs.cameras
         with tempfile.TemporaryDirectory(prefix="dgs_sam2_") as frames:

@@ -77,11 +77,6 @@ def clicked_feature(cloud: GaussianCloud, features: torch.Tensor, cameras: list[
     return image[y, x] / a
 
 
-def similarity_mask(features: torch.Tensor, query: torch.Tensor, tau: float) -> torch.Tensor:
-    """``[N]`` bool: cos(ξ_g, query) ≥ τ."""
-    return torch.nn.functional.cosine_similarity(features, query[None], dim=-1) >= tau
-
-
 def remove_outliers(means: torch.Tensor, keep: torch.Tensor, k: int, std_ratio: float) -> torch.Tensor:
     """``keep`` minus the statistical outliers (Open3D) among the kept centres."""
     import open3d as o3d
@@ -111,7 +106,10 @@ def select_object(cloud: GaussianCloud, model: AffinityModel | torch.Tensor, cam
     classes = {int(head.classify(q)) for q in pos} if head is not None else set()
     if len(classes) > 1:
         raise UserError(f"the clicks fall in different classes {sorted(classes)}; click one object")
-    cos = lambda q: torch.nn.functional.cosine_similarity(feats, q[None], dim=-1)  # noqa: E731
+
+    def cos(q):
+        return torch.nn.functional.cosine_similarity(feats, q[None], dim=-1)
+
     best_pos = torch.stack([cos(q) for q in pos]).max(0).values
     keep = best_pos >= config.tau
     if head is not None:

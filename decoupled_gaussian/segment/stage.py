@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -44,8 +45,6 @@ class SegmentResult:
 
 def auto_click(labels: list[np.ndarray], views: list[int]) -> Click:
     """Without a click, the most interior pixel of the largest object label in the first view showing one."""
-    import cv2
-
     for i in views:
         lab = labels[i]
         objects, counts = np.unique(lab[lab > 0], return_counts=True)
@@ -231,8 +230,6 @@ def mask_overlays(images: list[torch.Tensor], masks: list[np.ndarray],
                   views: int = 8) -> tuple[list[np.ndarray], list[str]]:
     """Up to ``views`` evenly spaced views (RGB uint8) with the projected mask tinted red and outlined in cyan,
     and their view numbers: the contact sheet's tiles and labels."""
-    import cv2
-
     pick = np.unique(np.linspace(0, len(images) - 1, min(views, len(images))).round().astype(int))
     tiles = []
     for i in pick:
