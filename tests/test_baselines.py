@@ -13,7 +13,6 @@ from decoupled_gaussian.bench.baselines import (
     VRGSConfig,
     gic_object,
     hole_gaussians,
-    physgaussian_object,
     scene_depth,
     shown_outside_regions,
     vrgs_scene,
@@ -30,6 +29,7 @@ from decoupled_gaussian.simulate.filling import (
     PhysGaussianFill,
     box_grid,
     opacity_field,
+    physgaussian_object,
     seen_along_all_axes,
 )
 from synthetic_objects import sphere_gaussians

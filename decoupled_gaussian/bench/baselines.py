@@ -1,8 +1,9 @@
 """The three baselines of the decoupling benchmark (paper §5.3, "Baselines"), on the same segmented input as ours.
 
-- :func:`physgaussian_object`: the raw object Gaussians plus PhysGaussian's internal filling (Xie et al. 2024):
-  an opacity field on a grid over the object's box, and empty cells whose rays along ±x, ±y, ±z all meet
-  the surface become particles with their nearest Gaussian's appearance. No surface repair.
+- :func:`~decoupled_gaussian.simulate.filling.physgaussian_object`: the raw object Gaussians plus PhysGaussian's
+  internal filling (Xie et al. 2024): an opacity field on a grid over the object's box, and empty cells whose
+  rays along ±x, ±y, ±z all meet the surface become particles with their nearest Gaussian's appearance. No
+  surface repair.
 - :func:`gic_object`: GIC's continuum (Cai et al. 2024): a coarse-to-fine filled density field of the
   object's Gaussians, one isotropic Gaussian per filled cell; surface ones take the appearance of the
   nearest Gaussians, interior ones have zero colour and (by default) zero opacity.
@@ -26,6 +27,7 @@ import numpy as np
 import torch
 from scipy import ndimage
 from scipy.spatial import cKDTree
+from skimage.restoration import inpaint_biharmonic
 
 from ..cameras import Camera
 from ..configs import GeometryRates
@@ -37,9 +39,16 @@ from ..restore.inpaint import Inpainter, dilate_mask, make_inpainter
 from ..restore.scene_texture import fine_tune_patch, inpaint_views
 from ..restore.texture import TextureParams
 from ..sh import num_coeffs, rgb_to_sh0
-from ..simulate.filling import (BaselineObject, Grid, check_field_settings, check_fill_input, flagged,
-                                no_points, box_grid, opacity_field)
-from ..simulate.filling import PhysGaussianFill, physgaussian_object  # noqa: F401  (the PhysGaussian baseline)
+from ..simulate.filling import (
+    BaselineObject,
+    Grid,
+    box_grid,
+    check_field_settings,
+    check_fill_input,
+    flagged,
+    no_points,
+    opacity_field,
+)
 
 # --------------------------------------------------------------------------- GIC
 
@@ -212,8 +221,6 @@ def _hole_pixels(depth: np.ndarray, object_mask: np.ndarray, config: VRGSConfig)
     border is background, e.g. sky), or (``config.see_through``) where it shows something farther than
     the inpainted depth (the floor through a hole in a table). 2D only: no 3D surface prior.
     """
-    from skimage.restoration import inpaint_biharmonic
-
     seen = depth > 0
     if not seen.any():
         return np.zeros((0, 2), int), np.zeros(0)
@@ -321,7 +328,8 @@ def vrgs_scene(scene: GaussianCloud, obj: GaussianCloud, cameras: list[Camera], 
         device = scene.device
         views.images[:] = [v.to(device) for v in views.images]
         views.masks[:] = [v.to(device) for v in views.masks]
-        new = fine_tune_patch(new, scene, cameras, views, fit, background=torch.tensor(config.background or (0.0, 0.0, 0.0)),
+        new = fine_tune_patch(new, scene, cameras, views, fit,
+                              background=torch.tensor(config.background or (0.0, 0.0, 0.0)),
                               description="VR-GS hole", make_params=functools.partial(AllAttributes, lrs=lrs))
     scene = scene.without_extras()
     restored = GaussianCloud.concat([scene, new.without_extras()]) if len(new) else scene

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import pickle
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -157,8 +158,6 @@ def load_lpips(path: str | Path = DEFAULT_WEIGHTS) -> torch.nn.Module:
                         "delete it and run `make setup`")
     if not zipfile.is_zipfile(path):
         return alexnet_lpips(read_arrays(path), str(path))
-    import warnings
-
     try:
         with warnings.catch_warnings():  # torch 2.13 marks TorchScript deprecated; it is still the portable format
             warnings.simplefilter("ignore", DeprecationWarning)

@@ -10,18 +10,18 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
 from ..gaussians import GaussianCloud
+from ..render.helpers import render_sh
 from ..render.losses import ssim_map
 
 
 def render_rgb(cloud: GaussianCloud, cam, background: torch.Tensor | None = None) -> torch.Tensor:
     """The colour render ``[H, W, 3]`` of a cloud, clamped to [0, 1], without gradients."""
-    from ..render.helpers import render_sh
-
     with torch.no_grad():
         return render_sh(cloud.means, cloud.quats, cloud.scales, cloud.opacities, cloud.sh, cam,
                          background=background)[0].clamp(0, 1)
@@ -53,6 +53,11 @@ def masked_ssim(renders, truths, regions=None) -> float:
     return float(np.clip(total / max(n, 1), 0.0, 1.0)) if n else float("nan")
 
 
+def _lpips_input(x: torch.Tensor) -> torch.Tensor:
+    """``[H, W, 3]`` in [0, 1] -> ``[1, 3, H, W]`` in [-1, 1], as LPIPS takes images."""
+    return x.permute(2, 0, 1)[None] * 2 - 1
+
+
 def mean_lpips(net, renders, truths, regions=None) -> float:
     """Mean LPIPS of each render against its truth; outside ``regions`` the render is replaced by the truth,
     so only the masked pixels differ (LPIPS has no mask of its own)."""
@@ -61,9 +66,8 @@ def mean_lpips(net, renders, truths, regions=None) -> float:
         if regions is not None:
             m = regions[i][..., None].to(r)
             r = r * m + t * (1 - m)
-        to = lambda x: x.permute(2, 0, 1)[None] * 2 - 1  # noqa: E731  [H, W, 3] in [0, 1] -> [1, 3, H, W] in [-1, 1]
         with torch.no_grad():
-            vals.append(float(net(to(r), to(t)).mean()))
+            vals.append(float(net(_lpips_input(r), _lpips_input(t)).mean()))
     return float(np.mean(vals))
 
 
@@ -104,7 +108,8 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> dict:
 
 
 def object_chamfer(centres: np.ndarray, mesh, samples: np.ndarray, height: float) -> dict:
-    """Centres against a GT mesh; ``*_solid`` counts a centre inside the mesh as distance 0 (filling is not an error)."""
+    """Centres against a GT mesh; ``*_solid`` counts a centre inside the mesh as distance 0 (filling is not an
+    error)."""
     import open3d as o3d
 
     rc = o3d.t.geometry.RaycastingScene()
@@ -113,7 +118,8 @@ def object_chamfer(centres: np.ndarray, mesh, samples: np.ndarray, height: float
     d_surface = rc.compute_distance(q).numpy()
     inside = rc.compute_occupancy(q, nsamples=3).numpy() > 0.5
     back, _ = cKDTree(centres).query(samples)
-    c = {"centres_to_surface": float(d_surface.mean()), "centres_to_solid": float(np.where(inside, 0, d_surface).mean()),
+    c = {"centres_to_surface": float(d_surface.mean()),
+         "centres_to_solid": float(np.where(inside, 0, d_surface).mean()),
          "surface_to_centres": float(back.mean())}
     c["chamfer_surface"] = (c["centres_to_surface"] + c["surface_to_centres"]) / 2 / height
     c["chamfer_solid"] = (c["centres_to_solid"] + c["surface_to_centres"]) / 2 / height
@@ -144,7 +150,8 @@ def rotation_angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
-def rest_pose_error(start: np.ndarray, end: np.ndarray, gt_start: np.ndarray, gt_end: np.ndarray) -> tuple[float, float]:
+def rest_pose_error(start: np.ndarray, end: np.ndarray, gt_start: np.ndarray,
+                    gt_end: np.ndarray) -> tuple[float, float]:
     """(centroid distance, rotation angle in degrees) between a drop's final pose and the GT drop's.
 
     Each drop's rotation is the Kabsch fit of its own points from the first to
@@ -157,8 +164,6 @@ def rest_pose_error(start: np.ndarray, end: np.ndarray, gt_start: np.ndarray, gt
 
 def dis_flow(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Dense optical flow ``[H, W, 2]`` from RGB uint8 image a to b (OpenCV DIS, medium preset)."""
-    import cv2
-
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     g = [cv2.cvtColor(np.ascontiguousarray(x), cv2.COLOR_RGB2GRAY) for x in (a, b)]
     return dis.calc(g[0], g[1], None)
@@ -166,7 +171,8 @@ def dis_flow(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def flow_epe(frames: list[np.ndarray], gt_frames: list[np.ndarray]) -> float:
     """Mean endpoint error (pixels) of the flow between consecutive frames against the GT sequence's flow."""
-    errs = [np.linalg.norm(dis_flow(frames[i], frames[i + 1]) - dis_flow(gt_frames[i], gt_frames[i + 1]), axis=-1).mean()
+    errs = [np.linalg.norm(dis_flow(frames[i], frames[i + 1]) - dis_flow(gt_frames[i], gt_frames[i + 1]),
+                           axis=-1).mean()
             for i in range(len(frames) - 1)]
     return float(np.mean(errs)) if errs else 0.0
 

@@ -22,8 +22,10 @@ import copy
 import functools
 import hashlib
 import json
+import multiprocessing as mp
 import shutil
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Callable
@@ -37,8 +39,29 @@ from ..configs import config_from_json
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.atomic import write_json
+from ..io.images import load_image, load_mask
+from ..io.load import load_dataset
+from ..io.ply import read_ply, write_ply
+from ..prepare.config import PrepareConfig
+from ..prepare.stage import prepare
+from ..restore.config import DecoupleConfig
+from ..restore.inpaint import dilate_mask
+from ..restore.mesh2gaussians import isotropic_remesh, mesh_to_gaussians
+from ..restore.object import carve_with_unce
+from ..restore.stage import decouple_workspace, object_label
+from ..runtime import configure_threads
+from ..segment.config import SegmentConfig
+from ..segment.masks import MaskDir
+from ..segment.stage import segment
+from ..sh import rgb_to_sh0
+from ..simulate.config import parse_config
+from ..simulate.filling import PhysGaussianFill, physgaussian_object
+from ..simulate.stage import SimInputs, SimObject, workspace_inputs
+from ..simulate.stage import run as run_simulation
+from ..simulate.video import RenderOptions
 from ..synthetic.assets import resolve_object
 from ..synthetic.config import SceneConfig
+from ..synthetic.scene import make_scene
 from ..workspace import RestoreFiles, Workspace
 from . import metrics as M
 from .graph import STAGES, Stage
@@ -107,10 +130,6 @@ SECTIONS: dict[str, type] = {"scene": SceneConfig, "drop": DropConfig, "gt_objec
 
 
 def _stage_sections() -> dict[str, type]:
-    from ..prepare.config import PrepareConfig
-    from ..restore.config import DecoupleConfig
-    from ..segment.config import SegmentConfig
-
     return {**SECTIONS, "prepare": PrepareConfig, "segment": SegmentConfig, "decouple": DecoupleConfig}
 
 
@@ -121,7 +140,7 @@ def _baseline_sections() -> dict[str, type]:
     except ImportError as e:
         raise UserError(f"the baselines (decoupled_gaussian/bench/baselines.py) are not available: {e}; "
                         f"list only {', '.join(ABLATIONS)} in the suite's 'methods'") from None
-    return {"physgaussian": B.PhysGaussianFill, "gic": B.GICFill, "vrgs": B.VRGSConfig}
+    return {"physgaussian": PhysGaussianFill, "gic": B.GICFill, "vrgs": B.VRGSConfig}
 
 
 @dataclass
@@ -166,7 +185,8 @@ def load_suite(path: str | Path) -> Suite:
     methods = tuple(data.get("methods", METHODS))
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods:
-        raise UserError(f"{path}: methods: unknown {', '.join(bad) or '(empty list)'}; choose from {', '.join(METHODS)}")
+        raise UserError(f"{path}: methods: unknown {', '.join(bad) or '(empty list)'}; "
+                        f"choose from {', '.join(METHODS)}")
     if "ours" not in methods:
         raise UserError(f"{path}: methods must include 'ours' (every object drops onto our restored scene)")
     sections = {**_stage_sections(), **(_baseline_sections() if set(methods) & set(BASELINES) else {})}
@@ -248,8 +268,6 @@ class Restored:
     scene: GaussianCloud | None = None
 
     def save(self, folder: Path) -> None:
-        from ..io.ply import write_ply
-
         files = RestoreFiles(folder)
         if self.object is not None:
             write_ply(files.object_ply, self.object)
@@ -260,8 +278,6 @@ class Restored:
 
     @classmethod
     def load(cls, folder: Path) -> "Restored":
-        from ..io.ply import read_ply
-
         r, files = cls(), RestoreFiles(folder)
         if files.object_ply.exists():
             r.object = read_ply(files.object_ply)
@@ -298,14 +314,10 @@ class CaseData:
 
 
 def _labels_for(cams, mask_dir: Path) -> list[np.ndarray]:
-    from ..io.images import load_mask
-
     return [load_mask(replace(c, mask_path=mask_dir / f"{c.name}.png")) for c in cams]
 
 
 def load_case_data(scene_dir: Path, ws: Path, label: int, test_every: int, background) -> CaseData:
-    from ..io.images import load_image
-
     workspace = Workspace(ws)
     cams = workspace.cameras("train", test_every)
     meta = json.loads((scene_dir / "gt_geometry" / "meta.json").read_text())
@@ -319,9 +331,6 @@ def load_case_data(scene_dir: Path, ws: Path, label: int, test_every: int, backg
 
 
 def restore_ours(case: Case, method: str, data: CaseData, out: Path) -> dict:
-    from ..restore.stage import decouple_workspace
-    from ..simulate.stage import workspace_inputs
-
     ws = out / "workspace"
     ws.mkdir()
     Workspace(data.workspace).copy_to(ws, ("prepare", "segment"))
@@ -335,8 +344,6 @@ def restore_ours(case: Case, method: str, data: CaseData, out: Path) -> dict:
 
 
 def _segmented(data: CaseData) -> tuple[GaussianCloud, GaussianCloud]:
-    from ..io.ply import read_ply
-
     segmented = Workspace(data.workspace).segment
     obj, scene = read_ply(segmented.object_ply), read_ply(segmented.scene_ply)
     for c in (obj, scene):
@@ -358,7 +365,7 @@ def restore_baseline(case: Case, method: str, data: CaseData, out: Path) -> dict
         seconds = time.time() - t
         Restored(scene=cloud).save(out)
     else:
-        res = (B.physgaussian_object if method == "physgaussian" else B.gic_object)(obj, cfg)
+        res = (physgaussian_object if method == "physgaussian" else B.gic_object)(obj, cfg)
         seconds = time.time() - t
         Restored(res.cloud, res.interior).save(out)
     return {"seconds": round(seconds, 3)}
@@ -388,13 +395,6 @@ def visible_colours(points: np.ndarray, cams, images, depths, masks, tolerance: 
 def gt_object(case: Case, data: CaseData, out: Path) -> dict:
     """The GT mesh as Gaussians fitted to the gt_object views (module doc)."""
     import open3d as o3d
-
-    from ..io.images import load_image
-    from ..io.load import load_dataset
-    from ..restore.config import DecoupleConfig
-    from ..restore.mesh2gaussians import isotropic_remesh, mesh_to_gaussians
-    from ..restore.object import carve_with_unce
-    from ..sh import rgb_to_sh0
 
     cfg: GTObjectConfig = case.config("gt_object")
     om = data.object_meta
@@ -434,16 +434,15 @@ def gt_object(case: Case, data: CaseData, out: Path) -> dict:
 
 def scene_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=None) -> dict:
     """Training views against gt_scene: inside the dilated object mask and over the full image; hole Chamfer."""
-    from ..io.images import load_image
-    from ..io.load import load_dataset
-    from ..restore.inpaint import dilate_mask
-
     gt = {c.name: c for c in load_dataset(data.scene_dir / "gt_scene").cameras}
     truths = [torch.from_numpy(load_image(replace(c, image_path=gt[c.name].image_path))) for c in data.train]
     regions = [torch.from_numpy(dilate_mask(lab == data.label, cfg.dilation)) for lab in data.labels]
     renders = [M.render_rgb(restored.scene, c, data.background) for c in data.train]
     keep = [i for i, r in enumerate(regions) if r.any()]
-    sel = lambda xs: [xs[i] for i in keep]  # noqa: E731
+
+    def sel(xs):
+        return [xs[i] for i in keep]
+
     out = {"scene_psnr_mask": M.pooled_psnr(sel(renders), sel(truths), sel(regions)),
            "scene_ssim_mask": M.masked_ssim(sel(renders), sel(truths), sel(regions)),
            "scene_psnr_full": M.pooled_psnr(renders, truths)}
@@ -462,9 +461,6 @@ def scene_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=Non
 
 def object_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=None) -> dict:
     """Novel views against gt_object (pixels of other objects left out); Chamfer to the GT mesh (solid)."""
-    from ..io.images import load_image
-    from ..io.load import load_dataset
-
     cams = load_dataset(data.scene_dir / "gt_object").cameras
     truths = [torch.from_numpy(load_image(c)) for c in cams]
     labels = _labels_for(cams, data.scene_dir / "gt_object" / "masks")
@@ -486,11 +482,6 @@ def object_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=No
 
 def drop(restored: Restored, scene: GaussianCloud, data: CaseData, cfg: DropConfig, out: Path, seed: int) -> dict:
     """Lift the object by ``height`` object heights, drop it onto ``scene``; render every frame from fixed views."""
-    from ..io.ply import read_ply
-    from ..simulate.config import parse_config
-    from ..simulate.stage import SimInputs, SimObject, run
-    from ..simulate.video import RenderOptions
-
     torch.manual_seed(seed)
     up = torch.tensor(data.up, dtype=torch.float32)
     pts = restored.object_points() @ data.up
@@ -498,7 +489,7 @@ def drop(restored: Restored, scene: GaussianCloud, data: CaseData, cfg: DropConf
     obj = restored.object.transform(torch.eye(3), lift)
     interior = restored.interior + lift if restored.interior is not None and len(restored.interior) else None
     sim = parse_config(cfg.sim_json(), "drop settings")
-    res = run(SimInputs([SimObject(obj, interior)], scene, data.up), sim, out / "sim",
+    res = run_simulation(SimInputs([SimObject(obj, interior)], scene, data.up), sim, out / "sim",
               RenderOptions(width=32, height=32, ply_every=1), fall_depth=cfg.fall_depth)
     frames = [read_ply(p) for p in res.frame_plys]
     views = data.train[:cfg.views]
@@ -513,9 +504,12 @@ def drop(restored: Restored, scene: GaussianCloud, data: CaseData, cfg: DropConf
 
 def interaction_metrics(drop_dir: Path, gt_dir: Path, lpips=None) -> dict:
     a, b = np.load(drop_dir / "frames.npy"), np.load(gt_dir / "frames.npy")
-    t = lambda x: torch.from_numpy(x.astype(np.float32) / 255)  # noqa: E731
-    ra = [t(x) for x in a.reshape(-1, *a.shape[2:])]
-    rb = [t(x) for x in b.reshape(-1, *b.shape[2:])]
+
+    def unit_float(x):
+        return torch.from_numpy(x.astype(np.float32) / 255)
+
+    ra = [unit_float(x) for x in a.reshape(-1, *a.shape[2:])]
+    rb = [unit_float(x) for x in b.reshape(-1, *b.shape[2:])]
     pos, rot = M.rest_pose_error(np.load(drop_dir / "start.npy"), np.load(drop_dir / "end.npy"),
                                  np.load(gt_dir / "start.npy"), np.load(gt_dir / "end.npy"))
     out = {"sim_psnr": M.pooled_psnr(ra, rb), "sim_ssim": M.masked_ssim(ra, rb),
@@ -595,15 +589,11 @@ class CaseRun:
 
 
 def _make_scene(run: CaseRun, stage: Stage, out: Path) -> dict:
-    from ..synthetic.scene import make_scene
-
     make_scene(out, run.case.config("scene"), overwrite=True)
     return {}
 
 
 def _prepare(run: CaseRun, stage: Stage, out: Path) -> dict:
-    from ..prepare.stage import prepare
-
     (scene_dir,) = run.upstream(stage)
     r = prepare(scene_dir, out, run.case.config("prepare"))
     return {"heldout_psnr": r.metrics.get("heldout_psnr")}
@@ -611,10 +601,6 @@ def _prepare(run: CaseRun, stage: Stage, out: Path) -> dict:
 
 def _segment(run: CaseRun, stage: Stage, out: Path) -> dict:
     """Segment with the scene's label maps; the object's label is the one its projected masks match best."""
-    from ..restore.stage import object_label
-    from ..segment.masks import MaskDir
-    from ..segment.stage import segment
-
     scene_dir, prepared = run.upstream(stage)
     Workspace(prepared).copy_to(out, ("prepare",))
     segment(out, MaskDir(scene_dir / "masks"), run.case.config("segment"))
@@ -642,8 +628,6 @@ def _gt_object(run: CaseRun, stage: Stage, out: Path) -> dict:
 
 def _drop(run: CaseRun, stage: Stage, out: Path) -> dict:
     """The object of the first stage it runs after dropped onto the restored scene of the second."""
-    from ..io.ply import read_ply
-
     object_dir, scene_dir = run.upstream(stage)
     scene = read_ply(RestoreFiles(scene_dir).scene_ply)
     return drop(Restored.load(object_dir), scene, run.data, run.case.config("drop"), out,
@@ -669,8 +653,6 @@ def run_case(case: Case, out: str | Path, lpips_path: str | Path | None = DEFAUL
 
     LPIPS is measured with the network in ``lpips_path`` (None: not at all); the evaluations are cached on
     that file's SHA-256, so another network re-evaluates and a moved checkout does not."""
-    from ..runtime import configure_threads
-
     if quiet is not None:  # worker processes: no interleaved progress bars
         log.set_quiet(quiet)
     configure_threads()
@@ -734,9 +716,6 @@ def run_suite(suite_path: str | Path, out: str | Path, workers: int = 1, ray_add
     elif workers == 1 or len(jobs) == 1:
         done = [_run_case_entry((c, str(out), lpips_weights, None)) for c in cases]
     else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
         with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
             done = list(pool.map(_run_case_entry, jobs))
     by_case = {n: r for n, r, _ in done if r is not None}
