@@ -52,7 +52,8 @@ def main() -> None:
               + f"; fused is {s['default'] / s['fused']:.1f}x the default")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"benchmark": "Adam step: default, foreach, fused", "machine": platform.platform(),
-                                    "torch": torch.__version__, "threads": args.threads, "rows": rows}, indent=2) + "\n")
+                                    "torch": torch.__version__, "threads": args.threads, "rows": rows},
+                                   indent=2) + "\n")
 
 
 if __name__ == "__main__":

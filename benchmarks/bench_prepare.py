@@ -6,7 +6,8 @@ the fraction of flat Gaussians (min/max scale < 0.1), and the same model
 trained with --no-planar. Optionally the real fox capture.
 
     .venv/bin/python benchmarks/bench_prepare.py --iterations 3000 [--fox --fox-iterations 3000 --fox-init triangulate]
-    .venv/bin/python benchmarks/bench_prepare.py --skip-duck --capture out/bonsai --downscale 2 [--sizes 50000,200000,500000]
+    .venv/bin/python benchmarks/bench_prepare.py --skip-duck --capture out/bonsai --downscale 2 \\
+        [--sizes 50000,200000,500000]
 
 ``--capture`` times training steps on a real capture at fixed Gaussian counts
 (the SfM points, each repeated with jitter to the count, planar losses on from
@@ -18,19 +19,24 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import time
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
-from decoupled_gaussian.cameras import scene_extent
+from decoupled_gaussian.cameras import scene_extent, split_views
+from decoupled_gaussian.io.images import load_images
 from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.prepare.config import PrepareConfig
 from decoupled_gaussian.prepare.densify import DensifyConfig
+from decoupled_gaussian.prepare.init import cloud_from_points
 from decoupled_gaussian.prepare.stage import prepare
+from decoupled_gaussian.prepare.train import PHASES, Trainer
 from decoupled_gaussian.render.helpers import render_planar
 from decoupled_gaussian.runtime import configure_threads
 from decoupled_gaussian.synthetic.config import SceneConfig
@@ -47,8 +53,6 @@ def depth_error(scene_dir: Path, ply: Path) -> dict:
     centre, size = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
     cloud = read_ply(ply)
     errs = []
-    import cv2
-
     for i, cam in enumerate(ds.cameras):
         gt = np.load(scene_dir / "depth" / f"{cam.name}.npy")
         mask = cv2.imread(str(cam.mask_path), cv2.IMREAD_UNCHANGED) > 0
@@ -58,7 +62,8 @@ def depth_error(scene_dir: Path, ply: Path) -> dict:
         on_support = (np.abs((pts - p0) @ n) < 2e-3) & (np.linalg.norm(pts - centre, axis=-1) < 1.5 * size)
         sel = (gt > 0) & (mask | on_support)
         with torch.no_grad():
-            out = render_planar(cloud.means, cloud.quats, cloud.scales, cloud.opacities, torch.zeros(len(cloud), 1), cam)
+            out = render_planar(cloud.means, cloud.quats, cloud.scales, cloud.opacities, torch.zeros(len(cloud), 1),
+                                cam)
         errs.append(np.abs(out.depth[..., 0].numpy() - gt)[sel])
     e = np.concatenate(errs)
     extent = scene_extent(ds.cameras)
@@ -68,13 +73,6 @@ def depth_error(scene_dir: Path, ply: Path) -> dict:
 
 def step_times(capture: Path, downscale: int, sizes: list[int], steps: int, warmup: int = 3) -> list[dict]:
     """ms per training step at each Gaussian count, split into the trainer's phases."""
-    import resource
-
-    from decoupled_gaussian.prepare.init import cloud_from_points
-    from decoupled_gaussian.cameras import split_views
-    from decoupled_gaussian.io.images import load_images
-    from decoupled_gaussian.prepare.train import PHASES, Trainer
-
     dataset = load_dataset(capture, downscale)
     cams = dataset.cameras
     train, _ = split_views(cams, 8)
@@ -119,7 +117,8 @@ def main() -> None:
     ap.add_argument("--fox-resolution-scale", type=float, default=1.0)
     ap.add_argument("--fox-max-gaussians", type=int, default=None, help="densification cap (default: DensifyConfig's)")
     ap.add_argument("--fox-opacity-reset-every", type=int, default=None,
-                    help="opacity reset period at the 30k-step reference schedule, 0 = never (default: DensifyConfig's)")
+                    help="opacity reset period at the 30k-step reference schedule, 0 = never "
+                    "(default: DensifyConfig's)")
     ap.add_argument("--skip-duck", action="store_true")
     ap.add_argument("--capture", type=Path, help="a real capture to time training steps on (e.g. a dgs sfm dataset)")
     ap.add_argument("--downscale", type=int, default=2)
@@ -128,7 +127,9 @@ def main() -> None:
     args = ap.parse_args()
     results = {"machine_note": "2-core CPU, possibly shared", "iterations": args.iterations}
     if not args.skip_duck:
-        scene = make_scene(args.work / "duck_table", SceneConfig(objects=("duck",), support="table", views=48, resolution=128, seed=0), overwrite=True)
+        scene = make_scene(args.work / "duck_table",
+                           SceneConfig(objects=("duck",), support="table", views=48, resolution=128, seed=0),
+                           overwrite=True)
         for name, planar in (("planar", True), ("no_planar", False)):
             t = time.time()
             res = prepare(scene, args.work / f"ws_{name}", PrepareConfig(iterations=args.iterations, planar=planar))
@@ -157,7 +158,8 @@ def main() -> None:
             results["fox"]["triangulated_points"] = json.loads(cache.read_text())["points"]
         print("fox", json.dumps(results["fox"], indent=1), flush=True)
     if args.capture is not None:
-        results["capture"] = {"path": str(args.capture), "downscale": args.downscale, "load_average_start": os.getloadavg(),
+        results["capture"] = {"path": str(args.capture), "downscale": args.downscale,
+                              "load_average_start": os.getloadavg(),
                               "rows": step_times(args.capture, args.downscale, [int(v) for v in args.sizes.split(",")],
                                                  args.steps),
                               "load_average_end": os.getloadavg()}

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import math
+import os
 import platform
 import statistics
 import time
@@ -41,7 +41,8 @@ def random_scene(n: int, channels: int, res: int, seed: int, device: str):
     colors = torch.rand(n, channels, generator=g)
     f = 0.5 * res / math.tan(math.radians(30.0))
     K = torch.tensor([[f, 0.0, res / 2], [0.0, f, res / 2], [0.0, 0.0, 1.0]])
-    viewmat = torch.tensor(look_at(np.array([0.0, 0.0, -2.5]), np.zeros(3), np.array([0.0, -1.0, 0.0])), dtype=torch.float32)
+    viewmat = torch.tensor(look_at(np.array([0.0, 0.0, -2.5]), np.zeros(3), np.array([0.0, -1.0, 0.0])),
+                           dtype=torch.float32)
     params = [t.to(device) for t in (means, quats, scales, opacities, colors)]
     return params, viewmat.to(device), K.to(device)
 

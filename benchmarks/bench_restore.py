@@ -18,7 +18,8 @@ maps as M_O^GT, then measures against the scene's ground truth:
 * time of each step (report.json).
 
     .venv/bin/python benchmarks/bench_restore.py --scene out/duck_table --workspace out/duck_ws \\
-        [--set KEY=JSON ...] [--object-iterations N] [--scene-iterations N] [--out benchmarks/results/bench_restore.json]
+        [--set KEY=JSON ...] [--object-iterations N] [--scene-iterations N] \\
+        [--out benchmarks/results/bench_restore.json]
 """
 from __future__ import annotations
 
@@ -54,7 +55,8 @@ def main() -> None:
                     help="a decouple config key, e.g. silhouette_offset_fraction=0.375 (repeatable)")
     ap.add_argument("--object-iterations", type=int, default=None)
     ap.add_argument("--scene-iterations", type=int, default=None)
-    ap.add_argument("--baseline-iterations", type=int, default=None, help="inpaint-only baseline steps (default: scene's)")
+    ap.add_argument("--baseline-iterations", type=int, default=None,
+                    help="inpaint-only baseline steps (default: scene's)")
     ap.add_argument("--skip-run", action="store_true", help="measure the existing restore/ outputs")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_restore.json"))
     args = ap.parse_args()
@@ -72,7 +74,8 @@ def main() -> None:
     rdir = args.workspace / "restore"
     restored, patch = read_ply(rdir / "scene.ply"), read_ply(rdir / "patch.ply")
     g_o = read_ply(rdir / "object.ply")
-    raw_s, raw_o = read_ply(args.workspace / "segment" / "scene.ply"), read_ply(args.workspace / "segment" / "object.ply")
+    raw_s = read_ply(args.workspace / "segment" / "scene.ply")
+    raw_o = read_ply(args.workspace / "segment" / "object.ply")
     for c in (raw_s, raw_o):
         c.extras.clear()
     meta = json.loads((args.scene / "gt_geometry" / "meta.json").read_text())
@@ -106,7 +109,10 @@ def main() -> None:
     assert np.allclose(up, [0, 0, 1]), "the footprint test assumes z up (benchmark scenes are)"
     # the GT surface in the hole: rays straight down onto the support mesh over the object's footprint
     sup = support_under(args.scene / "gt_geometry" / meta["support"]["mesh"], lo, hi)
-    foot = lambda p: ((p[:, :2] >= lo[:2]) & (p[:, :2] <= hi[:2])).all(1)  # noqa: E731  (z is up here)
+
+    def foot(p):  # z is up here
+        return ((p[:, :2] >= lo[:2]) & (p[:, :2] <= hi[:2])).all(1)
+
     pc = patch.means.numpy().astype(np.float64)
     pin = pc[foot(pc)]
     geo = chamfer(pin, sup) if len(pin) else None
@@ -143,7 +149,8 @@ def main() -> None:
         "object_chamfer": o_geo,
         "object_chamfer_ratio_solid": o_geo["restored"]["chamfer_solid"] / o_geo["raw"]["chamfer_solid"],
         "object_chamfer_ratio_surface": o_geo["restored"]["chamfer_surface"] / o_geo["raw"]["chamfer_surface"],
-        "object_chamfer_ratio_surface_only": o_geo["restored_surface_only"]["chamfer_surface"] / o_geo["raw"]["chamfer_surface"],
+        "object_chamfer_ratio_surface_only": (o_geo["restored_surface_only"]["chamfer_surface"]
+                                              / o_geo["raw"]["chamfer_surface"]),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=2) + "\n")

@@ -19,6 +19,7 @@ import json
 import math
 import shutil
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -27,6 +28,7 @@ import numpy as np
 from decoupled_gaussian import log
 from decoupled_gaussian.bench.metrics import gt_object_gaussians
 from decoupled_gaussian.cameras import split_views
+from decoupled_gaussian.io.images import load_mask
 from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.segment.config import SegmentConfig
@@ -114,10 +116,6 @@ def main() -> None:
 
 def load_mask_at(cam, source_cam) -> np.ndarray:
     """The scene's GT label mask (object label > 0) at the workspace camera's resolution."""
-    from dataclasses import replace
-
-    from decoupled_gaussian.io.images import load_mask
-
     return load_mask(replace(cam, mask_path=source_cam.mask_path)) > 0
 
 

@@ -303,7 +303,8 @@ def test_lift_votes_only_for_the_visible_gaussian_on_a_ray():
     front = torch.stack([gx.flatten(), gy.flatten(), torch.full((49,), 0.5)], -1)
     means = torch.cat([front, torch.tensor([[0.0, 0.0, -0.5]])])
     n = len(means)
-    cloud = GaussianCloud(means, torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1), torch.log(torch.tensor([[0.06, 0.06, 0.001]])).repeat(n, 1),
+    cloud = GaussianCloud(means, torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+                          torch.log(torch.tensor([[0.06, 0.06, 0.001]])).repeat(n, 1),
                           torch.full((n,), 5.0), torch.zeros(n, 1, 3))
     depth = render_labels(cloud, torch.zeros(n), cam).depth
     votes = lift_masks(cloud, [cam], {0: np.ones((32, 32), bool)}, {0: depth})

@@ -18,13 +18,20 @@ from decoupled_gaussian.gaussians import GaussianCloud
 from decoupled_gaussian.render.helpers import camera_tensors
 from decoupled_gaussian.render.rasterize import rasterize
 from decoupled_gaussian.segment.config import SegmentConfig
-from decoupled_gaussian.segment.masks import (ClickGrabCut, PlanePrior, SegmentInputs, backproject,
-                                              drop_unlabelled, fit_plane_prior, negative_regions, plane_trimap,
-                                              render_labels)
+from decoupled_gaussian.segment.masks import (
+    ClickGrabCut,
+    PlanePrior,
+    SegmentInputs,
+    backproject,
+    drop_unlabelled,
+    fit_plane_prior,
+    negative_regions,
+    plane_trimap,
+    render_labels,
+)
 from decoupled_gaussian.segment.select import Click
 from decoupled_gaussian.segment.support import ransac_plane
 from decoupled_gaussian.sh import rgb_to_sh0
-
 from synthetic import checker_plane_gaussians, ring_cameras
 from synthetic_objects import SPHERE_CENTRE, SPHERE_RADIUS, click_on_object, sphere_gaussians
 
