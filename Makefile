@@ -13,7 +13,9 @@ LPIPS_WEIGHTS := weights/lpips_alexnet.ckpt
 demo: $(STAMP) $(LPIPS_WEIGHTS)
 	$(VENV)/bin/dgs demo
 
+# lint first: it takes a second and fails before the long test run would
 test: $(STAMP) $(LPIPS_WEIGHTS)
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest
 
 setup: $(STAMP) $(LPIPS_WEIGHTS)
