@@ -103,6 +103,18 @@ def test_nan_values_are_rejected(tmp_path):
         read_ply(src)
 
 
+def test_non_finite_gaussians_are_never_written_and_an_old_file_survives(tmp_path):
+    out = tmp_path / "scene.ply"
+    good = random_cloud(12, seed=1).without_extras()
+    write_ply(out, good)
+    before = out.read_bytes()
+    bad = random_cloud(12, seed=2).without_extras()
+    bad.opacity_logits[7] = float("nan")
+    with pytest.raises(UserError, match=r"opacity.*row 7 of 12"):
+        write_ply(out, bad)
+    assert out.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["scene.ply"]
+
+
 @pytest.fixture(scope="module")
 def good_ply_bytes(tmp_path_factory):
     p = tmp_path_factory.mktemp("fuzz") / "good.ply"

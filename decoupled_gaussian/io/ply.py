@@ -273,8 +273,16 @@ def ply_fields(cloud: GaussianCloud) -> list[tuple[str, np.ndarray]]:
 
 
 def write_ply(path: str | Path, cloud: GaussianCloud) -> None:
-    """Write a binary little-endian INRIA-layout PLY atomically (opens in every 3DGS viewer)."""
+    """Write a binary little-endian INRIA-layout PLY atomically (opens in every 3DGS viewer).
+
+    A non-finite value is refused before anything is written: a diverged fit must stop with its name, not
+    leave a file that every later stage (and :func:`read_ply`) rejects."""
     fields = ply_fields(cloud)
+    for name, col in fields:
+        if col.dtype.kind == "f" and not np.isfinite(col).all():
+            row = _first_row(~np.isfinite(col))[0]
+            raise _fail(Path(path), f"not written: field '{name}' is NaN or infinite (first in row {row} of "
+                                    f"{len(cloud)}); the stage that made these Gaussians diverged")
     dtype = np.dtype([(name, "<" + col.dtype.str[1:]) for name, col in fields])
     data = np.empty(len(cloud), dtype=dtype)
     for name, col in fields:
