@@ -206,6 +206,25 @@ def test_ransac_finds_the_contact_plane_not_the_bigger_wall():
     assert (np.abs(sp.distance(scene[sp.inliers])) <= sp.threshold + 1e-9).all()
 
 
+def test_ransac_plane_is_reproducible_and_finds_the_plane_among_outliers():
+    from decoupled_gaussian.segment.support import ransac_plane
+
+    rng = np.random.default_rng(5)
+    normal = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+    t1 = np.cross(normal, [1.0, 0, 0])
+    t1 /= np.linalg.norm(t1)
+    t2 = np.cross(normal, t1)
+    uv = rng.uniform(-1, 1, (3000, 2))
+    plane = uv[:, :1] * t1 + uv[:, 1:] * t2 + 0.5 * normal + rng.normal(0, 0.002, (3000, 1)) * normal
+    points = np.concatenate([plane, rng.uniform(-2, 2, (2000, 3))])  # 40 % outliers
+    first = ransac_plane(points, np.array([[0.0, 0.0, 5.0]]), 0.01, 500, seed=3)
+    second = ransac_plane(points, np.array([[0.0, 0.0, 5.0]]), 0.01, 500, seed=3)
+    assert np.array_equal(first[0], second[0]) and first[1] == second[1] and np.array_equal(first[2], second[2])
+    n, offset, inl = first
+    assert math.degrees(math.acos(min(1.0, float(n @ normal)))) < 0.2 and abs(offset + 0.5) < 0.002
+    assert set(range(3000)) <= set(inl.tolist()) and len(inl) < 3000 + 0.02 * 2000  # the plane and few others
+
+
 def test_a_prior_plane_keeps_the_support_search_on_a_small_top_beside_larger_draped_sides():
     rng = np.random.default_rng(4)
     top = np.c_[rng.uniform(-0.2, 0.2, (300, 2)), rng.normal(0, 0.002, 300)]  # a small table top, z = 0

@@ -1,6 +1,6 @@
 """The surface the object rests on, and gravity (paper §4.3: RANSAC plane → z-axis alignment).
 
-Open3D's RANSAC ``segment_plane`` runs on the scene Gaussians near the object
+A RANSAC plane (:func:`ransac_plane`) is fitted to the scene Gaussians near the object
 (within ``footprint_scale`` × its radius of its centre), so the plane found is
 the contact surface, not the largest wall in the capture. Gravity is along the
 plane normal, pointing from the side the cameras are on into the surface; a
@@ -51,18 +51,37 @@ def parse_up(text: str) -> np.ndarray:
 
 def ransac_plane(points: np.ndarray, camera_centres: np.ndarray, threshold: float, iterations: int,
                  seed: int) -> tuple[np.ndarray, float, np.ndarray]:
-    """Open3D RANSAC plane of ``points [M, 3]``: unit normal (cameras on its positive side), offset, inlier indices."""
-    import open3d as o3d
+    """RANSAC plane of ``points [M, 3]``: unit normal (cameras on its positive side), offset, inlier indices.
 
-    o3d.utility.random.seed(seed)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
-    model, inl = pcd.segment_plane(distance_threshold=threshold, ransac_n=3, num_iterations=iterations)
-    normal, offset = np.asarray(model[:3], dtype=np.float64), float(model[3])
-    norm = np.linalg.norm(normal)
-    normal, offset = normal / norm, offset / norm
+    ``iterations`` planes through three points drawn with ``seed``; the one with the most points within
+    ``threshold`` is refitted to its inliers by least squares, whose inliers are returned. Our own loop, not
+    Open3D's ``segment_plane``, because that one runs its trials in parallel and is not reproducible under a
+    fixed seed (the same fox view gave 45543 and 47258 wall inliers in two calls)."""
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) < 3:
+        raise UserError(f"a plane needs at least 3 points, got {len(pts)}")
+    trio = pts[np.random.default_rng(seed).integers(0, len(pts), (iterations, 3))]
+    normals = np.cross(trio[:, 1] - trio[:, 0], trio[:, 2] - trio[:, 0])
+    lengths = np.linalg.norm(normals, axis=1)
+    ok = lengths > 1e-12 * max(float(np.ptp(pts, axis=0).max()), 1e-12) ** 2  # three distinct, non-collinear points
+    if not ok.any():
+        raise UserError(f"the {len(pts)} points lie on a line or a point: no plane to fit")
+    normals, anchors = normals[ok] / lengths[ok, None], trio[ok, 0]
+    offsets = -(normals * anchors).sum(1)
+    chunk = max(1, int(2e7 // len(pts)))  # trials scored at a time: a [M, chunk] distance block of ≤ 160 MB
+    best, best_count = 0, -1
+    for start in range(0, len(normals), chunk):
+        counts = (np.abs(pts @ normals[start:start + chunk].T + offsets[start:start + chunk]) <= threshold).sum(0)
+        k = int(counts.argmax())
+        if counts[k] > best_count:
+            best, best_count = start + k, int(counts[k])
+    inliers = np.abs(pts @ normals[best] + offsets[best]) <= threshold
+    centroid = pts[inliers].mean(0)
+    normal = np.linalg.svd(pts[inliers] - centroid, full_matrices=False)[2][-1]
+    offset = -float(normal @ centroid)
     if np.median(np.atleast_2d(camera_centres) @ normal + offset) < 0:
         normal, offset = -normal, -offset
-    return normal, offset, np.asarray(inl, dtype=np.int64)
+    return normal, offset, np.nonzero(np.abs(pts @ normal + offset) <= threshold)[0].astype(np.int64)
 
 
 def fit_support_plane(scene_points: np.ndarray, object_points: np.ndarray, camera_centres: np.ndarray,
