@@ -504,25 +504,22 @@ class ClickGrabCut:
         return masks, depths, chosen
 
     def _left_out(self, inputs: SegmentInputs, masks: dict[int, np.ndarray], depths: dict[int, np.ndarray],
-                  chosen: np.ndarray) -> np.ndarray | None:
-        """``[N]`` bool, the Gaussians the masks rule out (see :func:`drop_unlabelled`), or None when none."""
+                  chosen: np.ndarray) -> np.ndarray:
+        """``[N]`` bool, the Gaussians the masks rule out (see :func:`drop_unlabelled`)."""
         cfg, cams, cloud = inputs.config, inputs.cameras, inputs.cloud
         means = cloud.means.detach().cpu().numpy().astype(np.float64)
-        unlabelled = None
+        out = np.zeros(len(means), bool)
         if cfg.label_veto > 0:
             seen = lift_masks(cloud, cams, {i: np.ones_like(m) for i, m in masks.items()}, depths,
                               cfg.lift_depth_tolerance).numpy() > 0
             inside = lift_masks(cloud, cams, masks, depths, cfg.lift_depth_tolerance).numpy()
-            unlabelled = seen & (inside < cfg.label_veto)
-        out = np.zeros(len(means), bool)
+            out |= seen & (inside < cfg.label_veto)
         if self.plane is not None:  # nothing of the object lies under the surface it stands out of
             out |= self.plane.height(means) < -self.plane.tolerance
         if chosen.any():  # nor far from what the masks lifted: floaters the colour of the object
             centre, radius = object_ball(means[chosen], cfg.selection_reach)
             out |= np.linalg.norm(means - centre, axis=1) > radius
-        if out.any():
-            unlabelled = out if unlabelled is None else unlabelled | out
-        return unlabelled
+        return out
 
 
 @dataclass
