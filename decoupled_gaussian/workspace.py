@@ -30,9 +30,10 @@ import torch
 
 from .cameras import Camera, scaled_cameras, split_views
 from .errors import UserError
-from .io.atomic import write_json
+from .io.atomic import output_folder, write_json
 from .io.dataset import Dataset
 from .io.load import load_dataset
+from .io.validate import json_list, json_object, number, read_json, string, vector
 
 SIM_CONFIG = "sim.json"
 """A simulation config kept beside its runs (dgs run's in simulate/, the viewer's in view/)."""
@@ -174,23 +175,31 @@ class Workspace:
     """A folder holding one scene's stage outputs and its ``report.json``."""
 
     def __init__(self, root: str | os.PathLike):
-        self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
+        self.root = output_folder(root)
         self.prepare = PrepareFiles(self.root)
         self.segment = SegmentFiles(self.root / "segment")
         self.restore = RestoreFiles(self.root / "restore")
         self.simulate = SimulateFiles(self.root / "simulate")
         self.view = ViewFiles(self.root / "view")
+        self.read_report()  # a damaged report.json stops a stage before its work, not after its outputs
 
     @property
     def report_path(self) -> Path:
         return self.root / "report.json"
 
     def read_report(self) -> dict:
-        if not self.report_path.exists():
+        """``report.json`` (no stages when absent); UserError naming it when it is not a report."""
+        path = self.report_path
+        if not path.exists():
             return {"stages": []}
-        with open(self.report_path) as f:
-            return json.load(f)
+        report = json_object(f"{path}", read_json(path))
+        for i, entry in enumerate(json_list(f"{path}: stages", report.get("stages"))):
+            json_object(f"{path}: stages[{i}]", entry)
+            string(f"{path}: stages[{i}].stage", entry.get("stage"))
+            config = json_object(f"{path}: stages[{i}].config", entry.get("config", {}))
+            if config.get("background") is not None:
+                vector(f"{path}: stages[{i}].config.background", config["background"], 3)
+        return report
 
     def append_report(self, stage: str, config: dict, timings: dict, metrics: dict) -> None:
         """Record one stage run: its config, timings (s) and metrics, with a timestamp."""
@@ -216,8 +225,11 @@ class Workspace:
         path = self.prepare.info
         if not path.exists():
             raise UserError(f"{self.root}: not a prepared workspace (no {path.name}); run dgs prepare first")
-        info = json.loads(path.read_text())
-        return load_dataset(info["dataset"], info.get("downscale", 1)), float(info.get("resolution_scale", 1.0))
+        info = json_object(f"{path}", read_json(path))
+        dataset = string(f"{path}: dataset", info.get("dataset"))
+        downscale = number(f"{path}: downscale", info.get("downscale", 1), positive=True, integer=True)
+        scale = number(f"{path}: resolution_scale", info.get("resolution_scale", 1.0), positive=True)
+        return load_dataset(dataset, downscale), scale
 
     def cameras(self, split: str = "all", test_every: int = 8) -> list[Camera]:
         """The cameras at the training resolution (what clicks refer to): all, or the ``"train"`` or ``"test"``

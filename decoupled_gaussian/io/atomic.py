@@ -2,7 +2,9 @@
 
 Every output goes through here, so a crash never leaves a half-written file and
 a stage can be rerun alone. It sits at the bottom of the layers (only the
-standard library), so readers, writers and the workspace can all use it.
+standard library and :mod:`errors`), so readers, writers and the workspace can all use it.
+A folder that cannot take a file (an existing file in its place, no permission) is the
+user's to fix: it ends in a :class:`UserError` naming the path, before anything is written.
 """
 from __future__ import annotations
 
@@ -12,6 +14,8 @@ import os
 import tempfile
 from pathlib import Path
 from typing import Iterator
+
+from ..errors import UserError
 
 
 def _read_umask() -> int:
@@ -24,14 +28,48 @@ _UMASK = _read_umask()
 """Read once at import: os.umask can only be read by setting it, which would race with threads later."""
 
 
+def _cannot_write(path: Path, e: OSError) -> UserError:
+    if isinstance(e, (FileExistsError, NotADirectoryError)):
+        return UserError(f"{path}: cannot write there: {e.filename or path} is not a folder")
+    return UserError(f"{path}: cannot write there ({e.strerror})")
+
+
+def output_folder(path: str | os.PathLike) -> Path:
+    """``path`` as a folder that exists and takes new files, made if needed; a :class:`UserError` otherwise.
+
+    Writing a probe file is the one test that holds for every reason a write fails (mode bits, a
+    read-only mount, ACLs), so a stage finds out before its work, not when it saves the result.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{path}: exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".write-test.")
+    except OSError as e:
+        raise _cannot_write(path, e) from None
+    os.close(fd)
+    os.unlink(probe)
+    return path
+
+
+def _temp_file_beside(path: Path, suffix: str = ".tmp") -> tuple[int, str]:
+    """A new hidden file in ``path``'s folder (the usual permissions, not mkstemp's 0600): its fd and name."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=suffix)
+    except OSError as e:
+        raise _cannot_write(path, e) from None
+    os.fchmod(fd, 0o666 & ~_UMASK)
+    return fd, tmp
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator:
     """Open a temp file next to ``path``; rename it over ``path`` only on success."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = _temp_file_beside(path)
     try:
-        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs get the usual permissions
         with os.fdopen(fd, mode) as f:
             yield f
             f.flush()
@@ -47,8 +85,9 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator:
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """A temp path next to ``path`` for libraries that write by file name (imageio, Open3D)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    fd, name = _temp_file_beside(path, f".tmp{path.suffix}")  # the library picks its format by the suffix
+    os.close(fd)
+    tmp = Path(name)
     try:
         yield tmp
         os.replace(tmp, path)

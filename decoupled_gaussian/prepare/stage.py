@@ -7,6 +7,7 @@ timings, held-out PSNR/SSIM and Gaussian counts.
 """
 from __future__ import annotations
 
+import pickle
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -17,6 +18,7 @@ from .. import log
 from ..cameras import scaled_cameras, split_views
 from ..errors import UserError
 from ..gaussians import GaussianCloud
+from ..io.atomic import atomic_write
 from ..io.dataset import Dataset
 from ..io.images import load_images
 from ..io.load import load_dataset
@@ -63,6 +65,60 @@ def check_poses(dataset: Dataset, source: Path, accept_poses: bool) -> None:
         log.warn(f"{layout.summary(str(source))}; training anyway (--accept-poses)")
 
 
+def run_signature(dataset_path: Path, downscale: int, config: PrepareConfig) -> dict:
+    """What a checkpoint shares with the run that may resume it: the dataset and every setting but the step count
+    (a resumed run may train longer). Resuming anything else would train a mix of two runs."""
+    settings = config.to_json()
+    settings.pop("iterations")
+    return {"dataset": str(Path(dataset_path).resolve()), "downscale": downscale, "config": settings}
+
+
+def save_checkpoint(path: Path, trainer: Trainer, run: dict) -> None:
+    with atomic_write(path) as f:
+        torch.save({"run": run, "trainer": trainer.state_dict()}, f)
+
+
+def _signature_difference(saved: dict, run: dict) -> str | None:
+    """The first setting in which ``saved`` differs from ``run``, as "name: then, now"; None when none does."""
+    pairs = [(k, saved.get(k), v) for k, v in run.items() if k != "config"]
+    config = saved.get("config") if isinstance(saved.get("config"), dict) else {}
+    pairs += [(f"config.{k}", config.get(k), v) for k, v in run["config"].items()]
+    return next((f"{name}: {then!r} then, {now!r} now" for name, then, now in pairs if then != now), None)
+
+
+def resume_from(path: Path, trainer: Trainer, run: dict) -> None:
+    """Load the checkpoint at ``path`` into ``trainer``; a UserError naming the file when it is missing, damaged,
+    or from another run (:func:`run_signature`)."""
+    fix = "delete it, or run without --resume to start over"
+    if not path.exists():
+        raise UserError(f"{path}: no checkpoint to resume from")
+    try:
+        saved = torch.load(path, weights_only=True)  # tensors and plain containers only: no code in a pickle runs
+    except (EOFError, pickle.UnpicklingError, RuntimeError, ValueError, OSError) as e:
+        raise UserError(f"{path}: not a readable prepare checkpoint ({type(e).__name__}); {fix}") from None
+    if not (isinstance(saved, dict) and isinstance(saved.get("run"), dict) and isinstance(saved.get("trainer"), dict)):
+        raise UserError(f"{path}: not a prepare checkpoint; {fix}")
+    difference = _signature_difference(saved["run"], run)
+    if difference is not None:
+        raise UserError(f"{path}: the checkpoint of another run ({difference}); {fix}")
+    try:
+        trainer.load_state_dict(saved["trainer"])
+    except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as e:
+        raise UserError(f"{path}: does not fit this trainer ({type(e).__name__}); {fix}") from None
+    log.info(f"resuming from step {trainer.step}")
+
+
+def train_or_save(trainer: Trainer, checkpoint: Path, run: dict) -> dict:
+    """:func:`run_training`; an interrupt (Ctrl-C, or SIGTERM through the CLI) saves ``checkpoint`` and goes on."""
+    try:
+        return run_training(trainer, None)
+    except KeyboardInterrupt:
+        save_checkpoint(checkpoint, trainer, run)
+        log.console.print(f"interrupted at step {trainer.step}; checkpoint saved to {checkpoint} (rerun with --resume)",
+                          markup=False, soft_wrap=True)
+        raise
+
+
 def prepare(dataset_path: str | Path, workspace: str | Path, config: PrepareConfig, downscale: int = 1,
             resume: bool = False, accept_poses: bool = False) -> PrepareResult:
     """Train planar Gaussians on a dataset (paper §4.1.1) and write them to the workspace."""
@@ -78,15 +134,13 @@ def prepare(dataset_path: str | Path, workspace: str | Path, config: PrepareConf
     init = initial_cloud(dataset, config, ws.root)
     trainer = Trainer(init, [cameras[i] for i in train], [images[i] for i in train], config)
     ckpt = ws.prepare.checkpoint
+    run = run_signature(Path(dataset_path), downscale, config)
     if resume:
-        if not ckpt.exists():
-            raise UserError(f"{ckpt}: no checkpoint to resume from")
-        trainer.load_state_dict(torch.load(ckpt, weights_only=False))
-        log.info(f"resuming from step {trainer.step}")
+        resume_from(ckpt, trainer, run)
     ws.write_dataset_info(Path(dataset_path), downscale, config.resolution_scale)
     init_eval = evaluate(init, [cameras[i] for i in test], [images[i] for i in test], trainer.background)
     timings = {"setup_s": time.time() - t_start}
-    timings.update(run_training(trainer, ckpt))
+    timings.update(train_or_save(trainer, ckpt, run))
     return _finish(ws, trainer, cameras, images, test, config, timings, "prepare",
                    {"init_heldout_psnr": init_eval["psnr"], "init_gaussians": len(init)})
 

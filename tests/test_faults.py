@@ -1,0 +1,135 @@
+"""Faults around a stage's outputs (issue 19, root causes 6-8): where they go, what a rerun finds, signals.
+
+An output path that cannot take the outputs, a damaged workspace file or checkpoint, ends in one
+:class:`UserError` naming the file before anything is written. A stage killed at any moment, then rerun
+(with the same dataset or another), leaves files that agree with each other: the dataset workspace.json
+names is the one scene.ply was trained on and the one the report's last prepare entry describes.
+"""
+import os
+import shutil
+import tempfile
+
+import pytest
+
+from decoupled_gaussian import log
+from decoupled_gaussian.cli import main
+from decoupled_gaussian.prepare import train as train_mod
+from decoupled_gaussian.workspace import Workspace
+from synthetic import plane_dataset
+
+TINY = ["--iterations", "20", "--resolution-scale", "0.5"]
+
+
+@pytest.fixture(scope="module")
+def plane(tmp_path_factory):
+    log.set_quiet(True)
+    return plane_dataset(tmp_path_factory.mktemp("plane"), n_views=6, res=32, init_points=300)
+
+
+@pytest.fixture(scope="module")
+def prepared(plane, tmp_path_factory):
+    """A workspace prepared from ``plane`` (copy it before changing it)."""
+    ws = tmp_path_factory.mktemp("prepared") / "ws"
+    assert main(["--quiet", "prepare", str(plane), str(ws), *TINY]) == 0
+    return ws
+
+
+def copy_of(workspace, tmp_path):
+    return shutil.copytree(workspace, tmp_path / "ws")
+
+
+def refused(capsys, argv, *fragments) -> str:
+    """``dgs argv`` ends with exit 2 and one line holding every fragment; returns that line."""
+    assert main(["--quiet", *map(str, argv)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "Traceback" not in err, err
+    for fragment in fragments:
+        assert str(fragment) in err, err
+    return err
+
+
+# ------------------------------------------------------------------------------------ cause 6: output paths
+
+def test_a_workspace_that_is_a_file_is_refused(plane, tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder")
+    refused(capsys, ["prepare", plane, afile, *TINY], afile, "not a folder")
+    refused(capsys, ["prepare", plane, afile / "ws", *TINY], afile / "ws")
+    assert afile.read_text() == "not a folder"
+
+
+def test_a_read_only_workspace_is_refused_before_training(plane, tmp_path, capsys, monkeypatch):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    if os.geteuid() == 0:  # root writes through the mode bits: refuse as the kernel would for anyone else
+        real = tempfile.mkstemp
+
+        def read_only_mkstemp(*args, dir=None, **kw):
+            if dir is not None and str(dir).startswith(str(ro)):
+                raise PermissionError(13, "Permission denied", str(dir))
+            return real(*args, dir=dir, **kw)
+
+        monkeypatch.setattr(tempfile, "mkstemp", read_only_mkstemp)
+    try:
+        refused(capsys, ["prepare", plane, ro, *TINY], ro, "Permission denied")
+    finally:
+        ro.chmod(0o755)
+    assert list(ro.iterdir()) == []
+
+
+@pytest.mark.parametrize("text", ["{bad", "[1, 2]", '{"dataset": 17}', '{"dataset": "x", "downscale": -1}'])
+def test_a_corrupt_workspace_json_names_the_file(prepared, tmp_path, capsys, text):
+    ws = copy_of(prepared, tmp_path)
+    (ws / "workspace.json").write_text(text)
+    refused(capsys, ["segment", ws, "--click", "0:8,8"], ws / "workspace.json")
+
+
+@pytest.mark.parametrize("text", ["{bad", "[]", '{"stages": 3}', '{"stages": [{"stage": 1}]}',
+                                  '{"stages": [{"stage": "prepare", "config": {"background": "white"}}]}'])
+def test_a_corrupt_report_json_is_refused_before_any_output(plane, prepared, tmp_path, capsys, text):
+    ws = copy_of(prepared, tmp_path)
+    (ws / "report.json").write_text(text)
+    before = {p: p.stat().st_mtime_ns for p in ws.rglob("*")}
+    refused(capsys, ["prepare", plane, ws, *TINY], ws / "report.json")
+    assert {p: p.stat().st_mtime_ns for p in ws.rglob("*")} == before
+
+
+@pytest.mark.parametrize("content", [b"", b"garbage\n", os.urandom(256), b"PK\x03\x04" + bytes(60)])
+def test_a_damaged_checkpoint_names_the_file(plane, prepared, tmp_path, capsys, content):
+    ws = copy_of(prepared, tmp_path)
+    ckpt = Workspace(ws).prepare.checkpoint
+    ckpt.parent.mkdir(exist_ok=True)
+    ckpt.write_bytes(content)
+    refused(capsys, ["prepare", plane, ws, *TINY, "--resume"], ckpt, "--resume")
+
+
+@pytest.fixture(scope="module")
+def other(tmp_path_factory):
+    """A second dataset: the same plane seen by more cameras, from other initial points."""
+    log.set_quiet(True)
+    return plane_dataset(tmp_path_factory.mktemp("other"), n_views=8, res=32, init_points=500, seed=1)
+
+
+def interrupt_at_step(monkeypatch, step: int) -> None:
+    """Ctrl-C arrives while the trainer is at ``step``."""
+    real = train_mod.Trainer.train_step
+
+    def interrupting(self):
+        if self.step == step:
+            raise KeyboardInterrupt
+        return real(self)
+
+    monkeypatch.setattr(train_mod.Trainer, "train_step", interrupting)
+
+
+@pytest.mark.parametrize("flags", [[], ["--resolution-scale", "1"], ["--seed", "3"]])
+def test_a_checkpoint_of_another_run_is_refused(plane, other, prepared, tmp_path, capsys, monkeypatch, flags):
+    """Another dataset (other shapes) or other settings (same shapes): resuming would train a mix."""
+    ws = copy_of(prepared, tmp_path)
+    with monkeypatch.context() as m:
+        interrupt_at_step(m, 5)
+        assert main(["--quiet", "prepare", str(other), str(ws), *TINY]) == 130
+    assert "checkpoint saved" in capsys.readouterr().err and Workspace(ws).prepare.checkpoint.exists()
+    dataset = other if flags else plane
+    refused(capsys, ["prepare", dataset, ws, *TINY, *flags, "--resume"], Workspace(ws).prepare.checkpoint)
