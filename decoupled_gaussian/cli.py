@@ -7,10 +7,13 @@ exit code 2; anything else is a bug and keeps its traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import importlib
 import json
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from . import log
@@ -191,6 +194,31 @@ def check_device(device: str | None) -> None:
                         "CPU build or no driver); use --device cpu, or install a CUDA torch with TORCH_SPEC")
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C's KeyboardInterrupt would be.
+
+    ``kill``, ``timeout`` and cluster schedulers stop a job with SIGTERM; raising it as an interrupt lets every
+    stage's Ctrl-C handling run (prepare saves its checkpoint) instead of the process dying with its progress.
+    """
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """SIGTERM raises :class:`Terminated` inside the block (Python sets signal handlers in the main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -200,14 +228,18 @@ def main(argv: list[str] | None = None) -> int:
     log.set_quiet(args.quiet)
     configure_threads()
     try:
-        check_device(getattr(args, "device", None))
-        return int(args.func(args) or 0)
+        with sigterm_as_interrupt():
+            check_device(getattr(args, "device", None))
+            return int(args.func(args) or 0)
     except UserError as e:
         log.error(str(e))
         return 2
+    except Terminated:
+        log.console.print("terminated")
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         log.console.print("interrupted")
-        return 130
+        return 128 + signal.SIGINT
 
 
 if __name__ == "__main__":

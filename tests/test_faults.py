@@ -7,6 +7,9 @@ names is the one scene.ply was trained on and the one the report's last prepare 
 """
 import os
 import shutil
+import signal
+import subprocess
+import sys
 import tempfile
 
 import pytest
@@ -133,3 +136,33 @@ def test_a_checkpoint_of_another_run_is_refused(plane, other, prepared, tmp_path
     assert "checkpoint saved" in capsys.readouterr().err and Workspace(ws).prepare.checkpoint.exists()
     dataset = other if flags else plane
     refused(capsys, ["prepare", dataset, ws, *TINY, *flags, "--resume"], Workspace(ws).prepare.checkpoint)
+
+
+# ------------------------------------------------------------------------------------------ cause 8: signals
+
+def dgs_killing_itself(argv, signum: int, at_step: int) -> subprocess.CompletedProcess:
+    """``dgs argv`` in a new process that sends itself ``signum`` when the trainer reaches ``at_step``: a real
+    signal, delivered at a known moment (an outside kill would land anywhere in the imports on a busy machine)."""
+    code = f"""
+import os, sys
+from decoupled_gaussian.cli import main
+from decoupled_gaussian.prepare import train
+real = train.Trainer.train_step
+def step(self):
+    if self.step == {at_step}:
+        os.kill(os.getpid(), {int(signum)})
+    return real(self)
+train.Trainer.train_step = step
+sys.exit(main({[str(a) for a in argv]!r}))
+"""
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+
+
+def test_sigterm_saves_the_checkpoint_as_ctrl_c_does(plane, tmp_path):
+    ws = tmp_path / "ws"
+    out = dgs_killing_itself(["prepare", plane, ws, *TINY], signal.SIGTERM, 7)
+    assert out.returncode == 128 + signal.SIGTERM, out.stderr
+    assert "checkpoint saved" in out.stderr and "Traceback" not in out.stderr
+    assert Workspace(ws).prepare.checkpoint.exists() and not Workspace(ws).prepare.scene_ply.exists()
+    assert main(["--quiet", "prepare", str(plane), str(ws), *TINY, "--resume"]) == 0
+    assert not Workspace(ws).prepare.checkpoint.exists()

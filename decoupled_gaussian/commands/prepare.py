@@ -40,7 +40,8 @@ def add_parser(sub) -> None:
         help="train planar 3D Gaussians on a dataset (paper §4.1.1)",
         description="Train a 3DGS scene whose Gaussians lie flat on the surfaces (PGSR-style flattening and "
         "depth-normal losses, exposure compensation, 3DGS densification). Writes WORKSPACE/gaussians/scene.ply "
-        "(INRIA layout + normals) and the held-out PSNR/SSIM to WORKSPACE/report.json. Ctrl-C saves a checkpoint.",
+        "(INRIA layout + normals) and the held-out PSNR/SSIM to WORKSPACE/report.json. Ctrl-C or SIGTERM "
+        "(kill, timeout) saves a checkpoint.",
         epilog="example:\n  dgs prepare out/duck out/duck_ws --iterations 3000",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
