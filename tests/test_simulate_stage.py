@@ -68,9 +68,8 @@ def test_byo_plys_write_mp4_and_frame_plys_that_round_trip_and_fall_along_g(tmp_
     torch.testing.assert_close(first.sh, obj.sh, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(first.opacities, obj.opacities)
 
-    summary = json.loads((out / "simulation.json").read_text())
-    scale, n = summary["metrics"]["world_to_sim"]["scale"], 30  # 3 frames × 10 substeps
-    drop = G * 1e-3**2 * n * (n + 1) / 2 / scale  # symplectic Euler: v_k = k g Δt, x_n = g Δt² n(n+1)/2
+    n = 30  # 3 frames × 10 substeps; g is in world units/s², whatever the grid's scale
+    drop = G * 1e-3**2 * n * (n + 1) / 2  # symplectic Euler: v_k = k g Δt, x_n = g Δt² n(n+1)/2
     shift = (last.means - first.means).double()
     np.testing.assert_allclose(shift[:, 1].numpy(), -drop, rtol=1e-3)
     assert float(shift[:, [0, 2]].abs().max()) < 1e-3 * drop
@@ -260,8 +259,8 @@ def test_sim_area_maps_into_the_grid_and_two_objects_share_it(tmp_path):
     np.testing.assert_allclose(m["centre_of_mass_start"], expect.numpy(), atol=1e-5)
     swapped = (mass.flip(0)[:, None] * both.double()).sum(0) / mass.sum()
     assert abs(float(swapped[0] - expect[0])) > 0.05  # the check can tell the blocks apart
-    n = 10  # one frame of 10 substeps in free fall: x_n = g Δt² n(n+1)/2 (symplectic Euler), at 0.5 sim units/m
-    assert m["centre_of_mass_drop_along_gravity"] == pytest.approx(G * 1e-3**2 * n * (n + 1) / 2 / 0.5, rel=1e-3)
+    n = 10  # one frame of 10 substeps in free fall: x_n = g Δt² n(n+1)/2 (symplectic Euler), in world units
+    assert m["centre_of_mass_drop_along_gravity"] == pytest.approx(G * 1e-3**2 * n * (n + 1) / 2, rel=1e-3)
 
 
 def _workspace(tmp_path, n: np.ndarray, d: float):
@@ -343,7 +342,7 @@ def test_resting_object_touches_the_scene_surface_and_an_impulse_lifts_it_off(tm
     area = [-0.4, 0.4, -0.4, 0.4, -0.2, 0.6]  # 0.8 m over 24 − 2·4 = 16 cells: one cell is 0.05 m
     cell = 0.05
     walls = [{"type": "bounding_box"}]
-    common = dict(E=5e4, frame_dt=0.02, n_grid=24, g=[0, 0, -G], sim_area=area)
+    common = dict(E=5e4, frame_dt=0.02, n_grid=24, g=[0, 0, -G], sim_area=area, metres_per_unit=1.0)
 
     def run(name, scene, **kw):
         cfg = parse_config(base_config(**common, **kw))
@@ -353,7 +352,7 @@ def test_resting_object_touches_the_scene_surface_and_an_impulse_lifts_it_off(tm
     rest = run("rest", tmp_path / "floor.ply", frame_num=10, boundary_conditions=walls)
     h_end = rest.metrics["centre_of_mass_end"][2] - (-0.005)
     assert 0.1 - cell < h_end < 0.1 + 0.5 * cell  # the centre (0.1 above its base) rests on the surface, ±< 1 cell
-    kick = walls + [{"type": "object_impulse", "force": [0, 0, 200], "num_dt": 5}]
+    kick = walls + [{"type": "object_impulse", "force": [0, 0, 400], "num_dt": 5}]  # 400 N on about 1.6 kg
     runs = {k: run(k, s, frame_num=3, boundary_conditions=kick).metrics
             for k, s in (("free", None), ("floor", tmp_path / "floor.ply"), ("leaky", tmp_path / "leaky.ply"))}
     rise = {k: -m["centre_of_mass_drop_along_gravity"] for k, m in runs.items()}

@@ -16,12 +16,13 @@ EPILOG = """examples:
  # gs_simulation.py flags
   dgs simulate out/truck_ws --into out/bicycle_ws --object-pose 0.2,0.1,0,45 --config sim.json --out out/ins
 
-sim.json (PhysGaussian / DecoupledGaussian keys; boundary-condition coordinates are in simulation space
-[0, grid_lim]^3, see simulation.json's world_to_sim):
+sim.json (PhysGaussian / DecoupledGaussian keys, in world units: g in units/s^2, E in Pa, density in kg/m^3,
+boundary-condition coordinates in world units, forces in kg*unit/s^2; "units": "simulation" reads them in
+the grid's box [0, grid_lim]^3 as PhysGaussian does, the default for configs with its rotation_degree etc.):
   {"material": "jelly", "E": 2e5, "nu": 0.3, "density": 200, "n_grid": 64, "substep_dt": 1e-4,
-   "frame_dt": 0.04, "frame_num": 50, "g": [0, 0, -9.8],
+   "frame_dt": 0.04, "frame_num": 50, "g": [0, 0, -9.8], "metres_per_unit": 1,
    "boundary_conditions": [{"type": "bounding_box"},
-                           {"type": "object_impulse", "force": [40, 0, 10], "num_dt": 100, "start_time": 0}],
+                           {"type": "object_impulse", "force": [4, 0, 1], "num_dt": 100, "start_time": 0}],
    "init_azimuthm": 30, "init_elevation": 25, "move_camera": true, "delta_a": 1}
 """
 
@@ -64,9 +65,17 @@ def add_parser(sub) -> None:
     p.add_argument("--white-background", action="store_true", help="render on white instead of black")
     p.add_argument("--fall-depth", type=float, default=1.0,
                    help="room below the object in the derived sim area, in object heights (default 1)")
+    add_metres_per_unit_flag(p)
     p.add_argument("--seed", type=int, default=0, help="random seed (RANSAC of --into)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     p.set_defaults(func=_run)
+
+
+def add_metres_per_unit_flag(p) -> None:
+    """--metres-per-unit, shared by dgs simulate and dgs run."""
+    p.add_argument("--metres-per-unit", type=float, metavar="M",
+                   help="metres per world unit of the scene (default: the config's metres_per_unit, 1 for our "
+                   "synthetic scenes, else the object is assumed 0.3 m tall)")
 
 
 def parse_pose(text: str) -> tuple[tuple[float, float, float], float]:
@@ -98,7 +107,8 @@ def _run(args) -> int:
     result = simulate_stage(cfg, out=args.out, workspace=args.workspace, objects=args.object, scene=args.scene,
                             interiors=args.interior, into=args.into, placement=placement, render=render,
                             device=args.device, fall_depth=args.fall_depth, seed=args.seed,
-                            config_json=json.loads(Path(args.config).read_text()))
+                            config_json=json.loads(Path(args.config).read_text()),
+                            metres_per_unit=args.metres_per_unit)
     log.info(f"wrote {result.video} ({result.n_frames} frames), {result.contact_sheet}"
              + (f", {len(result.frame_plys)} frame PLYs" if result.frame_plys else ""))
     return 0

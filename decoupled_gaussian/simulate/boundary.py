@@ -1,9 +1,14 @@
 """Boundary conditions for the MLS-MPM solver (paper §4.3, PhysGaussian's list).
 
 Each condition is a typed dataclass with a time window and lives in simulation
-space (the grid spans [0, grid_lim]³). Grid conditions act on node velocities
+space (the grid spans [0, grid_lim]³); a config in world units is converted into
+it by :mod:`decoupled_gaussian.simulate.units`. Grid conditions act on node velocities
 in the grid update; particle conditions act on particles before P2G. They are
 converted once to the kernel structs below, so the kernels only see arrays.
+
+Boxes (cuboid, particle impulse, enforced translation) carry ``axes``: the rows are
+the box's edge directions in simulation space. A box given axis-aligned in world
+units is a turned box in the grid whenever the world's up is not +z.
 """
 
 from __future__ import annotations
@@ -32,6 +37,9 @@ SLIP = wp.constant(1)
 SEPARATE = wp.constant(2)
 
 SURFACES = {"sticky": STICKY, "slip": SLIP, "separate": SEPARATE}
+
+Axes = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+"""A box's edge directions as the rows of a rotation (None on a box: the grid's axes)."""
 
 
 @dataclass
@@ -80,6 +88,7 @@ class Cuboid:
     velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
     start_time: float = 0.0
     end_time: float = INF
+    axes: Axes | None = None
 
 
 @dataclass
@@ -92,6 +101,7 @@ class ParticleImpulse:
     size: tuple[float, float, float]
     num_dt: int = 1
     start_time: float = 0.0
+    axes: Axes | None = None
 
 
 @dataclass
@@ -116,6 +126,7 @@ class EnforceParticleTranslation:
     velocity: tuple[float, float, float]
     start_time: float = 0.0
     end_time: float = INF
+    axes: Axes | None = None
 
 
 @dataclass
@@ -173,6 +184,7 @@ class GridCondition:
     point: wp.vec3
     normal: wp.vec3
     half: wp.vec3
+    axes: wp.mat33
     velocity: wp.vec3
     surface: int
     friction: float
@@ -187,6 +199,7 @@ class ParticleCondition:
     t1: float
     point: wp.vec3
     half: wp.vec3
+    axes: wp.mat33
     axis: wp.vec3
     vector: wp.vec3
     rotation_scale: float
@@ -200,10 +213,17 @@ def _unit(v) -> wp.vec3:
     return wp.vec3(*(a / np.linalg.norm(a)))
 
 
+def _axes(bc) -> wp.mat33:
+    """A condition's box axes for the kernels (the identity for boxes along the grid and for other kinds)."""
+    axes = getattr(bc, "axes", None)
+    return wp.mat33(*np.eye(3).ravel()) if axes is None else wp.mat33(*np.asarray(axes, dtype=np.float64).ravel())
+
+
 def grid_condition_structs(bcs: list, dt: float) -> list[GridCondition]:
     out = []
     for bc in bcs:
         g = GridCondition()
+        g.axes = _axes(bc)
         if isinstance(bc, PlaneCollider):
             g.kind, g.point, g.normal = GRID_PLANE, wp.vec3(*bc.point), _unit(bc.normal)
             g.surface, g.friction = SURFACES[bc.surface], bc.friction
@@ -224,6 +244,7 @@ def particle_condition_structs(bcs: list, dt: float, object_mass: dict[int, floa
         p = ParticleCondition()
         p.object_id = -1
         p.half = wp.vec3(INF, INF, INF)
+        p.axes = _axes(bc)
         if isinstance(bc, (ParticleImpulse, ObjectImpulse)):
             p.vector = wp.vec3(*bc.force)
             end = bc.start_time + bc.num_dt * dt
@@ -254,8 +275,8 @@ def particle_condition_structs(bcs: list, dt: float, object_mass: dict[int, floa
 
 
 @wp.func
-def in_box(x: wp.vec3, c: wp.vec3, half: wp.vec3) -> bool:
-    d = x - c
+def in_box(x: wp.vec3, c: wp.vec3, half: wp.vec3, axes: wp.mat33) -> bool:
+    d = axes * (x - c)
     return wp.abs(d[0]) <= half[0] and wp.abs(d[1]) <= half[1] and wp.abs(d[2]) <= half[2]
 
 
@@ -273,7 +294,7 @@ def apply_grid_condition(g: GridCondition, xn: wp.vec3, v: wp.vec3) -> wp.vec3:
                     vt = vt * wp.max(0.0, 1.0 + g.friction * wp.min(vn, 0.0) / lt)
                 return vt
     else:
-        if in_box(xn, g.point, g.half):
+        if in_box(xn, g.point, g.half, g.axes):
             return g.velocity
     return v
 
@@ -297,13 +318,13 @@ def apply_particle_conditions(
         if t < k.t0 or t >= k.t1:
             continue
         if k.kind == P_IMPULSE:
-            if in_box(xp, k.point, k.half):
+            if in_box(xp, k.point, k.half, k.axes):
                 vp = vp + k.vector * (dt / mass[p])
         elif k.kind == P_OBJECT_IMPULSE:
             if k.object_id < 0 or obj[p] == k.object_id:
                 vp = vp + k.vector * (dt * k.inv_total_mass)
         elif k.kind == P_TRANSLATE:
-            if in_box(xp, k.point, k.half):
+            if in_box(xp, k.point, k.half, k.axes):
                 vp = k.vector
         elif k.kind == P_ROTATE:
             r = xp - k.point

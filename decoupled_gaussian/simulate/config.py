@@ -3,6 +3,14 @@
 Users of the peers bring their configs unchanged. Every key is known: an unknown
 key or an out-of-range value raises UserError naming the key. Our extensions:
 
+- ``units``: ``"world"`` (g in world units/s², E and stresses in Pa, density in kg/m³, lengths and
+  boundary-condition coordinates in world units, forces in kg·world unit/s²) or ``"simulation"``
+  (PhysGaussian's box: every quantity as the solver sees it). The default is ``"world"``, except for a
+  config carrying official-only keys (``_COMPAT_KEYS``): those were written for the peers' box.
+  :mod:`decoupled_gaussian.simulate.units` converts a world config into the box.
+- ``metres_per_unit``: metres per world unit (world units only); without it the simulate stage takes
+  it from the dataset or estimates it from the object (:func:`decoupled_gaussian.simulate.stage.scale_of`).
+
 - ``materials``: a list of material blocks, block k for object k (several
   objects on one grid, each its own material). A block takes the same keys as
   the top level (material, E, nu, density, yield_stress, …) and inherits the
@@ -69,12 +77,23 @@ class SceneTranslation:
     end_time: float = bcm.INF
 
 
+UNITS = ("world", "simulation")
+
+
 @dataclass(frozen=True)
 class SimConfig:
-    """A parsed, validated simulation config."""
+    """A parsed, validated simulation config, in its own units (``units``)."""
 
     materials: list[Material]
     options: SolverOptions
+    units: str = "world"
+    """"world" or "simulation" (module docstring)."""
+    units_reason: str = "the default"
+    """Why these units: recorded in simulation.json."""
+    metres_per_unit: float | None = None
+    """Metres per world unit, when the config gives it."""
+    gravity_given: bool = False
+    """Whether the config gave g (without it, world units get 9.8 m/s² down)."""
     frame_dt: float = 0.04
     frame_num: int = 125
     opacity_threshold: float = 0.02
@@ -125,7 +144,7 @@ _FILLING_KEYS = {"n_grid", "density_threshold", "search_threshold", "search_excl
 """PhysGaussian's particle_filling block, its misspelt key included (configs in the wild use it)."""
 _COMPAT_KEYS = {"rotation_degree", "rotation_axis", "z_offset", "particle_filling"} | set(_VIEWER_KEYS)
 _TOP_KEYS = (set(_MATERIAL_KEYS) | _OPTION_KEYS | _FRAME_KEYS | _CAMERA_KEYS | _COMPAT_KEYS
-             | {"boundary_conditions", "materials"})
+             | {"boundary_conditions", "materials", "units", "metres_per_unit"})
 
 _BC_TYPES = {
     "bounding_box": None,
@@ -182,7 +201,7 @@ def _boundary_condition(where: str, d: dict):
     cls = _BC_TYPES[kind]
     aliases = _BC_KEY_ALIASES.get(kind, {})
     body = {aliases.get(k, k): v for k, v in body.items()}
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "points"}
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in ("points", "axes")}
     inverse = {v: k for k, v in aliases.items()}
     for k in body:
         if k not in fields:
@@ -280,6 +299,7 @@ def parse_config(d: dict, where: str = "config") -> SimConfig:
         else:
             camera[key] = number(f"{where}.{key}", value, integer=key == "default_camera_index")
     kw.update(_compat_keys(where, d))
+    kw.update(_unit_keys(where, d))
     bcs = d.get("boundary_conditions", [])
     if not isinstance(bcs, list):
         raise UserError(f"{where}.boundary_conditions must be a list")
@@ -291,7 +311,29 @@ def parse_config(d: dict, where: str = "config") -> SimConfig:
         else:
             grid_conditions.append(bc)
     return SimConfig(materials=materials, options=options, boundary_conditions=grid_conditions,
-                     camera=CameraConfig(**camera), **kw)
+                     camera=CameraConfig(**camera), gravity_given="g" in d, **kw)
+
+
+def _unit_keys(where: str, d: dict) -> dict:
+    """units (with the reason for it) and metres_per_unit as SimConfig fields (module docstring)."""
+    official = sorted(_COMPAT_KEYS & set(d))
+    if "units" in d:
+        units, why = d["units"], "the config's units key"
+        if units not in UNITS:
+            raise UserError(f"{where}.units = {units!r} must be 'world' or 'simulation'")
+    elif official:
+        units = "simulation"
+        why = (f"the config carries the official-only keys {', '.join(official)}: its g, E, density and boundary "
+               "conditions are read in PhysGaussian's simulation box, as the peers read them")
+    else:
+        units, why = "world", "the default"
+    kw = {"units": units, "units_reason": why}
+    if "metres_per_unit" in d:
+        if units != "world":
+            raise UserError(f"{where}.metres_per_unit applies to \"units\": \"world\"; this config is in simulation "
+                            f"units ({why})")
+        kw["metres_per_unit"] = number(f"{where}.metres_per_unit", d["metres_per_unit"], positive=True)
+    return kw
 
 
 def axis_rotation(axis: int, degrees: float) -> torch.Tensor:

@@ -10,7 +10,9 @@ Three ways in, one run:
   resting on that scene's support plane found by RANSAC (the paper's
   TRUCK-in-BICYCLE case).
 
-Every object joins one grid (so objects collide), the scene's Gaussians become
+Every object joins one grid (so objects collide), a config in world units is
+converted into the grid's box (:mod:`~decoupled_gaussian.simulate.units`) with a
+known number of metres per world unit (:func:`scale_of`), the scene's Gaussians become
 Dirichlet nodes, and the object Gaussians follow their particles (centre,
 Σ = FΣ₀Fᵀ, SH rotated by F's polar rotation). Outputs, in the input's world
 frame, are a :class:`~decoupled_gaussian.workspace.SimulateFiles` folder: the
@@ -39,10 +41,12 @@ from decoupled_gaussian.io.ply import read_ply, write_ply
 from decoupled_gaussian.segment.config import SegmentConfig
 from decoupled_gaussian.segment.support import fit_support_plane
 from decoupled_gaussian.simulate.boundary import BoundingBox
+from decoupled_gaussian.simulate.checks import check_time_step
 from decoupled_gaussian.simulate.config import SimConfig, simulate_config
 from decoupled_gaussian.simulate.kinematics import deformed_cloud
 from decoupled_gaussian.simulate.setup import SimSpace, build_particles, derive_sim_space, rotation_between
 from decoupled_gaussian.simulate.solver import FrameState, Particles
+from decoupled_gaussian.simulate.units import BoxUnits, config_in_box, gravity_magnitude
 from decoupled_gaussian.simulate.video import (
     RenderOptions,
     VideoWriter,
@@ -51,6 +55,15 @@ from decoupled_gaussian.simulate.video import (
     sheet_indices,
 )
 from decoupled_gaussian.workspace import SimulateFiles, Workspace, require_file
+
+ASSUMED_OBJECT_HEIGHT_M = 0.3
+"""Metres an object of unknown scale is taken to stand, along up (see :func:`scale_of`).
+
+A capture's world unit is arbitrary (COLMAP's is the first camera baseline). The objects these
+pipelines decouple are tabletop things shot from arm's length (the paper's bonsai, vase, toy truck,
+LEGO, figure): 0.1-0.5 m tall. 0.3 m lies in the middle, so the guess is off by at most a factor of
+about 2, which changes fall times by at most about 1.4x; the message says how to set it.
+"""
 
 SCENE_CONTACT_DROP = 1.5
 """Scene points are lowered by this many cells (along gravity) before they mark Dirichlet nodes.
@@ -80,6 +93,8 @@ class SimInputs:
     up: np.ndarray  # [3] unit; gravity acts along −up
     cameras: list[Camera] = field(default_factory=list)
     plane: tuple[np.ndarray, float] | None = None  # support plane nᵀx + d = 0, n = up side, when known
+    metres_per_unit: float | None = None
+    """The scale the input declares (a synthetic scene's dataset is in metres), when it declares one."""
 
 
 @dataclass
@@ -135,8 +150,16 @@ def workspace_inputs(workspace: str | Path) -> SimInputs:
         interior = read_interior(interior_path)
     else:
         log.info(f"{interior_path} not found (restore ran with --no-dense): simulating the object's Gaussians alone")
+    dataset, _ = ws.dataset()
     return SimInputs([SimObject(obj, interior, "object")], scene, -gravity, ws.cameras(),
-                     plane=(normal, offset))
+                     plane=(normal, offset), metres_per_unit=declared_metres_per_unit(dataset.meta))
+
+
+def declared_metres_per_unit(meta: dict) -> float | None:
+    """The dataset's own scale: the synthetic scenes (:mod:`decoupled_gaussian.synthetic`) are in metres and say so
+    in their dataset.json's ``meta.benchmark_scene.units``; a capture declares nothing."""
+    scene = meta.get("benchmark_scene")
+    return 1.0 if isinstance(scene, dict) and scene.get("units") == "metres" else None
 
 
 def ply_inputs(object_paths: list[Path], scene_path: Path | None, up: np.ndarray,
@@ -234,8 +257,9 @@ def offset_objects(objects: list[SimObject], offset: tuple[float, float, float])
 
 
 def target_scene(into: Path, near: np.ndarray, up_guess: np.ndarray, seed: int = 0
-                 ) -> tuple[GaussianCloud, tuple[np.ndarray, float], list[Camera]]:
-    """The scene to insert into, its support plane and cameras: a workspace (support.json) or a PLY (RANSAC).
+                 ) -> tuple[GaussianCloud, tuple[np.ndarray, float], list[Camera], float | None]:
+    """The scene to insert into, its support plane, cameras and declared metres per unit: a workspace
+    (support.json, its dataset's scale) or a PLY (RANSAC, no scale).
 
     For a PLY the plane is fit by RANSAC among the scene Gaussians around `near` (the placed object's points,
     first moved along `up_guess` to the height of the scene beneath them, so a pose in the air still finds
@@ -244,7 +268,7 @@ def target_scene(into: Path, near: np.ndarray, up_guess: np.ndarray, seed: int =
     into = Path(into)
     if into.is_dir():
         inputs = workspace_inputs(into)
-        return inputs.scene, inputs.plane, inputs.cameras
+        return inputs.scene, inputs.plane, inputs.cameras, inputs.metres_per_unit
     scene = read_ply(require_file(into, "--into: a workspace folder or a scene PLY"))
     pts = scene.means.detach().double().cpu().numpy()
     cfg = SegmentConfig(seed=seed)
@@ -260,7 +284,7 @@ def target_scene(into: Path, near: np.ndarray, up_guess: np.ndarray, seed: int =
     near = near + (float(np.median(pts[beneath] @ up_guess)) - float((near @ up_guess).min())) * up_guess
     above = near.mean(0) + extent * up_guess  # a viewpoint on the 'up' side orients the normal
     plane = fit_support_plane(pts[solid], near, above[None], extent, cfg)
-    return scene, (plane.normal, plane.offset), []
+    return scene, (plane.normal, plane.offset), [], None
 
 
 # --------------------------------------------------------------------------- the run
@@ -371,10 +395,48 @@ def _grid_padding(cfg: SimConfig) -> int:
     return max(bbox.padding if bbox else 3, 2)
 
 
-def _gravity_down_z(cfg: SimConfig) -> SimConfig:
-    """The config with its gravity along −z at the same magnitude: the world→grid map turns up into +z."""
-    g = float(np.linalg.norm(cfg.options.gravity))
-    return dataclasses.replace(cfg, options=dataclasses.replace(cfg.options, gravity=(0.0, 0.0, -g)))
+def scale_of(inputs: SimInputs, points: torch.Tensor, up: np.ndarray, metres_per_unit: float | None = None,
+             source: str = "--metres-per-unit") -> tuple[float, str]:
+    """Metres per world unit and where the value came from: the given one (``source``), the dataset's, or the
+    assumption that the object (``points``) stands ASSUMED_OBJECT_HEIGHT_M tall along up (then one line says so)."""
+    if metres_per_unit is not None:
+        if not (metres_per_unit > 0 and math.isfinite(metres_per_unit)):
+            raise UserError(f"{source} = {metres_per_unit} must be > 0")
+        return float(metres_per_unit), source
+    if inputs.metres_per_unit is not None:
+        return inputs.metres_per_unit, "the dataset (a metric synthetic scene)"
+    heights = points.double().numpy() @ up
+    height = float(heights.max() - heights.min())
+    if not height > 0:
+        raise UserError("simulate: the object has no height along up to estimate its scale from; "
+                        "set --metres-per-unit")
+    log.info(f"assuming the object is {ASSUMED_OBJECT_HEIGHT_M} m tall ({height:.3g} world units); "
+             "set --metres-per-unit to change")
+    return ASSUMED_OBJECT_HEIGHT_M / height, f"assumed: the object is {ASSUMED_OBJECT_HEIGHT_M} m tall"
+
+
+def box_config(cfg: SimConfig, inputs: SimInputs, points: torch.Tensor, up: np.ndarray, space: SimSpace,
+               metres_per_unit: float | None = None) -> tuple[SimConfig, dict]:
+    """The config in the grid's box units, and the record of the units for simulation.json.
+
+    A world-units config's substep is checked against the elastic bound in metres first, so a refusal
+    names the real cell size and density.
+    """
+    record = {"units": cfg.units, "why": cfg.units_reason}
+    if cfg.units == "simulation":
+        if metres_per_unit is not None:
+            raise UserError(f"--metres-per-unit applies to \"units\": \"world\"; this config is in simulation "
+                            f"units ({cfg.units_reason})")
+        return config_in_box(cfg, None), {**record, "metres_per_unit": None}
+    given = ((metres_per_unit, "--metres-per-unit") if metres_per_unit is not None
+             else (cfg.metres_per_unit, "the config's metres_per_unit"))
+    m, source = scale_of(inputs, points, up, *given)
+    units = BoxUnits(space, m)
+    dx_m = cfg.options.dx * units.metres_per_box_unit
+    check_time_step(cfg.options.dt, cfg.materials, dx_m, torch.zeros(1, 3), cfg.options.cfl_safety)
+    record.update(metres_per_unit=m, metres_per_unit_source=source, metres_per_box_unit=units.metres_per_box_unit,
+                  cell_size_m=dx_m, gravity_world_units_per_s2=gravity_magnitude(cfg, m))
+    return config_in_box(cfg, units), record
 
 
 def scene_boundary(scene: GaussianCloud | None, space: SimSpace, cfg: SimConfig,
@@ -425,7 +487,8 @@ class FrameRecorder:
         self.plys: list[Path] = []
         self.com: list[torch.Tensor] = []
         self.simulate_s = self.render_s = 0.0
-        self._mass: torch.Tensor | None = None
+        self.mass: torch.Tensor | None = None
+        """The particles' masses in the solver's units, in input order."""
         self._last = time.time()
 
     def __call__(self, state: FrameState) -> None:
@@ -433,10 +496,10 @@ class FrameRecorder:
         self.simulate_s += t - self._last
         solver = state.solver
         world = _frame_cloud(self.cloud0_sim, solver, self.space)
-        if self._mass is None:
-            self._mass = solver.in_input_order(solver.mass).double().cpu()
+        if self.mass is None:
+            self.mass = solver.in_input_order(solver.mass).double().cpu()
         x_all = self.space.to_world(solver.in_input_order(solver.x).double().cpu())
-        self.com.append((self._mass[:, None] * x_all).sum(0) / self._mass.sum())
+        self.com.append((self.mass[:, None] * x_all).sum(0) / self.mass.sum())
         full = world if self.scene is None else GaussianCloud.concat([self.scene, world])
         img = render_frame(full.to(self.device) if self.device != "cpu" else full, self.cameras[state.index],
                            self.background)
@@ -456,8 +519,11 @@ class FrameRecorder:
 
 
 def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOptions | None = None,
-        device: str = "cpu", fall_depth: float = 1.0) -> SimulateResult:
-    """Simulate the inputs with a parsed config and write the video, the contact sheet and frame PLYs."""
+        device: str = "cpu", fall_depth: float = 1.0, metres_per_unit: float | None = None) -> SimulateResult:
+    """Simulate the inputs with a parsed config and write the video, the contact sheet and frame PLYs.
+
+    ``metres_per_unit`` (``--metres-per-unit``) overrides the config's and the dataset's scale.
+    """
     render = render or RenderOptions()
     render.validate()
     if not fall_depth >= 0:
@@ -469,7 +535,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
     up = up / np.linalg.norm(up)
     objects = gather_objects(inputs.objects, cfg.opacity_threshold)
     space = _sim_area_space(cfg, objects.points, up, _grid_padding(cfg), fall_depth)
-    cfg = _gravity_down_z(cfg)
+    cfg, units = box_config(cfg, inputs, objects.points, up, space, metres_per_unit)
     cloud0_sim = space.cloud_to_sim(objects.cloud)
     particles = build_particles(cloud0_sim.means, None if objects.interior is None else space.to_sim(objects.interior),
                                 cfg.options.dx, object_id=objects.object_id)
@@ -484,6 +550,9 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
     recorder.write_contact_sheet()
 
     metrics = _run_metrics(cfg, objects, particles, scene, space, torch.stack(recorder.com).numpy(), up, inputs.plane)
+    if units["metres_per_unit"] is not None:  # box mass = kg / L (units module)
+        units["object_mass_kg"] = float(recorder.mass.sum()) * units["metres_per_box_unit"]
+    metrics["units"] = units
     timings = {"setup_s": setup_s, "simulate_s": recorder.simulate_s, "render_s": recorder.render_s,
                "total_s": time.time() - t0}
     write_json(files.summary, {"metrics": metrics, "timings": timings,
@@ -507,6 +576,7 @@ def _run_metrics(cfg: SimConfig, objects: ObjectParticles, particles: Particles,
                          "offset": space.offset.tolist()},
         "centre_of_mass_start": com[0].tolist(), "centre_of_mass_end": com[-1].tolist(),
         "centre_of_mass_drop_along_gravity": float((com[0] - com[-1]) @ up),
+        "centre_of_mass_velocity_end": ((com[-1] - com[-2]) / cfg.frame_dt).tolist() if len(com) > 1 else None,
     }
     if plane is not None:
         n, d = plane
@@ -518,7 +588,8 @@ def simulate_stage(cfg: SimConfig, out: str | Path | None = None, workspace: str
                    objects: list[Path] = (), scene: Path | None = None, interiors: list[Path] = (),
                    into: Path | None = None, placement: Placement | None = None,
                    render: RenderOptions | None = None, device: str = "cpu", fall_depth: float = 1.0,
-                   seed: int = 0, config_json: dict | None = None) -> SimulateResult:
+                   seed: int = 0, config_json: dict | None = None,
+                   metres_per_unit: float | None = None) -> SimulateResult:
     """The whole stage as the CLI sees it: pick the inputs, insert if asked, run, report.
 
     Outputs go to ``out``, or to WORKSPACE/simulate when a workspace is given without ``out``.
@@ -548,16 +619,16 @@ def simulate_stage(cfg: SimConfig, out: str | Path | None = None, workspace: str
         # Neighbourhood for the target's RANSAC: the objects placed at the pose with the guessed up.
         R, t, s = placement_transform(src, inputs.up, (up_guess, -float(np.asarray(placement.position) @ up_guess)),
                                       dataclasses.replace(placement, rest_on_plane=True))
-        tscene, plane, cams = target_scene(Path(into), s * src @ R.T + t, up_guess, seed)
+        tscene, plane, cams, target_metres = target_scene(Path(into), s * src @ R.T + t, up_guess, seed)
         placed = insert_objects(inputs.objects, inputs.up, plane, placement)
-        inputs = SimInputs(placed, tscene, plane[0], cams, plane)
+        inputs = SimInputs(placed, tscene, plane[0], cams, plane, target_metres)
     elif placement is not None:
         raise UserError("--object-pose and --object-scale go with --into")
     if out is None:
         if workspace is None:
             raise UserError("--out DIR is needed without a WORKSPACE")
         out = Workspace(workspace).simulate.dir
-    result = run(inputs, cfg, out, render, device, fall_depth)
+    result = run(inputs, cfg, out, render, device, fall_depth, metres_per_unit)
     if workspace is not None:
         t = result.metrics["timings"]
         Workspace(workspace).append_report("simulate", config_json or {}, t,
