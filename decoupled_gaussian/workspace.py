@@ -13,7 +13,10 @@ stage's module, so that each file name is written once. The layout:
 
 Every stage writes through :func:`~decoupled_gaussian.io.atomic.atomic_write`
 (temp file in the same folder, then ``os.replace``), so a crash never leaves a
-half-written file and a stage can be rerun alone.
+half-written file and a stage can be rerun alone. A stage's outputs appear
+together when it completes (prepare's in ``publish_prepared``, segment's and
+restore's as a :class:`~decoupled_gaussian.io.atomic.StagedFolder`), and what the
+later stages made from the previous ones goes first (:meth:`Workspace.derived_from`).
 """
 from __future__ import annotations
 
@@ -182,6 +185,14 @@ class Workspace:
         self.simulate = SimulateFiles(self.root / "simulate")
         self.view = ViewFiles(self.root / "view")
         self.read_report()  # a damaged report.json stops a stage before its work, not after its outputs
+
+    def derived_from(self, stage: str) -> tuple[Path, ...]:
+        """The folders of every stage that reads ``stage``'s outputs, directly or through another: stale, so removed,
+        once ``stage`` publishes new ones (the viewer's saved sim.json stays: it is the user's, not an output)."""
+        later = {"prepare": (self.segment.dir, self.restore.dir, self.simulate.dir, self.view.simulate.dir),
+                 "segment": (self.restore.dir, self.simulate.dir, self.view.simulate.dir),
+                 "decouple": (self.simulate.dir, self.view.simulate.dir)}
+        return later[stage]
 
     @property
     def report_path(self) -> Path:

@@ -5,19 +5,23 @@ An output path that cannot take the outputs, a damaged workspace file or checkpo
 (with the same dataset or another), leaves files that agree with each other: the dataset workspace.json
 names is the one scene.ply was trained on and the one the report's last prepare entry describes.
 """
+import json
 import os
 import shutil
 import signal
 import subprocess
 import sys
 import tempfile
+from pathlib import Path
 
 import pytest
 
 from decoupled_gaussian import log
 from decoupled_gaussian.cli import main
+from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.prepare import train as train_mod
 from decoupled_gaussian.workspace import Workspace
+from fault_driver import Moments
 from synthetic import plane_dataset
 
 TINY = ["--iterations", "20", "--resolution-scale", "0.5"]
@@ -140,29 +144,82 @@ def test_a_checkpoint_of_another_run_is_refused(plane, other, prepared, tmp_path
 
 # ------------------------------------------------------------------------------------------ cause 8: signals
 
-def dgs_killing_itself(argv, signum: int, at_step: int) -> subprocess.CompletedProcess:
-    """``dgs argv`` in a new process that sends itself ``signum`` when the trainer reaches ``at_step``: a real
-    signal, delivered at a known moment (an outside kill would land anywhere in the imports on a busy machine)."""
-    code = f"""
-import os, sys
-from decoupled_gaussian.cli import main
-from decoupled_gaussian.prepare import train
-real = train.Trainer.train_step
-def step(self):
-    if self.step == {at_step}:
-        os.kill(os.getpid(), {int(signum)})
-    return real(self)
-train.Trainer.train_step = step
-sys.exit(main({[str(a) for a in argv]!r}))
-"""
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+def dgs_killed(*runs: dict) -> list[int]:
+    """Each run (argv, signum, at_step or at_change: see :mod:`fault_driver`) in one process that imports dgs
+    once; the exit code of each (-N: killed by signal N)."""
+    runs = [{**run, "argv": [str(a) for a in run["argv"]], "signum": int(run["signum"])} for run in runs]
+    out = subprocess.run([sys.executable, str(Path(__file__).with_name("fault_driver.py")), json.dumps(runs)],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def test_sigterm_saves_the_checkpoint_as_ctrl_c_does(plane, tmp_path):
     ws = tmp_path / "ws"
-    out = dgs_killing_itself(["prepare", plane, ws, *TINY], signal.SIGTERM, 7)
-    assert out.returncode == 128 + signal.SIGTERM, out.stderr
-    assert "checkpoint saved" in out.stderr and "Traceback" not in out.stderr
+    assert dgs_killed({"argv": ["--quiet", "prepare", plane, ws, *TINY], "signum": signal.SIGTERM,
+                       "at_step": 7}) == [128 + signal.SIGTERM]
     assert Workspace(ws).prepare.checkpoint.exists() and not Workspace(ws).prepare.scene_ply.exists()
     assert main(["--quiet", "prepare", str(plane), str(ws), *TINY, "--resume"]) == 0
     assert not Workspace(ws).prepare.checkpoint.exists()
+
+
+# ------------------------------------------------------------------- cause 7: consistency across reruns
+
+def plant_derived(workspace) -> None:
+    """Stand-ins for what the later stages made from the prepared scene, each saying which dataset that was."""
+    ws = Workspace(workspace)
+    made_from = json.loads(ws.prepare.info.read_text())["dataset"]
+    for folder in (ws.segment.dir, ws.restore.dir, ws.simulate.dir):
+        folder.mkdir()
+        (folder / "made_from.txt").write_text(made_from)
+
+
+def prepared_from(workspace) -> str | None:
+    """The dataset the workspace is prepared from (None: not prepared), once every file the next stages read
+    is checked to agree: workspace.json and scene.ply appear together, the report's last prepare entry is the run
+    that wrote this scene.ply from this dataset, and every later stage's output was made from it."""
+    ws = Workspace(workspace)
+    info, scene = ws.prepare.info, ws.prepare.scene_ply
+    dataset = json.loads(info.read_text())["dataset"] if info.exists() and scene.exists() else None
+    for folder in (ws.segment.dir, ws.restore.dir, ws.simulate.dir):
+        if folder.exists():
+            assert dataset is not None and (folder / "made_from.txt").read_text() == dataset, folder
+    if dataset is not None:
+        entry = [e for e in ws.read_report()["stages"] if e["stage"] == "prepare"][-1]
+        assert entry["metrics"]["dataset"] == dataset
+        assert len(read_ply(scene)) == entry["metrics"]["gaussians"]
+    return dataset
+
+
+def test_a_prepare_killed_at_any_moment_leaves_a_consistent_workspace(plane, other, prepared, tmp_path,
+                                                                      monkeypatch):
+    """A rerun with another dataset is killed during training, and before each file it replaces or removes
+    afterwards, by SIGKILL (nothing runs after it) or SIGTERM (the interrupt unwinds); the workspace is always
+    the old preparation, none, or the new one, and a rerun then finishes with the new dataset and nothing the
+    old one made."""
+    old, new = str(plane.resolve()), str(other.resolve())
+    reference = shutil.copytree(prepared, tmp_path / "reference")
+    plant_derived(reference)
+    with monkeypatch.context() as m:
+        moments = Moments().install(m.setattr)
+        assert main(["--quiet", "prepare", str(other), str(reference), *TINY]) == 0
+    assert prepared_from(reference) == new and not Workspace(reference).segment.dir.exists()
+    last = len(moments.changes)
+    runs = [{"signum": signal.SIGKILL, **moment} for moment in [{"at_step": 7}, *({"at_change": k}
+                                                                                  for k in range(1, last + 1))]]
+    runs += [{"signum": signal.SIGTERM, **moment} for moment in [{"at_step": 7}, {"at_change": 2},
+                                                                  {"at_change": last}]]
+    for i, run in enumerate(runs):
+        run["argv"] = ["--quiet", "prepare", other, shutil.copytree(prepared, tmp_path / f"ws{i}"), *TINY]
+        plant_derived(run["argv"][3])
+    codes = dgs_killed(*runs)
+    seen = set()
+    for run, code in zip(runs, codes):
+        ws = run["argv"][3]
+        expected = -signal.SIGKILL if run["signum"] == signal.SIGKILL else 128 + signal.SIGTERM
+        assert code == expected, (run, code)
+        seen.add(prepared_from(ws))
+        resume = ["--resume"] if Workspace(ws).prepare.checkpoint.exists() else []
+        assert main(["--quiet", "prepare", str(other), str(ws), *TINY, *resume]) == 0
+        assert prepared_from(ws) == new and not Workspace(ws).segment.dir.exists(), run
+    assert seen == {old, None}  # the kills did land before and inside the switch (the last change completes it)

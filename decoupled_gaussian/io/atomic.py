@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Iterator
@@ -57,7 +58,7 @@ def _temp_file_beside(path: Path, suffix: str = ".tmp") -> tuple[int, str]:
     """A new hidden file in ``path``'s folder (the usual permissions, not mkstemp's 0600): its fd and name."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=suffix)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
     except OSError as e:
         raise _cannot_write(path, e) from None
     os.fchmod(fd, 0o666 & ~_UMASK)
@@ -102,3 +103,43 @@ def write_json(path: str | os.PathLike, data) -> None:
     with atomic_write(path, "w") as f:
         json.dump(data, f, indent=2)
         f.write("\n")
+
+
+def remove_path(path: str | os.PathLike) -> None:
+    """Remove a file or a folder tree; nothing when it is absent."""
+    path = Path(path)
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+class StagedFolder:
+    """A stage's output folder, written whole beside the old one and swapped in when the stage completes.
+
+    Readers then see the previous run's outputs or this run's, never a mix, and nothing a previous run wrote
+    that this one did not (a ``--no-dense`` run keeps no interior points, a ``--masks`` run no click masks).
+    The outputs go to :attr:`path`, a hidden folder next to ``folder``; :meth:`publish` moves the old folder
+    aside, moves this one in and deletes the old. A crash between the two moves leaves no folder, which reads
+    as "not run", and the hidden leftovers are cleared by the next run. A failed run's partial outputs stay in
+    :attr:`path` (an error message may point the user at them) until the stage runs again.
+    """
+
+    def __init__(self, folder: str | os.PathLike):
+        self.folder = Path(folder)
+        self.path = self.folder.with_name(f".{self.folder.name}.partial")
+        self._retired = self.folder.with_name(f".{self.folder.name}.old")
+        for leftover in (self.path, self._retired):
+            remove_path(leftover)
+        output_folder(self.path)
+
+    def publish(self, derived: tuple[Path, ...] = ()) -> Path:
+        """Swap the staged outputs in; first remove ``derived``, what later stages made from the old ones (a crash
+        then leaves the old outputs without them, never new outputs beside them). Returns the folder."""
+        for path in derived:
+            remove_path(path)
+        if self.folder.exists():
+            os.replace(self.folder, self._retired)
+        os.replace(self.path, self.folder)
+        remove_path(self._retired)
+        return self.folder

@@ -3,10 +3,12 @@
 Writes the workspace's :class:`~decoupled_gaussian.workspace.PrepareFiles` (which
 dataset, the planar Gaussians with voted normals, a checkpoint while
 interrupted) and a ``prepare`` entry in ``report.json`` with the config,
-timings, held-out PSNR/SSIM and Gaussian counts.
+timings, held-out PSNR/SSIM and Gaussian counts, all when the run completes
+(:func:`publish_prepared`): an interrupted rerun leaves the previous preparation.
 """
 from __future__ import annotations
 
+import os
 import pickle
 import time
 from dataclasses import dataclass, replace
@@ -18,7 +20,7 @@ from .. import log
 from ..cameras import scaled_cameras, split_views
 from ..errors import UserError
 from ..gaussians import GaussianCloud
-from ..io.atomic import atomic_write
+from ..io.atomic import atomic_write, remove_path
 from ..io.dataset import Dataset
 from ..io.images import load_images
 from ..io.load import load_dataset
@@ -37,23 +39,39 @@ class PrepareResult:
 
 
 def _finish(ws: Workspace, trainer: Trainer, cameras, images, test, config: PrepareConfig, timings: dict,
-            stage: str, extra_metrics: dict) -> PrepareResult:
+            stage: str, source: tuple[Path, int], extra_metrics: dict) -> PrepareResult:
+    """Normals, held-out metrics, then :func:`publish_prepared`; ``source`` is the dataset path and downscale."""
     cloud = trainer.cloud()
     t0 = time.time()
     cloud.extras["normals"] = voted_normals(cloud, [cameras[i] for i in range(len(cameras)) if i not in test])
-    out = ws.prepare.scene_ply
-    write_ply(out, cloud)
+    staged = ws.prepare.scene_ply.with_name(".staged.scene.ply")
+    write_ply(staged, cloud)
     held = evaluate(cloud, [cameras[i] for i in test], [images[i] for i in test], trainer.background)
     scales = cloud.scales
     flat_fraction = float(((scales.min(-1).values / scales.max(-1).values) < 0.1).float().mean())
     metrics = {"heldout_psnr": held["psnr"], "heldout_ssim": held["ssim"], "heldout_views": held["views"],
-               "gaussians": len(cloud), "flat_fraction": flat_fraction, **extra_metrics}
+               "gaussians": len(cloud), "flat_fraction": flat_fraction, "dataset": str(Path(source[0]).resolve()),
+               **extra_metrics}
     timings["finish_s"] = time.time() - t0
+    publish_prepared(ws, staged, source, config, stage, timings, metrics)
+    return PrepareResult(ws.prepare.scene_ply, metrics)
+
+
+def publish_prepared(ws: Workspace, staged_scene: Path, source: tuple[Path, int], config: PrepareConfig, stage: str,
+                     timings: dict, metrics: dict) -> None:
+    """Make a finished run the workspace's preparation, so that a kill at any moment leaves the previous one, none,
+    or this one, and never a scene beside what was made from another.
+
+    In order: what later stages made from the previous scene, then its workspace.json and scene.ply go (a reader
+    needs both: without either the workspace reads as not prepared); the report entry (whose background later
+    stages render over) and workspace.json are written; scene.ply, complete on disk already, moves in last.
+    """
+    for path in (*ws.derived_from("prepare"), ws.prepare.info, ws.prepare.scene_ply):
+        remove_path(path)
     ws.append_report(stage, config.to_json(), timings, metrics)
-    ckpt = ws.prepare.checkpoint
-    if ckpt.exists():
-        ckpt.unlink()
-    return PrepareResult(out, metrics)
+    ws.write_dataset_info(Path(source[0]), source[1], config.resolution_scale)
+    os.replace(staged_scene, ws.prepare.scene_ply)
+    remove_path(ws.prepare.checkpoint)
 
 
 def check_poses(dataset: Dataset, source: Path, accept_poses: bool) -> None:
@@ -137,11 +155,10 @@ def prepare(dataset_path: str | Path, workspace: str | Path, config: PrepareConf
     run = run_signature(Path(dataset_path), downscale, config)
     if resume:
         resume_from(ckpt, trainer, run)
-    ws.write_dataset_info(Path(dataset_path), downscale, config.resolution_scale)
     init_eval = evaluate(init, [cameras[i] for i in test], [images[i] for i in test], trainer.background)
     timings = {"setup_s": time.time() - t_start}
     timings.update(train_or_save(trainer, ckpt, run))
-    return _finish(ws, trainer, cameras, images, test, config, timings, "prepare",
+    return _finish(ws, trainer, cameras, images, test, config, timings, "prepare", (dataset_path, downscale),
                    {"init_heldout_psnr": init_eval["psnr"], "init_gaussians": len(init)})
 
 
@@ -164,8 +181,8 @@ def import_ply(ply_path: str | Path, dataset_path: str | Path, workspace: str | 
     images = load_images(cameras)
     trainer = Trainer(GaussianCloud(cloud.means, cloud.quats, cloud.log_scales, cloud.opacity_logits, cloud.sh),
                       [cameras[i] for i in train], [images[i] for i in train], config, densify=False)
-    ws.write_dataset_info(Path(dataset_path), downscale, config.resolution_scale)
     timings = {"setup_s": time.time() - t_start}
     if flatten_iterations > 0:
         timings.update(run_training(trainer, None, "flatten"))
-    return _finish(ws, trainer, cameras, images, test, config, timings, "import-ply", {"source_ply": str(ply_path)})
+    return _finish(ws, trainer, cameras, images, test, config, timings, "import-ply", (dataset_path, downscale),
+                   {"source_ply": str(ply_path)})
