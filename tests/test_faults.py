@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -20,9 +21,15 @@ from decoupled_gaussian import log
 from decoupled_gaussian.cli import main
 from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.prepare import train as train_mod
+from decoupled_gaussian.restore import stage as restore_stage
+from decoupled_gaussian.restore.stage import decouple_workspace
+from decoupled_gaussian.segment import stage as segment_stage
 from decoupled_gaussian.workspace import Workspace
 from fault_driver import Moments
 from synthetic import plane_dataset
+from synthetic_objects import click_on_object, object_scene
+from synthetic_restore import ball_on_plane, write_workspace
+from test_restore_stage import TINY as TINY_DECOUPLE
 
 TINY = ["--iterations", "20", "--resolution-scale", "0.5"]
 
@@ -223,3 +230,75 @@ def test_a_prepare_killed_at_any_moment_leaves_a_consistent_workspace(plane, oth
         assert main(["--quiet", "prepare", str(other), str(ws), *TINY, *resume]) == 0
         assert prepared_from(ws) == new and not Workspace(ws).segment.dir.exists(), run
     assert seen == {old, None}  # the kills did land before and inside the switch (the last change completes it)
+
+
+def folder_contents(folder) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(Path(folder).rglob("*")) if p.is_file()}
+
+
+def plant(folders, made_from: str) -> None:
+    for folder in folders:
+        folder.mkdir(parents=True)
+        (folder / "made_from.txt").write_text(made_from)
+
+
+def failing_on(name: str, write):
+    """``write`` that fails on the file called ``name`` (the disk filling up, a bug), after writing others."""
+    def writing(path, *args, **kw):
+        if Path(path).name == name:
+            raise RuntimeError(f"failed writing {name}")
+        return write(path, *args, **kw)
+    return writing
+
+
+@pytest.fixture(scope="module")
+def sphere(tmp_path_factory):
+    log.set_quiet(True)
+    return object_scene(tmp_path_factory.mktemp("sphere"))
+
+
+def test_segment_outputs_appear_together_and_replace_the_previous_ones(sphere, tmp_path, monkeypatch):
+    ws = shutil.copytree(sphere.workspace, tmp_path / "ws")
+    seg = Workspace(ws).segment
+    x, y = click_on_object(sphere.cameras[1])
+    click = ["--quiet", "segment", str(ws), "--click", f"1:{x:.1f},{y:.1f}", "--iterations", "40"]
+    assert main(click) == 0 and seg.click_masks.is_dir()
+    later = Workspace(ws).derived_from("segment")
+    plant(later, "the click run")
+    clicked = folder_contents(seg.dir)
+    with_masks = [*click, "--masks", str(sphere.dataset / "masks")]
+    with monkeypatch.context() as m:
+        m.setattr(segment_stage, "write_ply", failing_on("object.ply", segment_stage.write_ply))
+        with pytest.raises(RuntimeError):
+            main(with_masks)
+    assert folder_contents(seg.dir) == clicked and all(f.exists() for f in later)  # the click run's, whole
+    assert main(with_masks) == 0
+    assert seg.object_ply.exists() and not seg.click_masks.exists()  # decouple would have taken them as M_O^GT
+    assert not any(f.exists() for f in later)
+
+
+@pytest.fixture(scope="module")
+def restored(tmp_path_factory):
+    log.set_quiet(True)
+    ws = write_workspace(tmp_path_factory.mktemp("restored"), ball_on_plane(views=6, res=48))
+    return ws, decouple_workspace(ws, TINY_DECOUPLE, test_every=0).result
+
+
+def test_restore_outputs_appear_together_and_replace_the_previous_ones(restored, tmp_path, monkeypatch):
+    """The decoupling itself is the stored result: what is tested is how its outputs land."""
+    ws = shutil.copytree(restored[0], tmp_path / "ws")
+    out = Workspace(ws).restore
+    monkeypatch.setattr(restore_stage, "decouple", lambda *args, **kw: restored[1])
+    later = Workspace(ws).derived_from("decouple")
+    plant(later, "the dense run")
+    dense = folder_contents(out.dir)
+    assert out.interior.name in dense
+    with monkeypatch.context() as m:
+        m.setattr(restore_stage, "write_points_ply", failing_on(out.proxy_points_ply.name,
+                                                                restore_stage.write_points_ply))
+        with pytest.raises(RuntimeError):
+            decouple_workspace(ws, replace(TINY_DECOUPLE, dense=False), test_every=0)
+    assert folder_contents(out.dir) == dense and all(f.exists() for f in later)
+    decouple_workspace(ws, replace(TINY_DECOUPLE, dense=False), test_every=0)
+    assert set(folder_contents(out.dir)) == set(dense) - {out.interior.name}
+    assert not any(f.exists() for f in later)

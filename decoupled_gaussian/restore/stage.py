@@ -24,12 +24,12 @@ import numpy as np
 from .. import log
 from ..cameras import Camera
 from ..errors import UserError
-from ..io.atomic import atomic_path
+from ..io.atomic import StagedFolder, atomic_path
 from ..io.images import load_images, load_mask
 from ..io.mesh import write_mesh_ply
 from ..io.ply import read_ply, write_ply, write_points_ply
 from ..segment.masks import MaskDir
-from ..workspace import Workspace
+from ..workspace import RestoreFiles, Workspace
 from .config import DecoupleConfig
 from .decouple import DecoupleResult, decouple
 from .inpaint import make_inpainter
@@ -94,6 +94,21 @@ def gt_object_masks(ws: Workspace, cameras: list[Camera], projected: list[np.nda
             estimated)
 
 
+def write_outputs(out: RestoreFiles, result: DecoupleResult, dense: bool) -> None:
+    """Every file of :class:`RestoreFiles`; without ``dense`` no interior points, which is how dgs simulate knows."""
+    write_ply(out.object_ply, result.object)
+    if dense:
+        with atomic_path(out.interior) as tmp:
+            np.save(tmp, result.interior.astype(np.float32))
+    write_ply(out.scene_ply, result.scene)
+    write_ply(out.patch_ply, result.patch)
+    write_points_ply(out.proxy_points_ply, result.proxy.points, (result.proxy.colors * 255).round().astype(np.uint8))
+    for path, (v, f) in ((out.scene_poisson_ply, result.meshes.scene_poisson),
+                         (out.object_poisson_ply, result.meshes.object_poisson),
+                         (out.scene_patch_ply, result.meshes.patch)):
+        write_mesh_ply(path, v, f, "f8")
+
+
 def decouple_workspace(workspace: str | Path, config: DecoupleConfig, masks_dir: Path | None = None,
                        device: str = "cpu", test_every: int = 8) -> DecoupleStageResult:
     """Run :func:`decouple` on a segmented workspace's training views and write ``restore/``."""
@@ -123,21 +138,10 @@ def decouple_workspace(workspace: str | Path, config: DecoupleConfig, masks_dir:
                       masks_estimated=estimated)
 
     t = time.time()
+    staged = StagedFolder(ws.restore.dir)  # every output appears together, and only this run's
+    write_outputs(RestoreFiles(staged.path), result, config.dense)
+    staged.publish(ws.derived_from("decouple"))
     out = ws.restore
-    write_ply(out.object_ply, result.object)
-    interior_path = out.interior
-    if config.dense:
-        with atomic_path(interior_path) as tmp:
-            np.save(tmp, result.interior.astype(np.float32))
-    else:  # --no-dense: no file, which is how dgs simulate knows (a stale one from an earlier run goes)
-        interior_path.unlink(missing_ok=True)
-    write_ply(out.scene_ply, result.scene)
-    write_ply(out.patch_ply, result.patch)
-    write_points_ply(out.proxy_points_ply, result.proxy.points, (result.proxy.colors * 255).round().astype(np.uint8))
-    for path, (v, f) in ((out.scene_poisson_ply, result.meshes.scene_poisson),
-                         (out.object_poisson_ply, result.meshes.object_poisson),
-                         (out.scene_patch_ply, result.meshes.patch)):
-        write_mesh_ply(path, v, f, "f8")
     timings = {"load_s": load_s, **result.timings, "write_s": time.time() - t, "total_s": time.time() - t0}
     metrics = {**result.metrics, "mask_source": source, "training_views": len(cameras),
                "outputs": {p.name: str(p) for p in (out.object_ply, out.interior, out.scene_ply, out.patch_ply,

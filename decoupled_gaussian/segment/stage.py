@@ -8,7 +8,7 @@ click masks when the labels came from clicks) and a ``segment`` entry in
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -19,7 +19,7 @@ from .. import log
 from ..cameras import Camera, scene_extent, split_views
 from ..errors import UserError
 from ..gaussians import GaussianCloud
-from ..io.atomic import write_json
+from ..io.atomic import StagedFolder, write_json
 from ..io.images import load_images, write_contact_sheet
 from ..io.ply import read_ply, write_ply
 from ..render.helpers import camera_tensors
@@ -185,6 +185,9 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     config.validate()
     clock = StepTimer()
     ws = Workspace(workspace)
+    staged = StagedFolder(ws.segment.dir)  # this run's outputs, click masks included, appear when it completes
+    if isinstance(source, ClickGrabCut) and source.out_dir == ws.segment.click_masks:
+        source = replace(source, out_dir=SegmentFiles(staged.path).click_masks)
     inputs = load_prepared(ws, cameras, config, device)
     torch.manual_seed(config.seed)
     clock.lap("load")
@@ -198,7 +201,8 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     # the support is checked before anything is written
     support = object_on_support(split, inputs.cameras, config, up, source)
     clock.lap("support")
-    masks = write_outputs(ws.segment, inputs, model, split, support)
+    masks = write_outputs(SegmentFiles(staged.path), inputs, model, split, support)
+    staged.publish(ws.derived_from("segment"))
     clock.lap("write")
     label_iou = {name: _mean_iou(masks, labels, split.selection.query_class, idx)
                  for name, idx in (("train", train), ("heldout", test))}
