@@ -9,6 +9,7 @@ rasterizer at 48 px from a ring of cameras.
 """
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -113,8 +114,9 @@ def ball_on_plane(views: int = 10, res: int = 48) -> BallOnPlane:
     return BallOnPlane(obj, scene, full, cams, images, scene_images, masks)
 
 
-def write_workspace(root: Path, s: BallOnPlane) -> Path:
-    """A workspace as prepare + segment leave it: dataset, workspace.json, segment/{object,scene}.ply, masks/."""
+def write_workspace(root: Path, s: BallOnPlane, support: bool = True) -> Path:
+    """A workspace as prepare + segment leave it: dataset, workspace.json, segment/{object,scene}.ply, masks/, and
+    (``support``) the support plane z = 0 in support.json."""
     import cv2
 
     from decoupled_gaussian.io.dataset import write_dataset
@@ -139,4 +141,7 @@ def write_workspace(root: Path, s: BallOnPlane) -> Path:
     write_ply(ws.segment.object_ply, s.obj)
     write_ply(ws.segment.scene_ply, s.scene)
     write_masks(ws.segment.masks, s.cameras, [projected_mask(s.obj, c, 0.5) for c in s.cameras])
+    if support:
+        ws.segment.support_json.write_text(json.dumps({"plane": {"normal": [0, 0, 1], "offset": 0},
+                                                       "gravity": [0, 0, -1], "gravity_source": "plane"}))
     return ws_root

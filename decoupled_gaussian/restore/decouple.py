@@ -23,8 +23,9 @@ from ..gaussians import GaussianCloud
 from ..prepare.normals import voted_normals
 from ..timing import StepTimer
 from .config import DecoupleConfig
+from .footprint import Footprint, object_footprint
 from .inpaint import Inpainter, make_inpainter
-from .mesh2gaussians import crop_faces, isotropic_remesh, mesh_to_gaussians
+from .mesh2gaussians import crop_faces, isotropic_remesh, mesh_to_gaussians, select_faces
 from .object import CarveResult, carve_with_unce, carving_mask, isometric_gaussians
 from .poisson import (
     ConflictReport,
@@ -93,8 +94,10 @@ def _in_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, scale: float) ->
     return (np.abs(points - c) <= half).all(1)
 
 
-def scene_patch(x_s: np.ndarray, grid: Grid, lo: np.ndarray, hi: np.ndarray, config: DecoupleConfig):
-    """M_S: marching cubes of X_S, isotropic remeshing, cropped by box [lo, hi] scaled by ``patch_crop_scale``.
+def scene_patch(x_s: np.ndarray, grid: Grid, lo: np.ndarray, hi: np.ndarray, config: DecoupleConfig,
+                footprint: Footprint | None = None):
+    """M_S: marching cubes of X_S, isotropic remeshing, cropped by box [lo, hi] scaled by ``patch_crop_scale``,
+    and, on a support plane, to the faces over the object's ``footprint``.
 
     The remeshing runs on the cut with a margin of half the box again, not on the
     whole grid's surface, which gives the same faces inside the box for less work.
@@ -105,7 +108,12 @@ def scene_patch(x_s: np.ndarray, grid: Grid, lo: np.ndarray, hi: np.ndarray, con
     if len(faces) == 0:
         raise UserError("the scene surface does not pass under the object; nothing to patch")
     verts, faces = isotropic_remesh(verts, faces, config.remesh_edge_cells * grid.cell, config.remesh_iterations)
-    return crop_faces(verts, faces, c - half, c + half)
+    verts, faces = crop_faces(verts, faces, c - half, c + half)
+    if footprint is not None:
+        verts, faces = select_faces(verts, faces, footprint.covers(verts[faces].mean(1)))
+        if len(faces) == 0:
+            raise UserError("the scene surface does not pass through the object's footprint on its support plane")
+    return verts, faces
 
 
 @dataclass
@@ -231,12 +239,15 @@ def select_scene_inputs(scene: GaussianCloud, box: tuple[np.ndarray, np.ndarray]
 
 
 def scene_field(scene: GaussianCloud, cameras: list[Camera], selection: SceneSelection,
-                box: tuple[np.ndarray, np.ndarray], config: DecoupleConfig) -> PoissonField:
-    """(2) W_S and X_S in the scene's canonical grid around the object's box (§4.2.1 (1))."""
+                grid: Grid, config: DecoupleConfig, footprint: Footprint | None = None) -> PoissonField:
+    """(2) W_S and X_S in the scene's canonical ``grid`` (around the object's box, §4.2.1 (1)); with the object's
+    ``footprint`` on its support plane, oriented points on the plane there join the inputs (see footprint.py)."""
     s_pts = scene.means.cpu().numpy().astype(np.float64)[selection.inputs]
     s_nrm = gaussian_normals(scene, cameras).cpu().numpy()[selection.inputs]
+    if footprint is not None:
+        f_pts, f_nrm = footprint.points()
+        s_pts, s_nrm = np.concatenate([s_pts, f_pts]), np.concatenate([s_nrm, f_nrm])
     mesh = _poisson_surface(s_pts, s_nrm, config)
-    grid = Grid.around(*box, 2 ** config.poisson_depth, config.scene_grid_scale)
     return PoissonField(mesh, grid, indicator_field(mesh, grid, config.band_cells, config.band_high))
 
 
@@ -256,13 +267,15 @@ def dense_interior(fields: JointFields, grid: Grid, config: DecoupleConfig) -> n
 
 
 def patch_under_object(fields: JointFields, grid: Grid, object_points: np.ndarray, kept_scene: GaussianCloud,
-                       config: DecoupleConfig) -> Patch:
+                       config: DecoupleConfig, footprint: Footprint | None = None) -> Patch:
     """(4) M_S under the object's points, as flattened Gaussians coloured from the nearest kept scene Gaussians.
 
     The patch learns from the scene that will be kept: leftovers of the object would colour it (the demo's
     table showed a yellow duck print) and, rendered in front of it while fine-tuning, hide it from the loss.
     """
-    vertices, faces = scene_patch(fields.scene, grid, object_points.min(0), object_points.max(0), config)
+    if footprint is not None:  # the box must reach down to the plane, which the object may not touch
+        object_points = np.concatenate([object_points, footprint.points()[0]])
+    vertices, faces = scene_patch(fields.scene, grid, object_points.min(0), object_points.max(0), config, footprint)
     gaussians = mesh_to_gaussians(vertices, faces, config.flat_scale, config.sh_degree)
     return Patch(vertices, faces, texture_from_nearest(gaussians, kept_scene))
 
@@ -296,13 +309,14 @@ def textured_patch(patch: GaussianCloud, kept_scene: GaussianCloud, cameras: lis
 def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor],
              object_masks: list[np.ndarray], config: DecoupleConfig, views: list[LayoutView] | None = None,
              inpainter: Inpainter | None = None, background: torch.Tensor | None = None,
-             masks_estimated: bool = False) -> DecoupleResult:
+             masks_estimated: bool = False, support: tuple[np.ndarray, float] | None = None) -> DecoupleResult:
     """Restore a closed, filled object and a hole-free scene from the segmented O and S (paper §4.2).
 
     ``cameras``/``images`` are the training views, ``object_masks`` M_O^GT per view
     (``[H, W]`` bool), ``views`` optional pre-rendered layout views (M_O^proj, D), ``background``
     the colour the scene was trained over (black if None), behind the scene texture's renders,
-    ``masks_estimated`` whether the masks are our click-GrabCut estimate (see ``projected_min_width_px``).
+    ``masks_estimated`` whether the masks are our click-GrabCut estimate (see ``projected_min_width_px``),
+    ``support`` the support plane (unit normal towards the object, offset) when the segment stage found one.
     """
     config.validate()
     if not (len(cameras) == len(images) == len(object_masks)):
@@ -321,14 +335,16 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     selection = select_scene_inputs(scene, box, w_o, config)
     log.info(f"Poisson: scene from {int(selection.inputs.sum())} Gaussians, "
              f"object from {len(proxy.points.points)} points")
-    w_s = scene_field(scene, cameras, selection, box, config)
+    scene_grid = Grid.around(*box, 2 ** config.poisson_depth, config.scene_grid_scale)
+    footprint = None if support is None else object_footprint(proxy.points.points, *support, scene_grid.cell)
+    w_s = scene_field(scene, cameras, selection, scene_grid, config, footprint)
     clock.lap("poisson_scene")
     fields = joint_fields(w_s, w_o, config)
     clock.lap("conflicts")
     dense = dense_interior(fields, w_s.grid, config)
     kept_scene = scene.subset(torch.from_numpy(~selection.leftovers))
     object_points = np.concatenate([proxy.points.points, dense]) if len(dense) else proxy.points.points
-    patch = patch_under_object(fields, w_s.grid, object_points, kept_scene, config)
+    patch = patch_under_object(fields, w_s.grid, object_points, kept_scene, config, footprint)
     clock.lap("patch")
     g_o = isometric_gaussians(proxy.points.points, proxy.points.colors, dense, w_s.grid.cell, config)
     masks = carving_masks(object_masks, views, masks_estimated, config)
@@ -346,6 +362,7 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     meshes = Meshes(_mesh_arrays(w_s.mesh), _mesh_arrays(w_o.mesh), (patch.vertices, patch.faces))
     metrics = _metrics(proxy, selection, len(dense), len(g_o), carved, masks, interior, patch, restored, w_s, w_o,
                        fields.conflicts)
+    metrics["support_footprint_points"] = 0 if footprint is None else int(footprint.mask.sum())
     return DecoupleResult(carved.cloud, interior, patch.gaussians, restored, proxy.points, meshes, w_s.grid, w_o.grid,
                           fields.conflicts, {"scene": fields.scene, "object_in_scene": fields.object_in_scene},
                           clock.timings, metrics)

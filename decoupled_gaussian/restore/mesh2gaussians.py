@@ -78,6 +78,10 @@ def crop_faces(vertices: np.ndarray, faces: np.ndarray, lo: np.ndarray,
                hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The faces whose centroid lies in box [lo, hi], with their vertices re-indexed."""
     c = np.asarray(vertices)[faces].mean(1)
-    keep = faces[((c >= lo) & (c <= hi)).all(1)]
-    used, inverse = np.unique(keep, return_inverse=True)
+    return select_faces(vertices, faces, ((c >= lo) & (c <= hi)).all(1))
+
+
+def select_faces(vertices: np.ndarray, faces: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The faces where ``keep`` [F] is true, with only their vertices, re-indexed."""
+    used, inverse = np.unique(faces[keep], return_inverse=True)
     return np.asarray(vertices)[used], inverse.reshape(-1, 3)

@@ -132,10 +132,11 @@ def decouple_workspace(workspace: str | Path, config: DecoupleConfig, masks_dir:
                         "rerun dgs segment")
     projected = [m > 0 for m in proj_maps]
     masks, source, estimated = gt_object_masks(ws, cameras, projected, masks_dir)
+    support = ws.segment.support() if seg.support_json.exists() else None
     load_s = time.time() - t0
 
     result = decouple(obj, scene, cameras, images, masks, config, inpainter=inpainter, background=ws.background(),
-                      masks_estimated=estimated)
+                      masks_estimated=estimated, support=None if support is None else (support.normal, support.offset))
 
     t = time.time()
     staged = StagedFolder(ws.restore.dir)  # every output appears together, and only this run's

@@ -1,0 +1,110 @@
+"""The support plane under the object: its footprint, and the patch it gives where Poisson alone cannot.
+
+The hard case is the bonsai's: the object covers most of a small table top, so the visible top is a narrow
+ring whose outer edge bends down into the table's sides. Poisson alone then closes the table over the object
+or through it; with the plane points over the footprint the patch is the flat disc the object stood on.
+"""
+from __future__ import annotations
+
+import importlib
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from decoupled_gaussian.restore.config import DecoupleConfig
+from decoupled_gaussian.restore.footprint import object_footprint
+from decoupled_gaussian.restore.poisson import Grid
+from decoupled_gaussian.restore.proxy import centre_points, object_box
+from synthetic_restore import HOLE, RADIUS, ball, flat_cloud
+
+decouple_module = importlib.import_module("decoupled_gaussian.restore.decouple")
+
+
+def _tilted_frame(seed: int = 3):
+    """A random rotation and offset, so that nothing relies on the plane being z = 0."""
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return q * np.sign(np.linalg.det(q)), np.array([0.4, -1.2, 2.5])
+
+
+def test_footprint_of_a_standing_cylinder_is_its_disc_grown_by_two_cells():
+    R, t = _tilted_frame()
+    rng = np.random.default_rng(0)
+    a, z = rng.uniform(0, 2 * np.pi, 4000), rng.uniform(0, 0.5, 4000)
+    local = np.c_[0.3 * np.cos(a), 0.3 * np.sin(a), z]
+    points = local @ R.T + t
+    normal = R[:, 2]
+    cell = 0.01
+    f = object_footprint(points, normal, -float(normal @ t), cell)
+    assert f is not None
+    area = f.mask.sum() * cell**2
+    assert area == pytest.approx(np.pi * (0.3 + 2 * cell) ** 2, rel=0.04)
+    q, n = f.points()
+    np.testing.assert_allclose(f.heights(q), 0, atol=1e-9)  # on the plane
+    np.testing.assert_allclose(n, np.tile(normal, (len(q), 1)))
+    assert np.hypot(*((q - t) @ R[:, :2]).T).max() < 0.3 + 3 * cell
+    probes = np.array([[0, 0, 0], [0, 0, 0.2], [0.45, 0, 0], [0.2, 0.1, -0.01]]) @ R.T + t
+    assert f.covers(probes).tolist() == [True, False, False, True]
+
+
+def test_no_footprint_for_an_object_off_the_plane():
+    rng = np.random.default_rng(1)
+    points = rng.uniform([-0.2, -0.2, 0.3], [0.2, 0.2, 0.8], (2000, 3))  # 0.3 above z = 0, 0.5 tall
+    assert object_footprint(points, np.array([0, 0, 1.0]), 0.0, 0.01) is None
+    assert object_footprint(points - [0, 0, 0.3], np.array([0, 0, 1.0]), 0.0, 0.01) is not None
+
+
+def _small_table(top: float, step: float = 0.02, depth: float = 0.6):
+    """A table top of radius ``top`` with the ball's hole, and its sides going down ``depth``."""
+    u = np.arange(-top, top + 1e-9, step)
+    x, y = np.meshgrid(u, u)
+    r = np.hypot(x, y)
+    keep = (r <= top) & (r >= HOLE)
+    top_pts = np.c_[x[keep], y[keep], np.zeros(keep.sum())]
+    a, z = np.meshgrid(np.arange(0, 2 * np.pi, step / top), np.arange(-depth, 0, step))
+    side = np.c_[top * np.cos(a.ravel()), top * np.sin(a.ravel()), z.ravel()]
+    points = np.r_[top_pts, side]
+    normals = np.r_[np.tile([0, 0, 1.0], (len(top_pts), 1)), np.c_[side[:, :2] / top, np.zeros(len(side))]]
+    return flat_cloud(points, normals, np.tile([0.5, 0.3, 0.6], (len(points), 1)), step)
+
+
+def _patch(scene, with_plane: bool):
+    config = DecoupleConfig(poisson_depth=6)
+    obj = ball()
+    box = object_box(obj)
+    proxy = centre_points(obj, obj.extras["normals"])
+    w_o = decouple_module.object_field(proxy, config)
+    selection = decouple_module.select_scene_inputs(scene, box, w_o, config)
+    grid = Grid.around(*box, 2**config.poisson_depth, config.scene_grid_scale)
+    footprint = object_footprint(proxy.points, np.array([0, 0, 1.0]), 0.0, grid.cell) if with_plane else None
+    w_s = decouple_module.scene_field(scene, [], selection, grid, config, footprint)
+    fields = decouple_module.joint_fields(w_s, w_o, config)
+    patch = decouple_module.patch_under_object(fields, grid, proxy.points, scene, config, footprint)
+    return patch.vertices[patch.faces].mean(1), grid.cell
+
+
+def _hole_samples() -> np.ndarray:
+    u = np.linspace(-HOLE, HOLE, 21)
+    x, y = np.meshgrid(u, u)
+    keep = np.hypot(x, y).ravel() < HOLE
+    return np.c_[x.ravel()[keep], y.ravel()[keep], np.zeros(keep.sum())]
+
+
+def _fills_the_hole_flat(centres: np.ndarray, cell: float) -> bool:
+    near_plane = centres[np.abs(centres[:, 2]) < 0.5 * cell]
+    if len(near_plane) == 0:
+        return False
+    d, _ = cKDTree(near_plane).query(_hole_samples())
+    return bool(d.max() < 2 * cell)
+
+
+def test_the_plane_fills_the_hole_in_a_narrow_table_top():
+    scene = _small_table(top=HOLE + 0.1)
+    centres, cell = _patch(scene, with_plane=True)
+    assert _fills_the_hole_flat(centres, cell)
+    assert np.abs(centres[:, 2]).max() < 0.5 * cell  # only the disc: nothing of the sides, nothing over the ball
+    assert np.hypot(centres[:, 0], centres[:, 1]).max() < RADIUS + 4 * cell
+    # Poisson alone on the same inputs does not: the patch arches over the ball instead
+    centres, cell = _patch(scene, with_plane=False)
+    assert not _fills_the_hole_flat(centres, cell)
+    assert centres[:, 2].max() > RADIUS
