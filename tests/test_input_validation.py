@@ -11,6 +11,7 @@ import math
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -21,11 +22,15 @@ from plyfile import PlyData, PlyElement
 
 from decoupled_gaussian import log
 from decoupled_gaussian.cameras import Camera, look_at, rigid_pose_problem
+from decoupled_gaussian.cli import main
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.dataset import write_dataset
-from decoupled_gaussian.io.images import load_image
+from decoupled_gaussian.io.images import load_image, load_mask
 from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.ply import read_ply
+from synthetic import plane_dataset
+from synthetic_objects import object_scene
+from synthetic_restore import ball_on_plane, write_workspace
 from test_datasets import write_colmap_text, write_transforms
 from test_ply import write_inria_with_plyfile
 
@@ -536,3 +541,94 @@ def test_dgs_info_and_import_ply_refuse_unusable_gaussians(tmp_path):
     out = dgs("import-ply", bad, tmp_path / "data", tmp_path / "ws")
     assert out.returncode == 2 and "Traceback" not in out.stderr and "row 7" in out.stderr, out.stderr
     assert not list((tmp_path / "ws").rglob("*.ply")) if (tmp_path / "ws").exists() else True
+
+
+# ------------------------------------------------------------------ bad values accepted, wrong blame (9, 10)
+
+def one_line_exit_2(capsys, argv, *fragments) -> str:
+    """``dgs argv`` in this process ends with exit 2 and one line holding every fragment."""
+    assert main(["--quiet", *map(str, argv)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "Traceback" not in err, err
+    for fragment in fragments:
+        assert str(fragment) in err, err
+    return err
+
+
+@pytest.fixture(scope="module")
+def little_plane(tmp_path_factory):
+    log.set_quiet(True)
+    return plane_dataset(tmp_path_factory.mktemp("little_plane"), n_views=4, res=24, init_points=100)
+
+
+@pytest.mark.parametrize("flags, fragments", [
+    (["--iterations", "-5"], ["iterations", "-5"]),
+    (["--resolution-scale", "0"], ["--resolution-scale", "0"]),
+    (["--resolution-scale", "nan"], ["--resolution-scale", "nan"]),
+])
+def test_prepare_refuses_steps_and_scales_it_cannot_train(little_plane, tmp_path, capsys, flags, fragments):
+    one_line_exit_2(capsys, ["prepare", little_plane, tmp_path / "ws", *flags], *fragments)
+    assert not (tmp_path / "ws" / "gaussians").exists()
+
+
+def test_import_ply_refuses_negative_flatten_iterations(little_plane, tmp_path, capsys):
+    ply = tmp_path / "in.ply"
+    write_inria_with_plyfile(ply, 20)
+    one_line_exit_2(capsys, ["import-ply", ply, little_plane, tmp_path / "ws", "--flatten-iterations", "-3"],
+                    "--flatten-iterations", "-3")
+    assert not (tmp_path / "ws" / "gaussians").exists()
+
+
+@pytest.fixture(scope="module")
+def label_scene(tmp_path_factory):
+    log.set_quiet(True)
+    return object_scene(tmp_path_factory.mktemp("labels"), n_views=4, res=48, sphere_points=200)
+
+
+def write_masks_like(scene, folder, make) -> None:
+    """One mask per view: ``make(ground-truth 0/1 mask)``."""
+    folder.mkdir()
+    for cam in scene.cameras:
+        cv2.imwrite(str(folder / f"{cam.name}.png"), make(cv2.imread(str(cam.mask_path), cv2.IMREAD_UNCHANGED)))
+
+
+def test_masks_of_another_aspect_ratio_name_the_mask_not_a_click(label_scene, tmp_path, capsys):
+    """Resized to the view they would be stretched (the object moved); nobody clicked, so no click is blamed."""
+    masks = tmp_path / "masks"
+    write_masks_like(label_scene, masks, lambda m: cv2.resize(m, (m.shape[1] // 2, m.shape[0] // 3),
+                                                              interpolation=cv2.INTER_NEAREST))
+    err = one_line_exit_2(capsys, ["segment", label_scene.workspace, "--masks", masks, "--iterations", "5"],
+                          masks, "24x16", "48x48", "aspect")
+    assert "click" not in err
+
+
+def test_masks_of_the_same_aspect_at_another_size_are_resampled(label_scene, tmp_path):
+    masks = tmp_path / "masks"
+    write_masks_like(label_scene, masks, lambda m: cv2.resize(m, (96, 96), interpolation=cv2.INTER_NEAREST))
+    cam = label_scene.cameras[0]
+    truth = cv2.imread(str(cam.mask_path), cv2.IMREAD_UNCHANGED)
+    loaded = load_mask(replace(cam, mask_path=masks / f"{cam.name}.png"))
+    assert loaded.shape == truth.shape and (loaded == truth).mean() > 0.99
+
+
+def test_greyscale_masks_read_as_hundreds_of_classes_are_named(label_scene, tmp_path, capsys):
+    """A greyscale or anti-aliased image is no label map: every grey level would be a class of its own."""
+    masks = tmp_path / "masks"
+
+    def greyscale(m):
+        grey = (np.arange(m.size).reshape(m.shape) % 256).astype(np.uint8)
+        grey[m > 0] = 255
+        return grey
+
+    write_masks_like(label_scene, masks, greyscale)
+    main(["--quiet", "segment", str(label_scene.workspace), "--masks", str(masks), "--iterations", "5"])
+    err = capsys.readouterr().err
+    assert str(masks) in err and "256 distinct values" in err, err
+
+
+@pytest.mark.parametrize("resolution", [2, 8])
+def test_a_tsdf_too_coarse_is_named_not_the_masks(tmp_path, capsys, resolution):
+    ws = write_workspace(tmp_path, ball_on_plane(views=4, res=32))
+    err = one_line_exit_2(capsys, ["decouple", ws, "--tsdf-resolution", resolution], "tsdf_resolution",
+                          resolution)
+    assert "masks" not in err

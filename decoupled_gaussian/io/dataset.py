@@ -27,6 +27,7 @@ from .. import log
 from ..cameras import Camera, rigid_pose_problem
 from ..errors import UserError
 from .atomic import write_json
+from .images import same_aspect, within_a_pixel
 from .ply import read_points_ply, write_points_ply
 from .validate import json_list, json_object, matrix, number, optional_string, read_json, string
 
@@ -96,16 +97,6 @@ def _loaded_size(path: Path, oriented: bool) -> tuple[int, int]:
         return img.shape[1], img.shape[0]
 
 
-def _within_a_pixel(size: tuple[int, int], declared: tuple[int, int]) -> bool:
-    return abs(size[0] - declared[0]) <= 1 and abs(size[1] - declared[1]) <= 1
-
-
-def _same_aspect(size: tuple[int, int], declared: tuple[int, int]) -> bool:
-    """Whether ``size`` is ``declared`` scaled by one factor, to within the rounding of each side."""
-    (w, h), (dw, dh) = size, declared
-    return max((w - 1) / dw, (h - 1) / dh) <= min((w + 1) / dw, (h + 1) / dh)
-
-
 def fit_cameras_to_images(source: Path, cameras: list[Camera]) -> list[Camera]:
     """The cameras, each checked against the size of its image and mask files.
 
@@ -121,8 +112,8 @@ def fit_cameras_to_images(source: Path, cameras: list[Camera]) -> list[Camera]:
         declared = (cam.width, cam.height)
         if cam.image_path is not None and os.path.isfile(cam.image_path):
             size = _loaded_size(cam.image_path, oriented=True)
-            if not _within_a_pixel(size, declared):
-                if not _same_aspect(size, declared):
+            if not within_a_pixel(size, declared):
+                if not same_aspect(size, declared):
                     raise UserError(f"{source}: {cam.image_path} is {size[0]}x{size[1]} but its camera declares "
                                     f"{declared[0]}x{declared[1]}, another aspect ratio: correct the declared size "
                                     f"or the image")
@@ -132,7 +123,7 @@ def fit_cameras_to_images(source: Path, cameras: list[Camera]) -> list[Camera]:
                 rescaled[(declared, size)] += 1
         if cam.mask_path is not None and os.path.isfile(cam.mask_path):
             size = _loaded_size(cam.mask_path, oriented=False)
-            if not _within_a_pixel(size, (cam.width, cam.height)) and not _same_aspect(size, (cam.width, cam.height)):
+            if not within_a_pixel(size, (cam.width, cam.height)) and not same_aspect(size, (cam.width, cam.height)):
                 raise UserError(f"{source}: mask {cam.mask_path} is {size[0]}x{size[1]} but its view is "
                                 f"{cam.width}x{cam.height}, another aspect ratio")
         fitted.append(cam)

@@ -33,6 +33,16 @@ def _read(path: Path, flags: int) -> np.ndarray:
     return img
 
 
+def within_a_pixel(size: tuple[int, int], declared: tuple[int, int]) -> bool:
+    return abs(size[0] - declared[0]) <= 1 and abs(size[1] - declared[1]) <= 1
+
+
+def same_aspect(size: tuple[int, int], declared: tuple[int, int]) -> bool:
+    """Whether ``size`` is ``declared`` scaled by one factor, to within the rounding of each side."""
+    (w, h), (dw, dh) = size, declared
+    return max((w - 1) / dw, (h - 1) / dh) <= min((w + 1) / dw, (h + 1) / dh)
+
+
 def _to_camera(img: np.ndarray, cam: Camera, interpolation: int) -> np.ndarray:
     if img.shape[1] != cam.width or img.shape[0] != cam.height:
         img = cv2.resize(img, (cam.width, cam.height), interpolation=interpolation)
@@ -62,12 +72,17 @@ def load_images(cameras: list[Camera]) -> list[torch.Tensor]:
 
 
 def load_mask(cam: Camera) -> np.ndarray:
-    """Integer label map ``[H, W]`` (0 = background); nearest-neighbour resampled."""
+    """Integer label map ``[H, W]`` (0 = background); nearest-neighbour resampled when the mask is the view's
+    size scaled by one factor (a mask of another aspect ratio is refused, naming the file)."""
     if cam.mask_path is None:
         raise UserError(f"camera '{cam.name}' has no mask")
     img = _read(cam.mask_path, cv2.IMREAD_UNCHANGED)
     if img.ndim == 3:
         img = img[..., 0]
+    size, view = (img.shape[1], img.shape[0]), (cam.width, cam.height)
+    if not within_a_pixel(size, view) and not same_aspect(size, view):  # resampled, the object would move
+        raise UserError(f"{cam.mask_path}: the mask is {size[0]}x{size[1]} but view '{cam.name}' is "
+                        f"{view[0]}x{view[1]}, another aspect ratio")
     return _to_camera(img, cam, cv2.INTER_NEAREST).astype(np.int64)
 
 

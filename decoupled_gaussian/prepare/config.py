@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 
 from ..configs import GeometryRates, PhotometricFit, config_from_json
+from ..errors import UserError
 from .densify import DensifyConfig
 from .triangulate import TriangulateConfig
 
@@ -63,6 +64,16 @@ class PrepareConfig(PhotometricFit, GeometryRates):
 
     def to_json(self) -> dict:
         return asdict(self)
+
+    def validate(self) -> None:
+        """The counts a run cannot take (a negative step count would train nothing and exit 0)."""
+        for name in ("iterations", "test_every"):
+            if getattr(self, name) < 0:
+                raise UserError(f"prepare config: {name} must be ≥ 0, got {getattr(self, name)}")
+        if self.random_init_count < 1:
+            raise UserError(f"prepare config: random_init_count must be at least 1, got {self.random_init_count}")
+        if self.sh_up_every is not None and self.sh_up_every < 1:
+            raise UserError(f"prepare config: sh_up_every must be at least 1 or null, got {self.sh_up_every}")
 
     @classmethod
     def from_json(cls, data: dict) -> "PrepareConfig":

@@ -140,6 +140,7 @@ def train_or_save(trainer: Trainer, checkpoint: Path, run: dict) -> dict:
 def prepare(dataset_path: str | Path, workspace: str | Path, config: PrepareConfig, downscale: int = 1,
             resume: bool = False, accept_poses: bool = False) -> PrepareResult:
     """Train planar Gaussians on a dataset (paper §4.1.1) and write them to the workspace."""
+    config.validate()
     t_start = time.time()
     dataset = load_dataset(dataset_path, downscale)
     check_poses(dataset, Path(dataset_path), accept_poses)
@@ -169,6 +170,9 @@ def import_ply(ply_path: str | Path, dataset_path: str | Path, workspace: str | 
     The fine-tune keeps the Gaussian count fixed (no densification); it only
     flattens and aligns the Gaussians the user brought.
     """
+    if flatten_iterations < 0:
+        raise UserError(f"--flatten-iterations {flatten_iterations}: must be ≥ 0")
+    config.validate()
     t_start = time.time()
     cloud: GaussianCloud = read_ply(ply_path)
     cloud.extras.pop("normals", None)

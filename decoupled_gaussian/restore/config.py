@@ -189,7 +189,11 @@ class DecoupleConfig(TextureFitConfig):
         if self.projected_min_width_px is not None and self.projected_min_width_px < 1:
             raise UserError(f"decouple config: projected_min_width_px must be at least 1 or null, "
                             f"got {self.projected_min_width_px}")
-        for name in ("tsdf_resolution", "color_neighbours", "prune_every", "inpaint_dilation"):
+        if not self.tsdf_resolution >= 4 * self.tsdf_trunc_voxels > 0:  # the object must span more than its band
+            raise UserError(f"decouple config: tsdf_resolution {self.tsdf_resolution} is too coarse: the TSDF finds a "
+                            f"surface within tsdf_trunc_voxels ({self.tsdf_trunc_voxels:g}) of it, so it needs at "
+                            f"least {4 * self.tsdf_trunc_voxels:g} voxels across the object's cube (default 128)")
+        for name in ("color_neighbours", "prune_every", "inpaint_dilation"):
             if getattr(self, name) < 1:
                 raise UserError(f"decouple config: {name} must be at least 1, got {getattr(self, name)}")
         for name in ("object_iterations", "scene_iterations", "conflict_iterations", "hull_tolerance_px"):

@@ -83,10 +83,12 @@ def fuse_tsdf(views: list[LayoutView], cameras: list[Camera], lo: np.ndarray, hi
     volume = o3d.pipelines.integration.UniformTSDFVolume(
         length=side, resolution=config.tsdf_resolution, sdf_trunc=config.tsdf_trunc_voxels * voxel,
         color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8, origin=origin.reshape(3, 1))
+    fused = 0
     for view, cam in log.track(list(zip(views, cameras)), "TSDF fusion"):
         depth = np.where(view.object_mask, view.depth, 0.0).astype(np.float32)
         if not (depth > 0).any():
             continue
+        fused += 1
         color = o3d.geometry.Image(np.ascontiguousarray((view.rgb * 255).round().astype(np.uint8)))
         rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
             color, o3d.geometry.Image(depth), depth_scale=1.0, depth_trunc=1e9, convert_rgb_to_intensity=False)
@@ -94,8 +96,11 @@ def fuse_tsdf(views: list[LayoutView], cameras: list[Camera], lo: np.ndarray, hi
         intr = o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, cam.fx, cam.fy, cam.cx - 0.5, cam.cy - 0.5)
         volume.integrate(rgbd, intr, np.asarray(cam.world_to_camera, np.float64))
     pcd = volume.extract_point_cloud()
+    if fused == 0:
+        raise UserError("TSDF fusion: the projected object masks hold no rendered depth in any view")
     if len(pcd.points) == 0:
-        raise UserError("TSDF fusion of the object's depth found no surface; are the projected object masks empty?")
+        raise UserError(f"TSDF fusion of the object's depth in {fused} views found no surface at tsdf_resolution "
+                        f"{config.tsdf_resolution} (voxel {voxel:.3g}); try a finer --tsdf-resolution")
     return np.asarray(pcd.points), np.asarray(pcd.normals), np.asarray(pcd.colors)
 
 

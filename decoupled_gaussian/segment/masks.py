@@ -64,6 +64,10 @@ class LabelSource(Protocol):
         ...
 
 
+MANY_LABELS = 32
+"""More classes than a scene's label maps separate (objects to click among): a sign of a greyscale image."""
+
+
 def contiguous_labels(maps: list[np.ndarray]) -> list[np.ndarray]:
     """Renumber the values used across ``maps`` to 0..C-1 (0 stays background; 0/255 masks become 0/1)."""
     values = np.unique(np.concatenate([np.unique(m[m != IGNORE]) for m in maps]))
@@ -117,7 +121,13 @@ class MaskDir:
                             f"or <camera name>.png, e.g. {inputs.cameras[0].name}.png)")
         if self.missing:
             log.warn(f"--masks {self.root}: {len(self.missing)} views have no mask and supervise nothing")
-        return contiguous_labels(maps)
+        labels = contiguous_labels(maps)
+        classes = 1 + max(int(m.max(initial=0)) for m in labels)
+        if classes > MANY_LABELS:
+            log.warn(f"--masks {self.root}: the label maps hold {classes} distinct values, each trained as a class; "
+                     "a greyscale or anti-aliased mask has one per grey level (a label map: 0 for the background, "
+                     "one value per object)")
+        return labels
 
 
 # ---------------------------------------------------------------- click + GrabCut
