@@ -5,7 +5,15 @@ with a 60° field of view, log-scales uniform in [log 0.005, log 0.02],
 opacities uniform in [0.1, 0.9]. Each cell is the median of 10 runs after
 one warm-up. Writes JSON (default benchmarks/results/bench_render.json).
 
+``--threads`` instead compares the CPU kernel thread counts (``DGS_THREADS``)
+at 50k and 200k Gaussians, 400×266, C=3: forward and backward milliseconds of
+each count, run interleaved in one process (the order alternating each
+repetition) so that a busy machine's load falls on all counts alike, and the
+median over repetitions of each repetition's 1-thread / n-thread ratio.
+Writes benchmarks/results/bench_render_threads.json by default.
+
     python benchmarks/bench_render.py [--out PATH] [--device cpu|cuda] [--quick]
+    python benchmarks/bench_render.py --threads [--thread-counts 1 2] [--repeats 10] [--out PATH]
 """
 from __future__ import annotations
 
@@ -23,6 +31,7 @@ import torch
 
 from decoupled_gaussian.cameras import look_at
 from decoupled_gaussian.render import rasterize
+from decoupled_gaussian.runtime import configure_threads, kernel_threads, kernel_threads_set
 
 # Taichi-splatting on Taichi's CPU backend (2 threads), ms: (fwd, fwd+bwd) — the issue's anchor.
 ANCHOR = {
@@ -32,15 +41,15 @@ ANCHOR = {
 }
 
 
-def random_scene(n: int, channels: int, res: int, seed: int, device: str):
+def random_scene(n: int, channels: int, width: int, height: int, seed: int, device: str):
     g = torch.Generator().manual_seed(seed)
     means = torch.rand(n, 3, generator=g) - 0.5
     quats = torch.randn(n, 4, generator=g)
     scales = torch.exp(math.log(0.005) + torch.rand(n, 3, generator=g) * (math.log(0.02) - math.log(0.005)))
     opacities = 0.1 + 0.8 * torch.rand(n, generator=g)
     colors = torch.rand(n, channels, generator=g)
-    f = 0.5 * res / math.tan(math.radians(30.0))
-    K = torch.tensor([[f, 0.0, res / 2], [0.0, f, res / 2], [0.0, 0.0, 1.0]])
+    f = 0.5 * width / math.tan(math.radians(30.0))  # 60° across the width
+    K = torch.tensor([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])
     viewmat = torch.tensor(look_at(np.array([0.0, 0.0, -2.5]), np.zeros(3), np.array([0.0, -1.0, 0.0])),
                            dtype=torch.float32)
     params = [t.to(device) for t in (means, quats, scales, opacities, colors)]
@@ -65,7 +74,7 @@ def median_ms(fn, repeats: int, device: str) -> tuple[float, float]:
 
 
 def bench_cell(n: int, res: int, channels: int, repeats: int, device: str, seed: int = 0) -> dict:
-    params, viewmat, K = random_scene(n, channels, res, seed, device)
+    params, viewmat, K = random_scene(n, channels, res, res, seed, device)
     leaves = [p.clone().requires_grad_() for p in params]
     cot = torch.randn(res, res, channels, generator=torch.Generator().manual_seed(seed + 1)).to(device)
     ones = torch.ones(res, res, 1, device=device)
@@ -94,33 +103,81 @@ def bench_cell(n: int, res: int, channels: int, repeats: int, device: str, seed:
     }
 
 
+def thread_comparison(n: int, width: int, height: int, channels: int, counts: list[int], repeats: int) -> dict:
+    """CPU forward and backward ms for each kernel thread count, interleaved; see the module docstring."""
+    params, viewmat, K = random_scene(n, channels, width, height, 0, "cpu")
+    leaves = [p.clone().requires_grad_() for p in params]
+    cot = torch.randn(height, width, channels, generator=torch.Generator().manual_seed(1))
+    ones = torch.ones(height, width, 1)
+
+    def step(threads: int) -> tuple[float, float]:
+        with kernel_threads_set(threads):
+            t0 = time.perf_counter()
+            image, alpha, _ = rasterize(*leaves, viewmat, K, width, height)
+            t1 = time.perf_counter()
+            torch.autograd.backward([image, alpha], [cot, ones])
+            t2 = time.perf_counter()
+        for p in leaves:
+            p.grad = None
+        return (t1 - t0) * 1e3, (t2 - t1) * 1e3
+
+    for threads in counts:
+        step(threads)  # warm-up
+    ms = {threads: [] for threads in counts}
+    for rep in range(repeats):
+        for threads in counts if rep % 2 == 0 else counts[::-1]:
+            ms[threads].append(step(threads))
+    base = counts[0]
+    row = {"N": n, "width": width, "height": height, "C": channels, "load_average_1min": round(os.getloadavg()[0], 2)}
+    for threads in counts:
+        fwd, bwd = zip(*ms[threads])
+        row[f"threads_{threads}"] = {"forward_ms": round(statistics.median(fwd), 1),
+                                     "backward_ms": round(statistics.median(bwd), 1)}
+        if threads != base:
+            for name, k in (("forward", 0), ("backward", 1), ("both", None)):
+                ratios = [(b[0] + b[1] if k is None else b[k]) / (t[0] + t[1] if k is None else t[k])
+                          for b, t in zip(ms[base], ms[threads])]
+                row[f"threads_{threads}"][f"speedup_{name}"] = round(statistics.median(ratios), 3)
+    return row
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "bench_render.json")
+    ap.add_argument("--out", type=Path, help="default: benchmarks/results/bench_render[_threads].json")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--quick", action="store_true", help="only 50k Gaussians at 256², C=3 (the target cell)")
+    ap.add_argument("--threads", action="store_true", help="compare CPU kernel thread counts at 400×266 instead")
+    ap.add_argument("--thread-counts", type=int, nargs="+", default=[1, 2],
+                    help="with --threads; the first is the base of the speedups")
     args = ap.parse_args()
-    cells = [(50_000, 256, 3)] if args.quick else [
-        (n, res, c) for n in (10_000, 50_000, 200_000) for res in (256, 512) for c in (3, 35)
-    ]
-    rows = []
-    for n, res, c in cells:
-        row = bench_cell(n, res, c, args.repeats, args.device)
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+    configure_threads()
     out = {
-        "device": args.device,
-        "torch_threads": torch.get_num_threads(),
         "machine": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
-        "scene": "unit cube, distance 2.5, 60° FOV, log-scales U[log .005, log .02], opacities U[.1, .9]",
-        "timing": f"median of {args.repeats} after one warm-up",
-        "rows": rows,
+        "torch_threads": torch.get_num_threads(),
+        "scene": "unit cube, distance 2.5, 60° horizontal FOV, log-scales U[log .005, log .02], opacities U[.1, .9]",
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2))
-    print(f"wrote {args.out}")
+    rows = out["rows"] = []
+    if args.threads:
+        out["timing"] = (f"medians of {args.repeats} interleaved repetitions after one warm-up each; speedups are "
+                         "medians of per-repetition ratios to the first thread count")
+        for n in (50_000, 200_000):
+            rows.append(thread_comparison(n, 400, 266, 3, args.thread_counts, args.repeats))
+            print(json.dumps(rows[-1]), flush=True)
+    else:
+        out.update(device=args.device, kernel_threads=kernel_threads(),
+                   timing=f"median of {args.repeats} after one warm-up")
+        cells = [(50_000, 256, 3)] if args.quick else [
+            (n, res, c) for n in (10_000, 50_000, 200_000) for res in (256, 512) for c in (3, 35)
+        ]
+        for n, res, c in cells:
+            rows.append(bench_cell(n, res, c, args.repeats, args.device))
+            print(json.dumps(rows[-1]), flush=True)
+    path = args.out or Path(__file__).parent / "results" / f"bench_render{'_threads' if args.threads else ''}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2))
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

@@ -2,15 +2,22 @@
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
+from typing import Iterator
+
+from .errors import UserError
+
+_kernel_threads: int | None = None  # None: DGS_THREADS or every core, read when first asked
 
 
 def configure_threads() -> int:
     """Use one torch intra-op thread on CPU unless ``DGS_TORCH_THREADS`` says otherwise.
 
-    Our hot loops are Warp kernels (one thread on CPU) between many small torch
-    ops on 1e4–1e5 elements, where torch's thread pool spends more on
-    synchronisation than it gains: a prepare step on the 128 px duck scene
-    took 0.28 s with one thread and 1.88 s with two on a busy 2-core machine.
+    Our hot loops are Warp kernels between many small torch ops on 1e4–1e5
+    elements, where torch's thread pool spends more on synchronisation than it
+    gains: a prepare step on the 128 px duck scene took 0.28 s with one thread
+    and 1.88 s with two on a busy 2-core machine. The Warp kernels get the cores
+    instead, through :func:`kernel_threads`.
     """
     import torch
 
@@ -18,6 +25,36 @@ def configure_threads() -> int:
     if n > 0:
         torch.set_num_threads(n)
     return torch.get_num_threads()
+
+
+def kernel_threads() -> int:
+    """How many threads a CPU Warp launch is split over (``WarpLauncher.split``): ``DGS_THREADS``, by default
+    every core this process may run on. Warp runs a CPU kernel on the calling thread only."""
+    global _kernel_threads
+    if _kernel_threads is None:
+        value = os.environ.get("DGS_THREADS", "").strip()
+        if not value:
+            _kernel_threads = len(os.sched_getaffinity(0))
+        elif value.isdigit() and int(value) >= 1:
+            _kernel_threads = int(value)
+        else:
+            raise UserError(f"DGS_THREADS={value!r}: needs a whole number ≥ 1")
+    return _kernel_threads
+
+
+@contextmanager
+def kernel_threads_set(n: int) -> Iterator[None]:
+    """:func:`kernel_threads` is ``n`` inside the block: the tests and benchmarks compare thread counts in one
+    process."""
+    global _kernel_threads
+    if n < 1:
+        raise ValueError(f"kernel threads: {n}, needs ≥ 1")
+    before = _kernel_threads
+    _kernel_threads = n
+    try:
+        yield
+    finally:
+        _kernel_threads = before
 
 
 def adam(param_groups: list[dict], **kwargs):

@@ -2,15 +2,34 @@
 
 torch owns every buffer and Warp only sees views of it, so the callers keep working with tensors. On
 CUDA, Warp's work goes to torch's current stream, so Warp kernels and the torch ops between them see
-their shared buffers in program order without any synchronisation.
+their shared buffers in program order without any synchronisation. On the CPU, where Warp runs a
+kernel on the calling thread alone, :meth:`WarpLauncher.split` spreads one launch over the cores.
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor, wait
 from contextlib import contextmanager
-from typing import Iterator
+from typing import Callable, Iterator
 
 import torch
 import warp as wp
+
+from .runtime import kernel_threads
+
+# Below this many indices a split costs more (a launch per piece and a thread hand-over, ~0.1 ms) than it saves.
+SPLIT_MIN = 4096
+
+_pool: tuple[ThreadPoolExecutor, int] | None = None  # with its number of threads
+
+
+def _workers(n: int) -> ThreadPoolExecutor:
+    """The process's pool of ``n`` or more threads that run split launches next to the caller's."""
+    global _pool
+    if _pool is None or _pool[1] < n:
+        if _pool is not None:
+            _pool[0].shutdown(wait=False)
+        _pool = ThreadPoolExecutor(max_workers=n, thread_name_prefix="warp-split"), n
+    return _pool[0]
 
 
 def to_warp(t: torch.Tensor, dtype=None) -> wp.array:
@@ -23,7 +42,8 @@ def to_warp(t: torch.Tensor, dtype=None) -> wp.array:
 
 
 class WarpLauncher:
-    """``launch(kernel, dim, inputs)`` on the Warp twin of a torch device, on torch's current stream there."""
+    """``launch(kernel, dim, inputs)`` on the Warp twin of a torch device, on torch's current stream there;
+    ``split`` for kernels written to run over part of their range."""
 
     def __init__(self, device: torch.device | str):
         wp.init()  # idempotent; Warp needs it before device queries
@@ -31,9 +51,50 @@ class WarpLauncher:
         # by name: Warp resolves an index-less "cuda" to the current CUDA device only when given a string
         self.device = wp.device_from_torch(str(device))
         self.stream = wp.stream_from_torch(device) if device.type == "cuda" else None
+        # one launch fills a GPU; on the CPU, each thread runs its own launch (Warp releases the GIL inside it)
+        self.threads = kernel_threads() if self.device.is_cpu else 1
 
     def __call__(self, kernel, dim: int, inputs: list) -> None:
         wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=self.stream)
+
+    def parts(self, dim: int) -> int:
+        """How many parts :meth:`split` cuts ``dim`` indices into: one per thread, or one for a small range."""
+        return self.threads if dim >= SPLIT_MIN else 1
+
+    def split(self, kernel, dim: int, inputs: list | Callable[[int], list], pieces_per_thread: int = 1) -> None:
+        """``kernel(offset, *inputs)`` over indices ``[0, dim)``, on :attr:`threads` threads at once.
+
+        The kernel's first argument is ``offset``, and its index ``wp.tid() + offset``. The range is cut
+        into ``threads × pieces_per_thread`` consecutive pieces; thread ``part`` runs pieces ``part``,
+        ``part + threads``, … in that order (several pieces each even out uneven work, such as a
+        rasterizer's rows). Which thread handles an index thus depends on nothing but ``dim`` and the
+        thread count, so a kernel that accumulates gets bit-identical sums run to run when ``inputs`` is a
+        function ``part → inputs`` that gives each part its own accumulators: Warp's ``atomic_add`` is
+        a plain read-add-write on the CPU, not atomic between threads. A list is shared by every part.
+        With one thread, on CUDA, and below :data:`SPLIT_MIN` indices, part 0 runs it all in one launch
+        (:meth:`parts`).
+        """
+        parts = self.parts(dim)
+        args = [inputs(part) if callable(inputs) else inputs for part in range(parts)]
+        if parts == 1:
+            self(kernel, dim, [0, *args[0]])
+            return
+        kernel.module.load(self.device, block_dim=1)  # as wp.launch loads it on the CPU; here, not in two threads
+        n_pieces = parts * pieces_per_thread
+        bounds = [dim * k // n_pieces for k in range(n_pieces + 1)]
+
+        def run(part: int) -> None:
+            for k in range(part, n_pieces, parts):
+                if bounds[k + 1] > bounds[k]:
+                    self(kernel, bounds[k + 1] - bounds[k], [bounds[k], *args[part]])
+
+        others = [_workers(parts - 1).submit(run, part) for part in range(1, parts)]
+        try:
+            run(0)
+        finally:
+            wait(others)  # their buffers must outlive their launches, even when this part failed
+        for f in others:
+            f.result()
 
     @contextmanager
     def as_current(self) -> Iterator[None]:

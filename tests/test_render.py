@@ -7,11 +7,15 @@ import numpy as np
 import pytest
 import torch
 
+from decoupled_gaussian import runtime
 from decoupled_gaussian.cameras import Camera, look_at
+from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.gaussians import rotmat_to_quat
 from decoupled_gaussian.render import rasterize, render_planar, render_sh
 from decoupled_gaussian.render import reference as ref
+from decoupled_gaussian.runtime import kernel_threads_set
 from decoupled_gaussian.sh import C0, C1
+from decoupled_gaussian.warp_interop import SPLIT_MIN, WarpLauncher
 
 NAMES = ("means", "quats", "scales", "opacities", "colors")
 
@@ -217,6 +221,64 @@ def test_culled_gaussians_have_zero_gradient_and_radius():
     assert culled.any()
     for name in NAMES:
         assert (leaves[name].grad[culled] == 0).all(), name
+
+
+# Above SPLIT_MIN pixels and Gaussians, so that every per-pixel and per-Gaussian kernel runs split on the CPU
+SPLIT_SCENE = dict(seed=5, n=5000, width=96, height=64, channels=7)
+
+
+def _render_with_threads(threads: int, params, view, K, cotangents):
+    """Outputs and gradients of one render with ``threads`` CPU kernel threads."""
+    w, h = SPLIT_SCENE["width"], SPLIT_SCENE["height"]
+    with kernel_threads_set(threads):
+        assert WarpLauncher("cpu").parts(w * h) == threads
+        leaves = {k: v.float().requires_grad_() for k, v in params.items()}
+        image, alpha, meta = rasterize(*[leaves[k] for k in NAMES], view.float(), K.float(), w, h)
+        sum((o * c).sum() for o, c in zip((image, alpha, meta["depth"]), cotangents)).backward()
+    outputs = [image, alpha, meta["depth"], meta["radii"], meta["n_touched"], meta["median_ids"], meta["means2d"]]
+    return [o.detach() for o in outputs], [leaves[k].grad for k in NAMES] + [meta["means2d"].grad]
+
+
+@pytest.fixture(scope="module")
+def split_scene():
+    assert SPLIT_SCENE["n"] >= SPLIT_MIN and SPLIT_SCENE["width"] * SPLIT_SCENE["height"] >= SPLIT_MIN
+    params, view, K, _ = make_scene(**SPLIT_SCENE)
+    w, h, c = SPLIT_SCENE["width"], SPLIT_SCENE["height"], SPLIT_SCENE["channels"]
+    g = torch.Generator().manual_seed(7)
+    cotangents = [torch.randn(h, w, k, generator=g) for k in (c, 1, 1)]
+    return params, view, K, cotangents, _render_with_threads(1, params, view, K, cotangents)
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_split_forward_is_bit_identical_to_one_thread(split_scene, threads):
+    params, view, K, cotangents, (single, _) = split_scene
+    split, _ = _render_with_threads(threads, params, view, K, cotangents)
+    for name, a, b in zip(("image", "alpha", "depth", "radii", "n_touched", "median_ids", "means2d"), single, split):
+        assert torch.equal(a, b), name
+    assert (single[4] > 0).float().mean() > 0.5, "most pixels should see Gaussians"
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_split_backward_matches_one_thread_and_repeats_bit_for_bit(split_scene, threads):
+    """Per-thread sums differ from one thread's only in the order of float32 additions, and the order is
+    fixed: the same inputs give the same bits every run."""
+    params, view, K, cotangents, (_, single) = split_scene
+    _, split = _render_with_threads(threads, params, view, K, cotangents)
+    _, again = _render_with_threads(threads, params, view, K, cotangents)
+    for name, a, b, c in zip((*NAMES, "means2d"), single, split, again):
+        assert torch.equal(b, c), f"{name}: two runs with {threads} threads differ"
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5 * float(a.abs().max()), msg=name)
+        assert a.abs().max() > 0, name
+
+
+def test_thread_count_comes_from_dgs_threads(monkeypatch):
+    monkeypatch.setattr(runtime, "_kernel_threads", None)
+    monkeypatch.setenv("DGS_THREADS", "3")
+    assert runtime.kernel_threads() == 3
+    monkeypatch.setattr(runtime, "_kernel_threads", None)
+    monkeypatch.setenv("DGS_THREADS", "two")
+    with pytest.raises(UserError, match="DGS_THREADS='two'"):
+        runtime.kernel_threads()
 
 
 def test_bad_shapes_are_rejected():

@@ -1,7 +1,9 @@
 """The rasterizer as one ``torch.autograd.Function`` over the Warp kernels of :mod:`.kernels`.
 
 torch only allocates here: fills, gathers and scans are Warp's, which keeps the glue free of
-torch's thread-pool wake-ups on a busy CPU.
+torch's thread-pool wake-ups on a busy CPU. Every per-Gaussian and per-pixel kernel runs through
+``WarpLauncher.split``, over all cores on the CPU; the backward gives each thread its own gradient
+buffers and sums them in thread order, so its gradients are the same run to run.
 """
 from __future__ import annotations
 
@@ -19,8 +21,13 @@ from .kernels import (
     project_kernel,
     raster_backward_kernel,
     raster_forward_kernel,
+    sum_gradient_parts_kernel,
     vec8,
 )
+
+# Pieces of the image per thread in a split pixel launch: its rows differ in cost (empty sky, a dense
+# object), and eight interleaved bands of rows per thread share that out evenly.
+PIXEL_PIECES = 8
 
 
 def _to_warp4(t: torch.Tensor) -> wp.array:
@@ -34,7 +41,7 @@ def _grouped(launch: WarpLauncher, t: torch.Tensor, groups: int) -> torch.Tensor
         return t
     out = torch.empty(t.shape[0], 4 * groups, dtype=torch.float32, device=t.device)
     if out.numel():
-        launch(copy_channels_kernel, out.shape[0], [to_warp(t), to_warp(out)])
+        launch.split(copy_channels_kernel, out.shape[0], [to_warp(t), to_warp(out)])
     return out
 
 
@@ -44,7 +51,7 @@ def _ungrouped(launch: WarpLauncher, t: torch.Tensor, channels: int) -> torch.Te
         return t
     out = torch.empty(t.shape[0], channels, dtype=torch.float32, device=t.device)
     if out.numel():
-        launch(copy_channels_kernel, out.shape[0], [to_warp(t), to_warp(out)])
+        launch.split(copy_channels_kernel, out.shape[0], [to_warp(t), to_warp(out)])
     return out
 
 
@@ -65,7 +72,7 @@ def _project(launch: WarpLauncher, means, quats, scales, opacities, means2d, vie
     radii = torch.empty(n, **i32)
     rects = torch.empty(n, 4, **i32)
     counts = torch.empty(n, **i32)
-    launch(project_kernel, n, [
+    launch.split(project_kernel, n, [
         to_warp(means, wp.vec3), to_warp(quats, wp.vec4), to_warp(scales, wp.vec3), to_warp(opacities), view,
         to_warp(means2d, wp.vec2), to_warp(splats, vec8), to_warp(depth_keys), to_warp(order), to_warp(radii),
         to_warp(rects, wp.vec4i), to_warp(counts)])
@@ -80,7 +87,7 @@ def _bin(launch: WarpLauncher, order, counts, rects, view: ViewParams):
     i32 = dict(dtype=torch.int32, device=order.device)
     sorted_counts = torch.empty(n, **i32)
     offsets = torch.empty(n, **i32)
-    launch(gather_counts_kernel, n, [to_warp(order), to_warp(counts), to_warp(sorted_counts)])
+    launch.split(gather_counts_kernel, n, [to_warp(order), to_warp(counts), to_warp(sorted_counts)])
     if n:
         wp.utils.array_scan(to_warp(sorted_counts), to_warp(offsets), inclusive=True)
     total = int(offsets[-1]) if n else 0
@@ -90,11 +97,11 @@ def _bin(launch: WarpLauncher, order, counts, rects, view: ViewParams):
     keys = torch.empty(2 * total, **i32)
     ids = torch.empty(2 * total, **i32)
     if total:
-        launch(emit_kernel, n, [
+        launch.split(emit_kernel, n, [
             to_warp(order), to_warp(counts), to_warp(offsets), to_warp(rects, wp.vec4i), view.blocks_x,
             to_warp(keys), to_warp(ids)])
         wp.utils.radix_sort_pairs(to_warp(keys), to_warp(ids), total, end_bit=max(1, (n_blocks - 1).bit_length()))
-        launch(block_ranges_kernel, total, [to_warp(keys), total, to_warp(ranges)])
+        launch.split(block_ranges_kernel, total, [to_warp(keys), total, to_warp(ranges)])
     return ranges, ids
 
 
@@ -120,10 +127,10 @@ class RasterizeFunction(torch.autograd.Function):
             last_ids = torch.empty(npix, **i32)
             n_touched = torch.empty(npix, **i32)
             median_ids = torch.empty(npix, **i32)
-            launch(raster_forward_kernel, npix, [
+            launch.split(raster_forward_kernel, npix, [
                 to_warp(ranges), to_warp(ids), to_warp(splats, vec8), _to_warp4(colors4), _to_warp4(background4)[0],
                 width, view.blocks_x, _to_warp4(image4), to_warp(image), to_warp(alpha), to_warp(depth),
-                to_warp(final_t), to_warp(last_ids), to_warp(n_touched), to_warp(median_ids)])
+                to_warp(final_t), to_warp(last_ids), to_warp(n_touched), to_warp(median_ids)], PIXEL_PIECES)
             ctx.view, ctx.width, ctx.channels = view, width, nc
             ctx.set_materialize_grads(False)  # unused outputs read as stride-0 zeros below
             ctx.save_for_backward(
@@ -141,24 +148,35 @@ class RasterizeFunction(torch.autograd.Function):
         with launch.as_current():
             n, npix, groups = means.shape[0], final_t.shape[0], colors4.shape[1] // 4
             f32 = dict(dtype=torch.float32, device=means.device)
-            g_means2d, g_conics, g_opacities, g_colors4, g_z = (
-                torch.empty(shape, **f32) for shape in ((n, 2), (n, 3), (n,), (n, 4 * groups), (n,))
-            )
-            for t in (g_means2d, g_conics, g_opacities, g_colors4, g_z):
+            parts = launch.parts(npix)
+            # [part, Gaussian, …]: each thread of the split adds into its own slice
+            sums = [torch.empty(parts, n, *shape, **f32) for shape in ((2,), (3,), (), (4 * groups,), ())]
+            for t in sums:
                 to_warp(t).zero_()
             grad4 = torch.empty(npix, 4 * groups, **f32)
-            launch(raster_backward_kernel, npix, [
+            shared = [
                 to_warp(ranges), to_warp(ids), to_warp(splats, vec8), _to_warp4(colors4), _to_warp4(background4)[0],
                 width, view.blocks_x, to_warp(final_t), to_warp(last_ids),
                 to_warp(_cotangent(g_image, (npix, nc), means)), _to_warp4(grad4),
-                to_warp(_cotangent(g_alpha, (npix,), means)), to_warp(_cotangent(g_depth, (npix,), means)),
-                to_warp(g_means2d, wp.vec2), to_warp(g_conics, wp.vec3), to_warp(g_opacities), _to_warp4(g_colors4),
-                to_warp(g_z)])
+                to_warp(_cotangent(g_alpha, (npix,), means)), to_warp(_cotangent(g_depth, (npix,), means))]
+
+            def accumulators(part: int) -> list:
+                g_means2d, g_conics, g_opacities, g_colors4, g_z = (t[part] for t in sums)
+                return [to_warp(g_means2d, wp.vec2), to_warp(g_conics, wp.vec3), to_warp(g_opacities),
+                        _to_warp4(g_colors4), to_warp(g_z)]
+
+            launch.split(raster_backward_kernel, npix, lambda part: shared + accumulators(part), PIXEL_PIECES)
+            if parts > 1:
+                g_means2d, g_conics, g_opacities, g_colors4, g_z = sums
+                launch.split(sum_gradient_parts_kernel, n, [
+                    to_warp(g_means2d, wp.vec2), to_warp(g_conics, wp.vec3), to_warp(g_opacities),
+                    to_warp(g_colors4.view(parts, n, groups, 4), wp.vec4), to_warp(g_z)])
+            g_means2d, g_conics, g_opacities, g_colors4, g_z = (t[0] for t in sums)
             g_colors = _ungrouped(launch, g_colors4, nc)
             g_means = torch.empty(n, 3, **f32)
             g_quats = torch.empty(n, 4, **f32)
             g_scales = torch.empty(n, 3, **f32)
-            launch(project_backward_kernel, n, [
+            launch.split(project_backward_kernel, n, [
                 to_warp(means, wp.vec3), to_warp(quats, wp.vec4), to_warp(scales, wp.vec3), view, to_warp(radii),
                 to_warp(splats, vec8), to_warp(g_means2d, wp.vec2), to_warp(g_conics, wp.vec3), to_warp(g_z),
                 to_warp(g_means, wp.vec3), to_warp(g_quats, wp.vec4), to_warp(g_scales, wp.vec3)])

@@ -24,6 +24,11 @@ kernels walk the channels four at a time (``vec4``, zero-padded). The backward
 needs one scalar per pixel for all channels: with g = ∂L/∂pixel,
 ∂L/∂α_i = T_i (q_i·g) − (Σ_{j>i} w_j q_j·g + T_final bg·g) / (1 − α_i).
 The dense float64 twin lives in :mod:`.reference`; tests hold the two together.
+
+Every kernel's index is ``wp.tid() + offset``, so that on the CPU one launch can run as
+several over disjoint pieces of its range, one thread each (``WarpLauncher.split``);
+each piece writes only its own indices, except the backward's per-Gaussian sums, which
+go to per-thread buffers (``sum_gradient_parts_kernel`` adds them up).
 """
 from __future__ import annotations
 
@@ -109,6 +114,7 @@ def world_cov(q: wp.vec4, s: wp.vec3) -> wp.mat33:
 
 @wp.kernel
 def project_kernel(
+    offset: int,
     means: wp.array(dtype=wp.vec3),
     quats: wp.array(dtype=wp.vec4),
     scales: wp.array(dtype=wp.vec3),
@@ -122,7 +128,7 @@ def project_kernel(
     rects: wp.array(dtype=wp.vec4i),
     counts: wp.array(dtype=wp.int32),
 ):
-    i = wp.tid()
+    i = wp.tid() + offset
     p = view.rot * means[i] + view.trans
     z = p[2]
     depth_keys[i] = z
@@ -176,9 +182,9 @@ def project_kernel(
 
 
 @wp.kernel
-def copy_channels_kernel(src: wp.array2d(dtype=float), dst: wp.array2d(dtype=float)):
+def copy_channels_kernel(offset: int, src: wp.array2d(dtype=float), dst: wp.array2d(dtype=float)):
     """dst[i, c] = src[i, c], zero where dst is wider: pads to and from groups of four."""
-    i = wp.tid()
+    i = wp.tid() + offset
     n = wp.min(src.shape[1], dst.shape[1])
     for c in range(n):
         dst[i, c] = src[i, c]
@@ -188,14 +194,15 @@ def copy_channels_kernel(src: wp.array2d(dtype=float), dst: wp.array2d(dtype=flo
 
 @wp.kernel
 def gather_counts_kernel(
-    order: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)
+    offset: int, order: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)
 ):
-    j = wp.tid()
+    j = wp.tid() + offset
     out[j] = counts[order[j]]
 
 
 @wp.kernel
 def emit_kernel(
+    offset: int,
     order: wp.array(dtype=wp.int32),  # Gaussians front to back
     counts: wp.array(dtype=wp.int32),
     offsets: wp.array(dtype=wp.int32),  # inclusive cumulative sum of counts[order]
@@ -204,7 +211,7 @@ def emit_kernel(
     keys: wp.array(dtype=wp.int32),
     ids: wp.array(dtype=wp.int32),
 ):
-    j = wp.tid()
+    j = wp.tid() + offset
     i = order[j]
     n = counts[i]
     if n == 0:
@@ -219,8 +226,10 @@ def emit_kernel(
 
 
 @wp.kernel
-def block_ranges_kernel(keys: wp.array(dtype=wp.int32), count: int, ranges: wp.array2d(dtype=wp.int32)):
-    i = wp.tid()
+def block_ranges_kernel(
+    offset: int, keys: wp.array(dtype=wp.int32), count: int, ranges: wp.array2d(dtype=wp.int32)
+):
+    i = wp.tid() + offset
     block = keys[i]
     if i == 0:
         ranges[block, 0] = i
@@ -241,6 +250,7 @@ def splat_power(s: vec8, px: float, py: float) -> float:
 
 @wp.kernel
 def raster_forward_kernel(
+    offset: int,
     ranges: wp.array2d(dtype=wp.int32),
     ids: wp.array(dtype=wp.int32),
     splats: wp.array(dtype=vec8),
@@ -257,7 +267,7 @@ def raster_forward_kernel(
     n_touched: wp.array(dtype=wp.int32),
     median_ids: wp.array(dtype=wp.int32),
 ):
-    pix = wp.tid()
+    pix = wp.tid() + offset
     v = pix // width
     u = pix - v * width
     block = (v // BLOCK_SIZE) * blocks_x + u // BLOCK_SIZE
@@ -308,6 +318,7 @@ def raster_forward_kernel(
 
 @wp.kernel
 def raster_backward_kernel(
+    offset: int,
     ranges: wp.array2d(dtype=wp.int32),
     ids: wp.array(dtype=wp.int32),
     splats: wp.array(dtype=vec8),
@@ -327,7 +338,7 @@ def raster_backward_kernel(
     grad_colors: wp.array2d(dtype=wp.vec4),
     grad_z: wp.array(dtype=float),
 ):
-    pix = wp.tid()
+    pix = wp.tid() + offset
     v = pix // width
     u = pix - v * width
     block = (v // BLOCK_SIZE) * blocks_x + u // BLOCK_SIZE
@@ -385,7 +396,29 @@ def raster_backward_kernel(
 
 
 @wp.kernel
+def sum_gradient_parts_kernel(
+    offset: int,
+    grad_means2d: wp.array2d(dtype=wp.vec2),  # [parts, N]
+    grad_conics: wp.array2d(dtype=wp.vec3),
+    grad_opacities: wp.array2d(dtype=float),
+    grad_colors: wp.array3d(dtype=wp.vec4),  # [parts, N, C4]
+    grad_z: wp.array2d(dtype=float),
+):
+    """Part 0 becomes the sum over parts, added in part order: the per-thread sums of a split
+    ``raster_backward_kernel``, combined the same way every run."""
+    i = wp.tid() + offset
+    for p in range(1, grad_means2d.shape[0]):
+        grad_means2d[0, i] = grad_means2d[0, i] + grad_means2d[p, i]
+        grad_conics[0, i] = grad_conics[0, i] + grad_conics[p, i]
+        grad_opacities[0, i] = grad_opacities[0, i] + grad_opacities[p, i]
+        for c in range(grad_colors.shape[2]):
+            grad_colors[0, i, c] = grad_colors[0, i, c] + grad_colors[p, i, c]
+        grad_z[0, i] = grad_z[0, i] + grad_z[p, i]
+
+
+@wp.kernel
 def project_backward_kernel(
+    offset: int,
     means: wp.array(dtype=wp.vec3),
     quats: wp.array(dtype=wp.vec4),
     scales: wp.array(dtype=wp.vec3),
@@ -399,7 +432,7 @@ def project_backward_kernel(
     grad_quats: wp.array(dtype=wp.vec4),
     grad_scales: wp.array(dtype=wp.vec3),
 ):
-    i = wp.tid()
+    i = wp.tid() + offset
     if radii[i] == 0:
         grad_means[i] = wp.vec3(0.0)
         grad_quats[i] = wp.vec4(0.0)
