@@ -10,6 +10,10 @@ at 50k and 200k Gaussians, 400×266, C=3: forward and backward milliseconds of
 each count, run interleaved in one process (the order alternating each
 repetition) so that a busy machine's load falls on all counts alike, and the
 median over repetitions of each repetition's 1-thread / n-thread ratio.
+The process CPU milliseconds (all threads) show what the split adds in work:
+on a machine whose cores are all taken by other jobs, Linux's per-session
+fair share (autogroup) gives the process the same CPU time whatever its
+thread count, and the wall-clock ratios stay near 1 there.
 Writes benchmarks/results/bench_render_threads.json by default.
 
     python benchmarks/bench_render.py [--out PATH] [--device cpu|cuda] [--quick]
@@ -110,16 +114,17 @@ def thread_comparison(n: int, width: int, height: int, channels: int, counts: li
     cot = torch.randn(height, width, channels, generator=torch.Generator().manual_seed(1))
     ones = torch.ones(height, width, 1)
 
-    def step(threads: int) -> tuple[float, float]:
+    def step(threads: int) -> tuple[float, float, float, float]:
+        """Wall ms forward, backward, then process CPU ms (all threads) of each."""
         with kernel_threads_set(threads):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             image, alpha, _ = rasterize(*leaves, viewmat, K, width, height)
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.process_time()
             torch.autograd.backward([image, alpha], [cot, ones])
-            t2 = time.perf_counter()
+            t2, c2 = time.perf_counter(), time.process_time()
         for p in leaves:
             p.grad = None
-        return (t1 - t0) * 1e3, (t2 - t1) * 1e3
+        return (t1 - t0) * 1e3, (t2 - t1) * 1e3, (c1 - c0) * 1e3, (c2 - c1) * 1e3
 
     for threads in counts:
         step(threads)  # warm-up
@@ -130,9 +135,8 @@ def thread_comparison(n: int, width: int, height: int, channels: int, counts: li
     base = counts[0]
     row = {"N": n, "width": width, "height": height, "C": channels, "load_average_1min": round(os.getloadavg()[0], 2)}
     for threads in counts:
-        fwd, bwd = zip(*ms[threads])
-        row[f"threads_{threads}"] = {"forward_ms": round(statistics.median(fwd), 1),
-                                     "backward_ms": round(statistics.median(bwd), 1)}
+        columns = zip(("forward_ms", "backward_ms", "forward_cpu_ms", "backward_cpu_ms"), zip(*ms[threads]))
+        row[f"threads_{threads}"] = {name: round(statistics.median(values), 1) for name, values in columns}
         if threads != base:
             for name, k in (("forward", 0), ("backward", 1), ("both", None)):
                 ratios = [(b[0] + b[1] if k is None else b[k]) / (t[0] + t[1] if k is None else t[k])

@@ -35,6 +35,13 @@ def _to_warp4(t: torch.Tensor) -> wp.array:
     return to_warp(t.view(t.shape[0], t.shape[1] // 4, 4), wp.vec4)
 
 
+def _gradient_arrays(g_means2d, g_conics, g_opacities, g_colors4, g_z) -> list:
+    """The raster backward's per-Gaussian sums as Warp arrays: one thread's ``[N, …]`` or all threads'
+    ``[parts, N, …]``."""
+    return [to_warp(g_means2d, wp.vec2), to_warp(g_conics, wp.vec3), to_warp(g_opacities),
+            to_warp(g_colors4.unflatten(-1, (-1, 4)), wp.vec4), to_warp(g_z)]
+
+
 def _grouped(launch: WarpLauncher, t: torch.Tensor, groups: int) -> torch.Tensor:
     """[rows, C] → [rows, 4·groups], zero-padded, so channel loops run four at a time."""
     if t.shape[1] == 4 * groups and t.is_contiguous():
@@ -159,18 +166,10 @@ class RasterizeFunction(torch.autograd.Function):
                 width, view.blocks_x, to_warp(final_t), to_warp(last_ids),
                 to_warp(_cotangent(g_image, (npix, nc), means)), _to_warp4(grad4),
                 to_warp(_cotangent(g_alpha, (npix,), means)), to_warp(_cotangent(g_depth, (npix,), means))]
-
-            def accumulators(part: int) -> list:
-                g_means2d, g_conics, g_opacities, g_colors4, g_z = (t[part] for t in sums)
-                return [to_warp(g_means2d, wp.vec2), to_warp(g_conics, wp.vec3), to_warp(g_opacities),
-                        _to_warp4(g_colors4), to_warp(g_z)]
-
-            launch.split(raster_backward_kernel, npix, lambda part: shared + accumulators(part), PIXEL_PIECES)
+            launch.split(raster_backward_kernel, npix,
+                         lambda part: shared + _gradient_arrays(*(t[part] for t in sums)), PIXEL_PIECES)
             if parts > 1:
-                g_means2d, g_conics, g_opacities, g_colors4, g_z = sums
-                launch.split(sum_gradient_parts_kernel, n, [
-                    to_warp(g_means2d, wp.vec2), to_warp(g_conics, wp.vec3), to_warp(g_opacities),
-                    to_warp(g_colors4.view(parts, n, groups, 4), wp.vec4), to_warp(g_z)])
+                launch.split(sum_gradient_parts_kernel, n, _gradient_arrays(*sums))
             g_means2d, g_conics, g_opacities, g_colors4, g_z = (t[0] for t in sums)
             g_colors = _ungrouped(launch, g_colors4, nc)
             g_means = torch.empty(n, 3, **f32)
