@@ -17,6 +17,7 @@ import threading
 from pathlib import Path
 
 from . import log
+from .commands.simulate import add_metres_per_unit_flag
 from .errors import UserError
 from .presets import (
     CaptureShape,
@@ -104,6 +105,7 @@ def _add_demo(sub) -> None:
                    help="a pixel that is not the object (repeatable)")
     r.add_argument("--config", type=Path, help="simulation config JSON (default: a kick off the support)")
     r.add_argument("--up", metavar="X,Y,Z", help="world up; needed when the support is not the floor (a wall)")
+    add_metres_per_unit_flag(r)
     add_quality_flag(r, "every stage's steps, grids and video")
     r.add_argument("--settings", type=Path, metavar="FILE",
                    help="single stage sizes JSON over the preset, e.g. {\"prepare_iterations\": 3000, "
@@ -131,10 +133,11 @@ def _run_capture(args) -> int:
     from .segment.select import parse_click
     from .segment.support import parse_up
     from .simulate.config import load_config
+    from .simulate.stage import check_metres_per_unit_flag
 
     sim = None
     if args.config is not None:
-        load_config(args.config)  # validate before hours of training
+        check_metres_per_unit_flag(load_config(args.config), args.metres_per_unit)  # before hours of training
         sim = json.loads(args.config.read_text())
     up = parse_up(args.up) if args.up else None
     overrides = {} if args.settings is None else read_size_overrides(args.settings)  # before the capture is read
@@ -149,7 +152,8 @@ def _run_capture(args) -> int:
         return 0
 
     summary = run_capture(args.dataset, args.out, lambda ws: picked, up, sim, args.downscale, size, args.force,
-                          args.seed, estimate=estimate, accept_poses=args.accept_poses)
+                          args.seed, estimate=estimate, accept_poses=args.accept_poses,
+                          metres_per_unit=args.metres_per_unit)
     print(format_summary(summary))
     return 0
 

@@ -37,7 +37,7 @@ from .simulate.checks import stable_dt
 from .simulate.config import parse_config
 from .simulate.materials import Material
 from .simulate.setup import derive_sim_space
-from .simulate.stage import simulate_stage, workspace_inputs
+from .simulate.stage import scale_of, simulate_stage, workspace_inputs
 from .simulate.video import RenderOptions
 from .synthetic.config import SceneConfig
 from .synthetic.scene import make_scene
@@ -87,13 +87,17 @@ def click_on_object(ws: Workspace, centre: np.ndarray):
 FALL_DEPTH = 6.0  # object heights of room below the duck in the sim area: the table's height and the floor
 
 
-def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, capture: bool = False) -> dict:
+def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, capture: bool = False,
+                     metres_per_unit: float | None = None) -> dict:
     """A jelly duck launched sideways off the table, away from the table's centre, landing on the floor.
 
     The launch is a velocity enforced on every particle for the first 0.04 s
     (a kick independent of the object's mass). The support plane and gravity
     come from the segment stage; the table's centre is the centroid of the
-    scene Gaussians on the support plane.
+    scene Gaussians on the support plane. The config is in world units, with the
+    scale the simulate stage would take (``metres_per_unit``, the dataset's, or its
+    assumption about the object's height) written into it, so the launch is in m/s
+    and gravity is 9.8 m/s² (the demo's scene is metric).
 
     The demo's generated scene is covered all round, so its camera orbits wide across the push. A
     ``capture`` is only reconstructed where its photos looked: the camera starts at the first training
@@ -105,10 +109,18 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     obj_centre = obj.numpy().mean(0)
     normal, offset, gravity = ws.segment.support()
     up = -gravity
-    push = _launch_velocity(ws, obj_centre, normal, offset, up)  # world units
-    space = derive_sim_space(obj, torch.from_numpy(up), grid_lim, size.n_grid, fall_depth=FALL_DEPTH)
-    velocity = [float(x) for x in (space.R @ torch.from_numpy(push).float()) * space.scale]
-    centre = [grid_lim / 2] * 3
+    metres, _ = scale_of(workspace_inputs(ws.root), obj, up, metres_per_unit)
+    push, edge = _launch_velocity(ws, obj_centre, normal, offset, up, metres)  # world units/s
+    area = None if floor is None or edge is None else _fall_area(obj.numpy(), push, edge, floor[0][2], metres)
+    if area is None:
+        space = derive_sim_space(obj, torch.from_numpy(up), grid_lim, size.n_grid, fall_depth=FALL_DEPTH)
+    else:  # as the simulate stage fits a sim_area
+        corners = torch.cartesian_prod(*(torch.tensor(area[2 * i:2 * i + 2]) for i in range(3))).float()
+        space = derive_sim_space(corners, torch.from_numpy(up).float(), grid_lim, size.n_grid, margin=0.0,
+                                 fall_depth=0.0)
+    kick_s = 0.04
+    # every particle, wherever the kick takes it within its 0.04 s
+    reach = float((obj.max(0).values - obj.min(0).values).max()) + kick_s * float(np.linalg.norm(push))
     ref = ws.cameras()[0].center - obj_centre
     if capture:  # azimuth 0 faces the reference camera (video.orbit_cameras)
         radius, azimuth, delta_a, frame_dt = 1.3 * float(np.linalg.norm(ref)), 0.0, 0.5, 0.01
@@ -120,18 +132,19 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
         radius, elevation, delta_a, frame_dt = 2.5 * float(np.linalg.norm(ref)), 20.0, 2.0, 0.04
     bcs = [
         {"type": "bounding_box"},
-        {"type": "enforce_particle_translation", "point": centre, "size": centre, "velocity": velocity,
-         "start_time": 0.0, "end_time": 0.04},
+        {"type": "enforce_particle_translation", "point": [float(v) for v in obj_centre], "size": [reach] * 3,
+         "velocity": [float(v) for v in push], "start_time": 0.0, "end_time": kick_s},
     ]
     if floor is not None:  # a floor no training view saw (hidden under the table) as a planar collider
-        point = space.to_sim(torch.tensor([floor[0]], dtype=torch.float32))[0]
-        floor_normal = space.R @ torch.tensor(floor[1], dtype=torch.float32)
-        bcs.append({"type": "surface_collider", "point": [float(v) for v in point],
-                    "normal": [float(v) for v in floor_normal], "surface": "sticky"})
+        bcs.append({"type": "surface_collider", "point": [float(v) for v in floor[0]],
+                    "normal": [float(v) for v in floor[1]], "surface": "sticky"})
     material = Material(model="jelly", E=2e5, nu=0.3, density=200.0)
-    # finer grids need shorter steps; a frame holds a whole number of them
-    substep_dt = frame_dt / math.ceil(round(frame_dt / min(4e-4, 0.9 * stable_dt(material, grid_lim / size.n_grid)), 9))
+    # finer grids need shorter steps (the elastic bound in metres); a frame holds a whole number of them
+    cell_m = grid_lim / size.n_grid / space.scale * metres
+    substep_dt = frame_dt / math.ceil(round(frame_dt / min(4e-4, 0.9 * stable_dt(material, cell_m)), 9))
     return {
+        **({} if area is None else {"sim_area": area}),
+        "metres_per_unit": metres,
         "material": material.model, "E": material.E, "nu": material.nu, "density": material.density,
         "grid_lim": grid_lim, "n_grid": size.n_grid, "substep_dt": substep_dt, "frame_dt": frame_dt,
         "frame_num": size.frames,
@@ -142,18 +155,47 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
 
 
 def _launch_velocity(ws: Workspace, obj_centre: np.ndarray, normal: np.ndarray, offset: float, up: np.ndarray,
-                     speed: float = 2.5, lift: float = 1.2) -> np.ndarray:
-    """World velocity of ``speed`` m/s away from the table centre (or off a wall) plus ``lift`` m/s up."""
+                     metres_per_unit: float, speed: float = 2.5, lift: float = 1.2) -> tuple[np.ndarray, float | None]:
+    """World velocity (world units/s) of ``speed`` m/s toward the support's nearest edge (or off a wall) plus
+    ``lift`` m/s up, and how far that edge is (world units; None off a wall or without support Gaussians).
+
+    The nearest edge is the direction along the support plane in which its Gaussians (their 98th percentile,
+    so a few floaters do not count) reach least far from the object. With g = 9.8 m/s² the duck flies
+    2·lift/g = 0.24 s and 0.6 m: past the demo table's near edge (0.5 m from its centre, 1 m wide). The
+    old "away from the table's centre" picked an arbitrary direction for a duck near the centre.
+    """
     scene = read_ply(ws.segment.scene_ply).means.double().numpy()
-    on_plane = scene[np.abs(scene @ normal + offset) < 0.01]
+    on_plane = scene[np.abs(scene @ normal + offset) < 0.01 / metres_per_unit]  # within 1 cm
     off_wall = normal - (normal @ up) * up  # a wall-mounted object (support not facing up) is pushed off the wall
-    table_centre = on_plane.mean(0) if len(on_plane) else obj_centre
-    away = off_wall if np.linalg.norm(off_wall) > 0.5 else obj_centre - table_centre
-    away = away - (away @ up) * up
-    if np.linalg.norm(away) < 1e-6:
-        away = perpendicular(up)
-    away /= np.linalg.norm(away)
-    return away * speed + up * lift
+    e1 = perpendicular(up)
+    e1 /= np.linalg.norm(e1)
+    edge = None
+    if np.linalg.norm(off_wall) > 0.5:
+        away = off_wall - (off_wall @ up) * up
+        away /= np.linalg.norm(away)
+    elif len(on_plane):
+        angles = np.radians(np.arange(0.0, 360.0, 5.0))
+        dirs = np.outer(np.cos(angles), e1) + np.outer(np.sin(angles), np.cross(up, e1))
+        reach = np.percentile((on_plane - obj_centre) @ dirs.T, 98, axis=0)
+        away, edge = dirs[int(np.argmin(reach))], float(reach.min())
+    else:
+        away = e1
+    return (away * speed + up * lift) / metres_per_unit, edge
+
+
+def _fall_area(obj: np.ndarray, push: np.ndarray, edge: float, floor_z: float, metres_per_unit: float) -> list:
+    """The demo's sim_area (world, z up): the duck, 0.4 m past the table's edge along the push, and the floor.
+
+    The derived area is a cube about the duck, whose side walls stood 0.66 m out at 48³: the duck,
+    landing 0.6 m out past the 0.5 m edge, struck the wall and bounced back onto the table.
+    """
+    room = 0.4 / metres_per_unit
+    flat = push * np.array([1.0, 1.0, 0.0])
+    far = obj.mean(0) + flat / np.linalg.norm(flat) * (edge + room)
+    pts = np.vstack([obj, far[None]])
+    lo, hi = pts.min(0) - room / 4, pts.max(0) + room / 4
+    lo[2], hi[2] = floor_z - room / 8, obj[:, 2].max() + room
+    return [float(v) for pair in zip(lo, hi) for v in pair]
 
 
 def _render_cloud(cloud, cam: Camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:
@@ -190,7 +232,8 @@ def write_demo_sheet(ws: Workspace, out: Path, video: Path) -> Path:
 
 def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, click_for: Callable,
                  up: np.ndarray | None = None, sim_config: dict | None = None, downscale: int = 1,
-                 seed: int = 0, floor: tuple | None = None, capture: bool = False, accept_poses: bool = False) -> Path:
+                 seed: int = 0, floor: tuple | None = None, capture: bool = False, accept_poses: bool = False,
+                 metres_per_unit: float | None = None) -> Path:
     """prepare → segment (from a click) → decouple → simulate on one dataset; returns the video path.
 
     ``click_for(workspace)`` gives the (positive, negative) clicks once the workspace is prepared
@@ -214,12 +257,12 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, 
     video = ws.simulate.video
 
     def run_simulate():
-        cfg_json = sim_config or knock_off_config(ws, size, floor, capture)
+        cfg_json = sim_config or knock_off_config(ws, size, floor, capture, metres_per_unit)
         write_json(ws.simulate.config, cfg_json)
         simulate_stage(parse_config(cfg_json, str(ws.simulate.config)), workspace=ws_dir,
                        render=RenderOptions(width=size.video_size,  # height: the training views' aspect
                                             background=tuple(ws.background().tolist())),
-                       fall_depth=FALL_DEPTH, seed=seed, config_json=cfg_json)
+                       fall_depth=FALL_DEPTH, seed=seed, config_json=cfg_json, metres_per_unit=metres_per_unit)
 
     timer.step("simulate", video, run_simulate)
     return video
@@ -259,14 +302,15 @@ def run_demo(out: str | Path, size: RunSize | None = None, force: bool = False, 
 
 def run_capture(dataset: str | Path, out: str | Path, click, up: np.ndarray | None = None,
                 sim_config: dict | None = None, downscale: int = 1, size: RunSize | None = None,
-                force: bool = False, seed: int = 0, estimate: dict | None = None, accept_poses: bool = False) -> dict:
+                force: bool = False, seed: int = 0, estimate: dict | None = None, accept_poses: bool = False,
+                metres_per_unit: float | None = None) -> dict:
     """``dgs run``: the whole pipeline on a user's dataset from clicks (``click(ws) -> (clicks, negatives)``)."""
     size = size or RunSize()
     out = RunFolder(Path(out))
     timer = StageTimer(force)
     t0 = time.time()
     video = run_pipeline(Path(dataset), out.workspace, size, timer, click, up, sim_config, downscale, seed,
-                         capture=True, accept_poses=accept_poses)
+                         capture=True, accept_poses=accept_poses, metres_per_unit=metres_per_unit)
     return finish(out, Workspace(out.workspace), Path(dataset), video, timer, t0, size, estimate)
 
 

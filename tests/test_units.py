@@ -11,7 +11,6 @@
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +20,7 @@ import torch
 from decoupled_gaussian.cli import main
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.ply import read_ply, write_ply
+from decoupled_gaussian.simulate import validation
 from decoupled_gaussian.simulate.config import parse_config
 from decoupled_gaussian.simulate.setup import SimSpace
 from decoupled_gaussian.simulate.stage import simulate_stage
@@ -75,35 +75,23 @@ def summary_of(out: Path) -> dict:
 
 def cube_ply(path: Path, side: float, base_z: float = 0.0, per_side: int = 5) -> Path:
     """A cube of Gaussians (a lattice of per_side³ centres) standing on z = base_z, centred on the z axis."""
-    h = side / per_side
-    write_ply(path, cloud_at(lattice((-side / 2, -side / 2, base_z), (side / 2, side / 2, base_z + side), h), seed=5))
+    write_ply(path, validation.gaussians_at(validation.lattice_cube(side, per_side, base_z), side / per_side / 2))
     return path
 
 
 @pytest.mark.parametrize("side", [0.1, 0.5, 2.0])
-@pytest.mark.parametrize("metres_per_unit, given_by", [(1.0, "config"), (0.1, "argument")])
-def test_free_fall_in_world_units_is_half_g_t_squared(tmp_path, side, metres_per_unit, given_by):
+@pytest.mark.parametrize("metres_per_unit", [1.0, 0.1])
+def test_free_fall_in_world_units_is_half_g_t_squared(tmp_path, side, metres_per_unit):
     """No g key: gravity is 9.8 m/s² = 9.8 / metres_per_unit world units/s², whatever the object's size.
-    The grid's scale differs twentyfold between the sizes (0.2/side box units per world unit), so a
+    The grid's scale differs twentyfold between the sizes (0.25/side box units per world unit), so a
     gravity left in box units would miss by that factor. Fall time: half the object's height."""
-    g = 9.8 / metres_per_unit
-    t = math.sqrt(side / g)
-    substeps = 50
-    cfg = base_config(E=1e3, density=1000, substep_dt=t / (5 * substeps), frame_dt=t / 5, frame_num=5,
-                      boundary_conditions=[{"type": "bounding_box"}])
-    if given_by == "config":
-        cfg["metres_per_unit"] = metres_per_unit
-    res = simulate_stage(parse_config(cfg), out=tmp_path / "o", objects=[cube_ply(tmp_path / "cube.ply", side)],
-                         render=RenderOptions(width=16, height=16, ply_every=5),
-                         metres_per_unit=None if given_by == "config" else metres_per_unit)
-    first, last = (read_ply(p).means.double() for p in res.frame_plys)
-    fall = float(first[:, 2].mean() - last[:, 2].mean())
-    assert fall == pytest.approx(0.5 * g * t * t, rel=0.01)  # symplectic Euler is 1/250 = 0.4 % ahead here
-    units = summary_of(tmp_path / "o")["units"]
-    assert units["units"] == "world" and units["metres_per_unit"] == metres_per_unit
-    assert units["metres_per_unit_source"] == {"config": "the config's metres_per_unit",
-                                               "argument": "--metres-per-unit"}[given_by]
-    assert units["gravity_world_units_per_s2"] == pytest.approx(g)
+    r = validation.free_fall(side, metres_per_unit, tmp_path)
+    assert r["fall"] == pytest.approx(r["half_g_t2"], rel=0.01)  # symplectic Euler is 1/250 = 0.4 % ahead here
+    assert r["scale"] == pytest.approx(0.25 / side, rel=0.01)  # the lattice spans 0.8 side, the area 2.5 times that
+    units = r["metrics"]["units"]
+    assert units["units"] == "world" and units["why"] == "the default"
+    assert units["metres_per_unit"] == metres_per_unit and units["metres_per_unit_source"] == "--metres-per-unit"
+    assert units["gravity_world_units_per_s2"] == pytest.approx(9.8 / metres_per_unit)
 
 
 def test_a_02_m_cube_falls_half_g_t_squared_through_dgs_simulate(tmp_path):
@@ -119,6 +107,7 @@ def test_a_02_m_cube_falls_half_g_t_squared_through_dgs_simulate(tmp_path):
     t = 0.02 * np.arange(len(z))
     np.testing.assert_allclose(z[0] - z[1:], 0.5 * 9.8 * t[1:] ** 2, rtol=0.02)
     assert z[0] - z[-1] == pytest.approx(0.196, rel=0.01)  # 0.359 m before issue 20
+    assert summary_of(out)["units"]["metres_per_unit_source"] == "the config's metres_per_unit"
 
 
 def test_impulses_change_the_world_momentum_by_force_times_duration(tmp_path):
@@ -160,3 +149,42 @@ def test_impulses_change_the_world_momentum_by_force_times_duration(tmp_path):
 def test_unit_keys_are_checked(patch, match):
     with pytest.raises(UserError, match=match):
         parse_config(base_config(**patch))
+
+
+@pytest.mark.parametrize("theta_deg, mu", [(30.0, 0.3), (20.0, 0.5), (30.0, 0.0)])
+def test_block_on_an_incline_sticks_or_slides_with_coulomb_friction(tmp_path, theta_deg, mu):
+    """tan θ < μ: it stays put once settled; otherwise a = g(sin θ − μ cos θ) within 5 %."""
+    case = validation.Incline(theta_deg, mu)
+    r = validation.incline(case, tmp_path)
+    if case.expected_acceleration() == 0:
+        com = np.asarray(r["metrics"]["centre_of_mass"])[:, 0]
+        settled = com[len(com) // 4:]
+        assert settled.max() - settled.min() < 0.01 * r["frictionless_moved"]
+        assert r["moved"] < 0.03 * r["frictionless_moved"]  # the slip while it settles onto the plane's nodes
+    else:
+        assert r["acceleration"] == pytest.approx(case.expected_acceleration(), rel=0.05)
+
+
+def _check_drop(r: dict) -> None:
+    """First contact within 3 % of PyBullet's, no tunnelling: the cube's lowest particle stays within a cell
+    of the plane (the scene's nodes act through the B-spline stencil) and its centre above half its side."""
+    mpm, bullet = r["mpm"], r["pybullet"]
+    assert mpm["contact_time"] == pytest.approx(bullet["contact_time"], rel=0.03)
+    assert bullet["contact_time"] == pytest.approx(r["analytic_contact_time"], rel=0.03)
+    assert mpm["lowest_particle"] > -mpm["cell_m"]
+    assert mpm["lowest_height"] > 0.3 * r["case"].side
+
+
+def test_stiff_elastic_drop_touches_down_when_pybullet_does(tmp_path):
+    """pybullet_data's cube, 0.1 m, dropped from 0.2 m onto a plane: our stiff jelly (surface Gaussians filled
+    by our PhysGaussian filling, 32³ grid) against PyBullet's rigid body, through the bounce."""
+    _check_drop(validation.elastic_drop(validation.Drop(n_grid=32, duration=0.3), tmp_path))
+
+
+@pytest.mark.slow
+def test_stiff_elastic_drop_comes_to_rest_where_pybullet_does(tmp_path):
+    """The same drop on 48³ until the bounces die out (1.2 s, 80 s here): the centre of mass rests within 5 % of
+    the cube's side of PyBullet's rest height. On 32³ it sinks 9 mm (a cell is 17 mm) and fails this."""
+    r = validation.elastic_drop(validation.Drop(n_grid=48, duration=1.2), tmp_path)
+    _check_drop(r)
+    assert r["mpm"]["rest_height"] == pytest.approx(r["pybullet"]["rest_height"], abs=0.05 * r["case"].side)

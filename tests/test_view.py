@@ -156,7 +156,9 @@ def test_arrow_maps_to_an_object_impulse_in_simulation_space(up):
     imp = Impulse(direction=tuple(d), length=2.0, magnitude=3.0, start_time=0.1, duration=0.05, material="sand")
     base = {**TINY_SIM, "material": "jelly", "E": 1e4, "boundary_conditions": TINY_SIM["boundary_conditions"]
             + [{"type": "surface_collider", "point": [0.5, 0.5, 0.2], "normal": [0, 0, 1]}]}
-    cfg = impulse_config(base, imp, up)
+    world = impulse_config(base, imp, up)  # world units (the default): the arrow's world direction as it is
+    np.testing.assert_allclose(world["boundary_conditions"][-1]["force"], 6.0 * d / np.linalg.norm(d), atol=1e-6)
+    cfg = impulse_config({**base, "units": "simulation"}, imp, up)
     # the simulate stage's own world→sim rotation (derive_sim_space) takes the arrow to the force's direction
     R = derive_sim_space(torch.randn(50, 3), torch.tensor(up, dtype=torch.float32), 1.0, 16).R.double().numpy()
     bcs = cfg["boundary_conditions"]
@@ -216,9 +218,9 @@ def test_suggested_force_gives_the_asked_speed_change(workspace):
     assert job.state == "done", job.error
     summary = json.loads((workspace / "view" / "simulate" / "simulation.json").read_text())["metrics"]
     moved = np.asarray(summary["centre_of_mass_end"]) - np.asarray(summary["centre_of_mass_start"])
-    scale = summary["world_to_sim"]["scale"]
-    # 10 substeps at 1 ms: the force acts for all of them, the mean speed over the frame is about half of Δv
-    assert moved[0] * scale / 0.01 == pytest.approx(0.5 * 0.5, rel=0.25)
+    # world units: 10 substeps at 1 ms, the force acts for all of them, the mean speed over the frame is about
+    # half of Δv (the stage's mass in kg and the viewer's agree: the suggested force gives Δv = 0.5 units/s)
+    assert moved[0] / 0.01 == pytest.approx(0.5 * 0.5, rel=0.25)
     assert abs(moved[1]) < 0.1 * abs(moved[0]) and abs(moved[2]) < 0.1 * abs(moved[0])
 
 

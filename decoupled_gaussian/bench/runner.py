@@ -83,7 +83,8 @@ class DropConfig:
     nu: float = 0.3
     density: float = 200.0
     n_grid: int = 32
-    substep_dt: float = 4e-4
+    substep_dt: float = 2e-4
+    """s; the elastic bound in metres of a 0.1 m object's 32³ drop grid is 2.7e-4 s (issue 20)."""
     frame_dt: float = 0.04
     frame_num: int = 16
     views: int = 2
@@ -92,7 +93,8 @@ class DropConfig:
     """Object heights of simulation room below the object."""
 
     def sim_json(self) -> dict:
-        return {"material": self.material, "E": self.E, "nu": self.nu, "density": self.density,
+        # the benchmark scenes are metric (synthetic): g = 9.8 m/s², E in Pa on the objects' real size
+        return {"metres_per_unit": 1.0, "material": self.material, "E": self.E, "nu": self.nu, "density": self.density,
                 "n_grid": self.n_grid, "substep_dt": self.substep_dt, "frame_dt": self.frame_dt,
                 "frame_num": self.frame_num, "boundary_conditions": [{"type": "bounding_box"}]}
 

@@ -415,6 +415,13 @@ def scale_of(inputs: SimInputs, points: torch.Tensor, up: np.ndarray, metres_per
     return ASSUMED_OBJECT_HEIGHT_M / height, f"assumed: the object is {ASSUMED_OBJECT_HEIGHT_M} m tall"
 
 
+def check_metres_per_unit_flag(cfg: SimConfig, metres_per_unit: float | None) -> None:
+    """--metres-per-unit means nothing to a config in simulation units: refuse it (before a long dgs run)."""
+    if metres_per_unit is not None and cfg.units == "simulation":
+        raise UserError(f"--metres-per-unit applies to \"units\": \"world\"; this config is in simulation units "
+                        f"({cfg.units_reason})")
+
+
 def box_config(cfg: SimConfig, inputs: SimInputs, points: torch.Tensor, up: np.ndarray, space: SimSpace,
                metres_per_unit: float | None = None) -> tuple[SimConfig, dict]:
     """The config in the grid's box units, and the record of the units for simulation.json.
@@ -423,10 +430,8 @@ def box_config(cfg: SimConfig, inputs: SimInputs, points: torch.Tensor, up: np.n
     names the real cell size and density.
     """
     record = {"units": cfg.units, "why": cfg.units_reason}
+    check_metres_per_unit_flag(cfg, metres_per_unit)
     if cfg.units == "simulation":
-        if metres_per_unit is not None:
-            raise UserError(f"--metres-per-unit applies to \"units\": \"world\"; this config is in simulation "
-                            f"units ({cfg.units_reason})")
         return config_in_box(cfg, None), {**record, "metres_per_unit": None}
     given = ((metres_per_unit, "--metres-per-unit") if metres_per_unit is not None
              else (cfg.metres_per_unit, "the config's metres_per_unit"))
@@ -477,15 +482,17 @@ class FrameRecorder:
 
     def __init__(self, files: SimulateFiles, video: VideoWriter, bar: log.Bar, cloud0_sim: GaussianCloud,
                  space: SimSpace, scene: GaussianCloud | None, cameras: list[Camera], render: RenderOptions,
-                 device: str):
+                 device: str, up: np.ndarray):
         self.files, self.video, self.bar = files, video, bar
         self.cloud0_sim, self.space, self.scene, self.cameras = cloud0_sim, space, scene, cameras
-        self.render, self.device = render, device
+        self.render, self.device, self.up = render, device, torch.from_numpy(up)
         self.background = tuple(float(c) for c in render.background)
         self.picks = set(sheet_indices(len(cameras), render.contact_frames))
         self.sheet: dict[int, np.ndarray] = {}
         self.plys: list[Path] = []
         self.com: list[torch.Tensor] = []
+        self.lowest = math.inf
+        """The lowest any particle came along ``up`` (world units): a tunnelling check."""
         self.simulate_s = self.render_s = 0.0
         self.mass: torch.Tensor | None = None
         """The particles' masses in the solver's units, in input order."""
@@ -500,6 +507,7 @@ class FrameRecorder:
             self.mass = solver.in_input_order(solver.mass).double().cpu()
         x_all = self.space.to_world(solver.in_input_order(solver.x).double().cpu())
         self.com.append((self.mass[:, None] * x_all).sum(0) / self.mass.sum())
+        self.lowest = min(self.lowest, float((x_all @ self.up).min()))
         full = world if self.scene is None else GaussianCloud.concat([self.scene, world])
         img = render_frame(full.to(self.device) if self.device != "cpu" else full, self.cameras[state.index],
                            self.background)
@@ -545,7 +553,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
     setup_s = time.time() - t0
 
     with VideoWriter(files.video, fps=1.0 / cfg.frame_dt) as video, log.Bar(n_frames, "simulate") as bar:
-        recorder = FrameRecorder(files, video, bar, cloud0_sim, space, scene.cloud, cameras, render, device)
+        recorder = FrameRecorder(files, video, bar, cloud0_sim, space, scene.cloud, cameras, render, device, up)
         simulate_config(particles, cfg, scene_points=scene.points, on_frame=recorder, device=device)
     recorder.write_contact_sheet()
 
@@ -553,6 +561,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
     if units["metres_per_unit"] is not None:  # box mass = kg / L (units module)
         units["object_mass_kg"] = float(recorder.mass.sum()) * units["metres_per_box_unit"]
     metrics["units"] = units
+    metrics["lowest_particle_along_up"] = recorder.lowest
     timings = {"setup_s": setup_s, "simulate_s": recorder.simulate_s, "render_s": recorder.render_s,
                "total_s": time.time() - t0}
     write_json(files.summary, {"metrics": metrics, "timings": timings,
@@ -575,6 +584,7 @@ def _run_metrics(cfg: SimConfig, objects: ObjectParticles, particles: Particles,
         "world_to_sim": {"R": space.R.tolist(), "origin": space.origin.tolist(), "scale": space.scale,
                          "offset": space.offset.tolist()},
         "centre_of_mass_start": com[0].tolist(), "centre_of_mass_end": com[-1].tolist(),
+        "centre_of_mass": com.tolist(),
         "centre_of_mass_drop_along_gravity": float((com[0] - com[-1]) @ up),
         "centre_of_mass_velocity_end": ((com[-1] - com[-2]) / cfg.frame_dt).tolist() if len(com) > 1 else None,
     }

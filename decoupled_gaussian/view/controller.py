@@ -40,7 +40,7 @@ from ..segment.stage import segment
 from ..sh import sh0_to_rgb
 from ..simulate.config import parse_config
 from ..simulate.setup import build_particles, derive_sim_space, rotation_between
-from ..simulate.stage import simulate_stage, workspace_inputs
+from ..simulate.stage import scale_of, simulate_stage, workspace_inputs
 from ..simulate.video import RenderOptions
 from ..workspace import Workspace
 
@@ -144,7 +144,8 @@ class Impulse:
     length: float = 1.0
     """Arrow length relative to its initial length: scales the force."""
     magnitude: float = 100.0
-    """Force at the initial arrow length, in the config's units (simulation space, as ``object_impulse``)."""
+    """Force at the initial arrow length, in the config's units (as ``object_impulse``: kg·world unit/s² in
+    world units, the grid's box in simulation units)."""
     start_time: float = 0.0
     duration: float = 0.04
     """Seconds the force acts; rounded to whole substeps."""
@@ -154,9 +155,9 @@ class Impulse:
 def impulse_config(base: dict, impulse: Impulse, up: np.ndarray) -> dict:
     """``base`` with the material preset and one ``object_impulse`` in place of its pushes.
 
-    The simulator's space is the world rotated so ``up`` is +z, scaled and
-    shifted (``simulate.setup.derive_sim_space``): a world direction maps to
-    ``rotation_between(up, z) @ d``; the scale is in the force's units.
+    A world-units config takes the arrow's world direction as it is. In simulation units the simulator's
+    space is the world rotated so ``up`` is +z, scaled and shifted (``simulate.setup.derive_sim_space``):
+    a world direction maps to ``rotation_between(up, z) @ d``; the scale is in the force's units.
     """
     if impulse.material not in MATERIALS:
         raise UserError(f"material {impulse.material!r}: choose one of {', '.join(MATERIALS)}")
@@ -174,9 +175,11 @@ def impulse_config(base: dict, impulse: Impulse, up: np.ndarray) -> dict:
         cfg.pop(key, None)
     cfg.update(MATERIALS[impulse.material])
     dt = float(cfg.get("substep_dt", 1e-4))
-    R = rotation_between(torch.tensor(up, dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
-    d_sim = (R.double() @ torch.tensor(d / np.linalg.norm(d))).numpy()
-    force = impulse.magnitude * impulse.length * d_sim
+    d = d / np.linalg.norm(d)
+    if parse_config(cfg).units == "simulation":
+        R = rotation_between(torch.tensor(up, dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+        d = (R.double() @ torch.tensor(d)).numpy()
+    force = impulse.magnitude * impulse.length * d
     bcs = [bc for bc in cfg.get("boundary_conditions", []) if bc.get("type") not in _PUSHES]
     bcs.append({"type": "object_impulse", "force": [float(v) for v in force],
                 "num_dt": max(1, round(impulse.duration / dt)), "start_time": float(impulse.start_time)})
@@ -416,21 +419,27 @@ class ViewerController:
         return json.loads(path.read_text()) if path.is_file() else copy.deepcopy(DEFAULT_SIM)
 
     def suggested_magnitude(self, duration: float, speed: float = 2.0) -> float:
-        """A force that changes the restored object's speed by about ``speed`` simulation units/s in ``duration``.
+        """A force that changes the restored object's speed by about ``speed`` units/s (world units in a world-units
+        config, the grid's in simulation units) in ``duration``.
 
-        Mass = density · Σ particle volumes, with the particles and the world→grid
-        map built by the simulate stage's own functions (the derived sim area,
-        as without a ``sim_area`` key); the default without restore outputs.
+        Mass = density · Σ particle volumes, with the particles, the world→grid map and the metres per world
+        unit built by the simulate stage's own functions (the derived sim area, as without a ``sim_area`` key);
+        in world units the volume is in m³ and the mass in kg. The default without restore outputs.
         """
         cfg = self.sim_config()
         if "object" not in self.restored or not duration > 0:
             return Impulse.magnitude
-        obj = workspace_inputs(self.ws.root).objects[0]
+        inputs = workspace_inputs(self.ws.root)
+        obj = inputs.objects[0]
         pts = obj.cloud.means if obj.interior is None else torch.cat([obj.cloud.means, obj.interior])
         grid_lim, n_grid = float(cfg.get("grid_lim", 1.0)), int(cfg.get("n_grid", 64))
         space = derive_sim_space(pts.float(), torch.tensor(self.up, dtype=torch.float32), grid_lim, n_grid,
                                  fall_depth=self.fall_depth)
         volume = float(build_particles(space.to_sim(pts.float()), None, grid_lim / n_grid).vol.sum())
+        parsed = parse_config(cfg)
+        if parsed.units == "world":  # box volume → m³
+            metres, _ = scale_of(inputs, pts, self.up, parsed.metres_per_unit, "the config's metres_per_unit")
+            volume *= (metres / space.scale) ** 3
         return float(cfg["density"]) * volume * speed / duration
 
     def sim_config(self) -> dict:
