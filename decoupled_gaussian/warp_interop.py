@@ -7,6 +7,7 @@ kernel on the calling thread alone, :meth:`WarpLauncher.split` spreads one launc
 """
 from __future__ import annotations
 
+import os
 from concurrent.futures import ThreadPoolExecutor, wait
 from contextlib import contextmanager
 from typing import Callable, Iterator
@@ -30,6 +31,14 @@ def _workers(n: int) -> ThreadPoolExecutor:
             _pool[0].shutdown(wait=False)
         _pool = ThreadPoolExecutor(max_workers=n, thread_name_prefix="warp-split"), n
     return _pool[0]
+
+
+def _forget_pool() -> None:
+    global _pool
+    _pool = None
+
+
+os.register_at_fork(after_in_child=_forget_pool)  # a forked child has none of the pool's threads: it starts its own
 
 
 def to_warp(t: torch.Tensor, dtype=None) -> wp.array:

@@ -271,6 +271,31 @@ def test_split_backward_matches_one_thread_and_repeats_bit_for_bit(split_scene, 
         assert a.abs().max() > 0, name
 
 
+def test_split_render_in_a_forked_child_after_the_parent_split(split_scene):
+    """A forked child has none of its parent's pool threads: its split launches must start their own, not wait
+    on threads that do not exist there (tests/fault_driver.py forks dgs runs)."""
+    import os
+    import time
+
+    params, view, K, cotangents, (single, _) = split_scene
+    _render_with_threads(2, params, view, K, cotangents)  # the parent's pool exists now
+    pid = os.fork()
+    if pid == 0:
+        try:
+            outputs, _ = _render_with_threads(2, params, view, K, cotangents)
+            os._exit(0 if torch.equal(outputs[0], single[0]) else 1)
+        finally:
+            os._exit(2)
+    deadline = time.monotonic() + 60
+    while (done := os.waitpid(pid, os.WNOHANG))[0] == 0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if done[0] == 0:
+        os.kill(pid, 9)
+        os.waitpid(pid, 0)
+        pytest.fail("the forked child's split render hung")
+    assert os.waitstatus_to_exitcode(done[1]) == 0
+
+
 def test_thread_count_comes_from_dgs_threads(monkeypatch):
     monkeypatch.setattr(runtime, "_kernel_threads", None)
     monkeypatch.setenv("DGS_THREADS", "3")
