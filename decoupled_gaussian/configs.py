@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import TypeVar
 
 from .errors import UserError
+from .io.validate import boolean, number, text
 
 C = TypeVar("C")
 
@@ -55,6 +56,34 @@ class GeometryRates:
     """Learning rate of the rotations."""
 
 
+def _typed(where: str, kind, value):
+    """``value`` checked against its field's annotation (``int``, ``float``, ``bool``, ``str``, ``X | None``,
+    ``tuple[X, ...]``, ``tuple[X, Y, Z]``); JSON lists become tuples.
+
+    JSON carries no types, so a string where a count goes, or NaN where a rate goes, would otherwise reach the
+    stage and fail there, far from the file, or train on without a word.
+    """
+    args = typing.get_args(kind)
+    if type(None) in args:
+        if value is None:
+            return None
+        (kind,) = [a for a in args if a is not type(None)]
+        args = typing.get_args(kind)
+    if typing.get_origin(kind) is tuple:
+        variable = args[1:] == (Ellipsis,)
+        if not isinstance(value, (list, tuple)) or not variable and len(value) != len(args):
+            raise UserError(f"{where} = {value!r:.60} must be a list of {'' if variable else f'{len(args)} '}values")
+        items = [args[0]] * len(value) if variable else args
+        return tuple(_typed(f"{where}[{i}]", k, v) for i, (k, v) in enumerate(zip(items, value)))
+    if kind is bool:
+        return boolean(where, value)
+    if kind is str:
+        return text(where, value)
+    if kind in (int, float):
+        return number(where, value, integer=kind is int)
+    return value
+
+
 def config_from_json(cls: type[C], data: dict, where: str) -> C:
     """Build dataclass ``cls`` from ``data``; ``where`` names it in errors ('prepare config')."""
     if not isinstance(data, dict):
@@ -69,8 +98,8 @@ def config_from_json(cls: type[C], data: dict, where: str) -> C:
         kind = hints[name]
         if dataclasses.is_dataclass(kind):
             value = config_from_json(kind, value, f"{where}.{name}")
-        elif isinstance(value, list):
-            value = tuple(value)
+        else:
+            value = _typed(f"{where}.{name}", kind, value)
         kwargs[name] = value
     try:
         return cls(**kwargs)

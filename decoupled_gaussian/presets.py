@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 from .cameras import split_views
@@ -72,6 +72,16 @@ class RunSize:
 
         return DecoupleConfig(object_iterations=self.object_iterations, scene_iterations=self.scene_iterations,
                               poisson_depth=self.poisson_depth, tsdf_resolution=self.tsdf_resolution, seed=seed)
+
+    def validate(self) -> None:
+        """Step counts are at least 0, other sizes at least 1, and every stage config they make validates: checked
+        before the first stage, not when a later one starts hours into a run."""
+        for f in fields(self):
+            least = 0 if f.name.endswith("_iterations") else 1
+            if getattr(self, f.name) < least:
+                raise UserError(f"run settings: {f.name} must be at least {least}, got {getattr(self, f.name)}")
+        for config in (self.prepare_config(), self.segment_config(), self.decouple_config()):
+            config.validate()
 
     @classmethod
     def tiny(cls) -> "RunSize":
@@ -152,7 +162,10 @@ def workspace_size(workspace: str | Path, quality: str) -> RunSize | None:
 def read_size_overrides(path: str | Path) -> dict:
     """``--settings FILE``: the single sizes it sets over a preset (keys: the 'size' block of OUT/report.json),
     checked; apply them with ``dataclasses.replace(size, **overrides)``."""
-    load_config_file(path, RunSize, "run settings")  # unreadable files, unknown keys, bad types: one line
+    try:  # unreadable files, unknown keys, bad types and values: one line naming the file
+        load_config_file(path, RunSize, "run settings").validate()
+    except UserError as e:
+        raise UserError(f"{path}: {e}" if str(path) not in str(e) else str(e)) from None
     given = json.loads(Path(path).read_text())
     scene_only = sorted(k for k in SCENE_ONLY if k in given)
     if scene_only:

@@ -6,6 +6,7 @@ declare, and the Gaussians of a 3DGS PLY. The fuzz tests generate broken documen
 exception allowed out of a reader is ``UserError``, and what a reader accepts is usable (finite, rigid).
 """
 import copy
+import dataclasses
 import json
 import math
 import shutil
@@ -21,6 +22,7 @@ from hypothesis import strategies as st
 from plyfile import PlyData, PlyElement
 
 from decoupled_gaussian import log
+from decoupled_gaussian.bench.runner import _stage_sections, load_suite
 from decoupled_gaussian.cameras import Camera, look_at, rigid_pose_problem
 from decoupled_gaussian.cli import main
 from decoupled_gaussian.errors import UserError
@@ -28,6 +30,7 @@ from decoupled_gaussian.io.dataset import write_dataset
 from decoupled_gaussian.io.images import load_image, load_mask
 from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.ply import read_ply
+from decoupled_gaussian.presets import RunSize
 from synthetic import plane_dataset
 from synthetic_objects import object_scene
 from synthetic_restore import ball_on_plane, write_workspace
@@ -632,3 +635,119 @@ def test_a_tsdf_too_coarse_is_named_not_the_masks(tmp_path, capsys, resolution):
     err = one_line_exit_2(capsys, ["decouple", ws, "--tsdf-resolution", resolution], "tsdf_resolution",
                           resolution)
     assert "masks" not in err
+
+
+# ---------------------------------------------------------------- fuzzing --settings, bench suites, masks
+
+RUN_SIZE_KEYS = [f.name for f in dataclasses.fields(RunSize)]
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    root = tmp_path_factory.mktemp("capture")
+    write_transforms(root)
+    return root
+
+
+@FUZZ
+@given(doc=st.one_of(st.dictionaries(st.sampled_from([*RUN_SIZE_KEYS, "bogus"]), json_values, max_size=4),
+                     st.dictionaries(st.sampled_from(RUN_SIZE_KEYS), st.integers(-3, 10**9), max_size=4),
+                     json_values))
+def test_settings_fuzz_plans_only_usable_sizes(capture, tmp_path_factory, capsys, doc):
+    """``dgs run --settings FILE --plan-only``: exit 2 with one line, or a plan of sizes every stage takes."""
+    path = tmp_path_factory.mktemp("settings") / "settings.json"
+    path.write_text(json.dumps(doc))
+    code = main(["--quiet", "run", str(capture), str(path.parent / "out"), "--click", "0:1,1", "--settings",
+                 str(path), "--plan-only"])
+    err = capsys.readouterr().err
+    if code == 2:
+        assert err.count("\n") == 1 and "Traceback" not in err, err
+        return
+    assert code == 0
+    size = dataclasses.replace(RunSize(), **doc)
+    for name in RUN_SIZE_KEYS:
+        value = getattr(size, name)
+        assert type(value) is int and value >= 0, (name, value)
+    for config in (size.prepare_config(), size.segment_config(), size.decouple_config()):
+        config.validate()
+
+
+SUITE_SECTIONS = ["scene", "drop", "gt_object", "eval", "prepare", "segment", "decouple"]
+
+
+def suite_document(data):
+    """A suite that is valid, then broken in one place: a value, a key, or the structure."""
+    doc = copy.deepcopy(SMALL_SUITE)
+    where = data.draw(st.sampled_from(["value", "key", "structure", "top"]))
+    if where == "value":
+        section = data.draw(st.sampled_from(SUITE_SECTIONS))
+        fields = [f.name for f in dataclasses.fields(_stage_sections()[section])]
+        target = data.draw(st.sampled_from([doc["defaults"], doc["cases"][0]]))
+        target.setdefault(section, {})[data.draw(st.sampled_from(fields))] = data.draw(json_values)
+    elif where == "key":
+        section = data.draw(st.sampled_from([*SUITE_SECTIONS, "bogus"]))
+        doc["cases"][0].setdefault(section, {})[data.draw(st.text(max_size=8))] = data.draw(json_values)
+    elif where == "structure":
+        key = data.draw(st.sampled_from(["methods", "defaults", "cases", "name"]))
+        doc[key] = data.draw(json_values)
+    else:
+        doc = data.draw(json_values)
+    return doc
+
+
+SMALL_SUITE = {"name": "small", "methods": ["ours"],
+               "defaults": {"prepare": {"iterations": 40}, "decouple": {"tsdf_resolution": 24}},
+               "cases": [{"name": "duck_table", "scene": {"objects": ["duck"], "support": "table"}}]}
+
+
+@FUZZ
+@given(data=st.data())
+def test_bench_suite_fuzz_raises_only_user_error(tmp_path_factory, data):
+    """What load_suite accepts, every case's every section builds and validates."""
+    path = tmp_path_factory.mktemp("suite") / "suite.json"
+    path.write_text(json.dumps(suite_document(data)))
+    try:
+        suite = load_suite(path)
+    except UserError as e:
+        assert "\n" not in str(e)
+        return
+    for case in suite.cases:
+        for section in SUITE_SECTIONS:
+            config = case.config(section)
+            if hasattr(config, "validate"):
+                config.validate()
+            for f in dataclasses.fields(config):
+                value = getattr(config, f.name)
+                assert not (isinstance(value, float) and not math.isfinite(value)), (section, f.name, value)
+
+
+def mask_file(data, path) -> None:
+    """A mask of any size, depth and channel count, or bytes that are no image."""
+    kind = data.draw(st.sampled_from(["image", "garbage"]))
+    if kind == "garbage":
+        path.write_bytes(data.draw(st.binary(max_size=64)))
+        return
+    h, w = data.draw(st.integers(1, 40)), data.draw(st.integers(1, 40))
+    dtype = data.draw(st.sampled_from([np.uint8, np.uint16]))
+    channels = data.draw(st.sampled_from([0, 3, 4]))
+    shape = (h, w) if channels == 0 else (h, w, channels)
+    seed = data.draw(st.integers(0, 2**32 - 1))
+    top = data.draw(st.sampled_from([1, 2, 255, int(np.iinfo(dtype).max)]))
+    cv2.imwrite(str(path), np.random.default_rng(seed).integers(0, top + 1, shape).astype(dtype))
+
+
+@FUZZ
+@given(data=st.data())
+def test_mask_fuzz_reads_label_maps_of_the_view_or_user_error(tmp_path_factory, data):
+    """Any mask file gives a label map of the view's size (non-negative integers), or one UserError."""
+    folder = tmp_path_factory.mktemp("mask")
+    path = folder / "view.png"
+    mask_file(data, path)
+    cam = Camera(name="view", width=20, height=20, fx=20.0, fy=20.0, cx=10.0, cy=10.0,
+                 world_to_camera=np.eye(4), mask_path=path)
+    try:
+        labels = load_mask(cam)
+    except UserError as e:
+        assert "\n" not in str(e) and str(path) in str(e)
+        return
+    assert labels.shape == (20, 20) and labels.dtype == np.int64 and labels.min() >= 0

@@ -42,6 +42,7 @@ from ..io.atomic import write_json
 from ..io.images import load_image, load_mask
 from ..io.load import load_dataset
 from ..io.ply import read_ply, write_ply
+from ..io.validate import json_list
 from ..prepare.config import PrepareConfig
 from ..prepare.stage import prepare
 from ..restore.config import DecoupleConfig
@@ -184,8 +185,8 @@ def load_suite(path: str | Path) -> Suite:
     unknown = sorted(set(data) - {"name", "methods", "defaults", "cases"})
     if unknown:
         raise UserError(f"{path}: unknown key(s) {', '.join(unknown)} (name, methods, defaults, cases)")
-    methods = tuple(data.get("methods", METHODS))
-    bad = [m for m in methods if m not in METHODS]
+    methods = tuple(json_list(f"{path}: methods", data.get("methods", list(METHODS))))
+    bad = [repr(m) for m in methods if not isinstance(m, str) or m not in METHODS]
     if bad or not methods:
         raise UserError(f"{path}: methods: unknown {', '.join(bad) or '(empty list)'}; "
                         f"choose from {', '.join(METHODS)}")

@@ -71,6 +71,20 @@ def optional_string(where: str, value) -> str | None:
     return None if value is None or value == "" else string(where, value)
 
 
+def boolean(where: str, value) -> bool:
+    """``value`` when it is true or false (not 0, 1 or a string)."""
+    if not isinstance(value, bool):
+        raise UserError(f"{where} = {_shown(value)} must be true or false")
+    return value
+
+
+def text(where: str, value) -> str:
+    """``value`` when it is a string, possibly empty (a setting, not a file name: see :func:`string`)."""
+    if not isinstance(value, str):
+        raise UserError(f"{where} = {_shown(value)} must be a string")
+    return value
+
+
 def number(where: str, value, *, positive=False, nonneg=False, integer=False) -> float:
     """``value`` as a float (an int with ``integer``) when it is a finite JSON number in range."""
     try:
