@@ -302,3 +302,11 @@ def test_restore_outputs_appear_together_and_replace_the_previous_ones(restored,
     decouple_workspace(ws, replace(TINY_DECOUPLE, dense=False), test_every=0)
     assert set(folder_contents(out.dir)) == set(dense) - {out.interior.name}
     assert not any(f.exists() for f in later)
+
+
+def test_a_simulate_out_that_is_a_file_is_refused_before_simulating(tmp_path, capsys):
+    config, afile = tmp_path / "sim.json", tmp_path / "afile"
+    config.write_text("{}")
+    afile.write_text("not a folder")
+    refused(capsys, ["simulate", "--object", tmp_path / "missing.ply", "--config", config, "--out", afile], afile,
+            "not a folder")

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from .. import log
 from ..errors import UserError
+from ..io.atomic import output_folder
 
 EPILOG = """examples:
   dgs simulate out/duck_ws --config sim.json                          # workspace: restore + segment outputs
@@ -95,6 +96,8 @@ def _run(args) -> int:
     from ..simulate.video import RenderOptions
 
     cfg = load_config(args.config)
+    if args.out is not None:
+        output_folder(args.out)  # now, not when the simulation's first frame is written
     placement = None
     if args.object_pose is not None:
         pos, yaw = parse_pose(args.object_pose)
