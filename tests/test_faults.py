@@ -29,6 +29,7 @@ from fault_driver import Moments
 from synthetic import plane_dataset
 from synthetic_objects import click_on_object, object_scene
 from synthetic_restore import ball_on_plane, write_workspace
+from test_input_validation import refused
 from test_restore_stage import TINY as TINY_DECOUPLE
 
 TINY = ["--iterations", "20", "--resolution-scale", "0.5"]
@@ -50,16 +51,6 @@ def prepared(plane, tmp_path_factory):
 
 def copy_of(workspace, tmp_path):
     return shutil.copytree(workspace, tmp_path / "ws")
-
-
-def refused(capsys, argv, *fragments) -> str:
-    """``dgs argv`` ends with exit 2 and one line holding every fragment; returns that line."""
-    assert main(["--quiet", *map(str, argv)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "\n" not in err and "Traceback" not in err, err
-    for fragment in fragments:
-        assert str(fragment) in err, err
-    return err
 
 
 # ------------------------------------------------------------------------------------ cause 6: output paths

@@ -548,8 +548,8 @@ def test_dgs_info_and_import_ply_refuse_unusable_gaussians(tmp_path):
 
 # ------------------------------------------------------------------ bad values accepted, wrong blame (9, 10)
 
-def one_line_exit_2(capsys, argv, *fragments) -> str:
-    """``dgs argv`` in this process ends with exit 2 and one line holding every fragment."""
+def refused(capsys, argv, *fragments) -> str:
+    """``dgs argv``, in this process, ends with exit 2 and one line holding every fragment; returns that line."""
     assert main(["--quiet", *map(str, argv)]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "Traceback" not in err, err
@@ -570,14 +570,14 @@ def little_plane(tmp_path_factory):
     (["--resolution-scale", "nan"], ["--resolution-scale", "nan"]),
 ])
 def test_prepare_refuses_steps_and_scales_it_cannot_train(little_plane, tmp_path, capsys, flags, fragments):
-    one_line_exit_2(capsys, ["prepare", little_plane, tmp_path / "ws", *flags], *fragments)
+    refused(capsys, ["prepare", little_plane, tmp_path / "ws", *flags], *fragments)
     assert not (tmp_path / "ws" / "gaussians").exists()
 
 
 def test_import_ply_refuses_negative_flatten_iterations(little_plane, tmp_path, capsys):
     ply = tmp_path / "in.ply"
     write_inria_with_plyfile(ply, 20)
-    one_line_exit_2(capsys, ["import-ply", ply, little_plane, tmp_path / "ws", "--flatten-iterations", "-3"],
+    refused(capsys, ["import-ply", ply, little_plane, tmp_path / "ws", "--flatten-iterations", "-3"],
                     "--flatten-iterations", "-3")
     assert not (tmp_path / "ws" / "gaussians").exists()
 
@@ -600,7 +600,7 @@ def test_masks_of_another_aspect_ratio_name_the_mask_not_a_click(label_scene, tm
     masks = tmp_path / "masks"
     write_masks_like(label_scene, masks, lambda m: cv2.resize(m, (m.shape[1] // 2, m.shape[0] // 3),
                                                               interpolation=cv2.INTER_NEAREST))
-    err = one_line_exit_2(capsys, ["segment", label_scene.workspace, "--masks", masks, "--iterations", "5"],
+    err = refused(capsys, ["segment", label_scene.workspace, "--masks", masks, "--iterations", "5"],
                           masks, "24x16", "48x48", "aspect")
     assert "click" not in err
 
@@ -632,7 +632,7 @@ def test_greyscale_masks_read_as_hundreds_of_classes_are_named(label_scene, tmp_
 @pytest.mark.parametrize("resolution", [2, 8])
 def test_a_tsdf_too_coarse_is_named_not_the_masks(tmp_path, capsys, resolution):
     ws = write_workspace(tmp_path, ball_on_plane(views=4, res=32))
-    err = one_line_exit_2(capsys, ["decouple", ws, "--tsdf-resolution", resolution], "tsdf_resolution",
+    err = refused(capsys, ["decouple", ws, "--tsdf-resolution", resolution], "tsdf_resolution",
                           resolution)
     assert "masks" not in err
 
