@@ -42,7 +42,9 @@ def free_fall_table() -> list[dict]:
 def drop_table(grids: list[int]) -> list[dict]:
     rows = []
     for n in grids:
-        case = validation.Drop(n_grid=n, duration=1.2)
+        # finer grids: a substep within the elastic bound of their cell, about two fill points per cell
+        case = validation.Drop(n_grid=n, duration=1.2, substep_dt=2e-4 if n <= 48 else 1e-4,
+                               fill_resolution=max(16, n // 3))
         t = time.time()
         with tempfile.TemporaryDirectory() as d:
             r = validation.elastic_drop(case, Path(d))
