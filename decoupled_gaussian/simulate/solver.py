@@ -64,7 +64,8 @@ class SolverOptions:
     dt: float = 1e-4
     """Substep Δt [s] (config key substep_dt)."""
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.8)
-    """Gravity vector in simulation space [m/s²] (config key g)."""
+    """Gravity vector in simulation space [box units/s²]; a config's g (world units/s²) is converted by
+    :mod:`decoupled_gaussian.simulate.units`."""
     grid_v_damping_scale: float = 1.1
     """Node velocities are multiplied by this each substep when it is < 1 (PhysGaussian semantics)."""
     rpic_damping: float = 0.0
