@@ -129,7 +129,7 @@ def resume_from(path: Path, trainer: Trainer, run: dict) -> None:
 def train_or_save(trainer: Trainer, checkpoint: Path, run: dict) -> dict:
     """:func:`run_training`; an interrupt (Ctrl-C, or SIGTERM through the CLI) saves ``checkpoint`` and goes on."""
     try:
-        return run_training(trainer, None)
+        return run_training(trainer)
     except KeyboardInterrupt:
         save_checkpoint(checkpoint, trainer, run)
         log.console.print(f"interrupted at step {trainer.step}; checkpoint saved to {checkpoint} (rerun with --resume)",
@@ -187,6 +187,6 @@ def import_ply(ply_path: str | Path, dataset_path: str | Path, workspace: str | 
                       [cameras[i] for i in train], [images[i] for i in train], config, densify=False)
     timings = {"setup_s": time.time() - t_start}
     if flatten_iterations > 0:
-        timings.update(run_training(trainer, None, "flatten"))
+        timings.update(run_training(trainer, "flatten"))
     return _finish(ws, trainer, cameras, images, test, config, timings, "import-ply", (dataset_path, downscale),
                    {"source_ply": str(ply_path)})

@@ -20,7 +20,6 @@ from .. import log
 from ..cameras import Camera, scene_extent
 from ..errors import UserError
 from ..gaussians import GaussianCloud
-from ..io.atomic import atomic_write
 from ..io.dataset import Dataset
 from ..render.helpers import camera_tensors, render_planar, render_sh, sh_colors
 from ..render.losses import photometric_loss, psnr, ssim
@@ -274,27 +273,15 @@ def evaluate(cloud: GaussianCloud, cameras: list[Camera], images: list[torch.Ten
     return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), "views": len(cameras)}
 
 
-def run_training(trainer: Trainer, checkpoint: Path | None, description: str = "prepare") -> dict:
-    """Run the remaining steps with a progress bar; Ctrl-C saves ``checkpoint`` and re-raises."""
+def run_training(trainer: Trainer, description: str = "prepare") -> dict:
+    """Run the remaining steps with a progress bar (the caller decides what an interrupt saves)."""
     c = trainer.config
     t0 = time.time()
     with log.Bar(c.iterations, description, completed=trainer.step) as bar:
-        try:
-            while trainer.step < c.iterations:
-                terms = trainer.train_step()
-                if trainer.step % 10 == 0 or trainer.step == c.iterations:
-                    bar.update(10 if trainer.step % 10 == 0 else trainer.step % 10,
-                               info=f"loss {terms['loss']:.4f}  PSNR {terms['psnr']:.2f}  "
-                               f"N {trainer.params['means'].shape[0]}")
-        except KeyboardInterrupt:
-            if checkpoint is not None:
-                save_checkpoint(checkpoint, trainer)
-                log.console.print(f"interrupted at step {trainer.step}; checkpoint saved to {checkpoint} "
-                                  "(rerun with --resume)")
-            raise
+        while trainer.step < c.iterations:
+            terms = trainer.train_step()
+            if trainer.step % 10 == 0 or trainer.step == c.iterations:
+                bar.update(10 if trainer.step % 10 == 0 else trainer.step % 10,
+                           info=f"loss {terms['loss']:.4f}  PSNR {terms['psnr']:.2f}  "
+                           f"N {trainer.params['means'].shape[0]}")
     return {"train_s": time.time() - t0}
-
-
-def save_checkpoint(path: Path, trainer: Trainer) -> None:
-    with atomic_write(path) as f:
-        torch.save(trainer.state_dict(), f)
