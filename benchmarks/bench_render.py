@@ -13,7 +13,9 @@ median over repetitions of each repetition's 1-thread / n-thread ratio.
 The process CPU milliseconds (all threads) show what the split adds in work:
 on a machine whose cores are all taken by other jobs, Linux's per-session
 fair share (autogroup) gives the process the same CPU time whatever its
-thread count, and the wall-clock ratios stay near 1 there.
+thread count, and the wall-clock ratios stay near 1 there. For such a machine
+each count also gets an estimate for free cores: the step's CPU time with each
+split launch counted at its busiest thread's CPU time (``split_thread_cpu``).
 Writes benchmarks/results/bench_render_threads.json by default.
 
     python benchmarks/bench_render.py [--out PATH] [--device cpu|cuda] [--quick]
@@ -27,8 +29,11 @@ import math
 import os
 import platform
 import statistics
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
@@ -36,6 +41,7 @@ import torch
 from decoupled_gaussian.cameras import look_at
 from decoupled_gaussian.render import rasterize
 from decoupled_gaussian.runtime import configure_threads, kernel_threads, kernel_threads_set
+from decoupled_gaussian.warp_interop import WarpLauncher
 
 # Taichi-splatting on Taichi's CPU backend (2 threads), ms: (fwd, fwd+bwd) — the issue's anchor.
 ANCHOR = {
@@ -107,6 +113,35 @@ def bench_cell(n: int, res: int, channels: int, repeats: int, device: str, seed:
     }
 
 
+@contextmanager
+def split_thread_cpu() -> Iterator[dict]:
+    """Inside, every ``WarpLauncher.split`` adds its threads' CPU seconds to ``["all"]`` and its busiest
+    thread's to ``["busiest"]``. A step's process CPU time less ``all`` plus ``busiest`` is then what it
+    would take with a free core per thread, less what cores fighting over memory would cost: the
+    estimate for a machine whose cores other jobs hold (see the module docstring)."""
+    totals = {"all": 0.0, "busiest": 0.0}
+    per_thread: dict[int, float] = {}
+    launch, split = WarpLauncher.__call__, WarpLauncher.split
+
+    def timed_launch(self, kernel, dim, inputs):
+        t0 = time.thread_time()
+        launch(self, kernel, dim, inputs)
+        key = threading.get_ident()
+        per_thread[key] = per_thread.get(key, 0.0) + time.thread_time() - t0
+
+    def timed_split(self, *args, **kwargs):
+        per_thread.clear()
+        split(self, *args, **kwargs)
+        totals["all"] += sum(per_thread.values())
+        totals["busiest"] += max(per_thread.values(), default=0.0)
+
+    WarpLauncher.__call__, WarpLauncher.split = timed_launch, timed_split
+    try:
+        yield totals
+    finally:
+        WarpLauncher.__call__, WarpLauncher.split = launch, split
+
+
 def thread_comparison(n: int, width: int, height: int, channels: int, counts: list[int], repeats: int) -> dict:
     """CPU forward and backward ms for each kernel thread count, interleaved; see the module docstring."""
     params, viewmat, K = random_scene(n, channels, width, height, 0, "cpu")
@@ -114,9 +149,9 @@ def thread_comparison(n: int, width: int, height: int, channels: int, counts: li
     cot = torch.randn(height, width, channels, generator=torch.Generator().manual_seed(1))
     ones = torch.ones(height, width, 1)
 
-    def step(threads: int) -> tuple[float, float, float, float]:
-        """Wall ms forward, backward, then process CPU ms (all threads) of each."""
-        with kernel_threads_set(threads):
+    def step(threads: int) -> tuple[float, float, float, float, float]:
+        """Wall ms forward, backward, process CPU ms (all threads) of each, and the idle-core estimate of both."""
+        with kernel_threads_set(threads), split_thread_cpu() as split_s:
             t0, c0 = time.perf_counter(), time.process_time()
             image, alpha, _ = rasterize(*leaves, viewmat, K, width, height)
             t1, c1 = time.perf_counter(), time.process_time()
@@ -124,7 +159,8 @@ def thread_comparison(n: int, width: int, height: int, channels: int, counts: li
             t2, c2 = time.perf_counter(), time.process_time()
         for p in leaves:
             p.grad = None
-        return (t1 - t0) * 1e3, (t2 - t1) * 1e3, (c1 - c0) * 1e3, (c2 - c1) * 1e3
+        idle = c2 - c0 - split_s["all"] + split_s["busiest"]
+        return (t1 - t0) * 1e3, (t2 - t1) * 1e3, (c1 - c0) * 1e3, (c2 - c1) * 1e3, idle * 1e3
 
     for threads in counts:
         step(threads)  # warm-up
@@ -135,7 +171,8 @@ def thread_comparison(n: int, width: int, height: int, channels: int, counts: li
     base = counts[0]
     row = {"N": n, "width": width, "height": height, "C": channels, "load_average_1min": round(os.getloadavg()[0], 2)}
     for threads in counts:
-        columns = zip(("forward_ms", "backward_ms", "forward_cpu_ms", "backward_cpu_ms"), zip(*ms[threads]))
+        names = ("forward_ms", "backward_ms", "forward_cpu_ms", "backward_cpu_ms", "idle_cores_estimate_ms")
+        columns = zip(names, zip(*ms[threads]))
         row[f"threads_{threads}"] = {name: round(statistics.median(values), 1) for name, values in columns}
         if threads != base:
             for name, k in (("forward", 0), ("backward", 1), ("both", None)):
