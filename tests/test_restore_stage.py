@@ -153,6 +153,21 @@ def test_restored_scene_beats_the_hole_inside_the_mask(run):
     assert np.mean(gains) > 1.0
 
 
+def test_patch_is_opaque_over_the_hole(run):
+    """The patch closes a hole in an opaque surface: rendered alone, it covers the hole's pixels whole (a
+    see-through patch shows the background through the table)."""
+    scene, _, out = run
+    p = out.result.patch
+    torch.testing.assert_close(p.opacities, torch.full((len(p),), TINY.patch_opacity))
+    full = scene.full_scene
+    hole = full.subset(torch.from_numpy(np.hypot(*full.means[:, :2].numpy().T) < 0.8 * HOLE))
+    for cam in scene.cameras:
+        with torch.no_grad():
+            seen = render_sh(hole.means, hole.quats, hole.scales, hole.opacities, hole.sh, cam)[1][..., 0] > 0.9
+            alpha = render_sh(p.means, p.quats, p.scales, p.opacities, p.sh, cam)[1][..., 0]
+        assert seen.sum() > 20 and float(alpha[seen].min()) > 0.98
+
+
 def test_cli_errors_name_the_problem(tmp_path, capsys):
     assert main(["decouple", str(tmp_path)]) == 2
     assert "segment" in capsys.readouterr().err

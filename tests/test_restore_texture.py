@@ -142,3 +142,6 @@ def test_patch_texture_comes_from_the_nearest_scene_gaussian():
     torch.testing.assert_close(patch.opacity_logits, scene.opacity_logits[j])
     torch.testing.assert_close(patch.sh[:, :1], scene.sh[j, :1])
     assert patch.sh.shape[1] == 16 and (patch.sh[:, 1:] == 0).all()
+    opaque = texture_from_nearest(mesh_to_gaussians(v, np.array([[0, 1, 2], [3, 4, 5]]), sh_degree=3), scene, 0.99)
+    torch.testing.assert_close(opaque.opacities, torch.full((2,), 0.99))
+    torch.testing.assert_close(opaque.sh, patch.sh)

@@ -135,6 +135,11 @@ class DecoupleConfig(TextureFitConfig):
     # --- scene texture (§4.2.4)
     scene_iterations: int = 1000
     """Fine-tuning steps of the patch Gaussians' opacity and SH."""
+    patch_opacity: float | None = 0.99
+    """The patch Gaussians' opacity, fixed while their SH is fine-tuned; None starts it at the nearest raw scene
+    Gaussian's and fine-tunes it too, as the paper. The patch is one layer of faces closing a hole in an opaque
+    surface, and nothing lies behind it but the background: on the bonsai the fine-tuned opacities fell to a
+    median of 0.07 and the black background showed through the table top as dark shards."""
 
     # --- ablations (§5.3)
     proxy: bool = True
@@ -196,6 +201,8 @@ class DecoupleConfig(TextureFitConfig):
         for name in ("color_neighbours", "prune_every", "inpaint_dilation"):
             if getattr(self, name) < 1:
                 raise UserError(f"decouple config: {name} must be at least 1, got {getattr(self, name)}")
+        if self.patch_opacity is not None and not 0 < self.patch_opacity < 1:
+            raise UserError(f"decouple config: patch_opacity must be in (0, 1) or null, got {self.patch_opacity}")
         for name in ("object_iterations", "scene_iterations", "conflict_iterations", "hull_tolerance_px"):
             if getattr(self, name) < 0:
                 raise UserError(f"decouple config: {name} must be ≥ 0, got {getattr(self, name)}")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import partial
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -52,6 +53,7 @@ from .proxy import (
     tsdf_voxel,
 )
 from .scene_texture import InpaintedViews, fine_tune_patch, inpaint_views, texture_from_nearest
+from .texture import TextureParams
 
 if TYPE_CHECKING:
     import open3d as o3d
@@ -277,7 +279,7 @@ def patch_under_object(fields: JointFields, grid: Grid, object_points: np.ndarra
         object_points = np.concatenate([object_points, footprint.points()[0]])
     vertices, faces = scene_patch(fields.scene, grid, object_points.min(0), object_points.max(0), config, footprint)
     gaussians = mesh_to_gaussians(vertices, faces, config.flat_scale, config.sh_degree)
-    return Patch(vertices, faces, texture_from_nearest(gaussians, kept_scene))
+    return Patch(vertices, faces, texture_from_nearest(gaussians, kept_scene, config.patch_opacity))
 
 
 def carving_masks(object_masks: list[np.ndarray], views: list[LayoutView] | None, masks_estimated: bool,
@@ -303,7 +305,9 @@ def textured_patch(patch: GaussianCloud, kept_scene: GaussianCloud, cameras: lis
                    config: DecoupleConfig, device: torch.device, background: torch.Tensor | None) -> GaussianCloud:
     """(6) The patch Gaussians fine-tuned, in front of the kept scene, to the inpainted views (§4.2.4)."""
     targets = InpaintedViews([t.to(device) for t in targets.images], [m.to(device) for m in targets.masks])
-    return fine_tune_patch(patch.to(device), kept_scene.to(device), cameras, targets, config, background=background)
+    params = partial(TextureParams, train_opacity=config.patch_opacity is None)
+    return fine_tune_patch(patch.to(device), kept_scene.to(device), cameras, targets, config, background=background,
+                           make_params=params)
 
 
 def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor],

@@ -1,14 +1,16 @@
 """Scene texture (paper §4.2.4): the patch Gaussians learn the inpainted views inside the dilated masks.
 
-The patch G_S starts with the opacity and SH of the nearest raw scene
-Gaussian. Every training view is inpainted inside M_O^GT dilated by 21×21;
-then only the patch's opacity and SH are fine-tuned, with raw S rendered
+The patch G_S starts with the SH of the nearest raw scene Gaussian, and
+opaque (``DecoupleConfig.patch_opacity``; the paper starts opacity from the
+nearest Gaussian too and fine-tunes it). Every training view is inpainted inside M_O^GT dilated by 21×21;
+then only the patch's SH (and, without a fixed opacity, its opacity) are fine-tuned, with raw S rendered
 alongside and fixed, against those images inside the dilated masks (outside
 them the render is replaced by the target, so those pixels carry no loss).
 The restored scene is raw S plus the patch.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,16 +27,18 @@ from .inpaint import Inpainter, dilate_mask
 from .texture import TextureParams
 
 
-def texture_from_nearest(patch: GaussianCloud, scene: GaussianCloud) -> GaussianCloud:
-    """The patch with opacity and SH of each Gaussian's nearest raw scene Gaussian (degrees padded)."""
+def texture_from_nearest(patch: GaussianCloud, scene: GaussianCloud, opacity: float | None = None) -> GaussianCloud:
+    """The patch with the SH of each Gaussian's nearest raw scene Gaussian (degrees padded), and its opacity
+    unless ``opacity`` is given."""
     _, j = cKDTree(scene.means.detach().cpu().numpy()).query(patch.means.detach().cpu().numpy())
     j = torch.as_tensor(j)
     k = patch.sh.shape[1]
     sh = torch.zeros_like(patch.sh)
     src = scene.sh.detach()[j]
     sh[:, : min(k, src.shape[1])] = src[:, :k]
-    return GaussianCloud(patch.means, patch.quats, patch.log_scales, scene.opacity_logits.detach()[j].clone(), sh,
-                         dict(patch.extras))
+    logits = scene.opacity_logits.detach()[j].clone() if opacity is None else \
+        torch.full_like(patch.opacity_logits, math.log(opacity / (1 - opacity)))
+    return GaussianCloud(patch.means, patch.quats, patch.log_scales, logits, sh, dict(patch.extras))
 
 
 @dataclass

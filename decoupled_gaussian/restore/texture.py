@@ -15,14 +15,18 @@ from .config import DecoupleConfig
 
 
 class TextureParams:
-    """The trainable texture of a cloud: opacity logits, SH DC, higher SH bands."""
+    """The trainable texture of a cloud: opacity logits (unless ``train_opacity`` is False), SH DC, higher SH
+    bands."""
 
-    def __init__(self, cloud: GaussianCloud, config: DecoupleConfig):
+    def __init__(self, cloud: GaussianCloud, config: DecoupleConfig, train_opacity: bool = True):
         self.geometry = {"means": cloud.means.detach(), "quats": cloud.quats.detach(),
                          "log_scales": cloud.log_scales.detach()}
         self.extras = {k: v.detach() for k, v in cloud.extras.items()}
+        opacity = {"opacity_logits": torch.nn.Parameter(cloud.opacity_logits.detach().clone())} if train_opacity else {}
+        if not train_opacity:
+            self.geometry["opacity_logits"] = cloud.opacity_logits.detach()
         self.params = {
-            "opacity_logits": torch.nn.Parameter(cloud.opacity_logits.detach().clone()),
+            **opacity,
             "sh_dc": torch.nn.Parameter(cloud.sh[:, :1].detach().clone()),
             "sh_rest": torch.nn.Parameter(cloud.sh[:, 1:].detach().clone()),
         }
@@ -35,7 +39,8 @@ class TextureParams:
     def cloud(self) -> GaussianCloud:
         """The current cloud (differentiable in opacity and SH)."""
         p, g = self.params, self.geometry
-        return GaussianCloud(g["means"], g["quats"], g["log_scales"], p["opacity_logits"],
+        opacity = p["opacity_logits"] if "opacity_logits" in p else g["opacity_logits"]
+        return GaussianCloud(g["means"], g["quats"], g["log_scales"], opacity,
                              torch.cat([p["sh_dc"], p["sh_rest"]], 1), dict(self.extras))
 
     def prune(self, mask: torch.Tensor) -> int:
