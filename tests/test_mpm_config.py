@@ -383,3 +383,51 @@ def test_viscoplastic_foam_relaxes_part_of_the_way_to_yield():
     # η = 2μΔt makes the viscoplastic return go half way from the trial stress to the yield surface.
     foam = Material("foam", E=E, nu=nu, yield_stress=y, viscosity=2 * mu * dt)
     np.testing.assert_allclose(deviatoric_norm(foam, dt), 0.5 * (elastic + y), rtol=1e-3)
+
+
+# ------------------------------------------------------------ issue 19, cause 5: what a run may ask for
+
+@pytest.mark.parametrize("patch, fragments", [
+    ({"frame_num": 1e12}, ["frame_num = 1000000000000", "4e+14 substeps", "1e+07"]),
+    ({"substep_dt": 1e-300}, ["substep_dt = 1e-300", "5e+300 substeps", "1e+07"]),
+    ({"frame_num": 200000, "frame_dt": 1e-4}, ["frame_num = 200000", "frames", "1e+05"]),
+])
+def test_runs_too_long_to_finish_are_refused_with_their_size(patch, fragments):
+    """frame_num 1e12 or substep_dt 1e-300 would loop for ever: refused when the config is read (before dgs run
+    trains), with the count it asked for."""
+    with pytest.raises(UserError) as e:
+        parse_config({**PHYSGAUSSIAN_STYLE, **patch})
+    for fragment in fragments:
+        assert fragment in str(e.value), str(e.value)
+
+
+def test_a_grid_larger_than_the_memory_is_refused_with_the_estimate():
+    """n_grid 10000 is 1e12 nodes: refused before anything is allocated, with the estimate and what is free."""
+    from decoupled_gaussian.simulate.checks import available_memory
+
+    x = 0.45 + 0.1 * torch.rand(50, 3, generator=torch.Generator().manual_seed(0))
+    particles = Particles(x=x, vol=torch.full((50,), 1e-6))
+    with pytest.raises(UserError) as e:
+        MPMSolver(particles, [Material("jelly", E=1e4, nu=0.3, density=100.0)], [bc.BoundingBox()],
+                  SolverOptions(n_grid=10000, dt=1e-5))
+    free, where = available_memory("cpu")
+    assert "n_grid = 10000" in str(e.value) and "28.1 TB" in str(e.value) and where in str(e.value), str(e.value)
+
+
+def test_the_memory_estimate_is_what_the_solver_allocates(monkeypatch):
+    """The estimate against the bytes of every grid and particle buffer of a solver with a scene; and a machine
+    with less free memory than that is refused."""
+    from decoupled_gaussian.simulate import checks
+
+    x = _block((0.4, 0.4, 0.4), (0.6, 0.6, 0.6), 1 / 64)
+    floor = _block((0.2, 0.2, 0.3), (0.8, 0.8, 0.32), 1 / 32)
+    particles = Particles(x=x, vol=torch.full((x.shape[0],), (1 / 64) ** 3))
+    material = [Material("jelly", E=1e4, nu=0.3, density=100.0)]
+    options = SolverOptions(n_grid=48, dt=1e-4)
+    s = MPMSolver(particles, material, [bc.BoundingBox(), bc.SceneDirichlet(floor)], options)
+    allocated = sum(t.nbytes for t in vars(s).values() if isinstance(t, torch.Tensor))
+    estimate = checks.simulation_bytes(48, x.shape[0], scene=True)
+    assert allocated == pytest.approx(estimate, rel=0.02)
+    monkeypatch.setattr(checks, "available_memory", lambda device: (estimate // 2, "MemAvailable in /proc/meminfo"))
+    with pytest.raises(UserError, match=r"needs about 3\.62 MB .* 1\.81 MB free"):
+        MPMSolver(particles, material, [bc.BoundingBox(), bc.SceneDirichlet(floor)], options)

@@ -359,3 +359,17 @@ def test_resting_object_touches_the_scene_surface_and_an_impulse_lifts_it_off(tm
     assert rise["free"] > 0.5 * cell  # the kick lifts it by more than half a cell in 0.06 s ...
     assert rise["floor"] / rise["free"] > 0.9 and rise["leaky"] / rise["free"] > 0.9  # ... the floor hardly holds it
     assert runs["leaky"]["scene_points_inside_object"] == len(leak) and runs["floor"]["scene_points_inside_object"] == 0
+
+
+def test_a_grid_beyond_the_memory_is_refused_before_the_stage_allocates(tmp_path, capsys):
+    """The stage's own node-sized arrays (the scene's Dirichlet nodes) come before the solver's: n_grid 10000 with
+    a scene ends in one line with the estimate, not in an allocation of terabytes."""
+    from test_input_validation import refused
+
+    obj = cloud_at(lattice((-0.1, -0.1, 0.0), (0.1, 0.1, 0.2), 0.05), seed=5)
+    write_ply(tmp_path / "obj.ply", obj)
+    write_ply(tmp_path / "floor.ply", cloud_at(lattice((-0.4, -0.4, -0.02), (0.4, 0.4, 0.0), 0.02), seed=2))
+    (tmp_path / "sim.json").write_text(json.dumps(base_config(n_grid=10000, substep_dt=1e-6)))
+    refused(capsys, ["simulate", "--object", tmp_path / "obj.ply", "--scene", tmp_path / "floor.ply", "--config",
+                     tmp_path / "sim.json", "--out", tmp_path / "o"], "n_grid = 10000", "29.1 TB", "free")
+    assert not (tmp_path / "o" / "simulation.json").exists()

@@ -9,6 +9,8 @@ substep that goes wrong, naming the quantity.
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 
 import torch
 
@@ -22,6 +24,23 @@ Measured with our solver (stiff jelly, quadratic B-splines): runs stay stable
 up to 1.0× the bound, grow unstable at 1.1× and blow up within a few substeps
 at 1.3×, so 0.8 leaves room for the stiffening of compressed material.
 """
+
+
+MAX_SUBSTEPS = 10**7
+"""The most substeps a run may ask for: 70x the 5e4-1.5e5 of the peers' configs (125-150 frames of 400-1000
+substeps), hours of compute even on a toy grid (docs/decisions.md, "How long and how large a simulation may
+be"). A frame_num of 1e12 or a substep_dt of 1e-300 would otherwise loop for ever without a word."""
+
+MAX_FRAMES = 10**5
+"""The most frames a run may render: an hour of video at 25 fps is 9e4 frames, each one a render and an MP4 frame."""
+
+GRID_NODE_BYTES = 16 + 12
+"""Per grid node: the momentum and mass (vec4) and the velocity (vec3) grids, float32."""
+SCENE_NODE_BYTES = 1
+"""Per grid node with a scene: its Dirichlet mask (uint8)."""
+PARTICLE_BYTES = 4 * (3 + 1 + 1 + 1 + 3 + 9 + 9 + 9 + 4 + 1 + 1 + 1 + 1) + 8
+"""Per particle: x, vol, material, object, v, F, C, tau, q, plastic, damage, mass, hold time (4 bytes a number),
+and its slot in the input order (int64)."""
 
 
 class SimulationError(UserError):
@@ -74,3 +93,61 @@ def check_time_step(dt: float, materials: list[Material], dx: float, v: torch.Te
             f"substep_dt = {dt:.3g} violates the advective bound: max |v| = {vmax:.3g} moves "
             f"{vmax * dt / dx:.2f} cells per substep; the largest stable substep_dt is {dx / vmax:.3g}"
         )
+
+
+def check_run_length(frame_num: int, frame_dt: float, dt: float, where: str = "config") -> None:
+    """Refuse a run of more than MAX_FRAMES frames or MAX_SUBSTEPS substeps, naming the count it asked for."""
+    per_frame = frame_dt / dt
+    total = frame_num * per_frame
+    if total > MAX_SUBSTEPS:
+        raise UserError(f"{where}: frame_num = {frame_num} frames of {per_frame:.3g} substeps (frame_dt = {frame_dt:g} "
+                        f"/ substep_dt = {dt:g}) make {total:.3g} substeps, more than the {MAX_SUBSTEPS:.0e} one run "
+                        "may take; lower frame_num or frame_dt, or raise substep_dt")
+    if frame_num > MAX_FRAMES:
+        raise UserError(f"{where}.frame_num = {frame_num} frames: more than the {MAX_FRAMES:.0e} frames one run may "
+                        "render; lower frame_num")
+
+
+def simulation_bytes(n_grid: int, n_particles: int, scene: bool) -> int:
+    """The bytes a solver allocates: its grids (and their block flags) and its particle state."""
+    blocks = -(-n_grid // 4)
+    nodes = n_grid**3
+    return nodes * (GRID_NODE_BYTES + (SCENE_NODE_BYTES if scene else 0)) + 4 * blocks**3 + PARTICLE_BYTES * n_particles
+
+
+def available_memory(device: str) -> tuple[int, str]:
+    """Free bytes on ``device`` and where that figure comes from: the CUDA driver, or for the CPU the kernel's
+    MemAvailable, lowered to the cgroup's limit when the process runs in a container with a smaller one."""
+    if str(device).startswith("cuda"):
+        free, _ = torch.cuda.mem_get_info(torch.device(device))
+        return int(free), f"free on {device}"
+    meminfo = Path("/proc/meminfo")
+    if not meminfo.exists():  # not Linux: the physical memory is the best bound there is
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"), "physical memory"
+    fields = dict(line.split(":", 1) for line in meminfo.read_text().splitlines() if ":" in line)
+    free, where = int(fields["MemAvailable"].split()[0]) * 1024, "MemAvailable in /proc/meminfo"
+    limit, used = Path("/sys/fs/cgroup/memory.max"), Path("/sys/fs/cgroup/memory.current")
+    if limit.exists() and used.exists() and limit.read_text().strip() != "max":
+        left = int(limit.read_text()) - int(used.read_text())
+        if left < free:
+            free, where = left, "left under the cgroup's memory.max"
+    return free, where
+
+
+def _size(n: float) -> str:
+    for unit, scale in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6)):
+        if n >= scale:
+            return f"{n / scale:.3g} {unit}"
+    return f"{n / 1e3:.3g} kB"
+
+
+def check_memory(n_grid: int, n_particles: int, scene: bool, device: str) -> None:
+    """Refuse a grid and particle count whose buffers need more memory than ``device`` has free, before any of it
+    is allocated (n_grid 10000 would ask for terabytes)."""
+    need = simulation_bytes(n_grid, n_particles, scene)
+    free, where = available_memory(device)
+    if need > free:
+        raise UserError(f"n_grid = {n_grid} with {n_particles} particles needs about {_size(need)} "
+                        f"({n_grid}^3 nodes x {GRID_NODE_BYTES + (SCENE_NODE_BYTES if scene else 0)} bytes + "
+                        f"{PARTICLE_BYTES} bytes a particle), more than the {_size(free)} free ({where}); "
+                        "lower n_grid")

@@ -50,6 +50,7 @@ import torch
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.validate import check_keys, number, vector
 from decoupled_gaussian.simulate import boundary as bcm
+from decoupled_gaussian.simulate.checks import check_run_length
 from decoupled_gaussian.simulate.materials import Material, Melting
 from decoupled_gaussian.simulate.solver import FrameState, MPMSolver, Particles, SolverOptions, simulate
 
@@ -282,6 +283,7 @@ def parse_config(d: dict, where: str = "config") -> SimConfig:
     steps = frame_dt / options.dt
     if abs(steps - round(steps)) > 1e-6 * steps or round(steps) < 1:
         raise UserError(f"{where}.frame_dt = {frame_dt} must be a whole multiple of substep_dt = {options.dt}")
+    check_run_length(kw.get("frame_num", SimConfig.frame_num), frame_dt, options.dt, where)
     if "opacity_threshold" in d:
         kw["opacity_threshold"] = number(f"{where}.opacity_threshold", d["opacity_threshold"], nonneg=True)
     if d.get("sim_area") is not None:

@@ -34,6 +34,8 @@ from decoupled_gaussian.simulate.checks import (
     SimulationError,
     check_finite,
     check_inside_grid,
+    check_memory,
+    check_run_length,
     check_time_step,
 )
 from decoupled_gaussian.simulate.kinematics import polar_rotation
@@ -370,6 +372,8 @@ class MPMSolver:
         if particles.x.dim() != 2 or particles.x.shape[1] != 3 or particles.vol.shape != (n_p,):
             raise UserError(f"particles: need x [N, 3] and vol [N], got {tuple(particles.x.shape)} and "
                             f"{tuple(particles.vol.shape)}")
+        scene = any(isinstance(bc, bcm.SceneDirichlet) for bc in self.boundary_conditions)
+        check_memory(self.options.n_grid, n_p, scene, self.device)
 
     def _init_particles(self, particles: Particles) -> None:
         """The per-particle state, copied from the caller's tensors (the solver updates it in place)."""
@@ -569,6 +573,7 @@ def simulate(particles: Particles, materials: list[Material], boundary_condition
     steps = round(frame_dt / options.dt)
     if steps < 1 or abs(steps * options.dt - frame_dt) > 1e-6 * frame_dt + 1e-12:
         raise UserError(f"frame_dt = {frame_dt} must be a whole multiple of substep_dt = {options.dt}")
+    check_run_length(frame_num, frame_dt, options.dt, "simulation")
     solver = MPMSolver(particles, materials, boundary_conditions, options, device)
     if on_frame:
         on_frame(FrameState(0, 0.0, solver))

@@ -41,7 +41,7 @@ from decoupled_gaussian.io.ply import read_ply, write_ply
 from decoupled_gaussian.segment.config import SegmentConfig
 from decoupled_gaussian.segment.support import fit_support_plane
 from decoupled_gaussian.simulate.boundary import BoundingBox
-from decoupled_gaussian.simulate.checks import check_time_step
+from decoupled_gaussian.simulate.checks import check_memory, check_time_step
 from decoupled_gaussian.simulate.config import SimConfig, simulate_config
 from decoupled_gaussian.simulate.kinematics import deformed_cloud
 from decoupled_gaussian.simulate.setup import SimSpace, build_particles, derive_sim_space, rotation_between
@@ -542,6 +542,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
     up = np.asarray(inputs.up, dtype=np.float64)
     up = up / np.linalg.norm(up)
     objects = gather_objects(inputs.objects, cfg.opacity_threshold)
+    check_memory(cfg.options.n_grid, len(objects.points), inputs.scene is not None, device)  # before any grid
     space = _sim_area_space(cfg, objects.points, up, _grid_padding(cfg), fall_depth)
     cfg, units = box_config(cfg, inputs, objects.points, up, space, metres_per_unit)
     cloud0_sim = space.cloud_to_sim(objects.cloud)
