@@ -431,3 +431,17 @@ def test_the_memory_estimate_is_what_the_solver_allocates(monkeypatch):
     monkeypatch.setattr(checks, "available_memory", lambda device: (estimate // 2, "MemAvailable in /proc/meminfo"))
     with pytest.raises(UserError, match=r"needs about 3\.62 MB .* 1\.81 MB free"):
         MPMSolver(particles, material, [bc.BoundingBox(), bc.SceneDirichlet(floor)], options)
+
+
+def test_a_padding_that_leaves_no_room_names_its_limit():
+    """Walls 40 cells in from each side of a 50-cell grid overlap: the message gives the largest padding that
+    leaves the object room (it printed the backwards margin [0.8, 0.4] or a negative cell size)."""
+    walls = [{"type": "bounding_box", "padding": 40}]
+    with pytest.raises(UserError) as e:
+        parse_config({**PHYSGAUSSIAN_STYLE, "boundary_conditions": walls})
+    assert "boundary_conditions[0].padding = 40" in str(e.value) and "at most 23" in str(e.value), str(e.value)
+    parse_config({**PHYSGAUSSIAN_STYLE, "boundary_conditions": [{"type": "bounding_box", "padding": 23}]})
+    x = 0.45 + 0.1 * torch.rand(50, 3, generator=torch.Generator().manual_seed(0))
+    with pytest.raises(UserError, match=r"padding = 7 .* at most 6 cells"):
+        MPMSolver(Particles(x=x, vol=torch.full((50,), 1e-6)), [Material("jelly", E=1e4, nu=0.3, density=100.0)],
+                  [bc.BoundingBox(padding=7)], SolverOptions(n_grid=16, dt=1e-4))

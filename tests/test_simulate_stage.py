@@ -373,3 +373,13 @@ def test_a_grid_beyond_the_memory_is_refused_before_the_stage_allocates(tmp_path
     refused(capsys, ["simulate", "--object", tmp_path / "obj.ply", "--scene", tmp_path / "floor.ply", "--config",
                      tmp_path / "sim.json", "--out", tmp_path / "o"], "n_grid = 10000", "29.1 TB", "free")
     assert not (tmp_path / "o" / "simulation.json").exists()
+
+
+def test_the_smallest_grid_without_walls_leaves_the_object_room(tmp_path):
+    """n_grid 8 without a bounding box: the derived area keeps 2 cells from the sides (3 left it no room: a zero
+    scale, then ZeroDivisionError), and the object falls the discrete ½gt² of 3 frames of 10 substeps."""
+    write_ply(tmp_path / "obj.ply", cloud_at(lattice((-0.1, -0.1, 0.0), (0.1, 0.1, 0.2), 0.05), seed=5))
+    res = simulate_stage(parse_config(base_config(n_grid=8, E=2e3, metres_per_unit=1.0)), out=tmp_path / "o",
+                         objects=[tmp_path / "obj.ply"], render=RenderOptions(width=16, height=16))
+    assert res.metrics["world_to_sim"]["scale"] > 0
+    assert res.metrics["centre_of_mass_drop_along_gravity"] == pytest.approx(G * 1e-3**2 * 30 * 31 / 2, rel=1e-3)

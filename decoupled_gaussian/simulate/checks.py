@@ -67,6 +67,15 @@ def check_inside_grid(x: torch.Tensor, n_grid: int, dx: float, padding: int) -> 
         )
 
 
+def check_padding(padding: int, n_grid: int, where: str = "bounding_box") -> None:
+    """The walls ``padding`` cells in from each side must leave the object room: the derived simulation area keeps
+    one more cell clear of each wall and needs two cells of its own, so padding <= n_grid / 2 - 2."""
+    most = n_grid // 2 - 2
+    if padding > most:
+        raise UserError(f"{where}.padding = {padding} cells leaves no room between the walls of the "
+                        f"n_grid = {n_grid} grid: it must be at most {most} cells (n_grid / 2 - 2)")
+
+
 def stable_dt(material: Material, dx: float, safety: float = CFL_SAFETY) -> float:
     """Largest Δt the elastic CFL bound allows: safety · Δx · sqrt(ρ / (λ + 2μ))."""
     return safety * dx * math.sqrt(material.density / material.max_wave_modulus())

@@ -50,7 +50,7 @@ import torch
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.validate import check_keys, number, vector
 from decoupled_gaussian.simulate import boundary as bcm
-from decoupled_gaussian.simulate.checks import check_run_length
+from decoupled_gaussian.simulate.checks import check_padding, check_run_length
 from decoupled_gaussian.simulate.materials import Material, Melting
 from decoupled_gaussian.simulate.solver import FrameState, MPMSolver, Particles, SolverOptions, simulate
 
@@ -308,6 +308,8 @@ def parse_config(d: dict, where: str = "config") -> SimConfig:
     grid_conditions = []
     for i, b in enumerate(bcs):
         bc = _boundary_condition(f"{where}.boundary_conditions[{i}]", b)
+        if isinstance(bc, bcm.BoundingBox):
+            check_padding(bc.padding, options.n_grid, f"{where}.boundary_conditions[{i}]")
         if isinstance(bc, SceneTranslation):
             kw["scene_translation"] = bc
         else:

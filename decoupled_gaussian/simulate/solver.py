@@ -35,6 +35,7 @@ from decoupled_gaussian.simulate.checks import (
     check_finite,
     check_inside_grid,
     check_memory,
+    check_padding,
     check_run_length,
     check_time_step,
 )
@@ -406,6 +407,7 @@ class MPMSolver:
         o = self.options
         bbox = next((bc for bc in self.boundary_conditions if isinstance(bc, bcm.BoundingBox)), None)
         self.padding = max(bbox.padding if bbox else 2, 2)
+        check_padding(self.padding, o.n_grid)
         for name, t in (("positions", self.x), ("velocities", self.v), ("volumes", self.vol), ("F", self.F)):
             check_finite(name, t)
         if (self.vol <= 0).any():

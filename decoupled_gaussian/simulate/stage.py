@@ -390,9 +390,10 @@ def gather_objects(objects: list[SimObject], opacity_threshold: float) -> Object
 
 
 def _grid_padding(cfg: SimConfig) -> int:
-    """Cells of room between the derived simulation area and the grid's walls: the bounding box's, at least 2."""
+    """Cells of room between the derived simulation area and the grid's walls: the bounding box's, at least 2;
+    without walls 3, or the 2 that an 8- or 9-cell grid leaves (see checks.check_padding)."""
     bbox = next((bc for bc in cfg.boundary_conditions if isinstance(bc, BoundingBox)), None)
-    return max(bbox.padding if bbox else 3, 2)
+    return max(bbox.padding if bbox else min(3, cfg.options.n_grid // 2 - 2), 2)
 
 
 def scale_of(inputs: SimInputs, points: torch.Tensor, up: np.ndarray, metres_per_unit: float | None = None,
