@@ -383,3 +383,26 @@ def test_the_smallest_grid_without_walls_leaves_the_object_room(tmp_path):
                          objects=[tmp_path / "obj.ply"], render=RenderOptions(width=16, height=16))
     assert res.metrics["world_to_sim"]["scale"] > 0
     assert res.metrics["centre_of_mass_drop_along_gravity"] == pytest.approx(G * 1e-3**2 * 30 * 31 / 2, rel=1e-3)
+
+
+def test_an_object_without_extent_is_named_not_the_camera_keys(tmp_path):
+    """A 1-Gaussian object: nothing can be derived from its size, neither the simulation area (its scale went to
+    1e9 and the CFL check blamed substep_dt) nor the orbit's distance (init_radius and delta_r were blamed). Given
+    both, it simulates: one particle falls the discrete ½gt²."""
+    write_ply(tmp_path / "one.ply", cloud_at(torch.tensor([[0.1, 0.2, 0.3]]), seed=1))
+    one = [tmp_path / "one.ply"]
+    render = RenderOptions(width=16, height=16)
+    with pytest.raises(UserError) as e:
+        simulate_stage(parse_config(base_config(metres_per_unit=1.0)), out=tmp_path / "o", objects=one, render=render)
+    assert "1 point" in str(e.value) and "no extent" in str(e.value) and "sim_area" in str(e.value), str(e.value)
+    area = dict(metres_per_unit=1.0, sim_area=[-0.5, 0.5, -0.5, 0.5, -0.5, 0.5])
+    with pytest.raises(UserError) as e:
+        simulate_stage(parse_config(base_config(**area)), out=tmp_path / "o", objects=one, render=render)
+    message = str(e.value)
+    assert "no extent" in message and "init_radius" in message and "delta_r" not in message, message
+    res = simulate_stage(parse_config(base_config(**area, init_radius=1.0)), out=tmp_path / "o", objects=one,
+                         render=render)
+    assert res.metrics["centre_of_mass_drop_along_gravity"] == pytest.approx(G * 1e-3**2 * 30 * 31 / 2, rel=1e-3)
+    with pytest.raises(UserError, match=r"init_radius = 1 \+ 2 x delta_r = -0\.5"):  # delta_r does shrink it to 0
+        simulate_stage(parse_config(base_config(**area, init_radius=1.0, delta_r=-0.5, move_camera=True)),
+                       out=tmp_path / "o", objects=one, render=render)

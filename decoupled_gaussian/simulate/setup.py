@@ -59,6 +59,13 @@ class SimSpace:
         return cloud.transform(R.T, o - (R.T @ off) / self.scale, 1.0 / self.scale)
 
 
+def has_extent(points: torch.Tensor) -> bool:  # [N, 3]
+    """Whether the points span more than float32 rounding (a 1-Gaussian object does not): sizes derived from
+    their extent (the simulation area, the orbit's distance) need it."""
+    p = points.double()
+    return float((p.max(0).values - p.min(0).values).max()) > 1e-6 * max(1.0, float(p.abs().max()))
+
+
 def derive_sim_space(object_points: torch.Tensor, up: torch.Tensor, grid_lim: float, n_grid: int,
                      padding: int = 3, margin: float = 0.25, fall_depth: float = 1.0) -> SimSpace:
     """Fit the object, grown by `margin` (fraction of its size) and `fall_depth` (object heights below it), in the grid.
@@ -72,6 +79,9 @@ def derive_sim_space(object_points: torch.Tensor, up: torch.Tensor, grid_lim: fl
     R = rotation_between(up, torch.tensor([0.0, 0.0, 1.0]))
     p = object_points.double() @ R.T
     lo, hi = p.min(0).values, p.max(0).values
+    if not has_extent(object_points):
+        raise UserError(f"simulate: the object has no extent (its {len(p)} point(s) lie at one point), so no "
+                        "simulation area can be sized from it; give the config a sim_area")
     size = (hi - lo).clamp_min(1e-9)
     grow = margin * size.max()
     area_lo = lo - grow

@@ -44,7 +44,13 @@ from decoupled_gaussian.simulate.boundary import BoundingBox
 from decoupled_gaussian.simulate.checks import check_memory, check_time_step
 from decoupled_gaussian.simulate.config import SimConfig, simulate_config
 from decoupled_gaussian.simulate.kinematics import deformed_cloud
-from decoupled_gaussian.simulate.setup import SimSpace, build_particles, derive_sim_space, rotation_between
+from decoupled_gaussian.simulate.setup import (
+    SimSpace,
+    build_particles,
+    derive_sim_space,
+    has_extent,
+    rotation_between,
+)
 from decoupled_gaussian.simulate.solver import FrameState, Particles
 from decoupled_gaussian.simulate.units import BoxUnits, config_in_box, gravity_magnitude
 from decoupled_gaussian.simulate.video import (
@@ -471,6 +477,9 @@ def frame_cameras(inputs: SimInputs, cfg: SimConfig, objects: ObjectParticles, u
             raise UserError(f"default_camera_index = {idx} but there are {len(inputs.cameras)} cameras")
         reference = inputs.cameras[max(idx, 0)]
     pts = objects.points
+    if reference is None and cfg.camera.init_radius == 0 and not has_extent(pts):
+        raise UserError(f"simulate: the object has no extent (its {len(pts)} point(s) lie at one point) for the orbit "
+                        "camera's distance (3 object sizes without cameras); set init_radius in the config")
     radius = (np.linalg.norm(reference.center - centre) if reference is not None
               else 3.0 * float((pts.max(0).values - pts.min(0).values).norm()))
     return orbit_cameras(cfg.camera, n_frames, centre, up, radius, reference, render)

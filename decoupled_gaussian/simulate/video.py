@@ -90,9 +90,12 @@ def orbit_cameras(cam: CameraConfig, n_frames: int, target: np.ndarray, up: np.n
         k = f if cam.move_camera else 0
         a = math.radians(cam.init_azimuthm + k * cam.delta_a)
         e = math.radians(max(-MAX_ELEVATION, min(MAX_ELEVATION, cam.init_elevation + k * cam.delta_e)))
-        r = (cam.init_radius if cam.init_radius > 0 else radius) + k * cam.delta_r
-        if not r > 0:
-            raise UserError(f"camera radius {r:.3g} at frame {f} must be > 0 (check init_radius and delta_r)")
+        start = cam.init_radius if cam.init_radius > 0 else radius
+        r = start + k * cam.delta_r
+        if not r > 0:  # only delta_r shrinks a positive start: the callers give a radius > 0
+            given = f"init_radius = {start:g}" if cam.init_radius > 0 else f"the derived distance {start:.3g}"
+            raise UserError(f"camera radius {r:.3g} at frame {f} ({given} + {k} x delta_r = {cam.delta_r:g}) must be "
+                            "> 0; shrink |delta_r| or frame_num")
         eye = target + r * (math.cos(e) * (math.cos(a) * e1 + math.sin(a) * e2) + math.sin(e) * up)
         out.append(Camera(f"frame_{f:04d}", fx, fy, cx, cy, w, h, look_at(eye, target, up)))
     return out
