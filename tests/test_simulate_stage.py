@@ -406,3 +406,20 @@ def test_an_object_without_extent_is_named_not_the_camera_keys(tmp_path):
     with pytest.raises(UserError, match=r"init_radius = 1 \+ 2 x delta_r = -0\.5"):  # delta_r does shrink it to 0
         simulate_stage(parse_config(base_config(**area, init_radius=1.0, delta_r=-0.5, move_camera=True)),
                        out=tmp_path / "o", objects=one, render=render)
+
+
+def test_a_pose_off_a_target_workspace_scene_is_refused_as_off_a_ply_scene(tmp_path):
+    """--into a workspace checked the pose no more than it found 0 scene points under the object; now, as for a PLY,
+    the scene must have Gaussians under the placed object. On the scene, the object lands on its Dirichlet nodes."""
+    n = np.array([0.0, 0.0, 1.0])
+    ws, *_ = _workspace(tmp_path, n, d=-0.2)  # the target: a 1.2-unit square plane at z = 0.2
+    write_ply(tmp_path / "obj.ply", _marker_object())
+    cfg = parse_config(base_config(frame_num=1, g=[0, 0, -G], metres_per_unit=1.0))
+    far = dict(out=tmp_path / "far", objects=[tmp_path / "obj.ply"], into=ws.root,
+               placement=Placement((10.0, 10.0, 0.2)), render=RenderOptions(width=16, height=16))
+    with pytest.raises(UserError, match=r"--object-pose: no scene Gaussians of .*ws lie under the object"):
+        simulate_stage(cfg, **far)
+    res = simulate_stage(cfg, **{**far, "placement": Placement((0.1, 0.0, 0.2)), "out": tmp_path / "near"})
+    assert res.metrics["scene_dirichlet_points"] > 0
+    # the base rests on the plane: the lattice's centre of mass is 0.0375 above its lowest points
+    assert res.metrics["centre_of_mass_height_above_support"][0] == pytest.approx(0.0375, abs=1e-3)

@@ -267,30 +267,43 @@ def target_scene(into: Path, near: np.ndarray, up_guess: np.ndarray, seed: int =
     """The scene to insert into, its support plane, cameras and declared metres per unit: a workspace
     (support.json, its dataset's scale) or a PLY (RANSAC, no scale).
 
-    For a PLY the plane is fit by RANSAC among the scene Gaussians around `near` (the placed object's points,
-    first moved along `up_guess` to the height of the scene beneath them, so a pose in the air still finds
-    the surface under it); its normal is oriented to the `up_guess` side.
+    Either way the scene must hold Gaussians under the placed object (:func:`scene_beneath`). For a PLY the plane
+    is fit by RANSAC among the scene Gaussians around `near` (the placed object's points, first moved along
+    `up_guess` to the height of the scene beneath them, so a pose in the air still finds the surface under it);
+    its normal is oriented to the `up_guess` side.
     """
     into = Path(into)
+    cfg = SegmentConfig(seed=seed)
     if into.is_dir():
         inputs = workspace_inputs(into)
+        scene_beneath(inputs.scene, near, inputs.plane[0], into, cfg)
         return inputs.scene, inputs.plane, inputs.cameras, inputs.metres_per_unit
     scene = read_ply(require_file(into, "--into: a workspace folder or a scene PLY"))
     pts = scene.means.detach().double().cpu().numpy()
-    cfg = SegmentConfig(seed=seed)
     solid = scene.opacities.detach().cpu().numpy() >= cfg.min_plane_opacity
     extent = float(np.linalg.norm(pts.max(0) - pts.min(0)))
-    centre = near.mean(0)
-    radius = max(float(np.linalg.norm(near - centre, axis=1).max()), 1e-9)
-    flat = pts - np.outer(pts @ up_guess - centre @ up_guess, up_guess)  # scene points moved to the object's height
-    beneath = solid & (np.linalg.norm(flat - centre, axis=1) <= cfg.footprint_scale * radius)
-    if not beneath.any():
-        raise UserError(f"--object-pose: no scene Gaussians of {into} lie under the object (within "
-                        f"{cfg.footprint_scale}x its radius along the up direction)")
+    beneath = scene_beneath(scene, near, up_guess, into, cfg)
     near = near + (float(np.median(pts[beneath] @ up_guess)) - float((near @ up_guess).min())) * up_guess
     above = near.mean(0) + extent * up_guess  # a viewpoint on the 'up' side orients the normal
     plane = fit_support_plane(pts[solid], near, above[None], extent, cfg)
     return scene, (plane.normal, plane.offset), [], None
+
+
+def scene_beneath(scene: GaussianCloud, near: np.ndarray, up: np.ndarray, into: Path, cfg: SegmentConfig
+                  ) -> np.ndarray:
+    """[M] bool: the scene's solid Gaussians under the placed object's points `near` [N, 3] along `up`, within
+    ``cfg.footprint_scale`` times its radius of its centre; a UserError naming --object-pose when there are none
+    (the object would be simulated away from the scene, touching nothing of it)."""
+    pts = scene.means.detach().double().cpu().numpy()
+    solid = scene.opacities.detach().cpu().numpy() >= cfg.min_plane_opacity
+    centre = near.mean(0)
+    radius = max(float(np.linalg.norm(near - centre, axis=1).max()), 1e-9)
+    flat = pts - np.outer(pts @ up - centre @ up, up)  # scene points moved to the object's height
+    beneath = solid & (np.linalg.norm(flat - centre, axis=1) <= cfg.footprint_scale * radius)
+    if not beneath.any():
+        raise UserError(f"--object-pose: no scene Gaussians of {into} lie under the object (within "
+                        f"{cfg.footprint_scale}x its radius along the up direction)")
+    return beneath
 
 
 # --------------------------------------------------------------------------- the run
