@@ -445,3 +445,57 @@ def test_a_padding_that_leaves_no_room_names_its_limit():
     with pytest.raises(UserError, match=r"padding = 7 .* at most 6 cells"):
         MPMSolver(Particles(x=x, vol=torch.full((50,), 1e-6)), [Material("jelly", E=1e4, nu=0.3, density=100.0)],
                   [bc.BoundingBox(padding=7)], SolverOptions(n_grid=16, dt=1e-4))
+
+
+# ---------------------------------------------- issue 19, cause 9: conditions that could never act are named
+
+def _cube_particles() -> Particles:  # a 0.1-wide cube of particles at the centre of the unit box
+    x = _block((0.45, 0.45, 0.45), (0.55, 0.55, 0.55), 1 / 64)
+    return Particles(x=x, vol=torch.full((x.shape[0],), (1 / 64) ** 3))
+
+
+def _run_config(boundary_conditions, **kw) -> MPMSolver:
+    from decoupled_gaussian.simulate.config import simulate_config
+
+    cfg = parse_config({"material": "jelly", "E": 1e4, "nu": 0.3, "density": 200, "n_grid": 16, "substep_dt": 1e-3,
+                        "frame_dt": 0.01, "frame_num": 3, "g": [0, 0, 0], "units": "simulation",
+                        "boundary_conditions": boundary_conditions, **kw}, where="sim.json")
+    return simulate_config(_cube_particles(), cfg)
+
+
+IMPULSE = {"type": "particle_impulse", "force": [0, 0, 1e-3], "size": [0.1, 0.1, 0.1], "num_dt": 3}
+
+
+@pytest.mark.parametrize("condition", [
+    {**IMPULSE, "point": [5, 5, 5]},
+    {"type": "cuboid", "point": [0.5, 0.5, -0.3], "size": [1, 1, 0.2], "velocity": [0, 0, 1]},
+    {"type": "enforce_particle_translation", "point": [1.5, 0.5, 0.5], "size": [0.4, 1, 1], "velocity": [1, 0, 0]},
+    {"type": "enforce_particle_velocity_rotation", "point": [0.5, -1, 0.5], "normal": [0, 0, 1],
+     "half_height_and_radius": [0.5, 0.3], "rotation_scale": 1},
+])
+def test_a_condition_entirely_outside_the_grid_is_named_with_its_box(condition):
+    with pytest.raises(UserError) as e:
+        _run_config([condition])
+    message = str(e.value)
+    assert f"sim.json.boundary_conditions[0] ({condition['type']} at point {condition['point']}" in message, message
+    assert "entirely outside the simulation grid" in message, message
+
+
+def test_an_impulse_that_touches_no_particle_at_its_start_is_named():
+    """In the grid but beside the cube at its start time (5 ms, mid-run): nothing would be kicked. Its box over the
+    cube kicks it by f·num_dt·Δt per particle (impulse = momentum change)."""
+    beside = {**IMPULSE, "point": [0.3, 0.5, 0.5], "start_time": 0.005}
+    with pytest.raises(UserError) as e:
+        _run_config([beside])
+    message = str(e.value)
+    assert "boundary_conditions[0] (particle_impulse at point [0.3, 0.5, 0.5], size [0.1, 0.1, 0.1])" in message
+    assert "touches no particle at its start_time = 0.005 s" in message, message
+    s = _run_config([{**beside, "point": [0.5, 0.5, 0.5]}])
+    momentum = (s.mass[:, None] * s.v.double()).sum(0)
+    expect = s.x.shape[0] * 1e-3 * 3 * 1e-3
+    np.testing.assert_allclose(momentum.numpy(), [0, 0, expect], rtol=1e-4, atol=1e-6 * expect)
+
+
+def test_a_condition_that_starts_after_the_run_is_named():
+    with pytest.raises(UserError, match=r"boundary_conditions\[0\]\.start_time = 0\.05 .* ends at t = 0\.03 s"):
+        _run_config([{**IMPULSE, "point": [0.5, 0.5, 0.5], "start_time": 0.05}])

@@ -423,3 +423,18 @@ def test_a_pose_off_a_target_workspace_scene_is_refused_as_off_a_ply_scene(tmp_p
     assert res.metrics["scene_dirichlet_points"] > 0
     # the base rests on the plane: the lattice's centre of mass is 0.0375 above its lowest points
     assert res.metrics["centre_of_mass_height_above_support"][0] == pytest.approx(0.0375, abs=1e-3)
+
+
+def test_an_impulse_box_off_the_object_is_named_as_written(tmp_path, capsys, monkeypatch):
+    """World units: the box is written in world coordinates and named so, though the solver sees it in the grid."""
+    from test_input_validation import refused
+
+    monkeypatch.chdir(tmp_path)
+    write_ply(tmp_path / "obj.ply", cloud_at(lattice((-0.1, -0.1, 0.0), (0.1, 0.1, 0.2), 0.05), seed=5))
+    impulse = {"type": "particle_impulse", "force": [0, 0, 1], "point": [0.5, 0, 0.1], "size": [0.1, 0.1, 0.1],
+               "num_dt": 2}
+    for point, fragment in (([5, 0, 0.1], "entirely outside the simulation grid"),
+                            ([0.3, 0, 0.1], "touches no particle at its start_time = 0 s")):
+        (tmp_path / "sim.json").write_text(json.dumps(base_config(boundary_conditions=[{**impulse, "point": point}])))
+        argv = ["simulate", "--object", tmp_path / "obj.ply", "--config", tmp_path / "sim.json", "--out", "o"]
+        refused(capsys, argv, f"sim.json.boundary_conditions[0] (particle_impulse at point {point}", fragment)

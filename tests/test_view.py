@@ -168,7 +168,7 @@ def test_arrow_maps_to_an_object_impulse_in_simulation_space(up):
     assert force[2] == pytest.approx(6.0 * (d @ up) / np.linalg.norm(d), abs=1e-6)  # the up part becomes +z
     assert bcs[-1]["num_dt"] == 50 and bcs[-1]["start_time"] == 0.1  # 0.05 s of 1 ms substeps
     assert {k: cfg[k] for k in MATERIALS["sand"]} == MATERIALS["sand"] and "E" in cfg and cfg["E"] == 2e5
-    parse_config(cfg)  # a valid config
+    parse_config({**cfg, "frame_num": 20})  # a valid config, once the run outlasts the push's start at 0.1 s
     assert base["boundary_conditions"][1]["type"] == "enforce_particle_translation"  # base not mutated
 
 

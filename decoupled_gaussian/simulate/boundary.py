@@ -89,6 +89,8 @@ class Cuboid:
     start_time: float = 0.0
     end_time: float = INF
     axes: Axes | None = None
+    source: str = ""
+    """The condition as the user wrote it, for messages (:func:`describe`)."""
 
 
 @dataclass
@@ -102,6 +104,7 @@ class ParticleImpulse:
     num_dt: int = 1
     start_time: float = 0.0
     axes: Axes | None = None
+    source: str = ""
 
 
 @dataclass
@@ -127,6 +130,7 @@ class EnforceParticleTranslation:
     start_time: float = 0.0
     end_time: float = INF
     axes: Axes | None = None
+    source: str = ""
 
 
 @dataclass
@@ -140,6 +144,7 @@ class EnforceParticleRotation:
     translation_scale: float = 0.0
     start_time: float = 0.0
     end_time: float = INF
+    source: str = ""
 
 
 @dataclass
@@ -171,6 +176,36 @@ class TearObject:
 
 
 GRID_TYPES = (BoundingBox, SceneDirichlet, PlaneCollider, Cuboid)
+REGION_TYPES = (Cuboid, ParticleImpulse, EnforceParticleTranslation, EnforceParticleRotation)
+"""Conditions that act only inside their box (or cylinder): where it misses the grid they never act."""
+
+
+def describe(bc) -> str:
+    """A region condition as the user wrote it (``source``: the config's path and values), or its type and box in
+    simulation units when it was built in code."""
+    if bc.source:
+        return bc.source
+    size = bc.half_height_and_radius if isinstance(bc, EnforceParticleRotation) else bc.size
+    return f"{type(bc).__name__} at point {list(bc.point)}, size {list(size)} (simulation units)"
+
+
+def region_bounds(bc) -> tuple[np.ndarray, np.ndarray]:  # [3], [3]
+    """Axis-aligned bounds in simulation space of a region condition: its box turned by its axes (a box's half
+    extent along grid axis j is sum_i |axes[i][j]| size[i]), or a cylinder's centre ± its half height + radius."""
+    c = np.asarray(bc.point, dtype=np.float64)
+    if isinstance(bc, EnforceParticleRotation):
+        reach = np.full(3, float(sum(bc.half_height_and_radius)))
+    else:
+        axes = np.eye(3) if bc.axes is None else np.asarray(bc.axes, dtype=np.float64)
+        reach = np.abs(axes).T @ np.asarray(bc.size, dtype=np.float64)
+    return c - reach, c + reach
+
+
+def in_box_torch(x: torch.Tensor, bc) -> torch.Tensor:  # [N, 3] -> [N] bool
+    """Which points lie in a box condition's box (the kernels' :func:`in_box`)."""
+    axes = torch.eye(3) if bc.axes is None else torch.tensor(bc.axes)
+    d = (x.double() - torch.tensor(bc.point, dtype=torch.float64, device=x.device)) @ axes.double().to(x.device).T
+    return (d.abs() <= torch.tensor(bc.size, dtype=torch.float64, device=x.device)).all(dim=1)
 PARTICLE_TYPES = (ParticleImpulse, ObjectImpulse, EnforceParticleTranslation, EnforceParticleRotation, TearObject)
 
 

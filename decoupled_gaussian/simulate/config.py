@@ -202,7 +202,7 @@ def _boundary_condition(where: str, d: dict):
     cls = _BC_TYPES[kind]
     aliases = _BC_KEY_ALIASES.get(kind, {})
     body = {aliases.get(k, k): v for k, v in body.items()}
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in ("points", "axes")}
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in ("points", "axes", "source")}
     inverse = {v: k for k, v in aliases.items()}
     for k in body:
         if k not in fields:
@@ -236,6 +236,9 @@ def _boundary_condition(where: str, d: dict):
         raise UserError(f"{where}.end_position must differ from start_position")
     if kind == "tear_object" and not kw["width"] > 0:
         raise UserError(f"{where}.width must be > 0")
+    if cls in bcm.REGION_TYPES:  # as written, for the messages of the solver's checks
+        size = body.get("size", body.get("half_height_and_radius"))
+        kw["source"] = f"{where} ({kind} at point {body['point']}, size {size})"
     return cls(**kw)
 
 
@@ -306,8 +309,13 @@ def parse_config(d: dict, where: str = "config") -> SimConfig:
     if not isinstance(bcs, list):
         raise UserError(f"{where}.boundary_conditions must be a list")
     grid_conditions = []
+    duration = kw.get("frame_num", SimConfig.frame_num) * frame_dt
     for i, b in enumerate(bcs):
         bc = _boundary_condition(f"{where}.boundary_conditions[{i}]", b)
+        start = getattr(bc, "start_time", 0.0)
+        if start >= duration:
+            raise UserError(f"{where}.boundary_conditions[{i}].start_time = {start:g} s: the run ends at t = "
+                            f"{duration:g} s (frame_num x frame_dt), so it never acts")
         if isinstance(bc, bcm.BoundingBox):
             check_padding(bc.padding, options.n_grid, f"{where}.boundary_conditions[{i}]")
         if isinstance(bc, SceneTranslation):

@@ -446,6 +446,13 @@ class MPMSolver:
         for bc in self.boundary_conditions:
             if isinstance(bc, bcm.ObjectImpulse) and bc.object_id not in object_mass:
                 raise UserError(f"object_impulse.object_id = {bc.object_id} names no object")
+            if isinstance(bc, bcm.REGION_TYPES):
+                lo, hi = bcm.region_bounds(bc)
+                if (hi < 0).any() or (lo > o.grid_lim).any():
+                    raise UserError(f"{bcm.describe(bc)} lies entirely outside the simulation grid, so it never "
+                                    "acts; move it onto the object")
+        self._impulses_to_check = sorted((bc for bc in self.boundary_conditions
+                                          if isinstance(bc, bcm.ParticleImpulse)), key=lambda bc: bc.start_time)
         pconds = bcm.particle_condition_structs(self.boundary_conditions, o.dt, object_mass)
         self._pconds = wp.array(pconds, dtype=bcm.ParticleCondition, device=device)
         self._pwindows = [(c.t0, c.t1) for c in pconds]
@@ -501,6 +508,8 @@ class MPMSolver:
         g2p_prm.inv_dx, g2p_prm.dt, g2p_prm.n, g2p_prm.rpic = 1.0 / o.dx, o.dt, o.n_grid, o.rpic_damping
         for _ in range(n_substeps):
             t = self.time
+            while self._impulses_to_check and t >= self._impulses_to_check[0].start_time - 0.5 * o.dt:
+                self._check_impulse_reaches(self._impulses_to_check.pop(0))
             if any(t0 <= t < t1 for t0, t1 in self._pwindows):
                 self._launch(bcm.apply_particle_conditions, n_p,
                              [self._pconds, t, o.dt, self._wx, self._wv, self._wmass, self._wobj, self._wdamage])
@@ -522,6 +531,13 @@ class MPMSolver:
             code = int(self.err[0])
             if code:
                 self._raise(code)
+
+    def _check_impulse_reaches(self, bc: bcm.ParticleImpulse) -> None:
+        """A particle impulse whose box holds no particle when it starts would change nothing: a mistake to name
+        (its box in the wrong units or frame, a start time after the object moved away), not a run to finish."""
+        if not bcm.in_box_torch(self.x, bc).any():
+            raise UserError(f"{bcm.describe(bc)} touches no particle at its start_time = {bc.start_time:g} s, so it "
+                            "would do nothing; move its box onto the object (or use object_impulse)")
 
     def _per_particle(self) -> list[torch.Tensor]:
         return [self.x, self.v, self.C, self.F, self.tau, self.q, self.plastic, self.damage, self.mass, self.vol,
