@@ -19,7 +19,7 @@ import pytest
 
 from decoupled_gaussian import log
 from decoupled_gaussian.cli import main
-from decoupled_gaussian.io.ply import read_ply
+from decoupled_gaussian.io.ply import read_ply, write_ply
 from decoupled_gaussian.prepare import train as train_mod
 from decoupled_gaussian.restore import stage as restore_stage
 from decoupled_gaussian.restore.stage import decouple_workspace
@@ -31,6 +31,7 @@ from synthetic_objects import click_on_object, object_scene
 from synthetic_restore import ball_on_plane, write_workspace
 from test_input_validation import refused
 from test_restore_stage import TINY as TINY_DECOUPLE
+from test_simulate_stage import base_config, cloud_at, lattice
 
 TINY = ["--iterations", "20", "--resolution-scale", "0.5"]
 
@@ -301,3 +302,73 @@ def test_a_simulate_out_that_is_a_file_is_refused_before_simulating(tmp_path, ca
     afile.write_text("not a folder")
     refused(capsys, ["simulate", "--object", tmp_path / "missing.ply", "--config", config, "--out", afile], afile,
             "not a folder")
+
+
+# ------------------------------------------------------------------- cause 7: simulate's outputs, together
+
+SIM_OUTPUTS = {"simulation.json", "simulation.mp4", "contact_sheet.png", "frames"}
+
+
+@pytest.fixture(scope="module")
+def sim_inputs(tmp_path_factory):
+    """An object PLY, and configs of 5 and 2 frames."""
+    root = tmp_path_factory.mktemp("sim_inputs")
+    write_ply(root / "obj.ply", cloud_at(lattice((-0.1, -0.1, 0.0), (0.1, 0.1, 0.2), 0.05), seed=5))
+    for frames in (5, 2):
+        (root / f"sim{frames}.json").write_text(json.dumps(base_config(frame_num=frames, metres_per_unit=1.0)))
+    return root
+
+
+def simulate_argv(inputs, frames: int, out) -> list[str]:
+    return ["--quiet", "simulate", "--object", str(inputs / "obj.ply"), "--config", str(inputs / f"sim{frames}.json"),
+            "--out", str(out), "--ply-every", "1", "--width", "16", "--height", "16"]
+
+
+def simulated_frames(out) -> int | None:
+    """How many frames the simulation in ``out`` has (None: no complete run), once every output is checked to be
+    that run's: simulation.json lists the frame PLYs there are, the video holds as many frames, the contact sheet
+    is there; nothing but the outputs, the user's notes and (after a crash) the hidden staging folder."""
+    import imageio.v2 as imageio
+
+    out = Path(out)
+    assert (out / "notes.txt").read_text() == "the user's", out
+    assert {p.name for p in out.iterdir()} <= SIM_OUTPUTS | {"notes.txt", ".simulation.partial"}, list(out.iterdir())
+    if not (out / "simulation.json").exists():
+        return None
+    summary = json.loads((out / "simulation.json").read_text())
+    n = summary["metrics"]["frames"]
+    assert summary["outputs"]["frames"] == [f"frame_{i:04d}.ply" for i in range(n)]
+    assert sorted(p.name for p in (out / "frames").iterdir()) == summary["outputs"]["frames"]
+    assert imageio.get_reader(out / "simulation.mp4").count_frames() == n
+    assert (out / "contact_sheet.png").is_file()
+    return n
+
+
+def test_a_simulation_killed_at_any_moment_leaves_its_outputs_whole(sim_inputs, tmp_path, monkeypatch):
+    """A rerun of a 6-frame simulation into an --out that also holds a user's file, with fewer frames, killed mid-run
+    and before each file it changes afterwards: the folder holds the old run whole, no run, or the new one whole
+    (never 6 frame PLYs beside a summary of 3, or a temp MP4), the user's file stays, and a rerun finishes clean."""
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "notes.txt").write_text("the user's")
+    assert main(simulate_argv(sim_inputs, 5, old)) == 0 and simulated_frames(old) == 6
+    reference = shutil.copytree(old, tmp_path / "reference")
+    with monkeypatch.context() as m:
+        moments = Moments().install(m.setattr)
+        assert main(simulate_argv(sim_inputs, 2, reference)) == 0
+    assert simulated_frames(reference) == 3 and not (reference / ".simulation.partial").exists()
+    last = len(moments.changes)
+    runs = [{"signum": signal.SIGKILL, **moment} for moment in [{"at_frame": 1}, *({"at_change": k}
+                                                                                   for k in range(1, last + 1))]]
+    runs += [{"signum": signal.SIGTERM, "at_frame": 2}]
+    for i, run in enumerate(runs):
+        run["argv"] = simulate_argv(sim_inputs, 2, shutil.copytree(old, tmp_path / f"out{i}"))
+    codes = dgs_killed(*runs)
+    seen = set()
+    for run, code in zip(runs, codes):
+        out = run["argv"][run["argv"].index("--out") + 1]
+        assert code == (-signal.SIGKILL if run["signum"] == signal.SIGKILL else 128 + signal.SIGTERM), (run, code)
+        seen.add(simulated_frames(out))
+        assert main(simulate_argv(sim_inputs, 2, out)) == 0
+        assert simulated_frames(out) == 3 and not (Path(out) / ".simulation.partial").exists(), run
+    assert seen == {6, None, 3}  # kills landed before the switch, inside it, and after its marker moved in

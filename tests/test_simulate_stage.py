@@ -438,3 +438,37 @@ def test_an_impulse_box_off_the_object_is_named_as_written(tmp_path, capsys, mon
         (tmp_path / "sim.json").write_text(json.dumps(base_config(boundary_conditions=[{**impulse, "point": point}])))
         argv = ["simulate", "--object", tmp_path / "obj.ply", "--config", tmp_path / "sim.json", "--out", "o"]
         refused(capsys, argv, f"sim.json.boundary_conditions[0] (particle_impulse at point {point}", fragment)
+
+
+def test_workspace_outputs_appear_together_and_keep_the_config_beside_them(tmp_path, monkeypatch):
+    """WORKSPACE/simulate also keeps the sim.json dgs run and the viewer start from: a rerun replaces only the
+    outputs, all of them (no frame of a longer run stays), and a run that fails midway leaves the previous whole."""
+    from decoupled_gaussian.simulate import stage
+
+    ws, *_ = _workspace(tmp_path, np.array([0.0, 0.0, 1.0]), d=-0.2)
+    out = ws.simulate
+    out.dir.mkdir()
+    out.config.write_text(json.dumps(base_config(g=[0, 0, -G])))
+    args = ["--quiet", "simulate", str(ws.root), "--config", str(out.config), "--ply-every", "1"]
+    assert main(args) == 0 and len(out.frame_plys()) == 4
+    before = {p.relative_to(out.dir): p.read_bytes() for p in out.dir.rglob("*") if p.is_file()}
+    real = stage.write_ply
+
+    def failing(path, cloud):
+        if path.name == "frame_0002.ply":
+            raise RuntimeError("disk full")
+        real(path, cloud)
+
+    monkeypatch.setattr(stage, "write_ply", failing)
+    with pytest.raises(RuntimeError):
+        main(args)
+    assert {p.relative_to(out.dir): p.read_bytes() for p in out.dir.rglob("*") if p.is_file()
+            and ".simulation.partial" not in p.parts} == before
+    monkeypatch.undo()
+    (tmp_path / "one.json").write_text(json.dumps(base_config(g=[0, 0, -G], frame_num=1)))
+    assert main([*args[:4], str(tmp_path / "one.json"), *args[5:]]) == 0
+    assert [p.name for p in out.frame_plys()] == ["frame_0000.ply", "frame_0001.ply"]
+    assert json.loads(out.summary.read_text())["metrics"]["frames"] == 2
+    assert json.loads(out.config.read_text())["frame_num"] == 3  # the config beside the outputs is kept
+    assert sorted(p.name for p in out.dir.iterdir()) == sorted(["frames", "contact_sheet.png", "simulation.mp4",
+                                                                "simulation.json", "sim.json"])

@@ -38,7 +38,8 @@ def add_parser(sub) -> None:
         "restore/scene.ply, segment/support.json) or --object PLYs [--scene PLY] with gravity = the config's g. "
         "--into moves the object(s) into another scene, resting on its RANSAC support plane. Writes "
         "simulation.mp4, contact_sheet.png, simulation.json and, with --ply-every, frames/frame_NNNN.ply "
-        "(world frame, INRIA layout, frame_0000 = initial state) to --out or WORKSPACE/simulate.",
+        "(world frame, INRIA layout, frame_0000 = initial state) to --out or WORKSPACE/simulate, all together when "
+        "the run completes; they replace a previous run's outputs there, and only those.",
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -143,3 +143,38 @@ class StagedFolder:
         os.replace(self.path, self.folder)
         remove_path(self._retired)
         return self.folder
+
+
+class StagedOutputs:
+    """A stage's named outputs in a folder that may hold other files too, written in a hidden folder inside it and
+    moved in when the stage completes.
+
+    For a folder the user shares (``dgs simulate --out .``, a workspace folder that also keeps a config), where a
+    :class:`StagedFolder` would take the user's files with it: only the entries in ``names`` are replaced, and
+    all of them, so nothing of a previous run stays beside this one's. Several entries cannot move at once, so
+    the last name marks a complete set: :meth:`publish` removes it first and moves it in last. A crash leaves the
+    previous set, a set without its marker (a run that did not finish), or this run's set; the hidden folder a
+    crash leaves is cleared by the next run.
+    """
+
+    def __init__(self, folder: str | os.PathLike, names: tuple[str, ...], stage: str):
+        self.folder = output_folder(folder)
+        self.names = tuple(names)
+        self.path = self.staging(self.folder, stage)
+        remove_path(self.path)
+        output_folder(self.path)
+
+    @staticmethod
+    def staging(folder: str | os.PathLike, stage: str) -> Path:
+        """Where ``stage`` writes its outputs for ``folder`` until it publishes them."""
+        return Path(folder) / f".{stage}.partial"
+
+    def publish(self) -> Path:
+        """The previous outputs out (the marker first), this run's in (the marker last); returns the folder."""
+        for name in reversed(self.names):
+            remove_path(self.folder / name)
+        for name in self.names:
+            if (self.path / name).exists():
+                os.replace(self.path / name, self.folder / name)
+        remove_path(self.path)
+        return self.folder

@@ -35,7 +35,7 @@ from decoupled_gaussian import log
 from decoupled_gaussian.cameras import Camera
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.gaussians import GaussianCloud
-from decoupled_gaussian.io.atomic import write_json
+from decoupled_gaussian.io.atomic import StagedOutputs, write_json
 from decoupled_gaussian.io.images import write_contact_sheet
 from decoupled_gaussian.io.ply import read_ply, write_ply
 from decoupled_gaussian.segment.config import SegmentConfig
@@ -70,6 +70,9 @@ pipelines decouple are tabletop things shot from arm's length (the paper's bonsa
 LEGO, figure): 0.1-0.5 m tall. 0.3 m lies in the middle, so the guess is off by at most a factor of
 about 2, which changes fall times by at most about 1.4x; the message says how to set it.
 """
+
+SIMULATION_STAGE = "simulation"
+"""The name of the hidden folder a run writes in: OUT/.simulation.partial (:func:`staged_outputs`)."""
 
 SCENE_CONTACT_DROP = 1.5
 """Scene points are lowered by this many cells (along gravity) before they mark Dirichlet nodes.
@@ -554,6 +557,14 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
     """Simulate the inputs with a parsed config and write the video, the contact sheet and frame PLYs.
 
     ``metres_per_unit`` (``--metres-per-unit``) overrides the config's and the dataset's scale.
+
+    The outputs appear together when the run completes (:func:`staged_outputs`): they are written in a hidden
+    folder inside ``out_dir`` and then replace the previous run's, simulation.json last, so a simulation.json
+    always describes the frames, video and contact sheet beside it, and a run killed midway leaves the previous
+    outputs whole (or, killed while they are swapped, no simulation.json: no complete run). Only those four
+    entries are replaced, never the whole folder: ``out_dir`` may be a folder of the user's (``--out .``) or
+    WORKSPACE/simulate, which also keeps the sim.json ``dgs run`` and the viewer start from. frames/ is
+    simulate's own: it is replaced whole, so no frame of a longer previous run stays.
     """
     render = render or RenderOptions()
     render.validate()
@@ -561,7 +572,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
         raise UserError(f"--fall-depth = {fall_depth} must be >= 0")
     t0 = time.time()
     out_dir = Path(out_dir)
-    files = SimulateFiles(out_dir)
+    published = SimulateFiles(out_dir)
     up = np.asarray(inputs.up, dtype=np.float64)
     up = up / np.linalg.norm(up)
     objects = gather_objects(inputs.objects, cfg.opacity_threshold)
@@ -576,6 +587,8 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
     cameras = frame_cameras(inputs, cfg, objects, up, n_frames, render)
     setup_s = time.time() - t0
 
+    staged = staged_outputs(out_dir)
+    files = SimulateFiles(staged.path)
     with VideoWriter(files.video, fps=1.0 / cfg.frame_dt) as video, log.Bar(n_frames, "simulate") as bar:
         recorder = FrameRecorder(files, video, bar, cloud0_sim, space, scene.cloud, cameras, render, device, up)
         simulate_config(particles, cfg, scene_points=scene.points, on_frame=recorder, device=device)
@@ -591,8 +604,22 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
     write_json(files.summary, {"metrics": metrics, "timings": timings,
                                "outputs": {"video": files.video.name, "contact_sheet": files.contact_sheet.name,
                                            "frames": [p.name for p in recorder.plys]}})
-    return SimulateResult(out_dir, files.video, files.contact_sheet, recorder.plys, n_frames,
-                          {**metrics, "timings": timings})
+    staged.publish()
+    return SimulateResult(out_dir, published.video, published.contact_sheet,
+                          [published.frames / p.name for p in recorder.plys], n_frames, {**metrics, "timings": timings})
+
+
+def staged_outputs(out_dir: str | Path) -> StagedOutputs:
+    """A run's outputs in ``out_dir``, staged (:meth:`run`'s docstring); simulation.json, the last, marks a
+    complete set."""
+    names = SimulateFiles(Path(out_dir))
+    return StagedOutputs(out_dir, tuple(p.name for p in (names.frames, names.contact_sheet, names.video,
+                                                         names.summary)), SIMULATION_STAGE)
+
+
+def staged_files(out_dir: str | Path) -> SimulateFiles:
+    """Where a running simulation into ``out_dir`` writes until it completes (a progress bar counts its frames)."""
+    return SimulateFiles(StagedOutputs.staging(out_dir, SIMULATION_STAGE))
 
 
 def _run_metrics(cfg: SimConfig, objects: ObjectParticles, particles: Particles, scene: SceneBoundary,

@@ -40,7 +40,7 @@ from ..segment.stage import segment
 from ..sh import sh0_to_rgb
 from ..simulate.config import parse_config
 from ..simulate.setup import build_particles, derive_sim_space, rotation_between
-from ..simulate.stage import scale_of, simulate_stage, workspace_inputs
+from ..simulate.stage import scale_of, simulate_stage, staged_files, workspace_inputs
 from ..simulate.video import RenderOptions
 from ..workspace import Workspace
 
@@ -465,8 +465,7 @@ class ViewerController:
         cfg_json = json.loads(path.read_text())
         cfg = parse_config(cfg_json, str(path))
         out = self.ws.view.simulate
-        for old in out.frame_plys():
-            old.unlink()
+        running = staged_files(out.dir)  # the run's frames appear in out.dir when it completes
         total = cfg.frame_num + 1
 
         def run():
@@ -474,7 +473,7 @@ class ViewerController:
                                   render=RenderOptions(width=render_size, height=render_size, ply_every=1),
                                   device=self.device, fall_depth=self.fall_depth, seed=self.seed, config_json=cfg_json)
 
-        job = self.jobs["simulate"] = Job("simulate", lambda: len(out.frame_plys()) / total)
+        job = self.jobs["simulate"] = Job("simulate", lambda: len(running.frame_plys()) / total)
         return job.start(run)
 
     def frames(self) -> list[GaussianCloud]:
