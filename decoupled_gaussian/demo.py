@@ -102,7 +102,8 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     The demo's generated scene is covered all round, so its camera orbits wide across the push. A
     ``capture`` is only reconstructed where its photos looked: the camera starts at the first training
     view's direction, elevation and distance (a little farther, to see the fall) and turns slowly, and
-    the frames are shorter so the fall stays in view for a while.
+    the frames are shorter so the fall stays in view for a while; its floor is :func:`room_floor`, and with
+    one the run lasts until the object has landed on it.
     """
     grid_lim = 1.0
     obj = read_ply(ws.restore.object_ply).means.double()
@@ -111,7 +112,10 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     up = -gravity
     metres, _ = scale_of(workspace_inputs(ws.root), obj, up, metres_per_unit)
     push, edge = _launch_velocity(ws, obj_centre, normal, offset, up, metres)  # world units/s
-    area = None if floor is None or edge is None else _fall_area(obj.numpy(), push, edge, floor[0][2], metres)
+    if capture and floor is None:
+        floor = room_floor(ws, obj.numpy(), normal, offset, metres)
+    area = None if floor is None or edge is None else _fall_area(obj.numpy(), push, edge, np.asarray(floor[0]), up,
+                                                                  metres)
     if area is None:
         space = derive_sim_space(obj, torch.from_numpy(up), grid_lim, size.n_grid, fall_depth=FALL_DEPTH)
     else:  # as the simulate stage fits a sim_area
@@ -125,11 +129,12 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     if capture:  # azimuth 0 faces the reference camera (video.orbit_cameras)
         radius, azimuth, delta_a, frame_dt = 1.3 * float(np.linalg.norm(ref)), 0.0, 0.5, 0.01
         elevation = float(np.degrees(np.arcsin(np.clip(ref @ up / np.linalg.norm(ref), -1, 1))))
-    else:  # table and floor in view; look across the push, not along it
+    else:  # table and floor in view; look across the push, from high and far enough to see the landing beside
+        # the table (from 2.5x the reference's distance at 20 degrees the duck left the frame at its side)
         e1 = ref - (ref @ up) * up
         e1 /= np.linalg.norm(e1)
         azimuth = float(np.degrees(np.arctan2(push @ np.cross(up, e1), push @ e1))) - 90.0
-        radius, elevation, delta_a, frame_dt = 2.5 * float(np.linalg.norm(ref)), 20.0, 2.0, 0.04
+        radius, elevation, delta_a, frame_dt = 3.5 * float(np.linalg.norm(ref)), 35.0, 2.0, 0.04
     bcs = [
         {"type": "bounding_box"},
         {"type": "enforce_particle_translation", "point": [float(v) for v in obj_centre], "size": [reach] * 3,
@@ -147,7 +152,7 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
         "metres_per_unit": metres,
         "material": material.model, "E": material.E, "nu": material.nu, "density": material.density,
         "grid_lim": grid_lim, "n_grid": size.n_grid, "substep_dt": substep_dt, "frame_dt": frame_dt,
-        "frame_num": size.frames,
+        "frame_num": max(size.frames, capture and _frames_to_land(obj.numpy(), push, up, floor, metres, frame_dt)),
         "boundary_conditions": bcs,
         "init_azimuthm": azimuth, "init_elevation": elevation, "init_radius": radius, "move_camera": True,
         "delta_a": delta_a,
@@ -183,19 +188,72 @@ def _launch_velocity(ws: Workspace, obj_centre: np.ndarray, normal: np.ndarray, 
     return (away * speed + up * lift) / metres_per_unit, edge
 
 
-def _fall_area(obj: np.ndarray, push: np.ndarray, edge: float, floor_z: float, metres_per_unit: float) -> list:
-    """The demo's sim_area (world, z up): the duck, 0.4 m past the table's edge along the push, and the floor.
+def _frames_to_land(obj: np.ndarray, push: np.ndarray, up: np.ndarray, floor: tuple | None, metres_per_unit: float,
+                    frame_dt: float, settle_s: float = 0.25) -> int:
+    """Frames until the launched object's centre, thrown up at ``push``'s vertical speed, comes down to the
+    floor (ballistic, g = 9.8 m/s²), plus ``settle_s`` to land; 0 without a floor."""
+    if floor is None:
+        return 0
+    lift = float(push @ up) * metres_per_unit
+    drop = float((obj.mean(0) - np.asarray(floor[0])) @ up) * metres_per_unit
+    t = (lift + math.sqrt(lift**2 + 2 * 9.8 * max(drop, 0.0))) / 9.8
+    return math.ceil((t + settle_s) / frame_dt)
 
-    The derived area is a cube about the duck, whose side walls stood 0.66 m out at 48³: the duck,
+
+def _up_frame(up: np.ndarray) -> np.ndarray:
+    """Rows e1, e2, up ``[3, 3]``: world x and y made perpendicular to ``up`` (the identity for z up)."""
+    e1 = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = e1 - (e1 @ up) * up
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(up, e1), up])
+
+
+def _fall_area(obj: np.ndarray, push: np.ndarray, edge: float, floor_point: np.ndarray, up: np.ndarray,
+               metres_per_unit: float) -> list:
+    """The sim_area (world AABB) of a fall off the support: the object, 0.4 m past the support's edge along the
+    push, and the floor, laid out along ``up`` (the box's world bounds when up is not an axis).
+
+    The derived area is a cube about the object, whose side walls stood 0.66 m out at 48³: the duck,
     landing 0.6 m out past the 0.5 m edge, struck the wall and bounced back onto the table.
     """
+    frame = _up_frame(up)
+    o, p = obj @ frame.T, push @ frame.T
     room = 0.4 / metres_per_unit
-    flat = push * np.array([1.0, 1.0, 0.0])
-    far = obj.mean(0) + flat / np.linalg.norm(flat) * (edge + room)
-    pts = np.vstack([obj, far[None]])
+    flat = p * np.array([1.0, 1.0, 0.0])
+    far = o.mean(0) + flat / np.linalg.norm(flat) * (edge + room)
+    pts = np.vstack([o, far[None]])
     lo, hi = pts.min(0) - room / 4, pts.max(0) + room / 4
-    lo[2], hi[2] = floor_z - room / 8, obj[:, 2].max() + room
-    return [float(v) for pair in zip(lo, hi) for v in pair]
+    lo[2], hi[2] = float(floor_point @ up) - room / 8, o[:, 2].max() + room
+    corners = np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), -1).reshape(-1, 3) @ frame
+    return [float(v) for pair in zip(corners.min(0), corners.max(0)) for v in pair]
+
+
+def room_floor(ws: Workspace, obj: np.ndarray, normal: np.ndarray, offset: float, metres_per_unit: float,
+               bin_m: float = 0.02, min_count: int = 200) -> tuple[np.ndarray, np.ndarray] | None:
+    """The floor under a capture's support, as (point, normal): the densest level, parallel to the support, of
+    the scene Gaussians more than half the object's height below the support and within four object sizes
+    of it; None when no level holds ``min_count`` of them.
+
+    A capture's room floor is photographed all round the table (carpet, boards), so its Gaussians pile up at
+    one height, while the table's sides and the room's furniture spread over many. Without it the object
+    knocked off the table fell to the bottom of the simulation area.
+    """
+    scene = read_ply(ws.segment.scene_ply).means.double().numpy()
+    h = scene @ normal + offset
+    size = float((obj.max(0) - obj.min(0)).max())
+    height = float((obj @ normal + offset).max())
+    lateral = scene - np.outer(h, normal)
+    centre = obj.mean(0) - (obj.mean(0) @ normal + offset) * normal
+    near = (np.linalg.norm(lateral - centre, axis=1) < 4 * size) & (h < -0.5 * height)
+    if near.sum() < min_count:
+        return None
+    width = bin_m / metres_per_unit
+    bins = np.floor(h[near] / width).astype(np.int64)
+    values, counts = np.unique(bins, return_counts=True)
+    if counts.max() < min_count:
+        return None
+    level = (values[int(np.argmax(counts))] + 0.5) * width
+    return centre + level * normal, normal.copy()
 
 
 def _render_cloud(cloud, cam: Camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:

@@ -1,0 +1,70 @@
+"""The default knock-off simulation's geometry: the room's floor of a capture, the fall's area and its length."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from decoupled_gaussian import demo
+from decoupled_gaussian.io.ply import write_ply
+from decoupled_gaussian.workspace import Workspace
+from synthetic_restore import flat_cloud
+
+
+def _turn(seed: int = 5) -> np.ndarray:
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+def test_frames_to_land_is_the_ballistic_time_plus_the_settling():
+    up = np.array([0.0, 0.0, 1.0])
+    obj = np.array([[0.0, 0.0, 1.0]])
+    floor = (np.zeros(3), up)
+    # dropped from rest 1 m: sqrt(2/9.8) = 0.4518 s, + 0.25 s, at 0.01 s a frame
+    assert demo._frames_to_land(obj, np.zeros(3), up, floor, 1.0, 0.01) == math.ceil((math.sqrt(2 / 9.8) + 0.25) / 0.01)
+    # thrown up at 1.2 m/s from 10 world units at 0.1 m each: the quadratic's root
+    t = (1.2 + math.sqrt(1.2**2 + 2 * 9.8 * 1.0)) / 9.8
+    assert demo._frames_to_land(10 * obj, up * 12.0, up, floor, 0.1, 0.01) == math.ceil((t + 0.25) / 0.01)
+    assert demo._frames_to_land(obj, np.zeros(3), up, None, 1.0, 0.01) == 0
+
+
+def test_fall_area_holds_the_object_the_landing_and_the_floor_whatever_the_up():
+    obj = np.random.default_rng(0).uniform([-0.1, -0.1, 0.8], [0.1, 0.1, 1.0], (200, 3))
+    push, edge, floor = np.array([2.0, 0.0, 1.0]), 0.5, np.zeros(3)
+    z = demo._fall_area(obj, push, edge, floor, np.array([0.0, 0.0, 1.0]), 1.0)
+    # z up: the box by hand (0.4 m of room past the edge, a quarter of it around, an eighth under the floor)
+    assert z == pytest.approx([-0.2, 0.0 + 0.9 + 0.1, -0.2, 0.2, -0.05, 1.4], abs=0.02)
+    R = _turn()
+    area = np.array(demo._fall_area(obj @ R.T, push @ R.T, edge, floor @ R.T, R[:, 2], 1.0))
+    lo, hi = area[0::2], area[1::2]
+    landing = (obj.mean(0) + np.array([edge + 0.4, 0, 0])) * [1, 1, 0] + [0, 0, floor[2]]
+    for p in np.vstack([obj, landing[None], floor[None]]) @ R.T:
+        assert (p >= lo - 1e-9).all() and (p <= hi + 1e-9).all()
+
+
+def test_room_floor_is_the_densest_level_below_the_support(tmp_path):
+    R = _turn(2)
+    rng = np.random.default_rng(1)
+    top = np.c_[rng.uniform(-0.4, 0.4, (3000, 2)), np.zeros(3000)]
+    a, zs = rng.uniform(0, 2 * np.pi, 3000), rng.uniform(-0.75, 0, 3000)
+    sides = np.c_[0.4 * np.cos(a), 0.4 * np.sin(a), zs]  # spread over every height
+    floor = np.c_[rng.uniform(-1.2, 1.2, (4000, 2)), np.full(4000, -0.75) + rng.normal(0, 0.003, 4000)]
+    clutter = rng.uniform([-1.2, -1.2, -0.75], [1.2, 1.2, 0.6], (1500, 3))
+    pts = np.vstack([top, sides, floor, clutter]) @ R.T + [0.3, -0.2, 1.0]
+    normal = R[:, 2]
+    offset = -float(normal @ [0.3, -0.2, 1.0])
+    ws = Workspace(tmp_path / "ws")
+    ws.segment.dir.mkdir(parents=True, exist_ok=True)
+    write_ply(ws.segment.scene_ply, flat_cloud(pts, np.tile(normal, (len(pts), 1)), np.full((len(pts), 3), 0.5), 0.01))
+    obj = np.c_[rng.uniform(-0.1, 0.1, (500, 2)), rng.uniform(0, 0.3, 500)] @ R.T + [0.3, -0.2, 1.0]
+    point, n = demo.room_floor(ws, obj, normal, offset, 1.0)
+    np.testing.assert_allclose(n, normal)
+    assert point @ normal + offset == pytest.approx(-0.75, abs=0.02)  # within a 2 cm bin
+    # the point is under the object, on that level
+    centre = obj.mean(0) - (obj.mean(0) @ normal + offset) * normal
+    np.testing.assert_allclose(point - (point @ normal + offset) * normal, centre, atol=1e-9)
+    # no level below the support holds enough: no floor
+    write_ply(ws.segment.scene_ply, flat_cloud(np.vstack([top, sides]) @ R.T + [0.3, -0.2, 1.0],
+                                               np.tile(normal, (6000, 1)), np.full((6000, 3), 0.5), 0.01))
+    assert demo.room_floor(ws, obj, normal, offset, 1.0) is None
