@@ -66,24 +66,27 @@ class WarpLauncher:
     def __call__(self, kernel, dim: int, inputs: list) -> None:
         wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=self.stream)
 
-    def parts(self, dim: int) -> int:
-        """How many parts :meth:`split` cuts ``dim`` indices into: one per thread, or one for a small range."""
-        return self.threads if dim >= SPLIT_MIN else 1
+    def parts(self, dim: int, max_parts: int | None = None) -> int:
+        """How many parts :meth:`split` cuts ``dim`` indices into: one per thread, at most ``max_parts``, or one
+        for a small range."""
+        if dim < SPLIT_MIN:
+            return 1
+        return self.threads if max_parts is None else max(1, min(self.threads, max_parts))
 
-    def split(self, kernel, dim: int, inputs: list | Callable[[int], list], pieces_per_thread: int = 1) -> None:
-        """``kernel(offset, *inputs)`` over indices ``[0, dim)``, on :attr:`threads` threads at once.
+    def split(self, kernel, dim: int, inputs: list | Callable[[int], list], pieces_per_thread: int = 1,
+              max_parts: int | None = None) -> None:
+        """``kernel(offset, *inputs)`` over indices ``[0, dim)``, in :meth:`parts` parts on as many threads at once.
 
         The kernel's first argument is ``offset``, and its index ``wp.tid() + offset``. The range is cut
-        into ``threads × pieces_per_thread`` consecutive pieces; thread ``part`` runs pieces ``part``,
-        ``part + threads``, … in that order (several pieces each even out uneven work, such as a
-        rasterizer's rows). Which thread handles an index thus depends on nothing but ``dim`` and the
-        thread count, so a kernel that accumulates gets bit-identical sums run to run when ``inputs`` is a
-        function ``part → inputs`` that gives each part its own accumulators: Warp's ``atomic_add`` is
+        into ``parts × pieces_per_thread`` consecutive pieces; part ``p``'s thread runs pieces ``p``,
+        ``p + parts``, … in that order (several pieces each even out uneven work, such as a
+        rasterizer's rows). Which part handles an index thus depends on nothing but ``dim`` and the
+        number of parts, so a kernel that accumulates gets bit-identical sums run to run when ``inputs`` is
+        a function ``part → inputs`` that gives each part its own accumulators: Warp's ``atomic_add`` is
         a plain read-add-write on the CPU, not atomic between threads. A list is shared by every part.
-        With one thread, on CUDA, and below :data:`SPLIT_MIN` indices, part 0 runs it all in one launch
-        (:meth:`parts`).
+        With one thread, on CUDA, and below :data:`SPLIT_MIN` indices, part 0 runs it all in one launch.
         """
-        parts = self.parts(dim)
+        parts = self.parts(dim, max_parts)
         args = [inputs(part) if callable(inputs) else inputs for part in range(parts)]
         if parts == 1:
             self(kernel, dim, [0, *args[0]])

@@ -271,6 +271,20 @@ def test_split_backward_matches_one_thread_and_repeats_bit_for_bit(split_scene, 
         assert a.abs().max() > 0, name
 
 
+def test_split_backward_parts_capped_by_memory_are_those_of_fewer_threads(split_scene, monkeypatch):
+    """With room for one extra [N, …] gradient buffer, three threads split the backward in two parts, which
+    must be exactly the two-thread split: which pixels go to which part depends on the part count alone."""
+    from decoupled_gaussian.render import autograd
+
+    params, view, K, cotangents, _ = split_scene
+    _, two = _render_with_threads(2, params, view, K, cotangents)
+    groups = (SPLIT_SCENE["channels"] + 3) // 4
+    monkeypatch.setattr(autograd, "GRADIENT_PARTS_BYTES", 4 * SPLIT_SCENE["n"] * (7 + 4 * groups))
+    _, capped = _render_with_threads(3, params, view, K, cotangents)
+    for name, a, b in zip((*NAMES, "means2d"), two, capped):
+        assert torch.equal(a, b), name
+
+
 def test_split_render_in_a_forked_child_after_the_parent_split(split_scene):
     """A forked child has none of its parent's pool threads: its split launches must start their own, not wait
     on threads that do not exist there (tests/fault_driver.py forks dgs runs)."""

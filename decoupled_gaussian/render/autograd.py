@@ -28,6 +28,9 @@ from .kernels import (
 # Pieces of the image per thread in a split pixel launch: its rows differ in cost (empty sky, a dense
 # object), and eight interleaved bands of rows per thread share that out evenly.
 PIXEL_PIECES = 8
+# Each part of a split backward adds into its own [N, 7 + C4] float32 sums (1M Gaussians with 36 channels:
+# 172 MB a part); the parts beyond the first get at most this many bytes, so many cores do not multiply that.
+GRADIENT_PARTS_BYTES = 1 << 30
 
 
 def _to_warp4(t: torch.Tensor) -> wp.array:
@@ -155,7 +158,8 @@ class RasterizeFunction(torch.autograd.Function):
         with launch.as_current():
             n, npix, groups = means.shape[0], final_t.shape[0], colors4.shape[1] // 4
             f32 = dict(dtype=torch.float32, device=means.device)
-            parts = launch.parts(npix)
+            max_parts = 1 + GRADIENT_PARTS_BYTES // max(1, 4 * n * (7 + 4 * groups))
+            parts = launch.parts(npix, max_parts)
             # [part, Gaussian, …]: each thread of the split adds into its own slice
             sums = [torch.empty(parts, n, *shape, **f32) for shape in ((2,), (3,), (), (4 * groups,), ())]
             for t in sums:
@@ -167,7 +171,7 @@ class RasterizeFunction(torch.autograd.Function):
                 to_warp(_cotangent(g_image, (npix, nc), means)), _to_warp4(grad4),
                 to_warp(_cotangent(g_alpha, (npix,), means)), to_warp(_cotangent(g_depth, (npix,), means))]
             launch.split(raster_backward_kernel, npix,
-                         lambda part: shared + _gradient_arrays(*(t[part] for t in sums)), PIXEL_PIECES)
+                         lambda part: shared + _gradient_arrays(*(t[part] for t in sums)), PIXEL_PIECES, max_parts)
             if parts > 1:
                 launch.split(sum_gradient_parts_kernel, n, _gradient_arrays(*sums))
             g_means2d, g_conics, g_opacities, g_colors4, g_z = (t[0] for t in sums)
