@@ -17,7 +17,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from plyfile import PlyData, PlyElement
 
@@ -751,3 +751,85 @@ def test_mask_fuzz_reads_label_maps_of_the_view_or_user_error(tmp_path_factory, 
         assert "\n" not in str(e) and str(path) in str(e)
         return
     assert labels.shape == (20, 20) and labels.dtype == np.int64 and labels.min() >= 0
+
+
+# ------------------------------------------------------------------------- fuzzing the simulation config
+
+WORLD_SIM = {"units": "world", "metres_per_unit": 0.5, "material": "jelly", "E": 2e5, "nu": 0.3, "density": 200,
+             "n_grid": 32, "substep_dt": 2e-4, "frame_dt": 0.02, "frame_num": 20, "g": [0, 0, -9.8],
+             "cfl_safety": 0.8, "sim_area": [-1, 1, -1, 1, -0.5, 1.5],
+             "materials": [{}, {"material": "plasticine", "yield_stress": 2e3,
+                                "melting": {"start_time": 0.1, "end_time": 0.3, "E_end": 1e4}}],
+             "boundary_conditions": [{"type": "bounding_box", "padding": 3, "surface": "sticky"},
+                                     {"type": "object_impulse", "force": [1, 0, 0], "num_dt": 5, "object": 1}]}
+OFFICIAL_SIM = {"material": "metal", "E": 1e6, "nu": 0.3, "density": 1000, "rotation_degree": [90.0],
+                "rotation_axis": [0], "z_offset": 0.1, "particle_filling": {"n_grid": 64, "visualize": False},
+                "mpm_space_viewpoint_center": [1, 1, 1], "mpm_space_vertical_upward_axis": [0, 0, 1],
+                "show_hint": False}
+
+
+def finite_everywhere(value, where="config") -> None:
+    """Every number in a parsed config (dataclasses, tuples, lists, dicts, all the way down) is finite."""
+    if dataclasses.is_dataclass(value):
+        for f in dataclasses.fields(value):
+            finite_everywhere(getattr(value, f.name), f"{where}.{f.name}")
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            finite_everywhere(v, f"{where}[{i}]")
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            finite_everywhere(v, f"{where}.{k}")
+    elif isinstance(value, float):
+        assert math.isfinite(value), (where, value)
+
+
+config_numbers = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**13, 10**13),
+                           st.sampled_from([0, 1, -1, 2, 0.5, 1e-300, 1e-12, 1e12, 1e308]))
+
+
+def number_at_a_key(doc, data):
+    """``doc`` (a dict) with one of its own keys, or a key of one of its boundary conditions, given a number: the
+    document's structure stays valid and only the value is wrong (or extreme)."""
+    if not isinstance(doc, dict) or not doc:
+        return doc
+    bcs = doc.get("boundary_conditions")
+    conditions = [bc for bc in bcs if isinstance(bc, dict)] if isinstance(bcs, list) else []
+    target = data.draw(st.sampled_from([doc, *conditions]))
+    keys = sorted(k for k in target if k != "type")
+    if keys:
+        target[data.draw(st.sampled_from(keys))] = data.draw(config_numbers)
+    return doc
+
+
+@FUZZ
+@given(data=st.data())
+def test_simulation_config_fuzz_raises_only_user_error(tmp_path_factory, data):
+    """Valid configs (PhysGaussian's, ours in world units, an official one) broken in up to three places, or no
+    config at all, read from a file: one UserError, or a config whose every number is finite and in range."""
+    from decoupled_gaussian.simulate.checks import MAX_FRAMES, MAX_SUBSTEPS
+    from decoupled_gaussian.simulate.config import load_config
+    from test_mpm_config import PHYSGAUSSIAN_STYLE
+
+    doc = copy.deepcopy(data.draw(st.sampled_from([PHYSGAUSSIAN_STYLE, WORLD_SIM, OFFICIAL_SIM])))
+    for _ in range(data.draw(st.integers(1, 3))):
+        doc = mutate_document(doc, data) if data.draw(st.booleans()) else number_at_a_key(doc, data)
+    path = tmp_path_factory.mktemp("sim") / "sim.json"
+    path.write_text(json.dumps(doc))
+    try:
+        cfg = load_config(path)
+    except UserError as e:
+        assert "\n" not in str(e) and str(path) in str(e), str(e)
+        event("refused")
+        return
+    event("accepted")
+    finite_everywhere(cfg)
+    o = cfg.options
+    assert o.n_grid >= 8 and o.dt > 0 and o.grid_lim > 0 and cfg.frame_dt > 0 and cfg.frame_num >= 1
+    assert cfg.frame_num * round(cfg.frame_dt / o.dt) <= MAX_SUBSTEPS and cfg.frame_num <= MAX_FRAMES
+    for i, m in enumerate(cfg.materials):
+        m.validate(f"materials[{i}]")
+    for bc in cfg.boundary_conditions:
+        assert getattr(bc, "start_time", 0.0) < cfg.frame_num * cfg.frame_dt
+        assert getattr(bc, "padding", 0) <= o.n_grid // 2 - 2
+    if cfg.sim_area is not None:
+        assert all(cfg.sim_area[2 * i] < cfg.sim_area[2 * i + 1] for i in range(3))
