@@ -322,7 +322,7 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, 
                                             background=tuple(ws.background().tolist())),
                        fall_depth=FALL_DEPTH, seed=seed, config_json=cfg_json, metres_per_unit=metres_per_unit)
 
-    timer.step("simulate", video, run_simulate)
+    timer.step("simulate", ws.simulate.summary, run_simulate)  # moved in last: the outputs are all there
     return video
 
 
