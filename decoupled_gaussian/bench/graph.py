@@ -11,7 +11,8 @@ and ``stage.json``; it reruns only when its key changes. The key holds:
   single fields (``"decouple.seed"``).
 - ``inputs``: the run-time values it reads. ``method`` is the method's name.
   ``label`` is the object's label in the scene's masks (from the segment
-  stage's result). ``lpips`` is the SHA-256 of the LPIPS network's file.
+  stage's result). ``lpips`` and ``fid`` are the SHA-256 of the LPIPS and
+  the FID network's file (None when that metric is off).
 - ``code``: a hash of the source the stage runs, so a code change reruns it
   and a code fix never reuses a stale result. That source is every ``.py``
   file under the packages and modules the stage names in ``code`` (paths
@@ -48,8 +49,8 @@ workspace and the file formats (``io``), the rasterizer (``render``) and the opt
 
 RESTORE = ("restore", "prepare/normals.py", "segment/masks.py")
 """Restoration: its package, prepare's normal voting and segment's mask reader."""
-EVAL = ("bench/runner.py", "bench/metrics.py", "bench/lpips.py", "restore/inpaint.py")
-"""The evaluation steps: in the runner, on the metrics, the LPIPS network and restore's mask dilation."""
+EVAL = ("bench/runner.py", "bench/metrics.py", "bench/lpips.py", "bench/fid.py", "restore/inpaint.py")
+"""The evaluation steps: in the runner, on the metrics, the LPIPS and FID networks and restore's mask dilation."""
 
 
 @dataclass(frozen=True)
@@ -109,15 +110,15 @@ STAGES: tuple[Stage, ...] = (
           code=RESTORE, folder="methods/{method}"),
     Stage("restore/{method}", each="baseline", after=("segment",), config=("{method}",), inputs=("method",),
           code=RESTORE + ("bench/baselines.py", "simulate/filling.py"), folder="methods/{method}"),
-    Stage("eval/{method}", each="method", after=("restore/{method}",), config=("eval",), inputs=("lpips",),
+    Stage("eval/{method}", each="method", after=("restore/{method}",), config=("eval",), inputs=("lpips", "fid"),
           code=EVAL),
     Stage("gt_object", after=("scene",), config=("gt_object", "decouple.seed"), inputs=("label",),
           code=("bench/runner.py", "restore")),
-    Stage("eval/gt_object", after=("gt_object",), config=("eval",), inputs=("lpips",), code=EVAL),
+    Stage("eval/gt_object", after=("gt_object",), config=("eval",), inputs=("lpips", "fid"), code=EVAL),
     Stage("drop/{method}", each="dropped", after=("restore/{method}", "restore/ours"), config=("drop",), code=_DROP),
     Stage("drop/gt_object", after=("gt_object", "restore/ours"), config=("drop",), code=_DROP),
-    Stage("interaction/{method}", each="dropped", after=("drop/{method}", "drop/gt_object"), inputs=("lpips",),
-          code=("bench/runner.py", "bench/metrics.py", "bench/lpips.py")),
+    Stage("interaction/{method}", each="dropped", after=("drop/{method}", "drop/gt_object"),
+          inputs=("lpips", "fid"), code=("bench/runner.py", "bench/metrics.py", "bench/lpips.py", "bench/fid.py")),
 )
 """Every stage of a case, in the order the runner walks them (each after the stages it names)."""
 

@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 from ..gaussians import GaussianCloud
 from ..render.helpers import render_sh
 from ..render.losses import ssim_map
+from .fid import fid
 
 
 def render_rgb(cloud: GaussianCloud, cam, background: torch.Tensor | None = None) -> torch.Tensor:
@@ -58,17 +59,30 @@ def _lpips_input(x: torch.Tensor) -> torch.Tensor:
     return x.permute(2, 0, 1)[None] * 2 - 1
 
 
+def truth_outside(renders, truths, regions=None) -> list[torch.Tensor]:
+    """The renders with the pixels outside ``regions`` replaced by the truth's, so that a network metric
+    without a mask of its own (LPIPS, FID) sees only the masked pixels differ."""
+    if regions is None:
+        return list(renders)
+    out = []
+    for r, t, region in zip(renders, truths, regions, strict=True):
+        m = region[..., None].to(r)
+        out.append(r * m + t * (1 - m))
+    return out
+
+
 def mean_lpips(net, renders, truths, regions=None) -> float:
-    """Mean LPIPS of each render against its truth; outside ``regions`` the render is replaced by the truth,
-    so only the masked pixels differ (LPIPS has no mask of its own)."""
+    """Mean LPIPS of each render against its truth, over the masked pixels (:func:`truth_outside`)."""
     vals = []
-    for i, (r, t) in enumerate(zip(renders, truths)):
-        if regions is not None:
-            m = regions[i][..., None].to(r)
-            r = r * m + t * (1 - m)
+    for r, t in zip(truth_outside(renders, truths, regions), truths):
         with torch.no_grad():
             vals.append(float(net(_lpips_input(r), _lpips_input(t)).mean()))
     return float(np.mean(vals))
+
+
+def masked_fid(net, renders, truths, regions=None) -> float | None:
+    """FID of the renders against their truths, over the masked pixels (:func:`truth_outside`)."""
+    return fid(net, truth_outside(renders, truths, regions), truths)
 
 
 def masked_psnr(cloud: GaussianCloud, cams, truths, regions, background: torch.Tensor | None = None) -> float:
@@ -175,6 +189,27 @@ def flow_epe(frames: list[np.ndarray], gt_frames: list[np.ndarray]) -> float:
                            axis=-1).mean()
             for i in range(len(frames) - 1)]
     return float(np.mean(errs)) if errs else 0.0
+
+
+def flow_image(flow: np.ndarray, scale: float) -> torch.Tensor:
+    """A flow ``[H, W, 2]`` as a colour image ``[H, W, 3]`` in [0, 1]: hue the direction, value the length
+    over ``scale`` (clipped at 1), full saturation; Motion-FID is FID on these (paper §5.3)."""
+    length, angle = cv2.cartToPolar(flow[..., 0].astype(np.float32), flow[..., 1].astype(np.float32))
+    hsv = np.stack([angle * (180 / np.pi), np.ones_like(length), np.clip(length / scale, 0, 1)], -1)
+    return torch.from_numpy(cv2.cvtColor(hsv.astype(np.float32), cv2.COLOR_HSV2RGB))
+
+
+def motion_fid(net, videos: np.ndarray, gt_videos: np.ndarray) -> float | None:
+    """FID of the colourised flows between consecutive frames of each view's video ``[V, T, H, W, 3]``
+    (uint8) against the GT videos' (paper §5.3; it colourises RAFT's flow, ours is DIS, as for the EPE).
+    All are coloured on one scale, the GT's longest flow vector (at least 1 px), so a motion too fast or
+    too slow shows as too bright or too dark."""
+    def flows(video):
+        return [dis_flow(video[i], video[i + 1]) for i in range(len(video) - 1)]
+
+    ours, truth = [f for v in videos for f in flows(v)], [f for v in gt_videos for f in flows(v)]
+    scale = max([1.0] + [float(np.linalg.norm(f, axis=-1).max()) for f in truth])
+    return fid(net, [flow_image(f, scale) for f in ours], [flow_image(f, scale) for f in truth])
 
 
 def to_uint8(img: torch.Tensor) -> np.ndarray:

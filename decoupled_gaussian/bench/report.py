@@ -4,9 +4,9 @@ Table 3 has three blocks: scene restoration (VR-GS vs ours), object
 restoration (PhysGaussian, GIC vs ours) and the object–scene interaction
 (PhysGaussian, GIC, the ablations and ours). We add SSIM, the full-image
 PSNR, the flow error and the rest pose, a time block, and the GT object's
-figures as the upper bound. LPIPS is measured unless the run turned it off,
-and the table names the network or says it was off; FID is always 'n/a' (no
-Inception weights here).
+figures as the upper bound. LPIPS is measured unless the run turned it off;
+FID and Motion-FID only with the user's Inception weights (``--fid-weights``).
+The table names each network's file or says why its columns read n/a.
 """
 from __future__ import annotations
 
@@ -22,14 +22,15 @@ ABLATION_ROWS = [m for m in ABLATIONS if m != "ours"]
 BLOCKS = [
     ("Scene Restoration (training views vs gt_scene)", ["vrgs"] + ABLATION_ROWS + ["ours"],
      [("PSNR mask ↑", "scene_psnr_mask"), ("SSIM mask ↑", "scene_ssim_mask"), ("PSNR full ↑", "scene_psnr_full"),
-      ("LPIPS ↓", "scene_lpips_mask"), ("FID ↓", None), ("CD (×10⁻³) ↓", "scene_cd")]),
+      ("LPIPS ↓", "scene_lpips_mask"), ("FID ↓", "scene_fid_mask"), ("CD (×10⁻³) ↓", "scene_cd")]),
     ("Object Restoration (novel views vs gt_object)", ["physgaussian", "gic"] + ABLATION_ROWS + ["ours", "gt_object"],
-     [("PSNR ↑", "object_psnr"), ("SSIM ↑", "object_ssim"), ("LPIPS ↓", "object_lpips"), ("FID ↓", None),
+     [("PSNR ↑", "object_psnr"), ("SSIM ↑", "object_ssim"), ("LPIPS ↓", "object_lpips"), ("FID ↓", "object_fid"),
       ("CD (×10⁻³) ↓", "object_cd")]),
     ("Object-Scene Interaction Simulation (drop onto our restored scene vs the GT object's drop)",
      ["physgaussian", "gic"] + ABLATION_ROWS + ["ours"],
-     [("PSNR ↑", "sim_psnr"), ("SSIM ↑", "sim_ssim"), ("LPIPS ↓", "sim_lpips"), ("FID ↓", None),
-      ("flow EPE (px) ↓", "sim_flow_epe"), ("rest pos (m) ↓", "rest_pos_err"), ("rest rot (°) ↓", "rest_rot_err_deg")]),
+     [("PSNR ↑", "sim_psnr"), ("SSIM ↑", "sim_ssim"), ("LPIPS ↓", "sim_lpips"), ("FID ↓", "sim_fid"),
+      ("Motion-FID ↓", "sim_motion_fid"), ("flow EPE (px) ↓", "sim_flow_epe"), ("rest pos (m) ↓", "rest_pos_err"),
+      ("rest rot (°) ↓", "rest_rot_err_deg")]),
     ("Time (restore step, s)", ["physgaussian", "gic", "vrgs"] + ABLATION_ROWS + ["ours"], [("seconds ↓", "seconds")]),
 ]
 
@@ -53,7 +54,7 @@ def table_rows(mean: dict, reference: dict | None) -> list[str]:
             vals = reference if m == "gt_object" else mean.get(m)
             if not vals:
                 continue
-            lines.append(f"| {LABELS[m]} | " + " | ".join(_fmt(vals.get(k), k) if k else "n/a" for _, k in cols) + " |")
+            lines.append(f"| {LABELS[m]} | " + " | ".join(_fmt(vals.get(k), k) for _, k in cols) + " |")
         lines.append("")
     return lines
 
@@ -73,11 +74,19 @@ def _lpips_note(lpips: dict | None) -> str:
     return f"LPIPS: the network in {lpips['weights']} (SHA-256 {lpips['sha256'][:12]}…)."
 
 
+def _fid_note(fid: dict | None) -> str:
+    if fid is None:
+        return ("FID, Motion-FID: n/a, no Inception weights given (--fid-weights PATH: pytorch-fid's "
+                "pt_inception-2015-12-05 state dict; none is downloaded).")
+    return (f"FID, Motion-FID: Inception pool3 features, weights {fid['weights']} (SHA-256 {fid['sha256'][:12]}…); "
+            "Motion-FID on DIS optical flow coloured by direction and length.")
+
+
 def markdown(results: dict) -> str:
     n = len(results["cases"])
     lines = [f"# Decoupling benchmark: {results.get('suite', '')}", "",
              f"Mean over {n} case(s): {', '.join(results['cases'])}. Wall time {results.get('wall_s', 0):.0f} s.",
-             "", _lpips_note(results.get("lpips")), ""]
+             "", _lpips_note(results.get("lpips")), "", _fid_note(results.get("fid")), ""]
     lines += table_rows(results["mean"], _mean_reference(results.get("reference", {})))
     for name, err in results.get("errors", {}).items():
         lines.append(f"- case {name} failed: {err}")

@@ -65,10 +65,11 @@ from ..synthetic.config import SceneConfig
 from ..synthetic.scene import make_scene
 from ..workspace import RestoreFiles, Workspace
 from . import metrics as M
+from .fid import load_fid_inception
 from .graph import STAGES, Stage
 from .lpips import DEFAULT_WEIGHTS, file_sha256, load_lpips
 from .report import write_report
-from .schema import ABLATIONS, BASELINES, LPIPS_METRICS, METHODS, METRICS
+from .schema import ABLATIONS, BASELINES, FID_METRICS, LPIPS_METRICS, METHODS, METRICS
 
 STAGE_FILE = "stage.json"
 
@@ -435,7 +436,7 @@ def gt_object(case: Case, data: CaseData, out: Path) -> dict:
 # --------------------------------------------------------------------------- metrics
 
 
-def scene_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=None) -> dict:
+def scene_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=None, fid=None) -> dict:
     """Training views against gt_scene: inside the dilated object mask and over the full image; hole Chamfer."""
     gt = {c.name: c for c in load_dataset(data.scene_dir / "gt_scene").cameras}
     truths = [torch.from_numpy(load_image(replace(c, image_path=gt[c.name].image_path))) for c in data.train]
@@ -451,6 +452,8 @@ def scene_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=Non
            "scene_psnr_full": M.pooled_psnr(renders, truths)}
     if lpips is not None:
         out["scene_lpips_mask"] = M.mean_lpips(lpips, sel(renders), sel(truths), sel(regions))
+    if fid is not None:
+        out["scene_fid_mask"] = M.masked_fid(fid, sel(renders), sel(truths), sel(regions))
     # geometry: Gaussian centres over the object's footprint against the GT support surface below it (z up)
     om = data.object_meta
     lo, hi = np.asarray(om["bbox_min"]), np.asarray(om["bbox_max"])
@@ -462,7 +465,7 @@ def scene_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=Non
     return out
 
 
-def object_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=None) -> dict:
+def object_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=None, fid=None) -> dict:
     """Novel views against gt_object (pixels of other objects left out); Chamfer to the GT mesh (solid)."""
     cams = load_dataset(data.scene_dir / "gt_object").cameras
     truths = [torch.from_numpy(load_image(c)) for c in cams]
@@ -474,6 +477,8 @@ def object_metrics(restored: Restored, data: CaseData, cfg: EvalConfig, lpips=No
            "object_ssim": M.masked_ssim(renders, truths, regions)}
     if lpips is not None:
         out["object_lpips"] = M.mean_lpips(lpips, renders, truths, regions)
+    if fid is not None:
+        out["object_fid"] = M.masked_fid(fid, renders, truths, regions)
     mesh, samples = M.sample_mesh(data.scene_dir / "gt_geometry" / data.object_meta["mesh"], cfg.mesh_samples)
     c = M.object_chamfer(restored.object_points(), mesh, samples, 1.0)
     out["object_cd"] = (c["centres_to_solid"] + c["surface_to_centres"]) / 2 / data.extent * 1e3
@@ -505,7 +510,9 @@ def drop(restored: Restored, scene: GaussianCloud, data: CaseData, cfg: DropConf
     return {"frames": len(frames), "sim_seconds": res.metrics["timings"]["total_s"]}
 
 
-def interaction_metrics(drop_dir: Path, gt_dir: Path, lpips=None) -> dict:
+def interaction_metrics(drop_dir: Path, gt_dir: Path, lpips=None, fid=None) -> dict:
+    """A drop's frames ``[V, T, H, W, 3]`` against the GT object's: per-pixel and network metrics over all
+    frames, the flow's error and (with ``fid``) Motion-FID, and the rest pose."""
     a, b = np.load(drop_dir / "frames.npy"), np.load(gt_dir / "frames.npy")
 
     def unit_float(x):
@@ -520,6 +527,9 @@ def interaction_metrics(drop_dir: Path, gt_dir: Path, lpips=None) -> dict:
            "rest_pos_err": pos, "rest_rot_err_deg": rot}
     if lpips is not None:
         out["sim_lpips"] = M.mean_lpips(lpips, ra, rb)
+    if fid is not None:
+        out["sim_fid"] = M.masked_fid(fid, ra, rb)
+        out["sim_motion_fid"] = M.motion_fid(fid, a, b)
     return out
 
 
@@ -528,16 +538,18 @@ def interaction_metrics(drop_dir: Path, gt_dir: Path, lpips=None) -> dict:
 
 def _measured(stage_result: dict) -> dict:
     """The metrics in a stage's result (not its own ``seconds``: a method's time is its restore step's)."""
-    return {k: v for k, v in stage_result.items() if k != "seconds" and (k in METRICS or k in LPIPS_METRICS)}
+    return {k: v for k, v in stage_result.items() if k != "seconds" and k in METRICS + LPIPS_METRICS + FID_METRICS}
 
 
 class CaseRun:
     """One case's walk of the stage graph (:data:`.graph.STAGES`): each stage's result and folder as it ends."""
 
-    def __init__(self, case: Case, root: Path, lpips_path: str | Path | None):
+    def __init__(self, case: Case, root: Path, lpips_path: str | Path | None, fid_path: str | Path | None = None):
         self.case, self.root = case, root
         self.lpips = None if lpips_path is None else load_lpips(lpips_path)
         self.lpips_key = None if lpips_path is None else file_sha256(lpips_path)
+        self.fid = None if fid_path is None else load_fid_inception(fid_path)
+        self.fid_key = None if fid_path is None else file_sha256(fid_path)
         self.config = {k: asdict(case.config(k)) for k in case.settings}
         self.results: dict[str, dict] = {}
         self.folders: dict[str, Path] = {}
@@ -560,7 +572,7 @@ class CaseRun:
 
     def run(self, stage: Stage) -> None:
         """Run one stage, or reuse its folder when its key is unchanged."""
-        inputs = {"method": stage.method, "lpips": self.lpips_key}
+        inputs = {"method": stage.method, "lpips": self.lpips_key, "fid": self.fid_key}
         if "segment" in self.results:
             inputs["label"] = self.results["segment"]["label"]
         key = stage.key({name: self.results[name]["key"] for name in stage.after}, self.config, inputs)
@@ -621,8 +633,8 @@ def _evaluate(run: CaseRun, stage: Stage, out: Path) -> dict:
     """The scene and object metrics of what the stage it runs after restored."""
     (restored_dir,) = run.upstream(stage)
     r, ev = Restored.load(restored_dir), run.case.config("eval")
-    return {**(scene_metrics(r, run.data, ev, run.lpips) if r.scene is not None else {}),
-            **(object_metrics(r, run.data, ev, run.lpips) if r.object is not None else {})}
+    return {**(scene_metrics(r, run.data, ev, run.lpips, run.fid) if r.scene is not None else {}),
+            **(object_metrics(r, run.data, ev, run.lpips, run.fid) if r.object is not None else {})}
 
 
 def _gt_object(run: CaseRun, stage: Stage, out: Path) -> dict:
@@ -640,7 +652,7 @@ def _drop(run: CaseRun, stage: Stage, out: Path) -> dict:
 def _interaction(run: CaseRun, stage: Stage, out: Path) -> dict:
     """A method's drop against the GT object's."""
     drop_dir, gt_dir = run.upstream(stage)
-    return interaction_metrics(drop_dir, gt_dir, run.lpips)
+    return interaction_metrics(drop_dir, gt_dir, run.lpips, run.fid)
 
 
 STEPS: dict[str, Callable[[CaseRun, Stage, Path], dict]] = {
@@ -651,15 +663,16 @@ case's run, the stage and its folder, returning the stage's result."""
 
 
 def run_case(case: Case, out: str | Path, lpips_path: str | Path | None = DEFAULT_WEIGHTS,
-             quiet: bool | None = None) -> dict:
+             quiet: bool | None = None, fid_path: str | Path | None = None) -> dict:
     """Every stage of one case, as :data:`.graph.STAGES` declares them; returns :meth:`CaseRun.report`.
 
     LPIPS is measured with the network in ``lpips_path`` (None: not at all); the evaluations are cached on
-    that file's SHA-256, so another network re-evaluates and a moved checkout does not."""
+    that file's SHA-256, so another network re-evaluates and a moved checkout does not. FID and Motion-FID
+    likewise with the Inception weights in ``fid_path`` (None: not at all)."""
     if quiet is not None:  # worker processes: no interleaved progress bars
         log.set_quiet(quiet)
     configure_threads()
-    run = CaseRun(case, Path(out) / "cases" / case.name, lpips_path)
+    run = CaseRun(case, Path(out) / "cases" / case.name, lpips_path, fid_path)
     for stage in STAGES:
         for one in run.runs_of(stage):
             run.run(one)
@@ -676,7 +689,7 @@ def mean_over_cases(cases: dict) -> dict:
     for m in sorted(methods, key=lambda x: METHODS.index(x) if x in METHODS else len(METHODS)):
         keys = {k for c in cases.values() for k in c.get(m, {})}
         out[m] = {}
-        for k in [k for k in METRICS + LPIPS_METRICS if k in keys]:
+        for k in [k for k in METRICS + LPIPS_METRICS + FID_METRICS if k in keys]:
             vals = [c[m][k] for c in cases.values() if m in c and c[m].get(k) is not None]
             out[m][k] = float(np.mean(vals)) if vals else None
     return out
@@ -684,24 +697,31 @@ def mean_over_cases(cases: dict) -> dict:
 
 def _run_case_entry(args) -> tuple[str, dict | None, str | None]:
     """Process-pool/Ray entry: (case name, result or None, error message or None)."""
-    case, out, lpips_path, quiet = args
+    case, out, lpips_path, quiet, fid_path = args
     try:
-        return case.name, run_case(case, out, lpips_path, quiet), None
+        return case.name, run_case(case, out, lpips_path, quiet, fid_path), None
     except UserError as e:
         return case.name, None, str(e)
 
 
 def run_suite(suite_path: str | Path, out: str | Path, workers: int = 1, ray_address: str | None = None,
-              lpips_weights: str | Path | None = DEFAULT_WEIGHTS, only: list[str] | None = None) -> dict:
+              lpips_weights: str | Path | None = DEFAULT_WEIGHTS, only: list[str] | None = None,
+              fid_weights: str | Path | None = None) -> dict:
     """Run every case (in parallel processes, or as Ray tasks) and write results.json, the table and plots.
 
-    ``lpips_weights``: the LPIPS network (default: the set-up's AlexNet v0.1); None leaves LPIPS out."""
+    ``lpips_weights``: the LPIPS network (default: the set-up's AlexNet v0.1); None leaves LPIPS out.
+    ``fid_weights``: the user's FID Inception weights (:mod:`.fid`); None leaves FID and Motion-FID out."""
     suite = load_suite(suite_path)
     lpips = None
     if lpips_weights is not None:
         load_lpips(lpips_weights)  # fail before hours of work
         lpips_weights = str(lpips_weights)
         lpips = {"weights": lpips_weights, "sha256": file_sha256(lpips_weights)}
+    fid = None
+    if fid_weights is not None:
+        load_fid_inception(fid_weights)
+        fid_weights = str(fid_weights)
+        fid = {"weights": fid_weights, "sha256": file_sha256(fid_weights)}
     cases = suite.cases
     if only:
         unknown = sorted(set(only) - {c.name for c in cases})
@@ -713,11 +733,11 @@ def run_suite(suite_path: str | Path, out: str | Path, workers: int = 1, ray_add
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    jobs = [(c, str(out), lpips_weights, True) for c in cases]
+    jobs = [(c, str(out), lpips_weights, True, fid_weights) for c in cases]
     if ray_address is not None:
         done = _run_ray(jobs, ray_address)
     elif workers == 1 or len(jobs) == 1:
-        done = [_run_case_entry((c, str(out), lpips_weights, None)) for c in cases]
+        done = [_run_case_entry((c, str(out), lpips_weights, None, fid_weights)) for c in cases]
     else:
         with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
             done = list(pool.map(_run_case_entry, jobs))
@@ -727,7 +747,7 @@ def run_suite(suite_path: str | Path, out: str | Path, workers: int = 1, ray_add
                "reference": {n: r["reference"] for n, r in by_case.items()},
                "timings": {n: r["timings"] for n, r in by_case.items()},
                "errors": {n: e for n, _, e in done if e is not None},
-               "lpips": lpips, "fid": False, "wall_s": round(time.time() - t0, 1)}
+               "lpips": lpips, "fid": fid, "wall_s": round(time.time() - t0, 1)}
     write_json(out / "results.json", results)
     write_report(results, out)
     return results
