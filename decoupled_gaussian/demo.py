@@ -113,7 +113,7 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     metres, _ = scale_of(workspace_inputs(ws.root), obj, up, metres_per_unit)
     push, edge = _launch_velocity(ws, obj_centre, normal, offset, up, metres)  # world units/s
     if capture and floor is None:
-        floor = room_floor(ws, obj.numpy(), normal, offset, metres)
+        floor = room_floor(ws, obj.numpy(), up, metres)
     area = None if floor is None or edge is None else _fall_area(obj.numpy(), push, edge, np.asarray(floor[0]), up,
                                                                   metres)
     if area is None:
@@ -134,7 +134,7 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
         e1 = ref - (ref @ up) * up
         e1 /= np.linalg.norm(e1)
         azimuth = float(np.degrees(np.arctan2(push @ np.cross(up, e1), push @ e1))) - 90.0
-        radius, elevation, delta_a, frame_dt = 3.5 * float(np.linalg.norm(ref)), 35.0, 2.0, 0.04
+        radius, elevation, delta_a, frame_dt = 5.0 * float(np.linalg.norm(ref)), 45.0, 2.0, 0.04
     bcs = [
         {"type": "bounding_box"},
         {"type": "enforce_particle_translation", "point": [float(v) for v in obj_centre], "size": [reach] * 3,
@@ -143,6 +143,10 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     if floor is not None:  # a floor no training view saw (hidden under the table) as a planar collider
         bcs.append({"type": "surface_collider", "point": [float(v) for v in floor[0]],
                     "normal": [float(v) for v in floor[1]], "surface": "sticky"})
+    frames = size.frames
+    if capture and floor is not None:  # until it has landed, and a quarter second to settle
+        landing = _landing_time(obj.numpy(), push, up, np.asarray(floor[0]), metres)
+        frames = max(frames, math.ceil((landing + 0.25) / frame_dt))
     material = Material(model="jelly", E=2e5, nu=0.3, density=200.0)
     # finer grids need shorter steps (the elastic bound in metres); a frame holds a whole number of them
     cell_m = grid_lim / size.n_grid / space.scale * metres
@@ -152,7 +156,7 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
         "metres_per_unit": metres,
         "material": material.model, "E": material.E, "nu": material.nu, "density": material.density,
         "grid_lim": grid_lim, "n_grid": size.n_grid, "substep_dt": substep_dt, "frame_dt": frame_dt,
-        "frame_num": max(size.frames, capture and _frames_to_land(obj.numpy(), push, up, floor, metres, frame_dt)),
+        "frame_num": frames,
         "boundary_conditions": bcs,
         "init_azimuthm": azimuth, "init_elevation": elevation, "init_radius": radius, "move_camera": True,
         "delta_a": delta_a,
@@ -188,16 +192,13 @@ def _launch_velocity(ws: Workspace, obj_centre: np.ndarray, normal: np.ndarray, 
     return (away * speed + up * lift) / metres_per_unit, edge
 
 
-def _frames_to_land(obj: np.ndarray, push: np.ndarray, up: np.ndarray, floor: tuple | None, metres_per_unit: float,
-                    frame_dt: float, settle_s: float = 0.25) -> int:
-    """Frames until the launched object's centre, thrown up at ``push``'s vertical speed, comes down to the
-    floor (ballistic, g = 9.8 m/s²), plus ``settle_s`` to land; 0 without a floor."""
-    if floor is None:
-        return 0
+def _landing_time(obj: np.ndarray, push: np.ndarray, up: np.ndarray, floor_point: np.ndarray,
+                  metres_per_unit: float) -> float:
+    """Seconds until the launched object's centre, thrown up at ``push``'s vertical speed, comes down to the
+    floor (ballistic, g = 9.8 m/s²)."""
     lift = float(push @ up) * metres_per_unit
-    drop = float((obj.mean(0) - np.asarray(floor[0])) @ up) * metres_per_unit
-    t = (lift + math.sqrt(lift**2 + 2 * 9.8 * max(drop, 0.0))) / 9.8
-    return math.ceil((t + settle_s) / frame_dt)
+    drop = float((obj.mean(0) - floor_point) @ up) * metres_per_unit
+    return (lift + math.sqrt(lift**2 + 2 * 9.8 * max(drop, 0.0))) / 9.8
 
 
 def _up_frame(up: np.ndarray) -> np.ndarray:
@@ -210,17 +211,20 @@ def _up_frame(up: np.ndarray) -> np.ndarray:
 
 def _fall_area(obj: np.ndarray, push: np.ndarray, edge: float, floor_point: np.ndarray, up: np.ndarray,
                metres_per_unit: float) -> list:
-    """The sim_area (world AABB) of a fall off the support: the object, 0.4 m past the support's edge along the
-    push, and the floor, laid out along ``up`` (the box's world bounds when up is not an axis).
+    """The sim_area (world AABB) of a fall off the support: the object, its ballistic landing point (and at
+    least 0.4 m past the support's edge) along the push, and the floor, laid out along ``up`` (the box's world
+    bounds when up is not an axis).
 
     The derived area is a cube about the object, whose side walls stood 0.66 m out at 48³: the duck,
-    landing 0.6 m out past the 0.5 m edge, struck the wall and bounced back onto the table.
+    landing 0.6 m out past the 0.5 m edge, struck the wall and bounced back onto the table. The bonsai,
+    launched from a table 1.2 m high, flies 1.6 m: 0.4 m past the edge, it struck the wall at table height.
     """
     frame = _up_frame(up)
     o, p = obj @ frame.T, push @ frame.T
     room = 0.4 / metres_per_unit
     flat = p * np.array([1.0, 1.0, 0.0])
-    far = o.mean(0) + flat / np.linalg.norm(flat) * (edge + room)
+    flight = float(np.linalg.norm(flat)) * _landing_time(obj, push, up, floor_point, metres_per_unit)
+    far = o.mean(0) + flat / np.linalg.norm(flat) * max(edge + room, flight + room / 4)
     pts = np.vstack([o, far[None]])
     lo, hi = pts.min(0) - room / 4, pts.max(0) + room / 4
     lo[2], hi[2] = float(floor_point @ up) - room / 8, o[:, 2].max() + room
@@ -228,32 +232,32 @@ def _fall_area(obj: np.ndarray, push: np.ndarray, edge: float, floor_point: np.n
     return [float(v) for pair in zip(corners.min(0), corners.max(0)) for v in pair]
 
 
-def room_floor(ws: Workspace, obj: np.ndarray, normal: np.ndarray, offset: float, metres_per_unit: float,
-               bin_m: float = 0.02, min_count: int = 200) -> tuple[np.ndarray, np.ndarray] | None:
-    """The floor under a capture's support, as (point, normal): the densest level, parallel to the support, of
-    the scene Gaussians more than half the object's height below the support and within four object sizes
+def room_floor(ws: Workspace, obj: np.ndarray, up: np.ndarray, metres_per_unit: float, bin_m: float = 0.02,
+               min_count: int = 200) -> tuple[np.ndarray, np.ndarray] | None:
+    """The floor under a capture's object, as (point, normal = ``up``): the densest level across ``up`` of the
+    scene Gaussians more than half the object's height below its lowest point and within four object sizes
     of it; None when no level holds ``min_count`` of them.
 
     A capture's room floor is photographed all round the table (carpet, boards), so its Gaussians pile up at
     one height, while the table's sides and the room's furniture spread over many. Without it the object
-    knocked off the table fell to the bottom of the simulation area.
+    knocked off the table fell to the bottom of the simulation area. Levels are taken along gravity, not the
+    support's normal, so an object on a wall finds the floor below it too.
     """
     scene = read_ply(ws.segment.scene_ply).means.double().numpy()
-    h = scene @ normal + offset
+    h_obj = obj @ up
+    h = scene @ up - h_obj.min()
     size = float((obj.max(0) - obj.min(0)).max())
-    height = float((obj @ normal + offset).max())
-    lateral = scene - np.outer(h, normal)
-    centre = obj.mean(0) - (obj.mean(0) @ normal + offset) * normal
-    near = (np.linalg.norm(lateral - centre, axis=1) < 4 * size) & (h < -0.5 * height)
+    centre = obj.mean(0) - (obj.mean(0) @ up) * up
+    lateral = scene - np.outer(scene @ up, up)
+    near = (np.linalg.norm(lateral - centre, axis=1) < 4 * size) & (h < -0.5 * float(h_obj.max() - h_obj.min()))
     if near.sum() < min_count:
         return None
     width = bin_m / metres_per_unit
-    bins = np.floor(h[near] / width).astype(np.int64)
-    values, counts = np.unique(bins, return_counts=True)
+    values, counts = np.unique(np.floor(h[near] / width).astype(np.int64), return_counts=True)
     if counts.max() < min_count:
         return None
-    level = (values[int(np.argmax(counts))] + 0.5) * width
-    return centre + level * normal, normal.copy()
+    level = (values[int(np.argmax(counts))] + 0.5) * width + h_obj.min()
+    return centre + level * up, up.copy()
 
 
 def _render_cloud(cloud, cam: Camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:

@@ -17,28 +17,28 @@ def _turn(seed: int = 5) -> np.ndarray:
     return q * np.sign(np.linalg.det(q))
 
 
-def test_frames_to_land_is_the_ballistic_time_plus_the_settling():
+def test_landing_time_is_the_ballistic_time():
     up = np.array([0.0, 0.0, 1.0])
     obj = np.array([[0.0, 0.0, 1.0]])
-    floor = (np.zeros(3), up)
-    # dropped from rest 1 m: sqrt(2/9.8) = 0.4518 s, + 0.25 s, at 0.01 s a frame
-    assert demo._frames_to_land(obj, np.zeros(3), up, floor, 1.0, 0.01) == math.ceil((math.sqrt(2 / 9.8) + 0.25) / 0.01)
+    assert demo._landing_time(obj, np.zeros(3), up, np.zeros(3), 1.0) == pytest.approx(math.sqrt(2 / 9.8))
     # thrown up at 1.2 m/s from 10 world units at 0.1 m each: the quadratic's root
     t = (1.2 + math.sqrt(1.2**2 + 2 * 9.8 * 1.0)) / 9.8
-    assert demo._frames_to_land(10 * obj, up * 12.0, up, floor, 0.1, 0.01) == math.ceil((t + 0.25) / 0.01)
-    assert demo._frames_to_land(obj, np.zeros(3), up, None, 1.0, 0.01) == 0
+    assert demo._landing_time(10 * obj, up * 12.0, up, np.zeros(3), 0.1) == pytest.approx(t)
 
 
 def test_fall_area_holds_the_object_the_landing_and_the_floor_whatever_the_up():
     obj = np.random.default_rng(0).uniform([-0.1, -0.1, 0.8], [0.1, 0.1, 1.0], (200, 3))
     push, edge, floor = np.array([2.0, 0.0, 1.0]), 0.5, np.zeros(3)
     z = demo._fall_area(obj, push, edge, floor, np.array([0.0, 0.0, 1.0]), 1.0)
-    # z up: the box by hand (0.4 m of room past the edge, a quarter of it around, an eighth under the floor)
-    assert z == pytest.approx([-0.2, 0.0 + 0.9 + 0.1, -0.2, 0.2, -0.05, 1.4], abs=0.02)
+    # z up: the box by hand; the landing, 2 m/s for the ballistic time, lies beyond 0.4 m past the edge
+    flight = 2.0 * (1.0 + math.sqrt(1.0 + 2 * 9.8 * 0.9)) / 9.8
+    assert z == pytest.approx([-0.2, flight + 0.1 + 0.1, -0.2, 0.2, -0.05, 1.4], abs=0.02)
+    slow = demo._fall_area(obj, np.array([0.5, 0.0, 0.0]), edge, floor, np.array([0.0, 0.0, 1.0]), 1.0)
+    assert slow[1] == pytest.approx(edge + 0.4 + 0.1, abs=0.02)  # a short flight: 0.4 m past the edge
     R = _turn()
     area = np.array(demo._fall_area(obj @ R.T, push @ R.T, edge, floor @ R.T, R[:, 2], 1.0))
     lo, hi = area[0::2], area[1::2]
-    landing = (obj.mean(0) + np.array([edge + 0.4, 0, 0])) * [1, 1, 0] + [0, 0, floor[2]]
+    landing = (obj.mean(0) + np.array([flight, 0, 0])) * [1, 1, 0] + [0, 0, floor[2]]
     for p in np.vstack([obj, landing[None], floor[None]]) @ R.T:
         assert (p >= lo - 1e-9).all() and (p <= hi + 1e-9).all()
 
@@ -58,13 +58,17 @@ def test_room_floor_is_the_densest_level_below_the_support(tmp_path):
     ws.segment.dir.mkdir(parents=True, exist_ok=True)
     write_ply(ws.segment.scene_ply, flat_cloud(pts, np.tile(normal, (len(pts), 1)), np.full((len(pts), 3), 0.5), 0.01))
     obj = np.c_[rng.uniform(-0.1, 0.1, (500, 2)), rng.uniform(0, 0.3, 500)] @ R.T + [0.3, -0.2, 1.0]
-    point, n = demo.room_floor(ws, obj, normal, offset, 1.0)
+    point, n = demo.room_floor(ws, obj, normal, 1.0)
     np.testing.assert_allclose(n, normal)
     assert point @ normal + offset == pytest.approx(-0.75, abs=0.02)  # within a 2 cm bin
     # the point is under the object, on that level
     centre = obj.mean(0) - (obj.mean(0) @ normal + offset) * normal
     np.testing.assert_allclose(point - (point @ normal + offset) * normal, centre, atol=1e-9)
+    # an object half a metre lower (as on a wall): the levels are taken from its own lowest point
+    wall = obj - 0.5 * normal + 0.3 * R[:, 0]
+    point, _ = demo.room_floor(ws, wall, normal, 1.0)
+    assert point @ normal + offset == pytest.approx(-0.75, abs=0.02)
     # no level below the support holds enough: no floor
     write_ply(ws.segment.scene_ply, flat_cloud(np.vstack([top, sides]) @ R.T + [0.3, -0.2, 1.0],
                                                np.tile(normal, (6000, 1)), np.full((6000, 3), 0.5), 0.01))
-    assert demo.room_floor(ws, obj, normal, offset, 1.0) is None
+    assert demo.room_floor(ws, obj, normal, 1.0) is None
