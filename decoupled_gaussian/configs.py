@@ -91,7 +91,7 @@ def config_from_json(cls: type[C], data: dict, where: str) -> C:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise UserError(f"{where}: unknown key(s) {', '.join(unknown)}")
+        raise UserError(f"{where}: unknown key(s) {', '.join(map(repr, unknown))}")
     hints = typing.get_type_hints(cls)
     kwargs = {}
     for name, value in data.items():

@@ -302,7 +302,7 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, 
     (the demo computes one, ``dgs run`` takes the user's); ``capture`` picks the default sim's camera
     (:func:`knock_off_config`).
     """
-    ws = Workspace(ws_dir)
+    ws = Workspace(ws_dir, writable=True)
     timer.step("prepare", ws.prepare.scene_ply, lambda: prepare(
         dataset, ws_dir, size.prepare_config(seed), downscale=downscale, accept_poses=accept_poses))
 

@@ -177,8 +177,14 @@ class ViewFiles:
 class Workspace:
     """A folder holding one scene's stage outputs and its ``report.json``."""
 
-    def __init__(self, root: str | os.PathLike):
-        self.root = output_folder(root)
+    def __init__(self, root: str | os.PathLike, writable: bool = False):
+        """``writable``: a stage about to write here; the folder is made if missing and must take new files, so a
+        stage finds out before its work. Readers (a plan, a viewer of someone else's run, ``--into`` a scene)
+        leave a missing or read-only folder as it is."""
+        root = Path(root)
+        if not writable and root.exists() and not root.is_dir():
+            raise UserError(f"{root}: exists and is not a folder")
+        self.root = output_folder(root) if writable else root
         self.prepare = PrepareFiles(self.root)
         self.segment = SegmentFiles(self.root / "segment")
         self.restore = RestoreFiles(self.root / "restore")

@@ -19,6 +19,7 @@ import pytest
 
 from decoupled_gaussian import log
 from decoupled_gaussian.cli import main
+from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.ply import read_ply, write_ply
 from decoupled_gaussian.prepare import train as train_mod
 from decoupled_gaussian.restore import stage as restore_stage
@@ -82,6 +83,22 @@ def test_a_read_only_workspace_is_refused_before_training(plane, tmp_path, capsy
     finally:
         ro.chmod(0o755)
     assert list(ro.iterdir()) == []
+
+
+def test_reading_a_workspace_neither_makes_nor_writes_it(prepared, tmp_path, monkeypatch):
+    """Readers (a plan, the cameras for a click, --into a scene) work on a folder that takes no files, and a
+    missing workspace stays missing; only a stage about to write probes and makes it."""
+    missing = tmp_path / "missing"
+    assert Workspace(missing).read_report() == {"stages": []} and not missing.exists()
+
+    def no_writes(*args, **kw):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(tempfile, "mkstemp", no_writes)
+    ws = Workspace(prepared)
+    assert len(ws.cameras()) > 0 and ws.prepare.scene_ply.is_file()
+    with pytest.raises(UserError, match="Permission denied"):
+        Workspace(prepared, writable=True)
 
 
 @pytest.mark.parametrize("text", ["{bad", "[1, 2]", '{"dataset": 17}', '{"dataset": "x", "downscale": -1}'])

@@ -185,7 +185,7 @@ def load_suite(path: str | Path) -> Suite:
         raise UserError(f"{path}: a suite must be a JSON object")
     unknown = sorted(set(data) - {"name", "methods", "defaults", "cases"})
     if unknown:
-        raise UserError(f"{path}: unknown key(s) {', '.join(unknown)} (name, methods, defaults, cases)")
+        raise UserError(f"{path}: unknown key(s) {', '.join(map(repr, unknown))} (name, methods, defaults, cases)")
     methods = tuple(json_list(f"{path}: methods", data.get("methods", list(METHODS))))
     bad = [repr(m) for m in methods if not isinstance(m, str) or m not in METHODS]
     if bad or not methods:
@@ -212,7 +212,8 @@ def load_suite(path: str | Path) -> Suite:
                 raise UserError(f"{label}: must be a JSON object")
             extra = sorted(set(src) - set(sections) - {"name"})
             if extra:
-                raise UserError(f"{label}: unknown key(s) {', '.join(extra)} (sections: {', '.join(sections)})")
+                raise UserError(f"{label}: unknown key(s) {', '.join(map(repr, extra))} "
+                                f"(sections: {', '.join(sections)})")
         settings = {k: _merge(defaults.get(k, {}), c.get(k, {})) for k in sections}
         for k, cls in sections.items():
             cfg = config_from_json(cls, settings[k], f"{where} ({c['name']}).{k}")
@@ -619,7 +620,7 @@ def _segment(run: CaseRun, stage: Stage, out: Path) -> dict:
     scene_dir, prepared = run.upstream(stage)
     Workspace(prepared).copy_to(out, ("prepare",))
     segment(out, MaskDir(scene_dir / "masks"), run.case.config("segment"))
-    ws = Workspace(out)
+    ws = Workspace(out, writable=True)
     cams = ws.cameras()
     projected = [lab > 0 for lab in _labels_for(cams, ws.segment.masks)]
     return {"label": object_label(_labels_for(cams, scene_dir / "masks"), projected)}
@@ -726,7 +727,7 @@ def run_suite(suite_path: str | Path, out: str | Path, workers: int = 1, ray_add
     if only:
         unknown = sorted(set(only) - {c.name for c in cases})
         if unknown:
-            raise UserError(f"--cases: no case named {', '.join(unknown)} in {suite_path}")
+            raise UserError(f"--cases: no case named {', '.join(map(repr, unknown))} in {suite_path}")
         cases = [c for c in cases if c.name in only]
     if workers < 1:
         raise UserError(f"--workers must be at least 1, got {workers}")

@@ -144,7 +144,7 @@ def prepare(dataset_path: str | Path, workspace: str | Path, config: PrepareConf
     t_start = time.time()
     dataset = load_dataset(dataset_path, downscale)
     check_poses(dataset, Path(dataset_path), accept_poses)
-    ws = Workspace(workspace)
+    ws = Workspace(workspace, writable=True)
     torch.manual_seed(config.seed)
     config = config.with_dataset_defaults(dataset.meta)
     cameras = scaled_cameras(dataset.cameras, config.resolution_scale)
@@ -179,7 +179,7 @@ def import_ply(ply_path: str | Path, dataset_path: str | Path, workspace: str | 
     dataset = load_dataset(dataset_path, downscale)
     config = replace(config.with_dataset_defaults(dataset.meta), iterations=flatten_iterations,
                      normal_from_fraction=0.0)
-    ws = Workspace(workspace)
+    ws = Workspace(workspace, writable=True)
     cameras = scaled_cameras(dataset.cameras, config.resolution_scale)
     train, test = split_views(cameras, config.test_every)
     images = load_images(cameras)

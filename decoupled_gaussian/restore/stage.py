@@ -115,7 +115,7 @@ def decouple_workspace(workspace: str | Path, config: DecoupleConfig, masks_dir:
     config.validate()
     inpainter = make_inpainter(config.inpainter, config.lama_checkpoint, config.inpaint_radius, device)  # fail early
     t0 = time.time()
-    ws = Workspace(workspace)
+    ws = Workspace(workspace, writable=True)
     seg = ws.segment
     for path in (seg.object_ply, seg.scene_ply):
         if not path.exists():

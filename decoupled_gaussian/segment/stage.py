@@ -184,7 +184,7 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     """
     config.validate()
     clock = StepTimer()
-    ws = Workspace(workspace)
+    ws = Workspace(workspace, writable=True)
     staged = StagedFolder(ws.segment.dir)  # this run's outputs, click masks included, appear when it completes
     if isinstance(source, ClickGrabCut) and source.out_dir == ws.segment.click_masks:
         source = replace(source, out_dir=SegmentFiles(staged.path).click_masks)

@@ -688,7 +688,7 @@ def simulate_stage(cfg: SimConfig, out: str | Path | None = None, workspace: str
     if out is None:
         if workspace is None:
             raise UserError("--out DIR is needed without a WORKSPACE")
-        out = Workspace(workspace).simulate.dir
+        out = Workspace(workspace, writable=True).simulate.dir
     result = run(inputs, cfg, out, render, device, fall_depth, metres_per_unit)
     if workspace is not None:
         t = result.metrics["timings"]

@@ -245,7 +245,7 @@ class ViewerController:
     def __init__(self, workspace: str | Path, device: str = "cpu", seed: int = 0, fall_depth: float = 1.0):
         if not Path(workspace).is_dir():
             raise UserError(f"{workspace}: no such workspace folder")
-        self.ws = Workspace(workspace)
+        self.ws = Workspace(workspace, writable=True)
         scene_ply = self.ws.prepare.scene_ply
         if not scene_ply.is_file():
             raise UserError(f"{scene_ply}: not found; run dgs prepare on this workspace first")
