@@ -7,6 +7,7 @@ names is the one scene.ply was trained on and the one the report's last prepare 
 """
 import json
 import os
+import random
 import shutil
 import signal
 import subprocess
@@ -118,7 +119,8 @@ def test_a_corrupt_report_json_is_refused_before_any_output(plane, prepared, tmp
     assert {p: p.stat().st_mtime_ns for p in ws.rglob("*")} == before
 
 
-@pytest.mark.parametrize("content", [b"", b"garbage\n", os.urandom(256), b"PK\x03\x04" + bytes(60)])
+@pytest.mark.parametrize("content", [b"", b"garbage\n", b"PK\x03\x04" + bytes(60),
+                                     *(random.Random(seed).randbytes(256) for seed in range(8))])
 def test_a_damaged_checkpoint_names_the_file(plane, prepared, tmp_path, capsys, content):
     ws = copy_of(prepared, tmp_path)
     ckpt = Workspace(ws).prepare.checkpoint

@@ -9,7 +9,6 @@ timings, held-out PSNR/SSIM and Gaussian counts, all when the run completes
 from __future__ import annotations
 
 import os
-import pickle
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -112,7 +111,7 @@ def resume_from(path: Path, trainer: Trainer, run: dict) -> None:
         raise UserError(f"{path}: no checkpoint to resume from")
     try:
         saved = torch.load(path, weights_only=True)  # tensors and plain containers only: no code in a pickle runs
-    except (EOFError, pickle.UnpicklingError, RuntimeError, ValueError, OSError) as e:
+    except Exception as e:  # damaged bytes surface as whatever the unpickler trips on (IndexError, KeyError, ...)
         raise UserError(f"{path}: not a readable prepare checkpoint ({type(e).__name__}); {fix}") from None
     if not (isinstance(saved, dict) and isinstance(saved.get("run"), dict) and isinstance(saved.get("trainer"), dict)):
         raise UserError(f"{path}: not a prepare checkpoint; {fix}")
