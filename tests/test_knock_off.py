@@ -72,3 +72,31 @@ def test_room_floor_is_the_densest_level_below_the_support(tmp_path):
     write_ply(ws.segment.scene_ply, flat_cloud(np.vstack([top, sides]) @ R.T + [0.3, -0.2, 1.0],
                                                np.tile(normal, (6000, 1)), np.full((6000, 3), 0.5), 0.01))
     assert demo.room_floor(ws, obj, normal, 1.0) is None
+
+
+def test_the_fall_view_keeps_the_start_and_the_landing_in_every_frame():
+    """Through the simulate config's own orbit (parse_config, orbit_cameras): the object's start and where its
+    free flight lands, 1.6 m out, project inside the image of every frame of a capture's camera."""
+    from decoupled_gaussian.cameras import Camera, look_at
+    from decoupled_gaussian.simulate.config import parse_config
+    from decoupled_gaussian.simulate.video import RenderOptions, orbit_cameras
+
+    up = np.array([0.0, 0.0, 1.0])
+    obj = np.random.default_rng(0).uniform([-0.1, -0.1, 1.0], [0.1, 0.1, 1.3], (300, 3))
+    push, floor = np.array([2.5, 0.0, 1.2]), np.zeros(3)
+    eye = obj.mean(0) + [-0.3, -1.0, 0.6]  # a training view close by, looking at the object
+    reference = Camera("ref", 350.0, 350.0, 200.0, 133.0, 400, 266, look_at(eye, obj.mean(0), up))
+    centre, radius = demo._fall_view(obj, push, up, floor, 1.0, reference, 1.3 * np.linalg.norm(eye - obj.mean(0)))
+    t = demo._landing_time(obj, push, up, floor, 1.0)
+    landing = obj.mean(0) + np.array([2.5 * t, 0.0, -obj.mean(0)[2]])
+    ref = reference.center - centre
+    elevation = float(np.degrees(np.arcsin(ref @ up / np.linalg.norm(ref))))
+    cfg = parse_config({"init_radius": radius, "init_elevation": elevation, "move_camera": True, "delta_a": 0.5,
+                        "look_at": [float(v) for v in centre], "frame_num": 150})
+    for cam in orbit_cameras(cfg.camera, 151, np.asarray(cfg.camera.look_at), up, radius, reference, RenderOptions()):
+        uv, z = cam.project(np.vstack([obj.min(0), obj.max(0), landing]))
+        assert (z > 0).all() and (uv >= 0).all() and (uv[:, 0] <= 400).all() and (uv[:, 1] <= 266).all()
+    # looking at the object alone from the reference distance, as before, loses the landing
+    alone = look_at(obj.mean(0) + 1.3 * (eye - obj.mean(0)), obj.mean(0), up)
+    uv, _ = Camera("alone", 350.0, 350.0, 200.0, 133.0, 400, 266, alone).project(landing[None])
+    assert not ((uv >= 0).all() and uv[0, 0] <= 400 and uv[0, 1] <= 266)

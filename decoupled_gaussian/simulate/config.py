@@ -67,6 +67,9 @@ class CameraConfig:
     delta_a: float = 0.0
     delta_e: float = 0.0
     delta_r: float = 0.0
+    look_at: tuple[float, float, float] | None = None
+    """World point the orbit turns about and looks at (not in PhysGaussian); None: the objects' centre. A fall off a
+    table needs the landing spot in view as well as the start."""
 
 
 @dataclass(frozen=True)
@@ -301,6 +304,8 @@ def parse_config(d: dict, where: str = "config") -> SimConfig:
             if not isinstance(value, bool) and value not in (0, 1):
                 raise UserError(f"{where}.move_camera = {value!r} must be true or false")
             camera[key] = bool(value)
+        elif key == "look_at":
+            camera[key] = None if value is None else vector(f"{where}.look_at", value, 3)
         else:
             camera[key] = number(f"{where}.{key}", value, integer=key == "default_camera_index")
     kw.update(_compat_keys(where, d))

@@ -483,9 +483,11 @@ def scene_boundary(scene: GaussianCloud | None, space: SimSpace, cfg: SimConfig,
 
 def frame_cameras(inputs: SimInputs, cfg: SimConfig, objects: ObjectParticles, up: np.ndarray, n_frames: int,
                   render: RenderOptions) -> list[Camera]:
-    """One camera per frame on the config's orbit around the objects' centre, at the reference camera's
-    distance (the input's camera ``default_camera_index``), or three object sizes away without cameras."""
-    centre = objects.cloud.means.mean(0).double().numpy()
+    """One camera per frame on the config's orbit around its ``look_at`` point (default: the objects' centre), at
+    the reference camera's distance from it (the input's camera ``default_camera_index``), or three object sizes
+    away without cameras."""
+    centre = (objects.cloud.means.mean(0).double().numpy() if cfg.camera.look_at is None
+              else np.asarray(cfg.camera.look_at, dtype=np.float64))
     reference = None
     if inputs.cameras:
         idx = cfg.camera.default_camera_index
