@@ -1,4 +1,6 @@
 import json
+import subprocess
+import sys
 
 import pytest
 
@@ -16,6 +18,20 @@ def test_every_subcommand_has_help_with_an_example(capsys):
         assert "example" in text, name
         assert p.description, name
 
+
+
+def test_help_loads_no_numerical_library():
+    """dgs --help and dgs STAGE --help build every parser; they must not pay for torch, Warp, SciPy or Open3D
+    (seconds), so a stage's heavy modules load only when it runs. A fresh interpreter sees what they import."""
+    code = ("import sys\n"
+            "from decoupled_gaussian.cli import build_parser\n"
+            "sub = next(a for a in build_parser()._actions if a.dest == 'command')\n"
+            "for p in sub.choices.values():\n"
+            "    p.format_help()\n"
+            "print(' '.join(m for m in ('torch', 'warp', 'scipy', 'open3d', 'cv2') if m in sys.modules))\n")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split() == []
 
 def test_user_error_is_one_line_exit_2(tmp_path, capsys):
     assert main(["--quiet", "info", str(tmp_path / "missing.ply")]) == 2

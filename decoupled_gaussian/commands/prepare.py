@@ -4,15 +4,22 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .. import log
 from ..configs import load_config_file
-from ..prepare.config import PrepareConfig
 from ..presets import CaptureShape, add_quality_flag, size_for_capture
+
+if TYPE_CHECKING:
+    from ..prepare.config import PrepareConfig
 
 
 def _config_from_args(args) -> PrepareConfig:
     """The replayed --config as saved, else the --quality preset's steps and cap for this capture; flags win."""
+    # Here, not at the top: PrepareConfig composes the densification and triangulation configs, whose modules
+    # load torch and OpenCV, and building the parser (dgs --help) must not.
+    from ..prepare.config import PrepareConfig
+
     if args.config is not None:
         config = load_config_file(args.config, PrepareConfig, "prepare config")
     else:
