@@ -120,8 +120,8 @@ def write_workspace(root: Path, s: BallOnPlane, support: bool = True) -> Path:
     import cv2
 
     from decoupled_gaussian.io.dataset import write_dataset
+    from decoupled_gaussian.io.masks import write_masks
     from decoupled_gaussian.io.ply import write_ply
-    from decoupled_gaussian.segment.masks import write_masks
     from decoupled_gaussian.segment.stage import projected_mask
     from decoupled_gaussian.workspace import Workspace
 

@@ -9,9 +9,10 @@ import torch
 from decoupled_gaussian.cameras import Camera, look_at
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.gaussians import GaussianCloud
+from decoupled_gaussian.io.masks import write_masks
 from decoupled_gaussian.segment.config import SegmentConfig
 from decoupled_gaussian.segment.features import IGNORE, AffinityModel, smooth_features
-from decoupled_gaussian.segment.masks import MaskDir, SegmentInputs, contiguous_labels, grabcut, mask_seed, write_masks
+from decoupled_gaussian.segment.masks import MaskDir, SegmentInputs, contiguous_labels, grabcut, mask_seed
 from decoupled_gaussian.segment.select import Click, parse_click, remove_outliers, select_object
 from decoupled_gaussian.segment.support import fit_support_plane, parse_up
 

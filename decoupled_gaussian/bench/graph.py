@@ -47,8 +47,8 @@ CORE = ("cameras.py", "configs.py", "gaussians.py", "runtime.py", "sh.py", "warp
 """The code that every stage runs through: the Gaussian and camera types, the SH basis, the configs, the
 workspace and the file formats (``io``), the rasterizer (``render``) and the optimiser (``runtime``)."""
 
-RESTORE = ("restore", "prepare/normals.py", "segment/masks.py")
-"""Restoration: its package, prepare's normal voting and segment's mask reader."""
+RESTORE = ("restore", "prepare/normals.py", "prepare/densify_ops.py")
+"""Restoration: its package, prepare's normal voting and its pruning op (the mask folders are read by ``io``)."""
 EVAL = ("bench/runner.py", "bench/metrics.py", "bench/lpips.py", "bench/fid.py", "restore/inpaint.py")
 """The evaluation steps: in the runner, on the metrics, the LPIPS and FID networks and restore's mask dilation."""
 

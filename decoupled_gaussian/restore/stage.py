@@ -16,7 +16,7 @@ step and counts.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,9 +26,9 @@ from ..cameras import Camera
 from ..errors import UserError
 from ..io.atomic import StagedFolder, atomic_path
 from ..io.images import load_images, load_mask
+from ..io.masks import MaskFolder
 from ..io.mesh import write_mesh_ply
 from ..io.ply import read_ply, write_ply, write_points_ply
-from ..segment.masks import MaskDir
 from ..workspace import RestoreFiles, Workspace
 from .config import DecoupleConfig
 from .decouple import DecoupleResult, decouple
@@ -40,17 +40,6 @@ class DecoupleStageResult:
     out_dir: Path
     result: DecoupleResult
     mask_source: str
-
-
-def _read_png_masks(folder: Path, cameras: list[Camera]) -> list[np.ndarray | None]:
-    md = MaskDir(folder)
-    undistorted = md.undistorted()
-    out = []
-    for cam in cameras:
-        path = md.find(cam)
-        out.append(None if path is None else
-                   load_mask(replace(cam, mask_path=path, distortion=None if undistorted else cam.distortion)))
-    return out
 
 
 def object_label(label_maps: list[np.ndarray | None], projected: list[np.ndarray]) -> int:
@@ -77,10 +66,10 @@ def gt_object_masks(ws: Workspace, cameras: list[Camera], projected: list[np.nda
     if masks_dir is not None:
         if not Path(masks_dir).is_dir():
             raise UserError(f"--masks {masks_dir}: not a folder")
-        maps, source = _read_png_masks(Path(masks_dir), cameras), str(masks_dir)
+        maps, source = MaskFolder(Path(masks_dir)).read(cameras), str(masks_dir)
     elif ws.segment.click_masks.is_dir():
         folder = ws.segment.click_masks
-        maps, source = _read_png_masks(folder, cameras), str(folder)
+        maps, source = MaskFolder(folder).read(cameras), str(folder)
         estimated = True
     elif any(c.mask_path is not None for c in cameras):
         maps = [load_mask(c) if c.mask_path is not None else None for c in cameras]
@@ -126,7 +115,7 @@ def decouple_workspace(workspace: str | Path, config: DecoupleConfig, masks_dir:
     for c in (obj, scene):
         c.extras.pop("affinity", None)
     images = load_images(cameras)
-    proj_maps = _read_png_masks(seg.masks, cameras)
+    proj_maps = MaskFolder(seg.masks).read(cameras)
     if any(m is None for m in proj_maps):
         raise UserError(f"{seg.masks}: projected masks missing for some views; "
                         "rerun dgs segment")

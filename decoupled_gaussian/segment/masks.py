@@ -19,9 +19,8 @@ Every source returns one ``[H, W]`` int64 map per camera: 0 background,
 """
 from __future__ import annotations
 
-import json
 import tempfile
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
@@ -33,16 +32,13 @@ from .. import log
 from ..cameras import Camera, camera_up, scene_extent
 from ..errors import UserError
 from ..gaussians import GaussianCloud
-from ..io.atomic import atomic_path, write_json
-from ..io.images import load_mask
+from ..io.atomic import write_json
+from ..io.masks import MaskFolder, write_masks
 from ..render.helpers import render_planar
 from .config import SegmentConfig
 from .features import IGNORE
 from .select import Click
 from .support import ransac_plane
-
-MARKER = "masks.json"  # written next to our own masks
-MASK_SUFFIXES = (".png", ".PNG", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg")
 
 
 @dataclass
@@ -85,37 +81,20 @@ def contiguous_labels(maps: list[np.ndarray]) -> list[np.ndarray]:
 
 @dataclass
 class MaskDir:
-    """Label-map images in a folder, matched to a view by its image's file stem or its camera name."""
+    """Label maps from a folder of images per view (:class:`~decoupled_gaussian.io.masks.MaskFolder`); views
+    without a file supervise nothing."""
 
     root: Path
     name: str = "masks"
     missing: list[str] = field(default_factory=list)
 
-    def undistorted(self) -> bool:
-        """Masks this package wrote are already in the undistorted camera frame (``masks.json`` says so)."""
-        marker = self.root / MARKER
-        return marker.exists() and bool(json.loads(marker.read_text()).get("undistorted", False))
-
-    def find(self, cam: Camera) -> Path | None:
-        stems = ([Path(cam.image_path).stem] if cam.image_path is not None else []) + [cam.name]
-        for stem in stems:
-            for suffix in MASK_SUFFIXES:
-                if (self.root / f"{stem}{suffix}").exists():
-                    return self.root / f"{stem}{suffix}"
-        return None
-
     def label_maps(self, inputs: SegmentInputs) -> list[np.ndarray]:
         if not self.root.is_dir():
             raise UserError(f"--masks {self.root}: not a folder")
-        maps, self.missing = [], []
-        undistorted = self.undistorted()
-        for cam in inputs.cameras:
-            path = self.find(cam)
-            if path is None:
-                self.missing.append(cam.name)
-                maps.append(np.full((cam.height, cam.width), IGNORE, np.int64))
-            else:
-                maps.append(load_mask(replace(cam, mask_path=path, distortion=None if undistorted else cam.distortion)))
+        read = MaskFolder(self.root).read(inputs.cameras)
+        self.missing = [cam.name for cam, m in zip(inputs.cameras, read) if m is None]
+        maps = [np.full((cam.height, cam.width), IGNORE, np.int64) if m is None else m
+                for cam, m in zip(inputs.cameras, read)]
         if len(self.missing) == len(inputs.cameras):
             raise UserError(f"--masks {self.root}: no mask file for any view (looked for <image stem>.png "
                             f"or <camera name>.png, e.g. {inputs.cameras[0].name}.png)")
@@ -539,16 +518,6 @@ class _ClickedViews:
     masks: dict[int, np.ndarray]
     depths: dict[int, np.ndarray]
     negatives: dict[int, np.ndarray]
-
-
-def write_masks(folder: Path, cameras: list[Camera], masks: list[np.ndarray]) -> None:
-    """Binary masks as 0/255 PNGs named by camera (what ``--masks`` reads back)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    for cam, m in zip(cameras, masks):
-        with atomic_path(folder / f"{cam.name}.png") as tmp:
-            cv2.imwrite(str(tmp), m.astype(np.uint8) * 255)
-    write_json(folder / MARKER, {"undistorted": True, "resolution": [[c.width, c.height] for c in cameras[:1]][0],
-                                 "values": "0 background, 255 object"})
 
 
 # ---------------------------------------------------------------- SAM2 (optional)

@@ -21,6 +21,7 @@ from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.atomic import StagedFolder, write_json
 from ..io.images import load_images, write_contact_sheet
+from ..io.masks import write_masks
 from ..io.ply import read_ply, write_ply
 from ..render.helpers import camera_tensors
 from ..render.rasterize import rasterize
@@ -28,7 +29,7 @@ from ..timing import StepTimer
 from ..workspace import SegmentFiles, Workspace
 from .config import SegmentConfig
 from .features import IGNORE, AffinityModel, smooth_features, train_affinity
-from .masks import ClickGrabCut, LabelSource, PlanePrior, SegmentInputs, drop_unlabelled, write_masks
+from .masks import ClickGrabCut, LabelSource, PlanePrior, SegmentInputs, drop_unlabelled
 from .select import Click, Selection, select_object
 from .support import SupportPlane, fit_support_plane
 
