@@ -6,12 +6,12 @@ import pytest
 import torch
 from skimage.metrics import structural_similarity
 
+from decoupled_gaussian import densify_ops as ops
 from decoupled_gaussian.cameras import Camera, look_at
 from decoupled_gaussian.gaussians import GaussianCloud
-from decoupled_gaussian.prepare import densify_ops as ops
+from decoupled_gaussian.normals import voted_normals
 from decoupled_gaussian.prepare.densify import DensifyConfig, DensifyStrategy
 from decoupled_gaussian.prepare.init import cloud_from_points, knn_scales, random_points_in_frusta
-from decoupled_gaussian.prepare.normals import voted_normals
 from decoupled_gaussian.render.losses import psnr, ssim
 
 

@@ -47,8 +47,10 @@ CORE = ("cameras.py", "configs.py", "gaussians.py", "runtime.py", "sh.py", "warp
 """The code that every stage runs through: the Gaussian and camera types, the SH basis, the configs, the
 workspace and the file formats (``io``), the rasterizer (``render``) and the optimiser (``runtime``)."""
 
-RESTORE = ("restore", "prepare/normals.py", "prepare/densify_ops.py")
-"""Restoration: its package, prepare's normal voting and its pruning op (the mask folders are read by ``io``)."""
+PREPARE = ("prepare", "normals.py", "densify_ops.py")
+"""Preparation: its package, the normal voting and the densification ops."""
+RESTORE = ("restore", "normals.py", "densify_ops.py")
+"""Restoration: its package, the normal voting and the pruning op (the mask folders are read by ``io``)."""
 EVAL = ("bench/runner.py", "bench/metrics.py", "bench/lpips.py", "bench/fid.py", "restore/inpaint.py")
 """The evaluation steps: in the runner, on the metrics, the LPIPS and FID networks and restore's mask dilation."""
 
@@ -104,7 +106,7 @@ _DROP = ("simulate", "bench/runner.py", "bench/metrics.py")
 
 STAGES: tuple[Stage, ...] = (
     Stage("scene", config=("scene",), code=("synthetic",)),
-    Stage("prepare", after=("scene",), config=("prepare",), code=("prepare",)),
+    Stage("prepare", after=("scene",), config=("prepare",), code=PREPARE),
     Stage("segment", after=("scene", "prepare"), config=("segment",), code=("segment",)),
     Stage("restore/{method}", each="ablation", after=("segment",), config=("decouple",), inputs=("method",),
           code=RESTORE, folder="methods/{method}"),
@@ -113,7 +115,7 @@ STAGES: tuple[Stage, ...] = (
     Stage("eval/{method}", each="method", after=("restore/{method}",), config=("eval",), inputs=("lpips", "fid"),
           code=EVAL),
     Stage("gt_object", after=("scene",), config=("gt_object", "decouple.seed"), inputs=("label",),
-          code=("bench/runner.py", "restore")),
+          code=("bench/runner.py",) + RESTORE),
     Stage("eval/gt_object", after=("gt_object",), config=("eval",), inputs=("lpips", "fid"), code=EVAL),
     Stage("drop/{method}", each="dropped", after=("restore/{method}", "restore/ours"), config=("drop",), code=_DROP),
     Stage("drop/gt_object", after=("gt_object", "restore/ours"), config=("drop",), code=_DROP),

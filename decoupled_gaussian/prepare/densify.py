@@ -11,7 +11,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from . import densify_ops as ops
+from .. import densify_ops as ops
 
 
 @dataclass(frozen=True)

@@ -25,9 +25,9 @@ from ..io.images import load_images
 from ..io.load import load_dataset
 from ..io.ply import read_ply, write_ply
 from ..io.poses import check_pose_layout
+from ..normals import voted_normals
 from ..workspace import Workspace
 from .config import PrepareConfig
-from .normals import voted_normals
 from .train import Trainer, evaluate, initial_cloud, run_training
 
 

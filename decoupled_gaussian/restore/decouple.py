@@ -21,7 +21,7 @@ from .. import log
 from ..cameras import Camera
 from ..errors import UserError
 from ..gaussians import GaussianCloud
-from ..prepare.normals import voted_normals
+from ..normals import voted_normals
 from ..timing import StepTimer
 from .config import DecoupleConfig
 from .footprint import Footprint, object_footprint

@@ -1,15 +1,15 @@
 """Opacity and SH fine-tuning with fixed geometry, shared by the object (§4.2.3) and the scene patch (§4.2.4).
 
 Only {σ_g, C_g} are parameters; means, rotations and scales stay as built.
-Pruning goes through :func:`prepare.densify_ops.remove`, so the Adam moments
+Pruning goes through :func:`densify_ops.remove`, so the Adam moments
 follow the Gaussians that remain.
 """
 from __future__ import annotations
 
 import torch
 
+from ..densify_ops import remove
 from ..gaussians import GaussianCloud
-from ..prepare.densify_ops import remove
 from ..runtime import adam
 from .config import DecoupleConfig
 

@@ -1,4 +1,7 @@
-"""Normals of flattened Gaussians for the restore stage (paper suppl. "Normals Disambiguities").
+"""Normals of flattened Gaussians (paper suppl. "Normals Disambiguities").
+
+Prepare writes them into ``scene.ply`` and restore votes them again for the segmented clouds, so they live
+here, below both stages.
 
 The normal is the shortest scale axis. Its sign is ambiguous, so every
 training view that sees the Gaussian votes: observed surfaces face the camera,
@@ -9,8 +12,8 @@ from __future__ import annotations
 
 import torch
 
-from ..cameras import Camera
-from ..gaussians import GaussianCloud
+from .cameras import Camera
+from .gaussians import GaussianCloud
 
 
 def shortest_axis(cloud: GaussianCloud) -> torch.Tensor:

@@ -5,6 +5,8 @@ N) and the ``optimizer`` that owns them (one param group per name), and
 rewrites both consistently: new rows get zero Adam moments, removed rows lose
 theirs. Keeping these separate from the strategy and the training loop lets
 the tests check each op on its own (3DGS §5.2, gsplat's strategy ops).
+Prepare's densification and restore's texture fits (which prune) both edit
+their parameters with them, so they live here, below both stages.
 """
 from __future__ import annotations
 
@@ -13,7 +15,7 @@ from typing import Callable
 
 import torch
 
-from ..gaussians import quat_to_rotmat
+from .gaussians import quat_to_rotmat
 
 Params = dict[str, torch.nn.Parameter]
 
