@@ -131,9 +131,9 @@ def _run_capture(args) -> int:
     from .demo import format_summary, run_capture
     from .io.load import load_dataset
     from .segment.select import parse_click
-    from .segment.support import parse_up
     from .simulate.config import load_config
     from .simulate.stage import check_metres_per_unit_flag
+    from .support import parse_up
 
     sim = None
     if args.config is not None:

@@ -1,5 +1,7 @@
 """The benchmark's stage graph: every stage runs after stages declared before it, its code exists, and its cache
 key changes with its upstream keys, its config, its inputs and its source."""
+import ast
+
 import pytest
 
 from decoupled_gaussian.bench import graph
@@ -24,6 +26,49 @@ def test_every_code_path_names_source_in_the_package():
     for name in set(CORE).union(*(stage.code for stage in STAGES)):
         path = graph.PACKAGE / name
         assert (path.is_dir() and any(path.rglob("*.py"))) or (path.suffix == ".py" and path.is_file()), name
+
+
+def _imported_modules(path):
+    """The package's module files that the file ``path`` imports, function-local imports included."""
+    base = list(path.relative_to(graph.PACKAGE).parent.parts)
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.level:
+            stem = base[:len(base) - node.level + 1] + (node.module.split(".") if node.module else [])
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "decoupled_gaussian":
+            stem = node.module.split(".")[1:]
+        elif isinstance(node, ast.Import):
+            found.update(graph.PACKAGE.joinpath(*a.name.split(".")[1:]).with_suffix(".py") for a in node.names
+                         if a.name.startswith("decoupled_gaussian."))
+            continue
+        else:
+            continue
+        for parts in [stem] + [stem + [a.name] for a in node.names]:
+            if parts:
+                found.update({graph.PACKAGE.joinpath(*parts).with_suffix(".py"),
+                              graph.PACKAGE.joinpath(*parts, "__init__.py")})
+    return {f for f in found if f.is_file()}
+
+
+def _files(names):
+    return {f for n in names for f in ((graph.PACKAGE / n).rglob("*.py") if (graph.PACKAGE / n).is_dir()
+                                        else [graph.PACKAGE / n])}
+
+
+def test_a_stage_code_names_every_module_its_packages_import():
+    """Follow the imports of every package a stage's code names (the runner's single files are only the steps
+    run there, not all it imports): each module reached must be hashed, or a change in it would reuse a stale
+    result. simulate/validation.py is not followed: the tests' and benchmarks' units scenes, no stage runs it."""
+    not_followed = {graph.PACKAGE / "simulate" / "validation.py"}
+    for stage in STAGES:
+        hashed = _files(CORE + stage.code + graph.UNHASHED)
+        todo, seen = list(_files(n for n in stage.code if (graph.PACKAGE / n).is_dir()) - not_followed), set()
+        while todo:
+            f = todo.pop()
+            if f not in seen:
+                seen.add(f)
+                todo.extend(_imported_modules(f) - not_followed)
+        assert seen <= hashed, (stage.name, sorted(str(f.relative_to(graph.PACKAGE)) for f in seen - hashed))
 
 
 @pytest.fixture

@@ -8,8 +8,10 @@ from decoupled_gaussian.configs import GeometryRates, PhotometricFit, config_fro
 from decoupled_gaussian.prepare.config import PrepareConfig
 from decoupled_gaussian.presets import RunSize
 from decoupled_gaussian.restore.config import DecoupleConfig
+from decoupled_gaussian.segment.config import SegmentConfig
 from decoupled_gaussian.simulate.config import parse_config
 from decoupled_gaussian.simulate.video import RenderOptions
+from decoupled_gaussian.support import SupportSearch
 from decoupled_gaussian.synthetic.config import SceneConfig
 
 
@@ -24,12 +26,16 @@ def test_configs_are_frozen():
             setattr(config, name, getattr(config, name))
 
 
-@pytest.mark.parametrize("cls, blocks", [(PrepareConfig, (PhotometricFit, GeometryRates)),
-                                         (DecoupleConfig, (PhotometricFit,)),
-                                         (VRGSConfig, (PhotometricFit, GeometryRates))])
-def test_shared_blocks_stay_flat_in_the_saved_json_and_replay(cls, blocks):
+PHOTOMETRIC = {"lr_opacity": 0.02, "sh_degree": 1}
+
+
+@pytest.mark.parametrize("cls, blocks, changes", [(PrepareConfig, (PhotometricFit, GeometryRates), PHOTOMETRIC),
+                                                  (DecoupleConfig, (PhotometricFit,), PHOTOMETRIC),
+                                                  (VRGSConfig, (PhotometricFit, GeometryRates), PHOTOMETRIC),
+                                                  (SegmentConfig, (SupportSearch,), {"footprint_scale": 2.0})])
+def test_shared_blocks_stay_flat_in_the_saved_json_and_replay(cls, blocks, changes):
     shared = {f.name for block in blocks for f in dataclasses.fields(block)}
-    config = dataclasses.replace(cls(), lr_opacity=0.02, sh_degree=1)
+    config = dataclasses.replace(cls(), **changes)
     saved = dataclasses.asdict(config)
     assert shared <= set(saved) and not any(isinstance(saved[k], dict) for k in shared)
     assert config_from_json(cls, saved, "config") == config

@@ -14,7 +14,7 @@ from decoupled_gaussian.segment.config import SegmentConfig
 from decoupled_gaussian.segment.features import IGNORE, AffinityModel, smooth_features
 from decoupled_gaussian.segment.masks import MaskDir, SegmentInputs, contiguous_labels, grabcut, mask_seed
 from decoupled_gaussian.segment.select import Click, parse_click, remove_outliers, select_object
-from decoupled_gaussian.segment.support import fit_support_plane, parse_up
+from decoupled_gaussian.support import fit_support_plane, parse_up
 
 
 def _camera(name="000", res=32, eye=(0.0, 0.0, 3.0)):
@@ -208,7 +208,7 @@ def test_ransac_finds_the_contact_plane_not_the_bigger_wall():
 
 
 def test_ransac_plane_is_reproducible_and_finds_the_plane_among_outliers():
-    from decoupled_gaussian.segment.support import ransac_plane
+    from decoupled_gaussian.support import ransac_plane
 
     rng = np.random.default_rng(5)
     normal = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])

@@ -30,8 +30,8 @@ from decoupled_gaussian.segment.masks import (
     render_labels,
 )
 from decoupled_gaussian.segment.select import Click
-from decoupled_gaussian.segment.support import ransac_plane
 from decoupled_gaussian.sh import rgb_to_sh0
+from decoupled_gaussian.support import ransac_plane
 from synthetic import checker_plane_gaussians, ring_cameras
 from synthetic_objects import SPHERE_CENTRE, SPHERE_RADIUS, click_on_object, sphere_gaussians
 

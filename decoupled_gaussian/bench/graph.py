@@ -17,7 +17,8 @@ and ``stage.json``; it reruns only when its key changes. The key holds:
   and a code fix never reuses a stale result. That source is every ``.py``
   file under the packages and modules the stage names in ``code`` (paths
   relative to ``decoupled_gaussian/``), plus :data:`CORE`. A stage names
-  its own package and the modules of other packages that it calls into.
+  its own package and the modules outside it that it calls into (all but
+  :data:`UNHASHED`).
   ``bench/runner.py`` is named only by the stages whose work is done in it
   (evaluation, the GT object, the drop), not by those it only hands a
   folder to.
@@ -46,6 +47,11 @@ CORE = ("cameras.py", "configs.py", "gaussians.py", "runtime.py", "sh.py", "warp
         "render")
 """The code that every stage runs through: the Gaussian and camera types, the SH basis, the configs, the
 workspace and the file formats (``io``), the rasterizer (``render``) and the optimiser (``runtime``)."""
+
+UNHASHED = ("errors.py", "log.py", "timing.py")
+"""Modules the stages import that cannot change a result (the error type, messages, step timers): in no key, so
+rewording a message reuses the cache. ``tests/test_bench_graph.py`` checks that a stage's code names every other
+module its packages import."""
 
 PREPARE = ("prepare", "normals.py", "densify_ops.py")
 """Preparation: its package, the normal voting and the densification ops."""
@@ -102,12 +108,12 @@ class Stage:
                 "code": code_digest(self.code)}
 
 
-_DROP = ("simulate", "bench/runner.py", "bench/metrics.py")
+_DROP = ("simulate", "support.py", "bench/runner.py", "bench/metrics.py")
 
 STAGES: tuple[Stage, ...] = (
     Stage("scene", config=("scene",), code=("synthetic",)),
     Stage("prepare", after=("scene",), config=("prepare",), code=PREPARE),
-    Stage("segment", after=("scene", "prepare"), config=("segment",), code=("segment",)),
+    Stage("segment", after=("scene", "prepare"), config=("segment",), code=("segment", "support.py")),
     Stage("restore/{method}", each="ablation", after=("segment",), config=("decouple",), inputs=("method",),
           code=RESTORE, folder="methods/{method}"),
     Stage("restore/{method}", each="baseline", after=("segment",), config=("{method}",), inputs=("method",),

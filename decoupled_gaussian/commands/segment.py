@@ -65,7 +65,7 @@ def _run(args) -> int:
     from ..segment.masks import ClickGrabCut, MaskDir, Sam2Video
     from ..segment.select import parse_click
     from ..segment.stage import segment
-    from ..segment.support import parse_up
+    from ..support import parse_up
     from ..workspace import Workspace
 
     config = _config(args)

@@ -5,11 +5,13 @@ from dataclasses import asdict, dataclass
 
 from ..configs import config_from_json
 from ..errors import UserError
+from ..support import SupportSearch
 
 
 @dataclass(frozen=True)
-class SegmentConfig:
-    """Everything that shapes a segment run (paper §4.1.2, §4.2 first paragraph)."""
+class SegmentConfig(SupportSearch):
+    """Everything that shapes a segment run (paper §4.1.2, §4.2 first paragraph); the support plane's search
+    (footprint, RANSAC, contact gap, seed) comes from :class:`~decoupled_gaussian.support.SupportSearch`."""
 
     feature_dim: int = 32
     """Length of each Gaussian's affinity feature ξ_g (paper: 32)."""
@@ -33,18 +35,6 @@ class SegmentConfig:
     (``docs/decisions.md``, "Selection thresholds")."""
     mask_threshold: float = 0.5
     """Accumulated object opacity above which a pixel belongs to the projected mask M_O^proj."""
-    footprint_scale: float = 1.5
-    """The support plane is fitted to scene Gaussians within this times the object's radius of its centre."""
-    max_contact_gap: float = 0.25
-    """The object must touch its support: its closest Gaussian may lie at most this fraction of its size off the plane.
-    Its underside is hidden, so the lowest Gaussians sit above the contact (``docs/decisions.md``, "How far off
-    its support an object may sit")."""
-    ransac_distance: float = 0.01
-    """RANSAC inlier distance, as a fraction of the scene's camera extent."""
-    ransac_iterations: int = 1000
-    """RANSAC trials of Open3D's segment_plane."""
-    min_plane_opacity: float = 0.1
-    """Scene Gaussians fainter than this take no part in the plane fit."""
     grabcut_rounds: int = 2
     """Lift → render → GrabCut rounds of the click source: the first lifts the clicked views' masks only, the
     next every view's, so what the clicked views did not see joins the object."""
@@ -89,8 +79,6 @@ class SegmentConfig:
     a table top under the object, not a ledge or a shelf edge beside a wall-mounted one."""
     test_every: int = 8
     """Views with index % test_every == 0 are held out from feature training (as in prepare)."""
-    seed: int = 0
-    """Seeds the feature initialisation, view order and RANSAC."""
 
     def to_json(self) -> dict:
         return asdict(self)

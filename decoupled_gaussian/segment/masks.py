@@ -35,10 +35,10 @@ from ..gaussians import GaussianCloud
 from ..io.atomic import write_json
 from ..io.masks import MaskFolder, write_masks
 from ..render.helpers import render_planar
+from ..support import ransac_plane
 from .config import SegmentConfig
 from .features import IGNORE
 from .select import Click
-from .support import ransac_plane
 
 
 @dataclass

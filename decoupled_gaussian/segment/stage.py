@@ -25,13 +25,13 @@ from ..io.masks import write_masks
 from ..io.ply import read_ply, write_ply
 from ..render.helpers import camera_tensors
 from ..render.rasterize import rasterize
+from ..support import SupportPlane, fit_support_plane
 from ..timing import StepTimer
 from ..workspace import SegmentFiles, Workspace
 from .config import SegmentConfig
 from .features import IGNORE, AffinityModel, smooth_features, train_affinity
 from .masks import ClickGrabCut, LabelSource, PlanePrior, SegmentInputs, drop_unlabelled
 from .select import Click, Selection, select_object
-from .support import SupportPlane, fit_support_plane
 
 
 @dataclass

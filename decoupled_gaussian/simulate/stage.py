@@ -38,8 +38,6 @@ from decoupled_gaussian.gaussians import GaussianCloud
 from decoupled_gaussian.io.atomic import StagedOutputs, write_json
 from decoupled_gaussian.io.images import write_contact_sheet
 from decoupled_gaussian.io.ply import read_ply, write_ply
-from decoupled_gaussian.segment.config import SegmentConfig
-from decoupled_gaussian.segment.support import fit_support_plane
 from decoupled_gaussian.simulate.boundary import BoundingBox
 from decoupled_gaussian.simulate.checks import check_memory, check_time_step
 from decoupled_gaussian.simulate.config import SimConfig, simulate_config
@@ -60,6 +58,7 @@ from decoupled_gaussian.simulate.video import (
     render_frame,
     sheet_indices,
 )
+from decoupled_gaussian.support import SupportSearch, fit_support_plane
 from decoupled_gaussian.workspace import SimulateFiles, Workspace, require_file
 
 ASSUMED_OBJECT_HEIGHT_M = 0.3
@@ -276,7 +275,7 @@ def target_scene(into: Path, near: np.ndarray, up_guess: np.ndarray, seed: int =
     its normal is oriented to the `up_guess` side.
     """
     into = Path(into)
-    cfg = SegmentConfig(seed=seed)
+    cfg = SupportSearch(seed=seed)  # the segment stage's defaults
     if into.is_dir():
         inputs = workspace_inputs(into)
         scene_beneath(inputs.scene, near, inputs.plane[0], into, cfg)
@@ -292,7 +291,7 @@ def target_scene(into: Path, near: np.ndarray, up_guess: np.ndarray, seed: int =
     return scene, (plane.normal, plane.offset), [], None
 
 
-def scene_beneath(scene: GaussianCloud, near: np.ndarray, up: np.ndarray, into: Path, cfg: SegmentConfig
+def scene_beneath(scene: GaussianCloud, near: np.ndarray, up: np.ndarray, into: Path, cfg: SupportSearch
                   ) -> np.ndarray:
     """[M] bool: the scene's solid Gaussians under the placed object's points `near` [N, 3] along `up`, within
     ``cfg.footprint_scale`` times its radius of its centre; a UserError naming --object-pose when there are none

@@ -5,6 +5,10 @@ A RANSAC plane (:func:`ransac_plane`) is fitted to the scene Gaussians near the 
 the contact surface, not the largest wall in the capture. Gravity is along the
 plane normal, pointing from the side the cameras are on into the surface; a
 wall-mounted object needs ``--up`` instead, since its wall is not the floor.
+
+The segment stage fits the support of the object it selected; ``dgs simulate --into`` fits the support of a
+scene PLY it inserts objects into, with the same settings (:class:`SupportSearch`, which ``SegmentConfig``
+extends). Both stages import it from here.
 """
 from __future__ import annotations
 
@@ -12,8 +16,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import UserError
-from .config import SegmentConfig
+from .errors import UserError
+
+
+@dataclass(frozen=True)
+class SupportSearch:
+    """How the support plane under an object is searched: where, how RANSAC fits it, and how close the object
+    must be. ``SegmentConfig`` extends it, so its fields stay flat in a saved segment config."""
+
+    footprint_scale: float = 1.5
+    """The support plane is fitted to scene Gaussians within this times the object's radius of its centre."""
+    max_contact_gap: float = 0.25
+    """The object must touch its support: its closest Gaussian may lie at most this fraction of its size off the plane.
+    Its underside is hidden, so the lowest Gaussians sit above the contact (``docs/decisions.md``, "How far off
+    its support an object may sit")."""
+    ransac_distance: float = 0.01
+    """RANSAC inlier distance, as a fraction of the scene's camera extent."""
+    ransac_iterations: int = 1000
+    """RANSAC trials of :func:`ransac_plane`."""
+    min_plane_opacity: float = 0.1
+    """Scene Gaussians fainter than this take no part in the plane fit."""
+    seed: int = 0
+    """Seeds the RANSAC (and, in ``SegmentConfig``, the feature initialisation and view order)."""
 
 
 @dataclass
@@ -85,7 +109,7 @@ def ransac_plane(points: np.ndarray, camera_centres: np.ndarray, threshold: floa
 
 
 def fit_support_plane(scene_points: np.ndarray, object_points: np.ndarray, camera_centres: np.ndarray,
-                      extent: float, config: SegmentConfig, up: np.ndarray | None = None,
+                      extent: float, config: SupportSearch, up: np.ndarray | None = None,
                       prior: tuple[np.ndarray, float, float] | None = None) -> SupportPlane:
     """RANSAC plane of ``scene_points [M, 3]`` around ``object_points [K, 3]``; ``extent`` sets the scale.
 
