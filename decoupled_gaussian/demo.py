@@ -418,8 +418,8 @@ def restoration_vs_truth(ws: Workspace, scene_dir: Path) -> dict | None:
     test_every = next((e["config"].get("test_every", 8) for e in ws.read_report()["stages"]
                        if e["stage"] == "prepare"), 8)
     data = load_case_data(scene_dir, ws.root, 1, test_every, ws.background().tolist())
-    inputs = workspace_inputs(ws.root)
-    methods = {"restored": Restored(inputs.objects[0].cloud, inputs.objects[0].interior, inputs.scene),
+    restored = ws.restore.read()
+    methods = {"restored": Restored(restored.object, restored.interior, restored.scene),
                "raw": Restored(read_ply(ws.segment.object_ply), None, read_ply(ws.segment.scene_ply))}
     cfg = EvalConfig()
     return {name: {**scene_metrics(r, data, cfg), **object_metrics(r, data, cfg)} for name, r in methods.items()}

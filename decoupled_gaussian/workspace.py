@@ -31,11 +31,14 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from . import log
 from .cameras import Camera, scaled_cameras, split_views
 from .errors import UserError
+from .gaussians import GaussianCloud
 from .io.atomic import output_folder, write_json
 from .io.dataset import Dataset
 from .io.load import load_dataset
+from .io.ply import read_ply
 from .io.validate import json_list, json_object, number, read_json, string, vector
 
 SIM_CONFIG = "sim.json"
@@ -47,6 +50,17 @@ def require_file(path: Path, what: str) -> Path:
     if not path.is_file():
         raise UserError(f"{path}: not found ({what})")
     return path
+
+
+def read_interior(path: Path) -> torch.Tensor:
+    """Dense interior points ``[M, 3]`` (float32) from a ``.npy`` file; UserError naming it unless finite [M, 3]."""
+    try:
+        pts = np.load(path)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{path}: cannot read interior points ({e})") from None
+    if pts.ndim != 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
+        raise UserError(f"{path}: interior points must be a finite [M, 3] array, got shape {pts.shape}")
+    return torch.from_numpy(pts.astype(np.float32))
 
 
 class Support(NamedTuple):
@@ -122,6 +136,17 @@ class SegmentFiles:
         return Support(n / np.linalg.norm(n), off / np.linalg.norm(n), g / np.linalg.norm(g))
 
 
+class RestoredClouds(NamedTuple):
+    """What the decouple stage restored, as the later stages and the benchmark read it."""
+
+    object: GaussianCloud
+    """G_O without its ``interior`` flag (those Gaussians are the interior points, and render like the rest)."""
+    interior: torch.Tensor | None
+    """Interior points ``[M, 3]`` to simulate besides G_O: None when G_O holds them, or after ``--no-dense``."""
+    scene: GaussianCloud
+    """The raw scene S plus the patch."""
+
+
 @dataclass(frozen=True)
 class RestoreFiles:
     """What ``dgs decouple`` writes (and the benchmark's method folders, in the same names)."""
@@ -138,6 +163,23 @@ class RestoreFiles:
     scene_poisson_ply = InFolder("scene_poisson.ply")
     object_poisson_ply = InFolder("object_poisson.ply")
     scene_patch_ply = InFolder("scene_patch.ply")
+
+    def read(self) -> RestoredClouds:
+        """The restored object, its interior points and the restored scene; UserError naming a missing file."""
+        obj = read_ply(require_file(self.object_ply, "run dgs decouple on this workspace first"))
+        scene = read_ply(require_file(self.scene_ply, "run dgs decouple on this workspace first"))
+        interior = None
+        if "interior" in obj.extras:
+            # restore's G_O holds the dense interior P_O as Gaussians flagged 'interior', fine-tuned together with
+            # the surface ones (paper §4.2.3): all of them render and each is one particle. object_interior.npy
+            # holds the same positions, so it adds nothing here.
+            obj.extras.pop("interior")
+        elif self.interior.is_file():
+            interior = read_interior(self.interior)
+        else:
+            log.info(f"{self.interior} not found (restore ran with --no-dense): simulating the object's Gaussians "
+                     "alone")
+        return RestoredClouds(obj, interior, scene)
 
 
 @dataclass(frozen=True)

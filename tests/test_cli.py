@@ -69,6 +69,43 @@ def test_report_appends_stages(tmp_path):
     assert report["stages"][0]["metrics"]["psnr"] == 30.0
 
 
+
+def _cloud(n: int, extras: dict | None = None):
+    import torch
+
+    from decoupled_gaussian.gaussians import GaussianCloud
+
+    g = torch.Generator().manual_seed(n)
+    return GaussianCloud(torch.randn(n, 3, generator=g), torch.randn(n, 4, generator=g),
+                         torch.randn(n, 3, generator=g), torch.randn(n, generator=g), torch.randn(n, 1, 3, generator=g),
+                         extras or {})
+
+
+def test_restored_clouds_read_back_with_their_interior_points(tmp_path):
+    """G_O's interior Gaussians are its interior points (the .npy beside it is not added twice); without the flag
+    the .npy's points are; a missing output names the stage to run."""
+    import numpy as np
+    import torch
+
+    from decoupled_gaussian.errors import UserError
+    from decoupled_gaussian.io.ply import write_ply
+
+    files = Workspace(tmp_path).restore
+    with pytest.raises(UserError, match="run dgs decouple"):
+        files.read()
+    files.dir.mkdir()
+    obj, scene = _cloud(5, {"interior": torch.tensor([0, 0, 1, 1, 0], dtype=torch.float32)}), _cloud(7)
+    write_ply(files.object_ply, obj)
+    write_ply(files.scene_ply, scene)
+    np.save(files.interior, np.ones((2, 3), np.float32))
+    flagged = files.read()
+    assert flagged.interior is None and "interior" not in flagged.object.extras
+    assert torch.allclose(flagged.object.means, obj.means) and torch.allclose(flagged.scene.means, scene.means)
+    write_ply(files.object_ply, _cloud(5))
+    assert torch.equal(files.read().interior, torch.ones(2, 3))
+    files.interior.unlink()
+    assert files.read().interior is None  # --no-dense: the Gaussians alone
+
 def test_workspace_paths_are_the_layout_existing_workspaces_have(tmp_path):
     """Renaming a file here would orphan every workspace already on disk, so the layout is spelled out once more."""
     ws = Workspace(tmp_path)

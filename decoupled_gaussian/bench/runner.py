@@ -57,7 +57,7 @@ from ..segment.stage import segment
 from ..sh import rgb_to_sh0
 from ..simulate.config import parse_config
 from ..simulate.filling import PhysGaussianFill, physgaussian_object
-from ..simulate.stage import SimInputs, SimObject, workspace_inputs
+from ..simulate.stage import SimInputs, SimObject
 from ..simulate.stage import run as run_simulation
 from ..simulate.video import RenderOptions
 from ..synthetic.assets import resolve_object
@@ -343,8 +343,8 @@ def restore_ours(case: Case, method: str, data: CaseData, out: Path) -> dict:
     t = time.time()
     decouple_workspace(ws, cfg, data.scene_dir / "masks", test_every=case.config("prepare").test_every)
     seconds = time.time() - t
-    inputs = workspace_inputs(ws)
-    Restored(inputs.objects[0].cloud, inputs.objects[0].interior, inputs.scene).save(out)
+    restored = Workspace(ws).restore.read()
+    Restored(restored.object, restored.interior, restored.scene).save(out)
     return {"seconds": round(seconds, 3)}
 
 

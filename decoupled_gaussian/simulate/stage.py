@@ -59,7 +59,7 @@ from decoupled_gaussian.simulate.video import (
     sheet_indices,
 )
 from decoupled_gaussian.support import SupportSearch, fit_support_plane
-from decoupled_gaussian.workspace import SimulateFiles, Workspace, require_file
+from decoupled_gaussian.workspace import SimulateFiles, Workspace, read_interior, require_file
 
 ASSUMED_OBJECT_HEIGHT_M = 0.3
 """Metres an object of unknown scale is taken to stand, along up (see :func:`scale_of`).
@@ -131,36 +131,14 @@ class SimulateResult:
 # --------------------------------------------------------------------------- inputs
 
 
-def read_interior(path: Path) -> torch.Tensor:
-    try:
-        pts = np.load(path)
-    except (OSError, ValueError) as e:
-        raise UserError(f"{path}: cannot read interior points ({e})") from None
-    if pts.ndim != 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
-        raise UserError(f"{path}: interior points must be a finite [M, 3] array, got shape {pts.shape}")
-    return torch.from_numpy(pts.astype(np.float32))
-
-
 def workspace_inputs(workspace: str | Path) -> SimInputs:
     """The restored object, its interior, the restored scene, gravity and cameras of a workspace."""
     ws = Workspace(workspace)
-    obj = read_ply(require_file(ws.restore.object_ply, "run dgs decouple on this workspace first"))
-    scene = read_ply(require_file(ws.restore.scene_ply, "run dgs decouple on this workspace first"))
+    restored = ws.restore.read()
     normal, offset, gravity = ws.segment.support()
-    interior_path = ws.restore.interior
-    interior = None
-    if "interior" in obj.extras:
-        # restore's G_O holds the dense interior P_O as Gaussians flagged 'interior', fine-tuned together with
-        # the surface ones (paper §4.2.3): all of them render and each is one particle. object_interior.npy
-        # holds the same positions, so it adds nothing here.
-        obj.extras.pop("interior")
-    elif interior_path.is_file():
-        interior = read_interior(interior_path)
-    else:
-        log.info(f"{interior_path} not found (restore ran with --no-dense): simulating the object's Gaussians alone")
     dataset, _ = ws.dataset()
-    return SimInputs([SimObject(obj, interior, "object")], scene, -gravity, ws.cameras(),
-                     plane=(normal, offset), metres_per_unit=declared_metres_per_unit(dataset.meta))
+    return SimInputs([SimObject(restored.object, restored.interior, "object")], restored.scene, -gravity,
+                     ws.cameras(), plane=(normal, offset), metres_per_unit=declared_metres_per_unit(dataset.meta))
 
 
 def declared_metres_per_unit(meta: dict) -> float | None:
