@@ -223,3 +223,32 @@ def test_exposures_keep_a_mean_of_identity_while_each_view_adapts(tmp_path):
     torch.testing.assert_close(e.mean(0), torch.eye(3, 4), atol=1e-5, rtol=0)
     gains = e[:, :, :3].diagonal(dim1=1, dim2=2).mean(1)
     assert gains[0] < gains[1:].min() - 0.05  # the dark view's exposure darkens
+
+
+def test_colour_only_render_trains_as_the_planar_render_before_the_normal_loss(tmp_path):
+    """Before the depth-normal loss starts, the trainer rasterizes 3 channels instead of 7: the image and every
+    parameter's gradient of the photometric loss are those of the planar render's colour channels."""
+    from decoupled_gaussian.io.images import load_images
+    from decoupled_gaussian.io.load import load_dataset
+    from decoupled_gaussian.prepare.config import PrepareConfig
+    from decoupled_gaussian.prepare.train import Trainer, initial_cloud
+    from decoupled_gaussian.render.losses import photometric_loss
+    from synthetic import plane_dataset
+
+    ds = load_dataset(plane_dataset(tmp_path / "plane", n_views=4, res=32))
+    images = load_images(ds.cameras)
+    config = PrepareConfig(iterations=10, background=(0.1, 0.2, 0.3))
+    trainer = Trainer(initial_cloud(ds, config), ds.cameras, images, config, densify=False)
+    grads = []
+    for planar in (True, False):
+        out = trainer.render(ds.cameras[1], None, planar=planar)
+        image, meta = (out.image, out.meta) if planar else out
+        photometric_loss(image, images[1], config.lambda_dssim).backward()
+        grads.append({k: v.grad.clone() for k, v in trainer.params.items() if v.grad is not None}
+                     | {"image": image.detach(), "means2d": meta["means2d"].grad.clone()})
+        trainer.optimizer.zero_grad(set_to_none=True)
+    assert grads[0].keys() == grads[1].keys() and {"means", "quats", "log_scales", "opacity_logits"} <= grads[0].keys()
+    for k in grads[0]:
+        scale = grads[0][k].abs().max()
+        assert scale > 0, k
+        torch.testing.assert_close(grads[1][k], grads[0][k], atol=1e-5 * float(scale), rtol=0, msg=k)

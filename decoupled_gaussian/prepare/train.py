@@ -23,6 +23,7 @@ from ..gaussians import GaussianCloud
 from ..io.dataset import Dataset
 from ..render.helpers import camera_tensors, render_planar, render_sh, sh_colors
 from ..render.losses import photometric_loss, psnr, ssim
+from ..render.rasterize import rasterize
 from ..runtime import adam
 from ..workspace import PrepareFiles
 from .config import PrepareConfig
@@ -157,13 +158,20 @@ class Trainer:
         return GaussianCloud(p["means"], p["quats"], p["log_scales"], p["opacity_logits"],
                              torch.cat([p["sh_dc"], p["sh_rest"]], 1))
 
-    def render(self, camera: Camera, degree: int | None = None):
+    def render(self, camera: Camera, degree: int | None = None, planar: bool = True):
+        """The training render of ``camera``: :func:`render_planar`'s maps, or with ``planar`` False (before the
+        depth-normal loss starts) colours alone as ``(image, meta)``, which rasterizes 3 channels instead of 7."""
         p = self.params
         sh = torch.cat([p["sh_dc"], p["sh_rest"]], 1)
         viewmat = camera_tensors(camera)[0]
         colors = sh_colors(p["means"], sh, viewmat, degree)
-        return render_planar(p["means"], p["quats"], torch.exp(p["log_scales"]), torch.sigmoid(p["opacity_logits"]),
-                             colors, camera, self.background)
+        scales, opacities = torch.exp(p["log_scales"]), torch.sigmoid(p["opacity_logits"])
+        if planar:
+            return render_planar(p["means"], p["quats"], scales, opacities, colors, camera, self.background)
+        _, K, width, height = camera_tensors(camera)
+        image, _, meta = rasterize(p["means"], p["quats"], scales, opacities, colors, viewmat, K, width, height,
+                                   self.background)
+        return image, meta
 
     def _lr_schedule(self) -> None:
         c = self.config
@@ -186,9 +194,10 @@ class Trainer:
         i = self.next_view()
         cam, target = self.cameras[i], self.images[i]
         clock = _PhaseClock(self.phase_s)
-        out = self.render(cam, self.sh_degree)
+        normal_loss = c.planar and self.step >= int(c.normal_from_fraction * c.iterations)
+        out = self.render(cam, self.sh_degree, planar=normal_loss)
+        image, meta = (out.image, out.meta) if normal_loss else out
         clock.lap("render")
-        image = out.image
         if c.exposure:
             a = self.exposure[i]
             image = image @ a[:, :3].T + a[:, 3]
@@ -201,7 +210,7 @@ class Trainer:
             flat = c.lambda_flat * torch.exp(self.params["log_scales"]).min(dim=-1).values.mean()
             loss = loss + flat
             terms["flat"] = float(flat.detach())
-        if c.planar and self.step >= int(c.normal_from_fraction * c.iterations):
+        if normal_loss:
             K = torch.as_tensor(cam.K, dtype=torch.float32)
             n_depth = depth_normals(out.depth, K)
             n_render = torch.nn.functional.normalize(out.normal, dim=-1)
@@ -214,10 +223,10 @@ class Trainer:
         loss.backward()
         clock.lap("backward")
         if self.strategy is not None:
-            means2d = out.meta["means2d"]
+            means2d = meta["means2d"]
             grad = means2d.grad if means2d.grad is not None else torch.zeros_like(means2d)
             self.densify_state = self.strategy.step_post_backward(
-                self.params, self.optimizer, self.densify_state, self.step, grad, out.meta["radii"], cam.width,
+                self.params, self.optimizer, self.densify_state, self.step, grad, meta["radii"], cam.width,
                 cam.height)
         clock.lap("densify")
         self.optimizer.step()
