@@ -158,15 +158,15 @@ def _run_capture(args) -> int:
     return 0
 
 
-# Stage modules that register their own subcommands via ``add_parser(subparsers)``.
+# The modules of commands/ that register their subcommands with ``add_parser(subparsers)``, in help order.
 SUBCOMMAND_MODULES: list[str] = [
     "decoupled_gaussian.commands.prepare",
-    "decoupled_gaussian.bench.scene_cli",
+    "decoupled_gaussian.commands.make_scene",
     "decoupled_gaussian.commands.segment",
     "decoupled_gaussian.commands.simulate",
     "decoupled_gaussian.commands.restore",
-    "decoupled_gaussian.view.cli",
-    "decoupled_gaussian.bench.run_cli",
+    "decoupled_gaussian.commands.view",
+    "decoupled_gaussian.commands.bench",
 ]
 
 

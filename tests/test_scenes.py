@@ -13,8 +13,8 @@ import pytest
 from plyfile import PlyData
 from scipy.spatial.transform import Rotation
 
-from decoupled_gaussian.bench import scene_cli
 from decoupled_gaussian.cameras import Camera
+from decoupled_gaussian.commands import make_scene as scene_cli
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.synthetic.config import SceneConfig

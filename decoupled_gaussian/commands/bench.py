@@ -5,7 +5,7 @@ import argparse
 from pathlib import Path
 
 from .. import log
-from .report import markdown
+from ..bench.report import markdown
 
 EXAMPLE = """examples:
   dgs bench run benchmarks/suites/smoke.json out/bench_smoke
@@ -54,8 +54,8 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from .lpips import DEFAULT_WEIGHTS
-    from .runner import run_suite
+    from ..bench.lpips import DEFAULT_WEIGHTS
+    from ..bench.runner import run_suite
 
     only = [c.strip() for c in args.cases.split(",") if c.strip()] if args.cases else None
     lpips = None if args.no_lpips else args.lpips_weights or DEFAULT_WEIGHTS

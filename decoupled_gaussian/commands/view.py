@@ -40,7 +40,7 @@ def add_parser(sub) -> None:
 
 
 def _run(args) -> int:
-    from .server import serve
+    from ..view.server import serve
 
     if not 0 < args.port < 65536:
         raise UserError(f"--port {args.port}: must be in 1..65535")
