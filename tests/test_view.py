@@ -26,6 +26,13 @@ from decoupled_gaussian.simulate.setup import derive_sim_space
 from decoupled_gaussian.view.controller import MATERIALS, Impulse, Job, ViewerController, impulse_config, ray_camera
 from synthetic_objects import SPHERE_CENTRE, SPHERE_RADIUS, object_scene
 
+
+def finished(job: Job, timeout: float) -> Job:
+    """``job`` once its thread has ended, or after ``timeout`` s: the page polls a job's state, a test waits."""
+    job.thread.join(timeout)
+    return job
+
+
 TINY_SIM = {"n_grid": 16, "substep_dt": 1e-3, "frame_dt": 0.01, "frame_num": 3,
             "boundary_conditions": [{"type": "bounding_box"},
                                     {"type": "enforce_particle_translation", "point": [0.5] * 3, "size": [0.5] * 3,
@@ -111,7 +118,7 @@ def test_clicks_that_hit_nothing_are_user_errors(scene):
 def test_accept_runs_the_segment_stage_from_the_clicked_training_pixel(workspace, scene):
     c = ViewerController(workspace)
     result = c.click(*_ray_to(scene.cameras[3]))
-    job = c.accept().wait(120)
+    job = finished(c.accept(), 120)
     assert job.state == "done", job.error
     stages = json.loads((workspace / "report.json").read_text())["stages"]
     run = stages[-1]
@@ -188,7 +195,7 @@ def test_simulate_job_plays_back_and_its_saved_config_reproduces_it_from_the_cli
     c.impulse.duration = 0.01
     job = c.simulate(render_size=24)
     assert job.state in ("running", "done")
-    job.wait(120)
+    finished(job, 120)
     assert job.state == "done", job.error
     assert job.progress == 1.0
     frames = c.frames()
@@ -214,7 +221,7 @@ def test_suggested_force_gives_the_asked_speed_change(workspace):
     c.impulse = Impulse(direction=(1.0, 0.0, 0.0), magnitude=f, duration=0.01)
     c.base_config = lambda: {**TINY_SIM, "frame_num": 1, "g": [0, 0, 0],
                              "boundary_conditions": [{"type": "bounding_box"}]}  # no gravity, no kick, free flight
-    job = c.simulate(render_size=16).wait(120)
+    job = finished(c.simulate(render_size=16), 120)
     assert job.state == "done", job.error
     summary = json.loads((workspace / "view" / "simulate" / "simulation.json").read_text())["metrics"]
     moved = np.asarray(summary["centre_of_mass_end"]) - np.asarray(summary["centre_of_mass_start"])
@@ -231,10 +238,10 @@ def test_jobs_turn_failures_into_messages():
     def user():
         raise UserError("restore/scene.ply: not found")
 
-    assert Job("x").start(bug).wait(5).error == "x failed: RuntimeError: boom"
-    failed = Job("y").start(user).wait(5)
+    assert finished(Job("x").start(bug), 5).error == "x failed: RuntimeError: boom"
+    failed = finished(Job("y").start(user), 5)
     assert failed.state == "failed" and failed.error == "restore/scene.ply: not found"
-    assert Job("z").start(lambda: 7).wait(5).result == 7
+    assert finished(Job("z").start(lambda: 7), 5).result == 7
 
 
 def test_simulate_checks_the_config_before_running(workspace):

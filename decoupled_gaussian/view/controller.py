@@ -192,7 +192,9 @@ def impulse_config(base: dict, impulse: Impulse, up: np.ndarray) -> dict:
 
 @dataclass
 class Job:
-    """A stage running in a background thread; ``error`` holds a readable message instead of killing the server."""
+    """A stage running in a background thread; ``error`` holds a readable message instead of killing the server.
+
+    The page polls ``state`` and ``progress``; nothing here blocks on the thread."""
 
     name: str
     progress_of: Callable[[], float] = lambda: 0.0
@@ -222,11 +224,6 @@ class Job:
     @property
     def progress(self) -> float:
         return 1.0 if self.state == "done" else min(max(float(self.progress_of()), 0.0), 1.0)
-
-    def wait(self, timeout: float | None = None) -> "Job":
-        if self.thread is not None:
-            self.thread.join(timeout)
-        return self
 
 
 # --------------------------------------------------------------------------- the controller
