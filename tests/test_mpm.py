@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from decoupled_gaussian.simulate import boundary as bc
 from decoupled_gaussian.simulate import reference
 from decoupled_gaussian.simulate.checks import SimulationError, stable_dt
 from decoupled_gaussian.simulate.materials import Material, lame
-from decoupled_gaussian.simulate.solver import MPMSolver, Particles, SolverOptions
+from decoupled_gaussian.simulate.solver import MPMSolver, Particles, SolverOptions, simulate
 
 G = 9.8
 
@@ -266,16 +267,26 @@ def test_largest_accepted_time_step_stays_stable():
 
 
 def test_run_stops_at_first_bad_substep_naming_it():
-    """Forcing past the CFL check, the divergence is caught at a named substep, not a crash."""
+    """Forcing past the CFL check, the divergence is caught at the end of its frame (the one read-back), which
+    names the frame and the same first bad substep as checking after every substep does; no later frame runs."""
     mat = Material("jelly", E=2e6, nu=0.3, density=200.0)
     dx = 1 / 16
     x = cube((0.35, 0.35, 0.35), (0.65, 0.65, 0.65), dx / 2)
     F0 = torch.eye(3) + 0.05 * torch.randn(x.shape[0], 3, 3, generator=torch.Generator().manual_seed(3))
     opt = SolverOptions(n_grid=16, dt=5 * stable_dt(mat, dx), cfl_safety=100.0)
-    s = MPMSolver(particles(x, dx / 2, F=F0), [mat], [bc.BoundingBox()], opt)
-    with pytest.raises(SimulationError, match=r"stopped at substep \d+"):
-        s.step(500)
-    assert s.substep < 500
+    one_by_one = MPMSolver(particles(x, dx / 2, F=F0), [mat], [bc.BoundingBox()], opt)
+    with pytest.raises(SimulationError, match=r"stopped at substep (\d+) ") as first:
+        for _ in range(500):
+            one_by_one.step(1)
+    bad = int(re.search(r"substep (\d+)", str(first.value)).group(1))
+    assert bad == one_by_one.substep < 500
+    frames = []
+    with pytest.raises(SimulationError) as caught:
+        simulate(particles(x, dx / 2, F=F0), [mat], [bc.BoundingBox()], opt, 20 * opt.dt, 25,
+                 on_frame=lambda f: frames.append(f.index))
+    frame = (bad - 1) // 20 + 1
+    assert f"stopped at substep {bad} " in str(caught.value) and f"in frame {frame}:" in str(caught.value)
+    assert frames == list(range(frame))
 
 
 def test_particles_outside_grid_margin_are_refused():

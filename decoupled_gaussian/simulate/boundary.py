@@ -337,7 +337,7 @@ def apply_grid_condition(g: GridCondition, xn: wp.vec3, v: wp.vec3) -> wp.vec3:
 @wp.kernel
 def apply_particle_conditions(
     conds: wp.array(dtype=ParticleCondition),
-    t: float,
+    times: wp.array(dtype=float),  # the solver's device clock: times[0] is the substep's t
     dt: float,
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
@@ -346,6 +346,7 @@ def apply_particle_conditions(
     damage: wp.array(dtype=float),
 ):
     p = wp.tid()
+    t = times[0]
     xp = x[p]
     vp = v[p]
     for c in range(conds.shape[0]):

@@ -17,10 +17,17 @@ warm-started from the last substep (no SVD), only the 4³-node blocks that a
 particle touched are updated and cleared, not the whole n_grid³ grid, and the
 particles are kept sorted by grid block so the transfers walk memory in order
 (``in_input_order`` maps results back to the caller's order).
+
+Nothing in a substep reads back from the device: its time is a device clock's
+(:func:`begin_substep`), the grid update is launched over every block and
+returns at the untouched ones' flags, and the error code is read once per
+:meth:`MPMSolver.step` (a frame). On CUDA a run of substeps between two host
+events is captured once as a graph and replayed.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -163,38 +170,49 @@ def p2g(
 
 @wp.struct
 class GridParams:
-    """Everything the grid update needs besides the arrays of conditions."""
+    """Everything the grid update needs besides the arrays of conditions; constant over a run (the time is the
+    device clock's, :func:`begin_substep`), so a captured graph of substeps replays with it."""
 
     n: int
     blocks_per_axis: int
+    lanes: int  # threads per 4³ block: 64 on CUDA (one a node), 1 on the CPU (one walks the block)
     dx: float
     dt: float
-    t: float
     gravity: wp.vec3
     damping: float
     padding: int
     bbox: int  # 0 off, 1 slip, 2 sticky
     scene: int  # 1 when a scene Dirichlet mask is given
-    scene_velocity: wp.vec3
+    scene_velocity: wp.vec3  # while the scene moves (times[2] = 1)
 
 
 @wp.kernel
-def grid_update(
-    active: wp.array(dtype=wp.int32),
-    prm: GridParams,
-    grid: wp.array3d(dtype=wp.vec4),
-    scene_mask: wp.array3d(dtype=wp.uint8),
-    conds: wp.array(dtype=bcm.GridCondition),
-    grid_v: wp.array3d(dtype=wp.vec3),
-):
-    """Node velocities into grid_v; the momentum grid is zeroed on the way (it is clear for the next P2G)."""
-    tid = wp.tid()
-    blk = active[tid // (BLOCK * BLOCK * BLOCK)]
-    loc = tid % (BLOCK * BLOCK * BLOCK)
-    nb = prm.blocks_per_axis
-    i = (blk // (nb * nb)) * BLOCK + loc // (BLOCK * BLOCK)
-    j = ((blk // nb) % nb) * BLOCK + (loc // BLOCK) % BLOCK
-    k = (blk % nb) * BLOCK + loc % BLOCK
+def begin_substep(counter: wp.array(dtype=wp.int32), dt: wp.float64, scene_t0: wp.float64, scene_t1: wp.float64,
+                  times: wp.array(dtype=float)):
+    """The device clock: ``times`` = (t, t + Δt, 1 while the scene moves) of substep ``counter[0]``, in float64
+    as the host computed them (``substep · Δt``), so a replayed graph reads the time of its substep."""
+    t = wp.float64(counter[0]) * dt
+    times[0] = wp.float32(t)
+    times[1] = wp.float32(t + dt)
+    moving = float(0.0)
+    if scene_t0 <= t and t < scene_t1:
+        moving = 1.0
+    times[2] = moving
+
+
+@wp.kernel
+def end_substep(counter: wp.array(dtype=wp.int32), status: wp.array(dtype=wp.int32)):
+    """Count the substep; the first one after which the error code (``status[0]``) is set goes to ``status[1]``,
+    read once a frame (:meth:`MPMSolver.step`)."""
+    if status[0] != 0 and status[1] < 0:
+        status[1] = counter[0]
+    counter[0] = counter[0] + 1
+
+
+@wp.func
+def update_node(i: int, j: int, k: int, prm: GridParams, times: wp.array(dtype=float),
+                grid: wp.array3d(dtype=wp.vec4), scene_mask: wp.array3d(dtype=wp.uint8),
+                conds: wp.array(dtype=bcm.GridCondition), grid_v: wp.array3d(dtype=wp.vec3)):
     if i >= prm.n or j >= prm.n or k >= prm.n:
         return
     g = grid[i, j, k]
@@ -203,14 +221,18 @@ def grid_update(
         grid_v[i, j, k] = wp.vec3(0.0)
         return
     grid[i, j, k] = wp.vec4(0.0)
+    t = times[0]
     v = wp.vec3(g[0], g[1], g[2]) / m + prm.dt * prm.gravity
     v = v * prm.damping
     if prm.scene == 1:
         if scene_mask[i, j, k] != wp.uint8(0):
-            v = prm.scene_velocity
+            if times[2] > 0.5:
+                v = prm.scene_velocity
+            else:
+                v = wp.vec3(0.0)
     xn = wp.vec3(float(i), float(j), float(k)) * prm.dx
     for c in range(conds.shape[0]):
-        if prm.t >= conds[c].t0 and prm.t < conds[c].t1:
+        if t >= conds[c].t0 and t < conds[c].t1:
             v = bcm.apply_grid_condition(conds[c], xn, v)
     if prm.bbox > 0:
         lo = prm.padding
@@ -225,19 +247,48 @@ def grid_update(
     grid_v[i, j, k] = v
 
 
+@wp.kernel
+def grid_update(
+    prm: GridParams,
+    flags: wp.array3d(dtype=wp.int32),
+    times: wp.array(dtype=float),
+    grid: wp.array3d(dtype=wp.vec4),
+    scene_mask: wp.array3d(dtype=wp.uint8),
+    conds: wp.array(dtype=bcm.GridCondition),
+    grid_v: wp.array3d(dtype=wp.vec3),
+):
+    """Node velocities of the blocks P2G touched into grid_v; the momentum grid is zeroed on the way (it is clear
+    for the next P2G). Launched over every block (× ``prm.lanes``), untouched ones return at their flag: a fixed
+    launch size, where a list of the touched blocks would need their count on the host."""
+    tid = wp.tid()
+    blk = tid // prm.lanes
+    nb = prm.blocks_per_axis
+    bi, bj, bk = blk // (nb * nb), (blk // nb) % nb, blk % nb
+    if flags[bi, bj, bk] == 0:
+        return
+    for loc in range(tid % prm.lanes, BLOCK * BLOCK * BLOCK, prm.lanes):
+        update_node(bi * BLOCK + loc // (BLOCK * BLOCK), bj * BLOCK + (loc // BLOCK) % BLOCK, bk * BLOCK + loc % BLOCK,
+                    prm, times, grid, scene_mask, conds, grid_v)
+
+
+@wp.kernel
+def clear_flags(nb: int, flags: wp.array3d(dtype=wp.int32)):
+    b = wp.tid()
+    flags[b // (nb * nb), (b // nb) % nb, b % nb] = 0
+
+
 @wp.struct
 class G2PParams:
     inv_dx: float
     dt: float
-    t_next: float
     n: int
     rpic: float
-    t: float
 
 
 @wp.kernel
 def g2p(
     prm: G2PParams,
+    times: wp.array(dtype=float),
     grid_v: wp.array3d(dtype=wp.vec3),
     materials: wp.array(dtype=MaterialParams),
     mat: wp.array(dtype=wp.int32),
@@ -273,7 +324,7 @@ def g2p(
     if prm.rpic > 0.0:
         skew = 0.5 * (new_C - wp.transpose(new_C))
         new_C = (1.0 - prm.rpic) * new_C + prm.rpic * skew
-    if prm.t < hold_until[p]:
+    if times[0] < hold_until[p]:
         new_v = wp.vec3(0.0)
         new_C = wp.mat33(0.0)
     x_new = x[p] + prm.dt * new_v
@@ -282,7 +333,7 @@ def g2p(
     if not (wp.isfinite(x_new) and wp.isfinite(new_v)):
         wp.atomic_max(err, 0, ERR_NONFINITE)
     F_trial = (wp.identity(n=3, dtype=float) + prm.dt * new_C) * F[p]
-    u = update_material(materials[mat[p]], F_trial, q[p], plastic[p], damage[p], prm.t_next, prm.dt)
+    u = update_material(materials[mat[p]], F_trial, q[p], plastic[p], damage[p], times[1], prm.dt)
     x[p] = x_new
     v[p] = new_v
     C[p] = new_C
@@ -336,7 +387,9 @@ class MPMSolver:
     """
 
     def __init__(self, particles: Particles, materials: list[Material], boundary_conditions: list,
-                 options: SolverOptions, device: str = "cpu"):
+                 options: SolverOptions, device: str = "cpu", capture: bool | None = None):
+        """``capture``: replay each run of substeps as a captured graph (default: on CUDA; CPU graphs give the
+        same results, which tests/test_mpm.py checks)."""
         self.options, self.device, self.materials = options, device, list(materials)
         self.boundary_conditions = list(boundary_conditions)
         self.time, self.substep = 0.0, 0
@@ -347,6 +400,7 @@ class MPMSolver:
         self._init_grid()
         self._init_conditions()
         self._bind_warp_views()
+        self._init_substep(capture)
         self.order = torch.arange(self.x.shape[0], device=self.x.device)
         self._sort()
         self._init_stress()
@@ -423,7 +477,6 @@ class MPMSolver:
         self.grid = torch.zeros(n, n, n, 4, **f32)
         self.grid_v = torch.zeros(n, n, n, 3, **f32)
         self.flags = torch.zeros(nb, nb, nb, dtype=torch.int32, device=dev)
-        self.err = torch.zeros(1, dtype=torch.int32, device=dev)
         self.scene_mask = torch.zeros(1, 1, 1, dtype=torch.uint8, device=dev)
         scene = next((bc for bc in self.boundary_conditions if isinstance(bc, bcm.SceneDirichlet)), None)
         self._scene = scene
@@ -468,7 +521,7 @@ class MPMSolver:
         self._whold = to_warp(self.hold_until, wp.float32)
         self._wgrid = to_warp(self.grid, wp.vec4)
         self._wgrid_v = to_warp(self.grid_v, wp.vec3)
-        self._wflags, self._werr = to_warp(self.flags, wp.int32), to_warp(self.err, wp.int32)
+        self._wflags = to_warp(self.flags, wp.int32)
         self._wscene = to_warp(self.scene_mask, wp.uint8)
 
     def _init_stress(self) -> None:
@@ -488,7 +541,8 @@ class MPMSolver:
     def _grid_params(self) -> GridParams:
         o = self.options
         g = GridParams()
-        g.n, g.blocks_per_axis, g.dx, g.dt, g.t = o.n_grid, self.blocks_per_axis, o.dx, o.dt, self.time
+        g.n, g.blocks_per_axis, g.dx, g.dt = o.n_grid, self.blocks_per_axis, o.dx, o.dt
+        g.lanes = 1 if self._launch.device.is_cpu else BLOCK * BLOCK * BLOCK
         g.gravity = wp.vec3(*o.gravity)
         g.damping = o.grid_v_damping_scale if o.grid_v_damping_scale < 1.0 else 1.0
         bbox = next((bc for bc in self.boundary_conditions if isinstance(bc, bcm.BoundingBox)), None)
@@ -496,41 +550,102 @@ class MPMSolver:
         g.bbox = 0 if bbox is None else (2 if bbox.sticky else 1)
         s = self._scene
         g.scene = 0 if s is None else 1
-        moving = s is not None and s.start_time <= self.time < s.end_time
-        g.scene_velocity = wp.vec3(*s.velocity) if moving else wp.vec3(0.0)
+        g.scene_velocity = wp.vec3(*s.velocity) if s is not None else wp.vec3(0.0)
         return g
 
-    def step(self, n_substeps: int = 1) -> None:
-        """Advance by n substeps; raises SimulationError naming the first substep that went wrong."""
+    def _init_substep(self, capture: bool | None) -> None:
+        """The launch arguments of a substep, fixed for the run, and the device clock that gives each its time."""
         o = self.options
-        n_p = self.x.shape[0]
+        dev = torch.device(self.device)
+        self.counter = torch.zeros(1, dtype=torch.int32, device=dev)  # substeps done, counted on the device
+        self.times = torch.zeros(3, dtype=torch.float32, device=dev)  # begin_substep's (t, t + Δt, scene moving)
+        self.status = torch.tensor([0, -1], dtype=torch.int32, device=dev)  # error code, first substep with it
+        self._wcounter, self._wtimes, self._wstatus = (to_warp(t) for t in (self.counter, self.times, self.status))
+        self._werr = to_warp(self.status[:1])
+        s = self._scene
+        window = (s.start_time, s.end_time) if s is not None else (1.0, 0.0)
+        self._begin_args = [self._wcounter, wp.float64(o.dt), wp.float64(window[0]), wp.float64(window[1]),
+                            self._wtimes]
         g2p_prm = G2PParams()
         g2p_prm.inv_dx, g2p_prm.dt, g2p_prm.n, g2p_prm.rpic = 1.0 / o.dx, o.dt, o.n_grid, o.rpic_damping
-        for _ in range(n_substeps):
-            t = self.time
-            while self._impulses_to_check and t >= self._impulses_to_check[0].start_time - 0.5 * o.dt:
+        self._p2g_args = [self._wx, self._wv, self._wC, self._wtau, self._wmass, self._wvol, 1.0 / o.dx, o.dt,
+                          o.n_grid, self._wgrid, self._wflags, self._werr]
+        grid = self._grid_params()
+        n_blocks = self.blocks_per_axis ** 3
+        self._grid_dim = n_blocks * grid.lanes
+        self._grid_args = [grid, self._wflags, self._wtimes, self._wgrid, self._wscene, self._gconds, self._wgrid_v]
+        self._clear_args = [self.blocks_per_axis, self._wflags]
+        self._g2p_args = [g2p_prm, self._wtimes, self._wgrid_v, self._materials_wp, self._wmat, self._whold,
+                          self._wx, self._wv, self._wC, self._wF, self._wtau, self._wq, self._wplastic,
+                          self._wdamage, self._werr]
+        self._pcond_args = [self._pconds, self._wtimes, o.dt, self._wx, self._wv, self._wmass, self._wobj,
+                            self._wdamage]
+        self.capture = self._launch.device.is_cuda if capture is None else bool(capture)
+        self._graphs: dict[int, object] = {}  # captured runs of substeps by their length
+
+    def _launch_substep(self, t: float | None) -> None:
+        """One substep's launches, reading nothing back. ``t`` (host time) skips the particle conditions while
+        none is active; None, under capture, launches them every substep (the kernel checks their windows)."""
+        n_p = self.x.shape[0]
+        self._launch(begin_substep, 1, self._begin_args)
+        if self._pwindows and (t is None or any(t0 <= t < t1 for t0, t1 in self._pwindows)):
+            self._launch(bcm.apply_particle_conditions, n_p, self._pcond_args)
+        self._launch(p2g, n_p, self._p2g_args)
+        self._launch(grid_update, self._grid_dim, self._grid_args)
+        self._launch(clear_flags, self.blocks_per_axis ** 3, self._clear_args)
+        self._launch(g2p, n_p, self._g2p_args)
+        self._launch(end_substep, 1, [self._wcounter, self._wstatus])
+
+    def _run_substeps(self, k: int) -> None:
+        """``k`` substeps: one replay of a graph captured at the first run of that length, or launched one by one."""
+        if not self.capture:
+            for i in range(k):
+                self._launch_substep((self.substep + i) * self.options.dt)
+            return
+        graph = self._graphs.get(k)
+        if graph is None:
+            with wp.ScopedCapture(device=self._launch.device, stream=self._launch.stream) as capture:
+                for _ in range(k):
+                    self._launch_substep(None)
+            graph = self._graphs[k] = capture.graph
+        wp.capture_launch(graph, stream=self._launch.stream)
+
+    def _substeps_to_next_event(self) -> int:
+        """Substeps until the host must act between them: the next re-sort or particle-impulse check."""
+        o = self.options
+        k = o.sort_every - self.substep % o.sort_every if o.sort_every else None
+        if self._impulses_to_check:
+            due = self._impulses_to_check[0].start_time - 0.5 * o.dt
+            s = max(self.substep + 1, math.ceil(due / o.dt) - 1)
+            while s * o.dt < due:  # the first substep whose time s·Δt reaches it, as step checks it
+                s += 1
+            k = s - self.substep if k is None else min(k, s - self.substep)
+        return k if k is not None else 1 << 30
+
+    def step(self, n_substeps: int = 1, frame: int | None = None) -> None:
+        """Advance by n substeps, then read back once whether any went wrong: a SimulationError names the first
+        substep that did (and ``frame``, the caller's frame number, when given).
+
+        No substep reads anything back from the device (the time is the device clock's, the grid update runs
+        over every block), so on CUDA a run of substeps between two host events (a re-sort, an impulse's check)
+        is a captured graph replayed (:meth:`_run_substeps`); the substeps after a bad one still run, harmlessly
+        (particles outside the grid scatter nothing), until the check.
+        """
+        o = self.options
+        left = n_substeps
+        while left > 0:
+            while self._impulses_to_check and self.time >= self._impulses_to_check[0].start_time - 0.5 * o.dt:
                 self._check_impulse_reaches(self._impulses_to_check.pop(0))
-            if any(t0 <= t < t1 for t0, t1 in self._pwindows):
-                self._launch(bcm.apply_particle_conditions, n_p,
-                             [self._pconds, t, o.dt, self._wx, self._wv, self._wmass, self._wobj, self._wdamage])
-            self._launch(p2g, n_p, [self._wx, self._wv, self._wC, self._wtau, self._wmass, self._wvol,
-                                    1.0 / o.dx, o.dt, o.n_grid, self._wgrid, self._wflags, self._werr])
-            active = torch.nonzero(self.flags.view(-1)).view(-1)
-            self._launch(grid_update, active.shape[0] * 64,
-                         [to_warp(active.to(torch.int32), wp.int32), self._grid_params(), self._wgrid, self._wscene,
-                          self._gconds, self._wgrid_v])
-            self.flags.view(-1)[active] = 0
-            g2p_prm.t, g2p_prm.t_next = t, t + o.dt
-            self._launch(g2p, n_p, [g2p_prm, self._wgrid_v, self._materials_wp, self._wmat, self._whold,
-                                    self._wx, self._wv, self._wC, self._wF, self._wtau, self._wq,
-                                    self._wplastic, self._wdamage, self._werr])
-            self.substep += 1
+            k = min(left, self._substeps_to_next_event())
+            self._run_substeps(k)
+            left -= k
+            self.substep += k
             self.time = self.substep * o.dt
             if o.sort_every and self.substep % o.sort_every == 0:
                 self._sort()
-            code = int(self.err[0])
-            if code:
-                self._raise(code)
+        code, first = self.status.tolist()  # the one read back of these substeps
+        if code:
+            self._raise(code, first + 1, frame)
 
     def _check_impulse_reaches(self, bc: bcm.ParticleImpulse) -> None:
         """A particle impulse whose box holds no particle when it starts would change nothing: a mistake to name
@@ -562,12 +677,14 @@ class MPMSolver:
         out[self.order] = t
         return out
 
-    def _raise(self, code: int) -> None:
+    def _raise(self, code: int, substep: int, frame: int | None) -> None:
+        """``substep``: the substeps done when the error first showed (the state is the frame's end's)."""
         o = self.options
         vmax = float(torch.nan_to_num(self.v.norm(dim=1), nan=float("inf")).max())
         hint = f"; max |v| = {vmax:.3g}, largest advective-stable substep_dt = {o.dx / vmax:.3g}" if vmax > 0 else ""
+        where = f" in frame {frame}" if frame is not None else ""
         raise SimulationError(
-            f"simulation stopped at substep {self.substep} (t = {self.time:.5g} s): {_ERR_TEXT[code]}{hint}"
+            f"simulation stopped at substep {substep} (t = {substep * o.dt:.5g} s){where}: {_ERR_TEXT[code]}{hint}"
         )
 
     def rotations(self) -> torch.Tensor:  # [N, 3, 3]
@@ -596,7 +713,7 @@ def simulate(particles: Particles, materials: list[Material], boundary_condition
     if on_frame:
         on_frame(FrameState(0, 0.0, solver))
     for f in range(1, frame_num + 1):
-        solver.step(steps)
+        solver.step(steps, frame=f)
         if on_frame:
             on_frame(FrameState(f, solver.time, solver))
     return solver
