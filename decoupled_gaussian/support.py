@@ -40,6 +40,8 @@ class SupportSearch:
     """Seeds the RANSAC (and, in ``SegmentConfig``, the feature initialisation and view order)."""
 
 
+
+
 @dataclass
 class SupportPlane:
     """Plane nᵀx + d = 0 (n unit, cameras on the side nᵀx + d > 0), gravity, and the fit's evidence."""
@@ -141,3 +143,33 @@ def fit_support_plane(scene_points: np.ndarray, object_points: np.ndarray, camer
                         f"{gap / size:.0%} of its size): check the selection, or raise max_contact_gap")
     gravity, source = (-normal, "plane") if up is None else (-np.asarray(up, dtype=np.float64), "--up")
     return SupportPlane(normal, offset, gravity, source, near[inl], len(near), threshold)
+
+
+def support_rim(object_points: np.ndarray, plane: SupportPlane, band: float, slab: float) -> np.ndarray:
+    """``[K]`` bool: the selected Gaussians that are the support's, not the object's.
+
+    An object resting on a surface has nothing below it, and on the surface only what lies under its own base.
+    So a selected Gaussian more than ``band`` below the plane, or within ``band`` of it and more than ``band``
+    outside the convex footprint of the object's base (its Gaussians from ``band`` to ``band + slab × height``
+    above the plane), belongs to the surface: the click masks keep the contact rim on purpose (GrabCut decides
+    it), and on the bonsai a ring of the cloth around the stand came along with it. A curved bottom touching
+    the plane inside its footprint (the duck's belly) stays.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    pts = np.asarray(object_points, dtype=np.float64)
+    d = plane.distance(pts)
+    rim = d < -band
+    base = (d > band) & (d <= band + slab * max(float(d.max()), 0.0))
+    on_plane = np.abs(d) <= band
+    if base.sum() < 3 or not on_plane.any():
+        return rim
+    e1 = np.cross(plane.normal, [1.0, 0.0, 0.0] if abs(plane.normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    flat = np.stack([pts @ e1, pts @ np.cross(plane.normal, e1)], axis=1)
+    try:
+        facets = ConvexHull(flat[base]).equations  # [F, 3]: unit outward normal and offset of each edge
+    except QhullError:  # the base's points on a line: no area to stand on
+        return rim
+    outside = (flat @ facets[:, :2].T + facets[:, 2] > band).any(axis=1)
+    return rim | (on_plane & outside)

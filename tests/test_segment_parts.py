@@ -334,3 +334,49 @@ def test_lift_votes_only_for_the_visible_gaussian_on_a_ray():
     votes = lift_masks(cloud, [cam], {0: half}, {0: depth})
     uv, _ = cam.project(front.numpy().astype(np.float64))
     np.testing.assert_array_equal(votes[:49].numpy() == 1, uv[:, 0] < 16)
+
+
+def _turned(seed: int = 3) -> np.ndarray:
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_support_rim_is_the_cloth_around_the_base_and_below_it_not_the_objects_bottom(seed):
+    """A box stand (sides and top) and a ball on a plane, selected with a ring of the surface around the box and
+    a drape below the plane: exactly the ring and the drape are the support's; the box's lowest side Gaussians and
+    the ball's belly, inside their own footprints, stay. Under a random rotation of the world."""
+    from decoupled_gaussian.support import SupportPlane, support_rim
+
+    rng = np.random.default_rng(seed)
+    R = _turned(seed)
+    u = rng.uniform(-0.2, 0.2, (2, 1600))  # the box's 0.4 x 0.4 footprint, 0.3 high
+    z = rng.uniform(0.0, 0.3, 1600)
+    sides = np.concatenate([np.c_[np.full(400, s * 0.2), u[0, k:k + 400], z[k:k + 400]] for s, k in ((-1, 0), (1, 400))]
+                           + [np.c_[u[0, k:k + 400], np.full(400, s * 0.2), z[k:k + 400]] for s, k in ((-1, 800),
+                                                                                                    (1, 1200))])
+    top = np.c_[u.T[:400], np.full(400, 0.3)]
+    a = rng.uniform(0, 2 * np.pi, 300)
+    square = rng.uniform(-0.3, 0.3, (3000, 2))
+    square = square[np.abs(square).max(1) >= 0.24][:300]  # the surface's band 0.04-0.1 outside the box's sides
+    ring = np.c_[square, rng.normal(0, 0.003, 300)]
+    drape = np.c_[0.32 * np.cos(a[:100]), 0.32 * np.sin(a[:100]), rng.uniform(-0.2, -0.05, 100)]
+    v = rng.normal(size=(600, 3))
+    ball = v / np.linalg.norm(v, axis=1, keepdims=True) * 0.1 + [0.8, 0.0, 0.1]  # touches the plane at its bottom
+    pts = np.vstack([sides, top, ring, drape, ball])
+    truth = np.r_[np.zeros(len(sides) + len(top), bool), np.ones(len(ring) + len(drape), bool), np.zeros(600, bool)]
+    normal = R[:, 2]
+    shift = np.array([0.3, -1.0, 2.0])
+    plane = SupportPlane(normal, -float(normal @ shift), -normal, "plane", np.zeros(0, np.int64), 0, 0.01)
+    # the box and the ball are two objects: each is tested with the ring and the drape selected with it
+    box, cloth = len(sides) + len(top), len(ring) + len(drape)
+    for obj in (np.r_[np.ones(box, bool), np.ones(cloth, bool), np.zeros(600, bool)],
+                np.r_[np.zeros(box, bool), np.ones(cloth, bool), np.ones(600, bool)]):
+        rim = support_rim(pts[obj] @ R.T + shift, plane, band=0.02, slab=0.1)
+        is_box = bool(obj[0])
+        if is_box:
+            np.testing.assert_array_equal(rim, truth[obj])
+        else:  # the ring lies outside the ball's footprint too; its belly (within the band) stays
+            belly = (pts[obj][:, 2] < 0.02) & (np.linalg.norm(pts[obj][:, :2] - [0.8, 0.0], axis=1) < 0.1)
+            assert belly.sum() > 5 and not rim[belly].any()
+            np.testing.assert_array_equal(rim, truth[obj])

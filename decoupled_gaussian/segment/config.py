@@ -77,6 +77,12 @@ class SegmentConfig(SupportSearch):
     plane_level_min_fraction: float = 0.01
     """A level plane serves only when its inliers are at least this fraction of the surface points searched:
     a table top under the object, not a ledge or a shelf edge beside a wall-mounted one."""
+    rim_band: float = 2.0
+    """Selected Gaussians within this many RANSAC distances of the support plane outside the object's base, or
+    farther below it, are the support's and go to the scene (:func:`~decoupled_gaussian.support.support_rim`);
+    0 keeps every selected Gaussian."""
+    base_slab: float = 0.1
+    """The object's base is its part within this fraction of its height above that band."""
     test_every: int = 8
     """Views with index % test_every == 0 are held out from feature training (as in prepare)."""
 
@@ -101,5 +107,8 @@ class SegmentConfig(SupportSearch):
                             "0 ≤ plane_level_min_fraction ≤ 1")
         if not 0.0 <= self.label_veto <= 0.5:
             raise UserError(f"segment config: label_veto must be in [0, 0.5], got {self.label_veto}")
+        if self.rim_band < 0 or not 0 < self.base_slab <= 1:
+            raise UserError(f"segment config: need rim_band ≥ 0 and 0 < base_slab ≤ 1, got {self.rim_band}, "
+                            f"{self.base_slab}")
         if self.feature_iterations < 0 or self.grabcut_rounds < 1:
             raise UserError("segment config: feature_iterations must be ≥ 0 and grabcut_rounds ≥ 1")

@@ -62,6 +62,7 @@ class Selection:
     matched: int  # Gaussians passing the similarity (and class) test
     outliers: int  # of those, removed as outliers
     query_class: int | None  # class of the clicked feature, None without a head
+    support_rim: int = 0  # of the rest, moved to the scene as the support's (segment.stage.without_support_rim)
 
 
 def clicked_feature(cloud: GaussianCloud, features: torch.Tensor, cameras: list[Camera], click: Click,

@@ -25,7 +25,7 @@ from ..io.masks import write_masks
 from ..io.ply import read_ply, write_ply
 from ..render.helpers import camera_tensors
 from ..render.rasterize import rasterize
-from ..support import SupportPlane, fit_support_plane
+from ..support import SupportPlane, fit_support_plane, support_rim
 from ..timing import StepTimer
 from ..workspace import SegmentFiles, Workspace
 from .config import SegmentConfig
@@ -141,10 +141,32 @@ def object_on_support(split: ObjectSplit, cameras: list[Camera], config: Segment
     """The contact plane under the object (:func:`fit_scene_support`, near the plane the label source stood the
     object on when it has one), the object's share on it and its height."""
     plane = fit_scene_support(split.object, split.scene, cameras, config, up, getattr(source, "plane", None))
-    obj_pts = split.object.means.detach().cpu().numpy().astype(np.float64)
+    return _sitting_on(plane, split.object)
+
+
+def _sitting_on(plane: SupportPlane, obj: GaussianCloud) -> ObjectOnSupport:
+    obj_pts = obj.means.detach().cpu().numpy().astype(np.float64)
     on_plane = float((np.abs(plane.distance(obj_pts)) <= plane.threshold).mean())
     height = float((obj_pts @ -plane.gravity).max() - (obj_pts @ -plane.gravity).min())
     return ObjectOnSupport(plane, obj_pts, on_plane, height)
+
+
+def without_support_rim(inputs: SegmentInputs, split: ObjectSplit,
+                        support: ObjectOnSupport) -> tuple[ObjectSplit, ObjectOnSupport]:
+    """The split with the selected Gaussians that are the support's (:func:`support_rim`) moved to the scene."""
+    cfg = inputs.config
+    if cfg.rim_band == 0:
+        return split, support
+    rim = support_rim(support.object_points, support.plane, cfg.rim_band * support.plane.threshold, cfg.base_slab)
+    if not rim.any() or rim.all():
+        return split, support
+    mask = split.selection.mask.clone()
+    mask[torch.nonzero(mask).flatten()[torch.from_numpy(rim).to(mask.device)]] = False
+    log.info(f"{int(rim.sum())} selected Gaussians lie on the support outside the object's base (or below it): "
+             "they go to the scene")
+    selection = replace(split.selection, mask=mask, support_rim=int(rim.sum()))
+    split = ObjectSplit(selection, split.clicks, inputs.cloud.subset(mask), inputs.cloud.subset(~mask))
+    return split, _sitting_on(support.plane, split.object)
 
 
 def write_outputs(out: SegmentFiles, inputs: SegmentInputs, model: AffinityModel, split: ObjectSplit,
@@ -201,6 +223,7 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     clock.lap("select")
     # the support is checked before anything is written
     support = object_on_support(split, inputs.cameras, config, up, source)
+    split, support = without_support_rim(inputs, split, support)
     clock.lap("support")
     masks = write_outputs(SegmentFiles(staged.path), inputs, model, split, support)
     staged.publish(ws.derived_from("segment"))
@@ -219,7 +242,8 @@ def _metrics(out: SegmentFiles, source: LabelSource, cloud: GaussianCloud, model
     sel, plane = split.selection, support.plane
     return {
         "label_source": source.name, "gaussians": len(cloud), "object_gaussians": len(split.object),
-        "matched_gaussians": sel.matched, "outliers_removed": sel.outliers, "query_class": sel.query_class,
+        "matched_gaussians": sel.matched, "outliers_removed": sel.outliers, "support_rim_removed": sel.support_rim,
+        "query_class": sel.query_class,
         "classes": model.num_classes, "final_feature_loss": model.final_loss,
         "mask_iou_vs_labels_train": label_iou["train"], "mask_iou_vs_labels_heldout": label_iou["heldout"],
         "plane_normal": plane.normal.tolist(), "gravity": plane.gravity.tolist(),
