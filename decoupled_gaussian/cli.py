@@ -18,6 +18,7 @@ from pathlib import Path
 
 from . import log
 from .commands.simulate import add_metres_per_unit_flag
+from .devices import add_device_flag
 from .errors import UserError
 from .presets import (
     CaptureShape,
@@ -85,6 +86,7 @@ def _add_demo(sub) -> None:
     p.add_argument("--force", action="store_true", help="redo finished stages")
     p.add_argument("--tiny", action="store_true", help="a seconds-scale smoke run (tiny images, few iterations)")
     p.add_argument("--seed", type=int, default=0, help="random seed")
+    add_device_flag(p)
     p.set_defaults(func=_run_demo)
 
     r = sub.add_parser(
@@ -116,13 +118,14 @@ def _add_demo(sub) -> None:
     r.add_argument("--downscale", type=int, default=1, help="dataset downscale factor N (reads images_N/)")
     r.add_argument("--force", action="store_true", help="redo finished stages")
     r.add_argument("--seed", type=int, default=0, help="random seed")
+    add_device_flag(r)
     r.set_defaults(func=_run_capture)
 
 
 def _run_demo(args) -> int:
     from .demo import RunSize, format_summary, run_demo
 
-    summary = run_demo(args.out, RunSize.tiny() if args.tiny else RunSize(), args.force, args.seed)
+    summary = run_demo(args.out, RunSize.tiny() if args.tiny else RunSize(), args.force, args.seed, args.device)
     print(format_summary(summary))
     return 0
 
@@ -153,7 +156,7 @@ def _run_capture(args) -> int:
 
     summary = run_capture(args.dataset, args.out, lambda ws: picked, up, sim, args.downscale, size, args.force,
                           args.seed, estimate=estimate, accept_poses=args.accept_poses,
-                          metres_per_unit=args.metres_per_unit)
+                          metres_per_unit=args.metres_per_unit, device=args.device)
     print(format_summary(summary))
     return 0
 
@@ -188,14 +191,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def check_device(device: str | None) -> None:
-    """A CUDA device asked for on a machine without one is a user mistake, not a traceback from torch."""
-    if device is None or not str(device).startswith("cuda"):
-        return
-    import torch
+    """A device that is not cpu/cuda[:N], or CUDA asked for on a machine without it, is a user mistake, not a
+    traceback from torch (:func:`.devices.parse_device`)."""
+    if device is not None:
+        from .devices import parse_device
 
-    if not torch.cuda.is_available():
-        raise UserError(f"--device {device}: no CUDA device is available here (torch {torch.__version__}, "
-                        "CPU build or no driver); use --device cpu, or install a CUDA torch with TORCH_SPEC")
+        parse_device(device)
 
 
 class Terminated(KeyboardInterrupt):

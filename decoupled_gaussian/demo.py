@@ -289,14 +289,15 @@ def room_floor(ws: Workspace, obj: np.ndarray, up: np.ndarray, metres_per_unit: 
     return centre + level * up, up.copy()
 
 
-def _render_cloud(cloud, cam: Camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:
+def _render_cloud(cloud, cam: Camera, background=(1.0, 1.0, 1.0), device: str = "cpu") -> np.ndarray:
+    cloud = cloud.to(device)
     with torch.no_grad():
         img, _, _ = render_sh(cloud.means, cloud.quats, cloud.scales, cloud.opacities, cloud.sh, cam,
                               background=torch.tensor(background, dtype=torch.float32))
-    return (img.clamp(0, 1).numpy() * 255).round().astype(np.uint8)
+    return (img.clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)  # to the host: a PNG (devices.py)
 
 
-def write_demo_sheet(ws: Workspace, out: Path, video: Path) -> Path:
+def write_demo_sheet(ws: Workspace, out: Path, video: Path, device: str = "cpu") -> Path:
     """Input view, selection overlay, restored scene, restored object from below, and 4 simulation frames."""
     cams = ws.cameras()
     cam = cams[0]
@@ -306,7 +307,7 @@ def write_demo_sheet(ws: Workspace, out: Path, video: Path) -> Path:
     mask = cv2.resize(cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE), size, interpolation=cv2.INTER_NEAREST) > 0
     overlay = image.copy()
     overlay[mask] = (0.5 * overlay[mask] + 0.5 * np.array([255, 40, 40])).astype(np.uint8)
-    scene = _render_cloud(read_ply(ws.restore.scene_ply), cam)
+    scene = _render_cloud(read_ply(ws.restore.scene_ply), cam, device=device)
     obj = read_ply(ws.restore.object_ply)
     pts = obj.means.double().numpy()
     centre, radius = pts.mean(0), float(np.linalg.norm(pts - pts.mean(0), axis=1).max())
@@ -314,7 +315,7 @@ def write_demo_sheet(ws: Workspace, out: Path, video: Path) -> Path:
     side = perpendicular(up)
     eye = centre - up * 2.5 * radius + side / np.linalg.norm(side) * 1.2 * radius
     below = Camera("below", cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, look_at(eye, centre, side))
-    under = _render_cloud(obj, below, (0.0, 0.0, 0.0))
+    under = _render_cloud(obj, below, (0.0, 0.0, 0.0), device)
     frames = [f for f in imageio.get_reader(str(video))]
     picks = [frames[int(round(i))] for i in np.linspace(0, len(frames) - 1, 4)]
     tile = (max(picks[0].shape[1], 128), max(picks[0].shape[0], 128))
@@ -324,8 +325,9 @@ def write_demo_sheet(ws: Workspace, out: Path, video: Path) -> Path:
 def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, click_for: Callable,
                  up: np.ndarray | None = None, sim_config: dict | None = None, downscale: int = 1,
                  seed: int = 0, floor: tuple | None = None, capture: bool = False, accept_poses: bool = False,
-                 metres_per_unit: float | None = None) -> Path:
-    """prepare → segment (from a click) → decouple → simulate on one dataset; returns the video path.
+                 metres_per_unit: float | None = None, device: str = "cpu") -> Path:
+    """prepare → segment (from a click) → decouple → simulate on one dataset, each on ``device``; returns the
+    video path.
 
     ``click_for(workspace)`` gives the (positive, negative) clicks once the workspace is prepared
     (the demo computes one, ``dgs run`` takes the user's); ``capture`` picks the default sim's camera
@@ -333,18 +335,18 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, 
     """
     ws = Workspace(ws_dir, writable=True)
     timer.step("prepare", ws.prepare.scene_ply, lambda: prepare(
-        dataset, ws_dir, size.prepare_config(seed), downscale=downscale, accept_poses=accept_poses))
+        dataset, ws_dir, size.prepare_config(seed), downscale=downscale, accept_poses=accept_poses, device=device))
 
     def run_segment():
         clicks, negatives = click_for(ws)
         log.info("clicking " + ", ".join(f"view {c.view} at ({c.x:.1f}, {c.y:.1f})" for c in clicks))
         segment(ws_dir, ClickGrabCut(clicks, negatives, out_dir=ws.segment.click_masks),
                 size.segment_config(seed), clicks=clicks,
-                negatives=negatives, up=up)
+                negatives=negatives, up=up, device=device)
 
     timer.step("segment", ws.segment.object_ply, run_segment)
     timer.step("decouple", ws.restore.object_ply, lambda: decouple_workspace(
-        ws_dir, size.decouple_config(seed)))
+        ws_dir, size.decouple_config(seed), device=device))
     video = ws.simulate.video
 
     def run_simulate():
@@ -353,18 +355,19 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, 
         simulate_stage(parse_config(cfg_json, str(ws.simulate.config)), workspace=ws_dir,
                        render=RenderOptions(width=size.video_size,  # height: the training views' aspect
                                             background=tuple(ws.background().tolist())),
-                       fall_depth=FALL_DEPTH, seed=seed, config_json=cfg_json, metres_per_unit=metres_per_unit)
+                       fall_depth=FALL_DEPTH, seed=seed, config_json=cfg_json, metres_per_unit=metres_per_unit,
+                       device=device)
 
     timer.step("simulate", ws.simulate.summary, run_simulate)  # moved in last: the outputs are all there
     return video
 
 
 def finish(out: RunFolder, ws: Workspace, dataset: Path, video: Path, timer: StageTimer, t0: float, size: RunSize,
-           estimate: dict | None = None) -> dict:
+           estimate: dict | None = None, device: str = "cpu") -> dict:
     """Copy the video to OUT, write the contact sheet, report.json, and return the summary."""
     with atomic_path(out.video) as tmp:
         shutil.copyfile(video, tmp)
-    sheet = write_demo_sheet(ws, out.contact_sheet, video)
+    sheet = write_demo_sheet(ws, out.contact_sheet, video, device)
     summary = demo_summary(ws, dataset, out, sheet, timer.timings, time.time() - t0, size)
     if estimate is not None:
         summary["estimated_stage_s"] = {k: round(v, 1) for k, v in estimate.items()}
@@ -372,8 +375,9 @@ def finish(out: RunFolder, ws: Workspace, dataset: Path, video: Path, timer: Sta
     return summary
 
 
-def run_demo(out: str | Path, size: RunSize | None = None, force: bool = False, seed: int = 0) -> dict:
-    """Generate the duck-on-table scene and run every stage on it; returns the printed summary."""
+def run_demo(out: str | Path, size: RunSize | None = None, force: bool = False, seed: int = 0,
+             device: str = "cpu") -> dict:
+    """Generate the duck-on-table scene and run every stage on it on ``device``; returns the printed summary."""
     size = size or RunSize()
     out = RunFolder(Path(out))
     scene_dir, ws_dir = out.scene, out.workspace
@@ -387,22 +391,22 @@ def run_demo(out: str | Path, size: RunSize | None = None, force: bool = False, 
     centre = (np.asarray(box["bbox_min"]) + np.asarray(box["bbox_max"])) / 2
     # PyBullet's ground is z = 0 (scene README): the floor below the table, which the views barely see
     video = run_pipeline(scene_dir, ws_dir, size, timer, lambda ws: ([click_on_object(ws, centre)], []), seed=seed,
-                         floor=((0.0, 0.0, 0.0), (0.0, 0.0, 1.0)))
-    return finish(out, Workspace(ws_dir), scene_dir, video, timer, t0, size)
+                         floor=((0.0, 0.0, 0.0), (0.0, 0.0, 1.0)), device=device)
+    return finish(out, Workspace(ws_dir), scene_dir, video, timer, t0, size, device=device)
 
 
 def run_capture(dataset: str | Path, out: str | Path, click, up: np.ndarray | None = None,
                 sim_config: dict | None = None, downscale: int = 1, size: RunSize | None = None,
                 force: bool = False, seed: int = 0, estimate: dict | None = None, accept_poses: bool = False,
-                metres_per_unit: float | None = None) -> dict:
+                metres_per_unit: float | None = None, device: str = "cpu") -> dict:
     """``dgs run``: the whole pipeline on a user's dataset from clicks (``click(ws) -> (clicks, negatives)``)."""
     size = size or RunSize()
     out = RunFolder(Path(out))
     timer = StageTimer(force)
     t0 = time.time()
     video = run_pipeline(Path(dataset), out.workspace, size, timer, click, up, sim_config, downscale, seed,
-                         capture=True, accept_poses=accept_poses, metres_per_unit=metres_per_unit)
-    return finish(out, Workspace(out.workspace), Path(dataset), video, timer, t0, size, estimate)
+                         capture=True, accept_poses=accept_poses, metres_per_unit=metres_per_unit, device=device)
+    return finish(out, Workspace(out.workspace), Path(dataset), video, timer, t0, size, estimate, device)
 
 
 def _last_metrics(ws: Workspace, stage: str) -> dict:

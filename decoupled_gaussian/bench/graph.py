@@ -43,10 +43,11 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parent.parent
 """The ``decoupled_gaussian`` package folder, which the ``code`` paths are relative to."""
 
-CORE = ("cameras.py", "configs.py", "gaussians.py", "runtime.py", "sh.py", "warp_interop.py", "workspace.py", "io",
-        "render")
+CORE = ("cameras.py", "configs.py", "devices.py", "gaussians.py", "runtime.py", "sh.py", "warp_interop.py",
+        "workspace.py", "io", "render")
 """The code that every stage runs through: the Gaussian and camera types, the SH basis, the configs, the
-workspace and the file formats (``io``), the rasterizer (``render``) and the optimiser (``runtime``)."""
+workspace and the file formats (``io``), the rasterizer (``render``), the optimiser (``runtime``) and the
+device hand-overs (``devices``)."""
 
 UNHASHED = ("errors.py", "log.py", "timing.py")
 """Modules the stages import that cannot change a result (the error type, messages, step timers): in no key, so

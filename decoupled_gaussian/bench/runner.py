@@ -312,6 +312,7 @@ class CaseData:
     background: torch.Tensor  # [3] the scene renders' background
     extent: float
     up: np.ndarray  # our segment stage's up (−gravity)
+    device: str = "cpu"  # where our restore, the GT object's fit and the drops run (--device)
 
     @property
     def object_meta(self) -> dict:
@@ -322,14 +323,15 @@ def _labels_for(cams, mask_dir: Path) -> list[np.ndarray]:
     return [load_mask(replace(c, mask_path=mask_dir / f"{c.name}.png")) for c in cams]
 
 
-def load_case_data(scene_dir: Path, ws: Path, label: int, test_every: int, background) -> CaseData:
+def load_case_data(scene_dir: Path, ws: Path, label: int, test_every: int, background,
+                   device: str = "cpu") -> CaseData:
     workspace = Workspace(ws)
     cams = workspace.cameras("train", test_every)
     meta = json.loads((scene_dir / "gt_geometry" / "meta.json").read_text())
     gravity = workspace.segment.support().gravity
     return CaseData(scene_dir, ws, label, meta, cams, [torch.from_numpy(load_image(c)) for c in cams],
                     _labels_for(cams, scene_dir / "masks"), torch.tensor(background, dtype=torch.float32),
-                    scene_extent(cams), -gravity)
+                    scene_extent(cams), -gravity, device)
 
 
 # --------------------------------------------------------------------------- methods
@@ -341,7 +343,8 @@ def restore_ours(case: Case, method: str, data: CaseData, out: Path) -> dict:
     Workspace(data.workspace).copy_to(ws, ("prepare", "segment"))
     cfg = replace(case.config("decouple"), **ABLATIONS[method])
     t = time.time()
-    decouple_workspace(ws, cfg, data.scene_dir / "masks", test_every=case.config("prepare").test_every)
+    decouple_workspace(ws, cfg, data.scene_dir / "masks", device=data.device,
+                       test_every=case.config("prepare").test_every)
     seconds = time.time() - t
     restored = Workspace(ws).restore.read()
     Restored(restored.object, restored.interior, restored.scene).save(out)
@@ -420,7 +423,8 @@ def gt_object(case: Case, data: CaseData, out: Path) -> dict:
     rgb = visible_colours(cloud.means.double().numpy(), cams, images, depths, masks, 0.02 * height)
     cloud.sh[:, 0] = rgb_to_sh0(torch.from_numpy(rgb).float())
     cloud.opacity_logits[:] = float(np.log(cfg.opacity / (1 - cfg.opacity)))
-    carved = carve_with_unce(cloud, cams, images, masks,
+    dev = data.device
+    carved = carve_with_unce(cloud.to(dev), cams, [im.to(dev) for im in images], [m.to(dev) for m in masks],
                              DecoupleConfig(unce=False, seed=case.config("decouple").seed), cfg.iterations)
     # interior points: a grid inside the mesh
     lo, hi = np.asarray(om["bbox_min"]), np.asarray(om["bbox_max"])
@@ -499,7 +503,7 @@ def drop(restored: Restored, scene: GaussianCloud, data: CaseData, cfg: DropConf
     interior = restored.interior + lift if restored.interior is not None and len(restored.interior) else None
     sim = parse_config(cfg.sim_json(), "drop settings")
     res = run_simulation(SimInputs([SimObject(obj, interior)], scene, data.up), sim, out / "sim",
-              RenderOptions(width=32, height=32, ply_every=1), fall_depth=cfg.fall_depth)
+              RenderOptions(width=32, height=32, ply_every=1), device=data.device, fall_depth=cfg.fall_depth)
     frames = [read_ply(p) for p in res.frame_plys]
     views = data.train[:cfg.views]
     images = np.stack([[M.to_uint8(M.render_rgb(GaussianCloud.concat([scene, f]), cam, data.background))
@@ -545,8 +549,9 @@ def _measured(stage_result: dict) -> dict:
 class CaseRun:
     """One case's walk of the stage graph (:data:`.graph.STAGES`): each stage's result and folder as it ends."""
 
-    def __init__(self, case: Case, root: Path, lpips_path: str | Path | None, fid_path: str | Path | None = None):
-        self.case, self.root = case, root
+    def __init__(self, case: Case, root: Path, lpips_path: str | Path | None, fid_path: str | Path | None = None,
+                 device: str = "cpu"):
+        self.case, self.root, self.device = case, root, device
         self.lpips = None if lpips_path is None else load_lpips(lpips_path)
         self.lpips_key = None if lpips_path is None else file_sha256(lpips_path)
         self.fid = None if fid_path is None else load_fid_inception(fid_path)
@@ -591,7 +596,8 @@ class CaseRun:
         """The views and ground truth that the stages after segment share, loaded at the first that needs them."""
         segmented = self.folders["segment"]
         return load_case_data(self.folders["scene"], segmented, int(self.results["segment"]["label"]),
-                              self.case.config("prepare").test_every, Workspace(segmented).background().tolist())
+                              self.case.config("prepare").test_every, Workspace(segmented).background().tolist(),
+                              self.device)
 
     def report(self) -> dict:
         """``{"metrics": {METHOD: {METRIC: v}}, "reference": {...}, "timings": {...}}``: each method's restore
@@ -611,7 +617,7 @@ def _make_scene(run: CaseRun, stage: Stage, out: Path) -> dict:
 
 def _prepare(run: CaseRun, stage: Stage, out: Path) -> dict:
     (scene_dir,) = run.upstream(stage)
-    r = prepare(scene_dir, out, run.case.config("prepare"))
+    r = prepare(scene_dir, out, run.case.config("prepare"), device=run.device)
     return {"heldout_psnr": r.metrics.get("heldout_psnr")}
 
 
@@ -619,7 +625,7 @@ def _segment(run: CaseRun, stage: Stage, out: Path) -> dict:
     """Segment with the scene's label maps; the object's label is the one its projected masks match best."""
     scene_dir, prepared = run.upstream(stage)
     Workspace(prepared).copy_to(out, ("prepare",))
-    segment(out, MaskDir(scene_dir / "masks"), run.case.config("segment"))
+    segment(out, MaskDir(scene_dir / "masks"), run.case.config("segment"), device=run.device)
     ws = Workspace(out, writable=True)
     cams = ws.cameras()
     projected = [lab > 0 for lab in _labels_for(cams, ws.segment.masks)]
@@ -664,7 +670,7 @@ case's run, the stage and its folder, returning the stage's result."""
 
 
 def run_case(case: Case, out: str | Path, lpips_path: str | Path | None = DEFAULT_WEIGHTS,
-             quiet: bool | None = None, fid_path: str | Path | None = None) -> dict:
+             quiet: bool | None = None, fid_path: str | Path | None = None, device: str = "cpu") -> dict:
     """Every stage of one case, as :data:`.graph.STAGES` declares them; returns :meth:`CaseRun.report`.
 
     LPIPS is measured with the network in ``lpips_path`` (None: not at all); the evaluations are cached on
@@ -673,7 +679,7 @@ def run_case(case: Case, out: str | Path, lpips_path: str | Path | None = DEFAUL
     if quiet is not None:  # worker processes: no interleaved progress bars
         log.set_quiet(quiet)
     configure_threads()
-    run = CaseRun(case, Path(out) / "cases" / case.name, lpips_path, fid_path)
+    run = CaseRun(case, Path(out) / "cases" / case.name, lpips_path, fid_path, device)
     for stage in STAGES:
         for one in run.runs_of(stage):
             run.run(one)
@@ -698,17 +704,20 @@ def mean_over_cases(cases: dict) -> dict:
 
 def _run_case_entry(args) -> tuple[str, dict | None, str | None]:
     """Process-pool/Ray entry: (case name, result or None, error message or None)."""
-    case, out, lpips_path, quiet, fid_path = args
+    case, out, lpips_path, quiet, fid_path, device = args
     try:
-        return case.name, run_case(case, out, lpips_path, quiet, fid_path), None
+        return case.name, run_case(case, out, lpips_path, quiet, fid_path, device), None
     except UserError as e:
         return case.name, None, str(e)
 
 
 def run_suite(suite_path: str | Path, out: str | Path, workers: int = 1, ray_address: str | None = None,
               lpips_weights: str | Path | None = DEFAULT_WEIGHTS, only: list[str] | None = None,
-              fid_weights: str | Path | None = None) -> dict:
+              fid_weights: str | Path | None = None, device: str = "cpu") -> dict:
     """Run every case (in parallel processes, or as Ray tasks) and write results.json, the table and plots.
+
+    ``device``: where prepare, segment, our restore, the GT object's fit and the drops run; the baselines and
+    the metrics (Open3D, small renders) run on the CPU.
 
     ``lpips_weights``: the LPIPS network (default: the set-up's AlexNet v0.1); None leaves LPIPS out.
     ``fid_weights``: the user's FID Inception weights (:mod:`.fid`); None leaves FID and Motion-FID out."""
@@ -734,11 +743,11 @@ def run_suite(suite_path: str | Path, out: str | Path, workers: int = 1, ray_add
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    jobs = [(c, str(out), lpips_weights, True, fid_weights) for c in cases]
+    jobs = [(c, str(out), lpips_weights, True, fid_weights, device) for c in cases]
     if ray_address is not None:
         done = _run_ray(jobs, ray_address)
     elif workers == 1 or len(jobs) == 1:
-        done = [_run_case_entry((c, str(out), lpips_weights, None, fid_weights)) for c in cases]
+        done = [_run_case_entry((c, str(out), lpips_weights, None, fid_weights, device)) for c in cases]
     else:
         with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
             done = list(pool.map(_run_case_entry, jobs))

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from .. import log
 from ..bench.report import markdown
+from ..devices import add_device_flag
 
 EXAMPLE = """examples:
   dgs bench run benchmarks/suites/smoke.json out/bench_smoke
@@ -50,6 +51,7 @@ def add_parser(subparsers) -> None:
                    help="measure FID and Motion-FID with these Inception weights: pytorch-fid's "
                    "pt_inception-2015-12-05-6726825d.pth state dict (never downloaded; without it they read n/a)")
     p.add_argument("--cases", metavar="NAMES", default=None, help="comma-separated case names to run (default: all)")
+    add_device_flag(p)
     p.set_defaults(func=run)
 
 
@@ -59,7 +61,7 @@ def run(args) -> int:
 
     only = [c.strip() for c in args.cases.split(",") if c.strip()] if args.cases else None
     lpips = None if args.no_lpips else args.lpips_weights or DEFAULT_WEIGHTS
-    results = run_suite(args.suite, args.out, args.workers, args.ray, lpips, only, args.fid_weights)
+    results = run_suite(args.suite, args.out, args.workers, args.ray, lpips, only, args.fid_weights, args.device)
     print(markdown(results))
     log.info(f"results in {args.out / 'results.json'}, table {args.out / 'table.md'}, plots {args.out / 'metrics.png'}")
     return 1 if results["errors"] else 0

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 from .. import log
 from ..configs import load_config_file
+from ..devices import add_device_flag
 from ..presets import CaptureShape, add_quality_flag, size_for_capture
 
 if TYPE_CHECKING:
@@ -39,6 +40,7 @@ def _common(p) -> None:
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--config", type=Path, help="a JSON PrepareConfig (as saved in report.json) to replay")
     add_quality_flag(p, "steps and Gaussian cap")
+    add_device_flag(p)
 
 
 def add_parser(sub) -> None:
@@ -112,7 +114,7 @@ def _run_prepare(args) -> int:
     from ..prepare.stage import prepare
 
     _print(prepare(args.dataset, args.workspace, _config_from_args(args), args.downscale, args.resume,
-                   args.accept_poses))
+                   args.accept_poses, device=args.device))
     return 0
 
 
@@ -128,5 +130,5 @@ def _run_import(args) -> int:
     from ..prepare.stage import import_ply
 
     _print(import_ply(args.ply, args.dataset, args.workspace, _config_from_args(args), args.downscale,
-                      args.flatten_iterations))
+                      args.flatten_iterations, device=args.device))
     return 0

@@ -6,6 +6,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from ..configs import load_config_file
+from ..devices import add_device_flag
 from ..presets import add_quality_flag, workspace_size
 from ..restore.config import DecoupleConfig
 
@@ -51,7 +52,7 @@ def add_parser(sub) -> None:
     p.add_argument("--no-dense", action="store_true", help="ablation: no dense interior points")
     p.add_argument("--no-unce", action="store_true", help="ablation: no UNCE carving and no opacity pruning")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    add_device_flag(p)
     p.add_argument("--config", type=Path, help="a JSON DecoupleConfig (as saved in report.json) to replay")
     add_quality_flag(p, "Poisson depth, TSDF resolution, carving and scene steps")
     p.set_defaults(func=_run)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from .. import log
 from ..configs import load_config_file
+from ..devices import add_device_flag
 from ..errors import UserError
 from ..presets import add_quality_flag, workspace_size
 from ..segment.config import SegmentConfig
@@ -45,7 +46,7 @@ def add_parser(sub) -> None:
     p.add_argument("--tau", type=float, help="cosine similarity threshold of the selection (default 0.5)")
     p.add_argument("--iterations", type=int, help="affinity feature training steps (default: --quality's)")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    add_device_flag(p)
     p.add_argument("--config", type=Path, help="a JSON SegmentConfig (as saved in report.json) to replay")
     add_quality_flag(p, "affinity feature steps")
     p.set_defaults(func=_run)

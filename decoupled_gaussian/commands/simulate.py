@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 from .. import log
+from ..devices import add_device_flag
 from ..errors import UserError
 from ..io.atomic import output_folder
 
@@ -69,7 +70,7 @@ def add_parser(sub) -> None:
                    help="room below the object in the derived sim area, in object heights (default 1)")
     add_metres_per_unit_flag(p)
     p.add_argument("--seed", type=int, default=0, help="random seed (RANSAC of --into)")
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    add_device_flag(p)
     p.set_defaults(func=_run)
 
 

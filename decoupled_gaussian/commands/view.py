@@ -5,6 +5,7 @@ import argparse
 from pathlib import Path
 
 from .. import log
+from ..devices import add_device_flag
 from ..errors import UserError
 
 EPILOG = """examples:
@@ -35,7 +36,7 @@ def add_parser(sub) -> None:
     p.add_argument("--fall-depth", type=float, default=1.0,
                    help="room below the object in the derived sim area, in object heights, as dgs simulate (default 1)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the stages the page runs")
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    add_device_flag(p)
     p.set_defaults(func=_run)
 
 

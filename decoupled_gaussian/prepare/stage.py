@@ -40,12 +40,12 @@ class PrepareResult:
 def _finish(ws: Workspace, trainer: Trainer, cameras, images, test, config: PrepareConfig, timings: dict,
             stage: str, source: tuple[Path, int], extra_metrics: dict) -> PrepareResult:
     """Normals, held-out metrics, then :func:`publish_prepared`; ``source`` is the dataset path and downscale."""
-    cloud = trainer.cloud()
+    cloud = trainer.cloud().to("cpu")  # on the host: the voted normals and the PLY (devices.py)
     t0 = time.time()
     cloud.extras["normals"] = voted_normals(cloud, [cameras[i] for i in range(len(cameras)) if i not in test])
     staged = ws.prepare.scene_ply.with_name(".staged.scene.ply")
     write_ply(staged, cloud)
-    held = evaluate(cloud, [cameras[i] for i in test], [images[i] for i in test], trainer.background)
+    held = evaluate(trainer.cloud(), [cameras[i] for i in test], [images[i] for i in test], trainer.background)
     scales = cloud.scales
     flat_fraction = float(((scales.min(-1).values / scales.max(-1).values) < 0.1).float().mean())
     metrics = {"heldout_psnr": held["psnr"], "heldout_ssim": held["ssim"], "heldout_views": held["views"],
@@ -110,7 +110,8 @@ def resume_from(path: Path, trainer: Trainer, run: dict) -> None:
     if not path.exists():
         raise UserError(f"{path}: no checkpoint to resume from")
     try:
-        saved = torch.load(path, weights_only=True)  # tensors and plain containers only: no code in a pickle runs
+        # tensors and plain containers only: no code in a pickle runs; read to the host, the trainer moves them
+        saved = torch.load(path, weights_only=True, map_location="cpu")
     except Exception as e:  # damaged bytes surface as whatever the unpickler trips on (IndexError, KeyError, ...)
         raise UserError(f"{path}: not a readable prepare checkpoint ({type(e).__name__}); {fix}") from None
     if not (isinstance(saved, dict) and isinstance(saved.get("run"), dict) and isinstance(saved.get("trainer"), dict)):
@@ -137,8 +138,8 @@ def train_or_save(trainer: Trainer, checkpoint: Path, run: dict) -> dict:
 
 
 def prepare(dataset_path: str | Path, workspace: str | Path, config: PrepareConfig, downscale: int = 1,
-            resume: bool = False, accept_poses: bool = False) -> PrepareResult:
-    """Train planar Gaussians on a dataset (paper §4.1.1) and write them to the workspace."""
+            resume: bool = False, accept_poses: bool = False, device: str = "cpu") -> PrepareResult:
+    """Train planar Gaussians on a dataset (paper §4.1.1) on ``device`` and write them to the workspace."""
     config.validate()
     t_start = time.time()
     dataset = load_dataset(dataset_path, downscale)
@@ -150,12 +151,12 @@ def prepare(dataset_path: str | Path, workspace: str | Path, config: PrepareConf
     train, test = split_views(cameras, config.test_every)
     images = load_images(cameras)
     init = initial_cloud(dataset, config, ws.root)
-    trainer = Trainer(init, [cameras[i] for i in train], [images[i] for i in train], config)
+    trainer = Trainer(init, [cameras[i] for i in train], [images[i] for i in train], config, device=device)
     ckpt = ws.prepare.checkpoint
     run = run_signature(Path(dataset_path), downscale, config)
     if resume:
         resume_from(ckpt, trainer, run)
-    init_eval = evaluate(init, [cameras[i] for i in test], [images[i] for i in test], trainer.background)
+    init_eval = evaluate(init.to(device), [cameras[i] for i in test], [images[i] for i in test], trainer.background)
     timings = {"setup_s": time.time() - t_start}
     timings.update(train_or_save(trainer, ckpt, run))
     return _finish(ws, trainer, cameras, images, test, config, timings, "prepare", (dataset_path, downscale),
@@ -163,7 +164,7 @@ def prepare(dataset_path: str | Path, workspace: str | Path, config: PrepareConf
 
 
 def import_ply(ply_path: str | Path, dataset_path: str | Path, workspace: str | Path, config: PrepareConfig,
-               downscale: int = 1, flatten_iterations: int = 0) -> PrepareResult:
+               downscale: int = 1, flatten_iterations: int = 0, device: str = "cpu") -> PrepareResult:
     """Set up a prepared workspace from an existing 3DGS PLY, optionally fine-tuning with the planar losses.
 
     The fine-tune keeps the Gaussian count fixed (no densification); it only
@@ -183,7 +184,7 @@ def import_ply(ply_path: str | Path, dataset_path: str | Path, workspace: str | 
     train, test = split_views(cameras, config.test_every)
     images = load_images(cameras)
     trainer = Trainer(GaussianCloud(cloud.means, cloud.quats, cloud.log_scales, cloud.opacity_logits, cloud.sh),
-                      [cameras[i] for i in train], [images[i] for i in train], config, densify=False)
+                      [cameras[i] for i in train], [images[i] for i in train], config, densify=False, device=device)
     timings = {"setup_s": time.time() - t_start}
     if flatten_iterations > 0:
         timings.update(run_training(trainer, "flatten"))

@@ -18,6 +18,7 @@ import torch
 
 from .. import log
 from ..cameras import Camera, scene_extent
+from ..devices import to_device
 from ..errors import UserError
 from ..gaussians import GaussianCloud
 from ..io.dataset import Dataset
@@ -118,33 +119,41 @@ class _PhaseClock:
 
 
 class Trainer:
-    """Owns the parameters, optimisers, densification state and schedule of one prepare run."""
+    """Owns the parameters, optimisers, densification state and schedule of one prepare run.
+
+    Everything a step touches lives on ``device`` (default: the cloud's): the parameters and their Adam state,
+    the exposures, the densification statistics, the training images. The view order's generator stays on the
+    host, where the order is read.
+    """
 
     def __init__(self, cloud: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor],
-                 config: PrepareConfig, densify: bool = True):
+                 config: PrepareConfig, densify: bool = True, device: torch.device | str | None = None):
         config = self.config = config.with_dataset_defaults({})  # as given once prepare() filled them
+        self.device = dev = cloud.means.device if device is None else torch.device(device)
         self.cameras = cameras
-        self.images = images
+        self.images = [to_device(im, dev) for im in images]
         self.extent = scene_extent(cameras)
         sh = cloud.sh
         self.params = {
             "means": cloud.means, "quats": cloud.quats, "log_scales": cloud.log_scales,
             "opacity_logits": cloud.opacity_logits, "sh_dc": sh[:, :1], "sh_rest": sh[:, 1:],
         }
-        self.params = {k: torch.nn.Parameter(v.detach().float().clone().contiguous()) for k, v in self.params.items()}
+        self.params = {k: torch.nn.Parameter(v.detach().to(dev, torch.float32).clone().contiguous())
+                       for k, v in self.params.items()}
         lrs = {"means": config.lr_means * self.extent, "quats": config.lr_quats, "log_scales": config.lr_scales,
                "opacity_logits": config.lr_opacity, "sh_dc": config.lr_sh_dc, "sh_rest": config.lr_sh_rest}
         self.optimizer = adam([{"params": [self.params[k]], "name": k, "lr": lrs[k]} for k in _PARAM_NAMES], eps=1e-15)
-        self.exposure = torch.nn.Parameter(torch.eye(3, 4).repeat(len(cameras), 1, 1))
+        self.identity_exposure = torch.eye(3, 4, device=dev)
+        self.exposure = torch.nn.Parameter(self.identity_exposure.repeat(len(cameras), 1, 1))
         self.exposure_opt = adam([{"params": [self.exposure]}], lr=config.lr_exposure)
         self.densify_config = config.densify.for_iterations(config.iterations)
         centre = np.stack([c.center for c in cameras]).mean(0)
         self.strategy = DensifyStrategy(self.densify_config, self.extent, config.seed, centre) if densify else None
-        self.densify_state = self.strategy.init_state(cloud.means.shape[0]) if densify else None
+        self.densify_state = self.strategy.init_state(cloud.means.shape[0], dev) if densify else None
         self.generator = torch.Generator().manual_seed(config.seed)
         self.order: list[int] = []
         self.step = 0
-        self.background = torch.tensor(config.background, dtype=torch.float32)
+        self.background = torch.tensor(config.background, dtype=torch.float32, device=dev)
         self.phase_s = {phase: 0.0 for phase in PHASES}
         """Seconds spent in each phase of train_step so far (benchmarks/bench_prepare.py splits a step with it)."""
 
@@ -204,14 +213,14 @@ class Trainer:
         loss = photometric_loss(image, target, c.lambda_dssim)
         terms = {"photo": float(loss.detach())}
         if c.exposure:
-            reg = c.lambda_exposure * ((self.exposure[i] - torch.eye(3, 4)) ** 2).sum()
+            reg = c.lambda_exposure * ((self.exposure[i] - self.identity_exposure) ** 2).sum()
             loss = loss + reg
         if c.planar and self.step >= c.flat_from:
             flat = c.lambda_flat * torch.exp(self.params["log_scales"]).min(dim=-1).values.mean()
             loss = loss + flat
             terms["flat"] = float(flat.detach())
         if normal_loss:
-            K = torch.as_tensor(cam.K, dtype=torch.float32)
+            K = to_device(torch.as_tensor(cam.K, dtype=torch.float32), self.device)
             n_depth = depth_normals(out.depth, K)
             n_render = torch.nn.functional.normalize(out.normal, dim=-1)
             valid = (out.depth[..., 0] > 0) & (n_depth.abs().sum(-1) > 0)
@@ -254,7 +263,7 @@ class Trainer:
 
     def load_state_dict(self, state: dict) -> None:
         self.step = state["step"]
-        self.params = {k: torch.nn.Parameter(v.clone()) for k, v in state["params"].items()}
+        self.params = {k: torch.nn.Parameter(v.to(self.device).clone()) for k, v in state["params"].items()}
         for g in self.optimizer.param_groups:
             g["params"] = [self.params[g["name"]]]
         self.optimizer.load_state_dict(state["optimizer"])
@@ -262,6 +271,9 @@ class Trainer:
             self.exposure.copy_(state["exposure"])
         self.exposure_opt.load_state_dict(state["exposure_opt"])
         self.densify_state = state["densify_state"]
+        if self.densify_state is not None:
+            self.densify_state = {k: v.to(self.device) if isinstance(v, torch.Tensor) else v
+                                  for k, v in self.densify_state.items()}
         self.generator.set_state(state["generator"])
         self.order = list(state["order"])
         if self.strategy is not None and state["split_generator"] is not None:
@@ -270,13 +282,15 @@ class Trainer:
 
 @torch.no_grad()
 def evaluate(cloud: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor], background: torch.Tensor) -> dict:
-    """Mean PSNR/SSIM of plain renders (no exposure transform) against ``images``."""
+    """Mean PSNR/SSIM of plain renders (no exposure transform) against ``images``, on the cloud's device."""
     if not cameras:
         return {"psnr": None, "ssim": None, "views": 0}
     ps, ss = [], []
+    background = None if background is None else to_device(background, cloud.device)
     for cam, target in zip(cameras, images):
         img = render_sh(cloud.means, cloud.quats, cloud.scales, cloud.opacities, cloud.sh, cam,
                         background=background)[0].clamp(0, 1)
+        target = to_device(target, img.device)
         ps.append(psnr(img, target))
         ss.append(float(ssim(img, target)))
     return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), "views": len(cameras)}

@@ -11,13 +11,17 @@ from dataclasses import dataclass
 import torch
 
 from ..cameras import Camera
+from ..devices import to_device
 from ..gaussians import quat_to_rotmat
 from ..sh import sh_to_rgb
 from .rasterize import rasterize
 
 
 def camera_tensors(camera: Camera, device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor, int, int]:
-    """``(viewmat [4,4], K [3,3], width, height)`` of a :class:`Camera` as float32 tensors."""
+    """``(viewmat [4,4], K [3,3], width, height)`` of a :class:`Camera` as float32 tensors.
+
+    :func:`rasterize` reads the camera on the host, so the renders here keep these on the CPU and copy to the
+    Gaussians' device only what they compute with there (:func:`to_device`, no synchronisation)."""
     viewmat = torch.as_tensor(camera.world_to_camera, dtype=torch.float32, device=device)
     K = torch.as_tensor(camera.K, dtype=torch.float32, device=device)
     return viewmat, K, int(camera.width), int(camera.height)
@@ -31,7 +35,7 @@ def camera_center(viewmat: torch.Tensor) -> torch.Tensor:
 def sh_colors(means: torch.Tensor, sh: torch.Tensor, viewmat: torch.Tensor, degree: int | None = None) -> torch.Tensor:
     """Per-Gaussian RGB ``[N, 3]`` seen from this camera, as 3DGS: SH evaluated along
     the unit direction from the camera centre to each mean, + 0.5, clamped at 0."""
-    dirs = means - camera_center(viewmat).to(means)
+    dirs = means - to_device(camera_center(viewmat).to(means.dtype), means.device)
     dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     return sh_to_rgb(sh, dirs, degree)
 
@@ -47,7 +51,7 @@ def render_sh(
     background: torch.Tensor | None = None,  # [3]
 ) -> tuple[torch.Tensor, torch.Tensor, dict]:
     """RGB image ``[H,W,3]``, alpha ``[H,W,1]`` and meta of :func:`rasterize` for ``camera``."""
-    viewmat, K, width, height = camera_tensors(camera, means.device)
+    viewmat, K, width, height = camera_tensors(camera)
     colors = sh_colors(means, sh, viewmat, sh_degree)
     return rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height, background)
 
@@ -57,11 +61,11 @@ def plane_normals_distances(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """PGSR per-Gaussian plane (paper §4.1.1): camera-frame normal ``[N,3]`` along the
     shortest axis, flipped to face the camera, and distance ``[N]`` d = |nᵀ(k − c)|."""
-    rot = viewmat[:3, :3].to(means)
+    rot = to_device(viewmat[:3, :3].to(means.dtype), means.device)
     axes = quat_to_rotmat(quats)  # [N, 3, 3], columns are the Gaussian's axes
     shortest = scales.detach().argmin(dim=-1)
     normal = axes.gather(2, shortest[:, None, None].expand(-1, 3, 1))[..., 0] @ rot.T
-    centre = means @ rot.T + viewmat[:3, 3].to(means)  # k − c in camera frame
+    centre = means @ rot.T + to_device(viewmat[:3, 3].to(means.dtype), means.device)  # k − c in camera frame
     dot = (normal * centre).sum(-1)
     facing = torch.where(dot > 0, -torch.ones_like(dot), torch.ones_like(dot))
     return normal * facing[:, None], dot.abs()
@@ -102,7 +106,7 @@ def render_planar(
     surface is semi-transparent, which pulls D behind the surface; the median
     Gaussian is on the first surface that is half opaque.
     """
-    viewmat, K, width, height = camera_tensors(camera, means.device)
+    viewmat, K, width, height = camera_tensors(camera)
     normal, dist = plane_normals_distances(means, quats, scales, viewmat)
     nc = colors.shape[1]
     stacked = torch.cat([colors, normal, dist[:, None]], dim=1)
@@ -114,7 +118,7 @@ def render_planar(
     v, u = torch.meshgrid(torch.arange(height, device=means.device), torch.arange(width, device=means.device),
                           indexing="ij")
     pix = torch.stack([u + 0.5, v + 0.5, torch.ones_like(u, dtype=torch.float32)], -1).float()  # p̃ at pixel centres
-    rays = pix @ torch.linalg.inv(K).T  # K⁻¹p̃, z = 1
+    rays = pix @ to_device(torch.linalg.inv(K).T, means.device)  # K⁻¹p̃, z = 1
     depth = _ray_plane_depth(n_map, d_map, rays)
     ids = meta["median_ids"].long()
     hit = (ids >= 0)[..., None]

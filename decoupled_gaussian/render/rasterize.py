@@ -2,7 +2,8 @@
 
 Laid out as gsplat's: the Warp kernels and their semantics are in :mod:`.kernels`, the
 autograd wrapper that runs them on torch buffers in :mod:`.autograd`; here the inputs are
-checked and the camera becomes the kernels' constants.
+checked and the camera becomes the kernels' constants. ``backend="gsplat"`` hands the same call
+to gsplat's CUDA rasterizer instead (:mod:`.gsplat_backend`), for parity checks on a GPU.
 """
 from __future__ import annotations
 
@@ -11,14 +12,19 @@ import math
 import torch
 import warp as wp
 
+from ..devices import to_device
 from .autograd import RasterizeFunction
 from .constants import TILE_SIZE
 from .kernels import BLOCK_SIZE, ViewParams
+
+BACKENDS = ("warp", "gsplat")
 
 
 def _view_params(
     viewmat: torch.Tensor, K: torch.Tensor, width: int, height: int, near: float, far: float
 ) -> ViewParams:
+    """The camera as launch constants, read on the host: a CPU ``viewmat`` and ``K`` cost no read-back (our
+    renders pass them so, :func:`.helpers.camera_tensors`); device ones are copied over once."""
     v = viewmat.detach().double().cpu().tolist()
     k = K.detach().double().cpu().tolist()
     fx, fy, cx, cy = k[0][0], k[1][1], k[0][2], k[1][2]
@@ -56,6 +62,7 @@ def rasterize(
     background: torch.Tensor | None = None,  # [C], default zeros
     near: float = 0.01,
     far: float = 1e10,
+    backend: str = "warp",
 ) -> tuple[torch.Tensor, torch.Tensor, dict]:
     """Blend any per-Gaussian quantity into an image (paper eq. 1), differentiably.
 
@@ -71,8 +78,13 @@ def rasterize(
       below 0.5 (−1 where it stays ≥ 0.5); its own depth is the median depth.
 
     Gradients flow to means, quats, scales, opacities and colors; the camera
-    and background are constants. The same call runs on CPU and CUDA tensors.
+    and background are constants (the background follows the means' device).
+    The same call runs on CPU and CUDA tensors. ``backend="gsplat"`` rasterizes
+    with gsplat on CUDA (optional package): the same outputs but ``n_touched``
+    and ``median_ids``, which gsplat does not give (None).
     """
+    if backend not in BACKENDS:
+        raise ValueError(f"rasterize: backend {backend!r}, expected one of {', '.join(BACKENDS)}")
     device = means.device
     n = means.shape[0]
     means = _check("means", means, (None, 3), device)
@@ -84,7 +96,12 @@ def rasterize(
         raise ValueError("rasterize: colors needs at least one channel")
     if background is None:
         background = torch.zeros(colors.shape[1], dtype=torch.float32, device=device)
-    background = _check("background", background, (colors.shape[1],), device).detach()
+    background = _check("background", to_device(background, device), (colors.shape[1],), device).detach()
+    if backend == "gsplat":
+        from .gsplat_backend import rasterize_gsplat
+
+        return rasterize_gsplat(means, quats, scales, opacities, colors, viewmat, K, int(width), int(height),
+                                background, near, far)
     view = _view_params(viewmat, K, int(width), int(height), near, far)
     needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (means, quats, scales, opacities, colors))
     means2d = torch.empty(n, 2, dtype=torch.float32, device=device, requires_grad=needs_grad)  # filled by projection

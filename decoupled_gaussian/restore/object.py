@@ -39,6 +39,7 @@ from scipy.spatial import cKDTree
 
 from .. import log
 from ..cameras import Camera
+from ..devices import to_device
 from ..gaussians import GaussianCloud
 from ..render.helpers import render_sh
 from ..render.losses import photometric_loss, psnr
@@ -138,7 +139,7 @@ def carve_with_unce(cloud: GaussianCloud, cameras: list[Camera], images: list[to
     with log.Bar(iterations, "object carving (UNCE)") as bar:
         for step in range(1, iterations + 1):
             i = valid[int(torch.randint(len(valid), (1,), generator=gen))]
-            bg = torch.rand(3, generator=gen).to(images[i].device)
+            bg = to_device(torch.rand(3, generator=gen), images[i].device)
             m = masks[i].float()[..., None]
             target = images[i] * m + bg * (1 - m)
             c = tex.cloud()

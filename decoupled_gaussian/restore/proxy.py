@@ -50,7 +50,7 @@ def render_layout(obj: GaussianCloud, scene: GaussianCloud, cam: Camera, thresho
     """RGB and depth of O ∪ S (``depth``: 'unbiased' D of eq. 2 or 'median', see
     :class:`DecoupleConfig`), and M_O^proj (the other Gaussians at zero opacity) for one view."""
     both = GaussianCloud.concat([obj.without_extras(), scene.without_extras()])
-    viewmat, K, w, h = camera_tensors(cam, both.device)
+    viewmat, K, w, h = camera_tensors(cam)  # on the host, where the rasterizer reads the camera
     out = render_planar(both.means, both.quats, both.scales, both.opacities,
                         sh_colors(both.means, both.sh, viewmat), cam)
     _, alpha, _ = rasterize(obj.means, obj.quats, obj.scales, obj.opacities,

@@ -50,13 +50,13 @@ class AffinityModel:
 
     @classmethod
     def from_head_json(cls, features: torch.Tensor, data: dict) -> "AffinityModel":
-        return cls(features, torch.tensor(data["weight"], dtype=torch.float32),
-                   torch.tensor(data["bias"], dtype=torch.float32))
+        return cls(features, torch.tensor(data["weight"], dtype=torch.float32, device=features.device),
+                   torch.tensor(data["bias"], dtype=torch.float32, device=features.device))
 
 
 def render_features(cloud: GaussianCloud, features: torch.Tensor, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
     """α-blended features ``[H, W, D]`` and alpha ``[H, W, 1]`` of ``camera``; differentiable in ``features`` only."""
-    viewmat, K, w, h = camera_tensors(camera, cloud.device)
+    viewmat, K, w, h = camera_tensors(camera)  # on the host: the rasterizer reads the camera there
     image, alpha, _ = rasterize(cloud.means.detach(), cloud.quats.detach(), cloud.scales.detach(),
                                 cloud.opacities.detach(), features, viewmat, K, w, h)
     return image, alpha
@@ -104,8 +104,9 @@ def train_affinity(cloud: GaussianCloud, cameras: list[Camera], labels: list[np.
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            loss_value = float(loss.detach())
-            bar.update(info=f"loss {loss_value:.3f}")
+            if step % 10 == 9 or step == config.feature_iterations - 1:  # a read-back: every 10 steps, not each
+                loss_value = float(loss.detach())
+                bar.update(10 if step % 10 == 9 else step % 10 + 1, info=f"loss {loss_value:.3f}")
     return AffinityModel(feats.detach(), head.weight.detach().clone(), head.bias.detach().clone(), loss_value)
 
 
