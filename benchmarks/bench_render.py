@@ -18,7 +18,7 @@ each count also gets an estimate for free cores: the step's CPU time with each
 split launch counted at its busiest thread's CPU time (``split_thread_cpu``).
 Writes benchmarks/results/bench_render_threads.json by default.
 
-    python benchmarks/bench_render.py [--out PATH] [--device cpu|cuda] [--quick]
+    python benchmarks/bench_render.py [--out PATH] [--device cpu|cuda] [--quick] [--cell N,W,H,C ...]
     python benchmarks/bench_render.py --threads [--thread-counts 1 2] [--repeats 10] [--out PATH]
 """
 from __future__ import annotations
@@ -83,28 +83,31 @@ def median_ms(fn, repeats: int, device: str) -> tuple[float, float]:
     return round(statistics.median(wall), 2), round(statistics.median(cpu), 2)
 
 
-def bench_cell(n: int, res: int, channels: int, repeats: int, device: str, seed: int = 0) -> dict:
-    params, viewmat, K = random_scene(n, channels, res, res, seed, device)
+def bench_cell(n: int, res: int, channels: int, repeats: int, device: str, seed: int = 0,
+               height: int | None = None) -> dict:
+    """One cell: ``res`` is the width, and the height too unless ``height`` is given."""
+    width, height = res, res if height is None else height
+    params, viewmat, K = random_scene(n, channels, width, height, seed, device)
     leaves = [p.clone().requires_grad_() for p in params]
-    cot = torch.randn(res, res, channels, generator=torch.Generator().manual_seed(seed + 1)).to(device)
-    ones = torch.ones(res, res, 1, device=device)
+    cot = torch.randn(height, width, channels, generator=torch.Generator().manual_seed(seed + 1)).to(device)
+    ones = torch.ones(height, width, 1, device=device)
 
     def forward():
         with torch.no_grad():
-            rasterize(*params, viewmat, K, res, res)
+            rasterize(*params, viewmat, K, width, height)
 
     def forward_backward():
-        image, alpha, _ = rasterize(*leaves, viewmat, K, res, res)
+        image, alpha, _ = rasterize(*leaves, viewmat, K, width, height)
         torch.autograd.backward([image, alpha], [cot, ones])  # cotangents given: no loss ops timed
         for p in leaves:
             p.grad = None
 
     with torch.no_grad():
-        _, _, meta = rasterize(*params, viewmat, K, res, res)
+        _, _, meta = rasterize(*params, viewmat, K, width, height)
     fwd, fwd_cpu = median_ms(forward, repeats, device)
     both, both_cpu = median_ms(forward_backward, repeats, device)
     return {
-        "N": n, "res": res, "C": channels,
+        "N": n, "res": res, "width": width, "height": height, "C": channels,
         "forward_ms": fwd, "forward_backward_ms": both,
         "forward_cpu_ms": fwd_cpu, "forward_backward_cpu_ms": both_cpu,
         "load_average_1min": round(os.getloadavg()[0], 2),
@@ -191,6 +194,8 @@ def main() -> None:
     ap.add_argument("--threads", action="store_true", help="compare CPU kernel thread counts at 400×266 instead")
     ap.add_argument("--thread-counts", type=int, nargs="+", default=[1, 2],
                     help="with --threads; the first is the base of the speedups")
+    ap.add_argument("--cell", action="append", default=[], metavar="N,W,H,C",
+                    help="time these cells instead (N Gaussians, W×H pixels, C channels), e.g. 1000000,1920,1080,3")
     args = ap.parse_args()
     configure_threads()
     out = {
@@ -209,11 +214,17 @@ def main() -> None:
     else:
         out.update(device=args.device, kernel_threads=kernel_threads(),
                    timing=f"median of {args.repeats} after one warm-up")
-        cells = [(50_000, 256, 3)] if args.quick else [
-            (n, res, c) for n in (10_000, 50_000, 200_000) for res in (256, 512) for c in (3, 35)
+        cells = [(50_000, 256, 256, 3)] if args.quick else [
+            (n, res, res, c) for n in (10_000, 50_000, 200_000) for res in (256, 512) for c in (3, 35)
         ]
-        for n, res, c in cells:
-            rows.append(bench_cell(n, res, c, args.repeats, args.device))
+        if args.cell:
+            try:
+                cells = [tuple(int(v) for v in c.split(",")) for c in args.cell]
+                assert all(len(c) == 4 and min(c) > 0 for c in cells)
+            except (ValueError, AssertionError):
+                ap.error(f"--cell {args.cell}: each needs four positive whole numbers N,W,H,C")
+        for n, width, height, c in cells:
+            rows.append(bench_cell(n, width, c, args.repeats, args.device, height=height))
             print(json.dumps(rows[-1]), flush=True)
     path = args.out or Path(__file__).parent / "results" / f"bench_render{'_threads' if args.threads else ''}.json"
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -85,6 +85,8 @@ def _add_demo(sub) -> None:
     p.add_argument("out", nargs="?", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     p.add_argument("--force", action="store_true", help="redo finished stages")
     p.add_argument("--tiny", action="store_true", help="a seconds-scale smoke run (tiny images, few iterations)")
+    p.add_argument("--resolution", type=int, metavar="PX",
+                   help="image width and height of the generated scene (default 64; the stages keep their sizes)")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     add_device_flag(p)
     p.set_defaults(func=_run_demo)
@@ -125,7 +127,12 @@ def _add_demo(sub) -> None:
 def _run_demo(args) -> int:
     from .demo import RunSize, format_summary, run_demo
 
-    summary = run_demo(args.out, RunSize.tiny() if args.tiny else RunSize(), args.force, args.seed, args.device)
+    size = RunSize.tiny() if args.tiny else RunSize()
+    if args.resolution is not None:
+        if args.resolution < 16:
+            raise UserError(f"--resolution {args.resolution}: the scene needs at least 16 px")
+        size = dataclasses.replace(size, resolution=args.resolution)
+    summary = run_demo(args.out, size, args.force, args.seed, args.device)
     print(format_summary(summary))
     return 0
 

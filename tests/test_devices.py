@@ -143,8 +143,12 @@ def test_the_pipeline_hands_its_device_to_every_stage(tmp_path, monkeypatch):
     assert calls == {"prepare": "cpu", "segment": "cpu", "decouple": "cpu", "simulate": "cpu"}
 
 
-def test_each_stage_runs_with_the_device_passed_explicitly(tmp_path):
-    """prepare, segment, decouple and simulate on the tests' tiny scenes, each given device="cpu"."""
+CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (scripts/gpu_check.sh)")
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=CUDA)])
+def test_each_stage_runs_with_the_device_passed_explicitly(tmp_path, device):
+    """prepare, segment, decouple and simulate on the tests' tiny scenes, each given the device explicitly."""
     from decoupled_gaussian import log
     from decoupled_gaussian.io.ply import read_ply, write_ply
     from decoupled_gaussian.prepare.config import PrepareConfig
@@ -165,23 +169,23 @@ def test_each_stage_runs_with_the_device_passed_explicitly(tmp_path):
     log.set_quiet(True)
     scene = object_scene(tmp_path / "objects", n_views=4, res=32, sphere_points=200)
     result = prepare(scene.dataset, tmp_path / "prepared", PrepareConfig(iterations=4, test_every=4, init="random",
-                                                                             random_init_count=500), device="cpu")
+                                                                             random_init_count=500), device=device)
     assert len(read_ply(result.scene_ply)) > 0 and result.metrics["heldout_views"] == 1
 
     x, y = click_on_object(scene.cameras[0])
     seg = segment(scene.workspace, MaskDir(scene.dataset / "masks"), SegmentConfig(feature_iterations=4),
-                  [Click(0, x, y)], device="cpu")
+                  [Click(0, x, y)], device=device)
     assert 0 < int(seg.selection.mask.sum()) < len(scene.cloud)
 
     ws = write_workspace(tmp_path / "restore", ball_on_plane(views=4, res=32))
-    out = decouple_workspace(ws, TINY, test_every=0, device="cpu")
+    out = decouple_workspace(ws, TINY, test_every=0, device=device)
     assert len(out.result.object) > 0
     entry = json.loads((ws / "report.json").read_text())["stages"][-1]
-    assert entry["stage"] == "decouple" and entry["config"]["device"] == "cpu"
+    assert entry["stage"] == "decouple" and entry["config"]["device"] == device
 
     write_ply(tmp_path / "obj.ply", cloud_at(lattice((-0.1, 0.0, -0.1), (0.1, 0.2, 0.1), 0.05), seed=1))
     res = simulate_stage(parse_config(base_config(frame_num=1)), out=tmp_path / "sim", objects=[tmp_path / "obj.ply"],
-                         render=RenderOptions(width=16, height=16), device="cpu")
+                         render=RenderOptions(width=16, height=16), device=device)
     assert res.video.exists() and res.n_frames == 2
 
 

@@ -28,8 +28,9 @@ events is captured once as a graph and replayed.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Iterator
 
 import torch
 import warp as wp
@@ -393,17 +394,37 @@ class MPMSolver:
         self.options, self.device, self.materials = options, device, list(materials)
         self.boundary_conditions = list(boundary_conditions)
         self.time, self.substep = 0.0, 0
-        self._launch = WarpLauncher(torch.device(device))
-        self._check_setup(particles)
-        self._init_particles(particles)
-        self._check_initial_state()
-        self._init_grid()
-        self._init_conditions()
-        self._bind_warp_views()
-        self._init_substep(capture)
-        self.order = torch.arange(self.x.shape[0], device=self.x.device)
-        self._sort()
-        self._init_stress()
+        dev = torch.device(device)
+        # CUDA graphs cannot be captured on the legacy default stream, which is torch's: the solver works on a
+        # stream of its own, ordered after the caller's work and before what the caller does next (_own_stream)
+        self._stream = torch.cuda.Stream(device=dev) if dev.type == "cuda" else None
+        with self._own_stream():
+            self._launch = WarpLauncher(dev)
+            self._check_setup(particles)
+            self._init_particles(particles)
+            self._check_initial_state()
+            self._init_grid()
+            self._init_conditions()
+            self._bind_warp_views()
+            self._init_substep(capture)
+            self.order = torch.arange(self.x.shape[0], device=self.x.device)
+            self._sort()
+            self._init_stress()
+
+    @contextmanager
+    def _own_stream(self) -> Iterator[None]:
+        """On CUDA: torch and Warp work inside goes to the solver's stream, after the caller's stream's work so
+        far, and the caller's stream waits for it at the end. On the CPU: nothing."""
+        if self._stream is None:
+            yield
+            return
+        caller = torch.cuda.current_stream(self._stream.device)
+        self._stream.wait_stream(caller)
+        try:
+            with torch.cuda.stream(self._stream):
+                yield
+        finally:
+            caller.wait_stream(self._stream)
 
     @property
     def _f32(self) -> dict:
@@ -633,17 +654,18 @@ class MPMSolver:
         """
         o = self.options
         left = n_substeps
-        while left > 0:
-            while self._impulses_to_check and self.time >= self._impulses_to_check[0].start_time - 0.5 * o.dt:
-                self._check_impulse_reaches(self._impulses_to_check.pop(0))
-            k = min(left, self._substeps_to_next_event())
-            self._run_substeps(k)
-            left -= k
-            self.substep += k
-            self.time = self.substep * o.dt
-            if o.sort_every and self.substep % o.sort_every == 0:
-                self._sort()
-        code, first = self.status.tolist()  # the one read back of these substeps
+        with self._own_stream():
+            while left > 0:
+                while self._impulses_to_check and self.time >= self._impulses_to_check[0].start_time - 0.5 * o.dt:
+                    self._check_impulse_reaches(self._impulses_to_check.pop(0))
+                k = min(left, self._substeps_to_next_event())
+                self._run_substeps(k)
+                left -= k
+                self.substep += k
+                self.time = self.substep * o.dt
+                if o.sort_every and self.substep % o.sort_every == 0:
+                    self._sort()
+            code, first = self.status.tolist()  # the one read back of these substeps
         if code:
             self._raise(code, first + 1, frame)
 
