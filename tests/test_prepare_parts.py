@@ -158,6 +158,30 @@ def test_schedule_is_3dgs_cut_to_the_run():
     assert (c.start_iter, c.stop_iter, c.interval, c.reset_every) == (448, 2240, 100, 3000)  # no reset before 2240
     short = DensifyConfig().for_iterations(800)
     assert (short.start_iter, short.stop_iter, short.interval) == (80, 400, 21)  # 15 rounds
+    # by default a run that never resets never prunes for size; with a share it starts there in the window
+    assert full.size_prune_from is None and c.size_prune_from is None
+    share = DensifyConfig(size_prune_share=2500 / 14500)
+    assert share.for_iterations(30_000).size_prune_from is None  # 3DGS resets at 3000: after that, as 3DGS
+    assert share.for_iterations(4480).size_prune_from == 448 + round((2240 - 448) * 2500 / 14500)
+    assert share.for_iterations(800).size_prune_from == 80 + round(320 * 2500 / 14500)
+
+
+def test_a_run_without_reset_prunes_for_size_from_size_prune_from():
+    """Without a reset (every short run), a Gaussian too big in the world goes at ``size_prune_from``, not before."""
+    params, opt = make_params(2)
+    with torch.no_grad():
+        params["means"].copy_(torch.tensor([[0.5, 0, 0], [0.6, 0, 0]]))
+        params["log_scales"].copy_(torch.log(torch.tensor([[0.01] * 3, [0.5] * 3])))
+        params["opacity_logits"].fill_(2.0)
+    cfg = DensifyConfig(start_iter=1, interval=1, stop_iter=10, reset_every=3000, size_prune_from=4)
+    strat = DensifyStrategy(cfg, scene_extent=1.0, centre=[0.0, 0.0, 0.0])
+    state = strat.init_state(2)
+    none = torch.zeros(2, 2)
+    for step in (1, 2, 3):
+        state = strat.step_post_backward(params, opt, state, step, none, torch.ones(2), 64, 64)
+    assert params["means"].shape[0] == 2
+    strat.step_post_backward(params, opt, state, 4, none, torch.ones(2), 64, 64)
+    np.testing.assert_allclose(params["means"][:, 0].detach().numpy(), [0.5])
 
 
 def test_knn_scales_of_a_grid():

@@ -33,14 +33,22 @@ class DensifyConfig:
     prune_opacity: float = 0.005
     """Gaussians less opaque than this are removed."""
     max_screen_radius: float = 20.0
-    """After the first opacity reset, Gaussians with a 2D radius above this many pixels are removed."""
+    """From ``size_prune_from`` on, Gaussians with a 2D radius above this many pixels are removed."""
     max_world_scale: float = 0.1
-    """After the first opacity reset (as 3DGS), Gaussians whose largest scale exceeds this fraction of the
+    """From ``size_prune_from`` on, Gaussians whose largest scale exceeds this fraction of the
     scene extent, or of their distance from the cameras' centre when that is larger, are removed. The
     distance term (not in 3DGS) keeps the background: a floor seen up to the horizon needs Gaussians
     as wide as a pixel is there, and pruning them by the extent alone left it empty."""
     max_gaussians: int = 200_000
     """Hard cap on the number of Gaussians (densification stops adding beyond it)."""
+    size_prune_from: int | None = None
+    """First step at which Gaussians too big on screen or in the world are removed; None: after the first
+    opacity reset (3DGS: step 3000 of 30k)."""
+    size_prune_share: float | None = None
+    """In a run that never resets (every run under ~6000 steps), :meth:`for_iterations` starts the size prunes
+    at this share of the densification window; 3DGS's own is (3000 − 500) / (15000 − 500) ≈ 0.17. None
+    (default) keeps them for after a reset, so a short run never prunes for size (``docs/decisions.md``,
+    "Size prunes in short runs")."""
 
     def for_iterations(self, iterations: int) -> "DensifyConfig":
         """3DGS's schedule cut to a run of ``iterations``, not compressed into it.
@@ -55,7 +63,11 @@ class DensifyConfig:
         start = min(self.start_iter, max(1, iterations // 10))
         stop = min(self.stop_iter, iterations // 2)
         interval = max(20, min(self.interval, (stop - start) // 15)) if stop > start else self.interval
-        return replace(self, start_iter=start, stop_iter=stop, interval=interval)
+        prune_from = self.size_prune_from
+        if prune_from is None and self.size_prune_share is not None and not (self.reset_every
+                                                                              and self.reset_every <= stop):
+            prune_from = start + round((stop - start) * self.size_prune_share)
+        return replace(self, start_iter=start, stop_iter=stop, interval=interval, size_prune_from=prune_from)
 
 
 class DensifyStrategy:
@@ -95,13 +107,14 @@ class DensifyStrategy:
             return state
         self.accumulate(state, means2d_grad, radii, width, height)
         if step >= c.start_iter and step % c.interval == 0:
-            state = self._densify_and_prune(params, optimizer, state,
-                                            after_reset=bool(c.reset_every) and step > c.reset_every)
+            size_prune = step >= c.size_prune_from if c.size_prune_from is not None else \
+                bool(c.reset_every) and step > c.reset_every
+            state = self._densify_and_prune(params, optimizer, state, size_prune)
         if c.reset_every and step % c.reset_every == 0:
             ops.reset_opacity(params, optimizer, 0.01)
         return state
 
-    def _densify_and_prune(self, params, optimizer, state, after_reset: bool) -> dict:
+    def _densify_and_prune(self, params, optimizer, state, size_prune: bool) -> dict:
         c = self.config
         mean_grad = state["grad_accum"] / state["count"].clamp_min(1)
         big_grad = mean_grad >= c.grad_threshold
@@ -122,7 +135,7 @@ class DensifyStrategy:
         opac = torch.sigmoid(params["opacity_logits"].detach())
         max_scale = torch.exp(params["log_scales"].detach()).max(dim=-1).values
         prune = opac < c.prune_opacity
-        if after_reset:
+        if size_prune:
             prune |= max_scale > self.world_scale_limit(params["means"].detach())
             # radii are only known for the Gaussians that existed before this step; new ones are kept
             kept = torch.cat([state["max_radii"], state["max_radii"][big_grad & small]])[~split_mask]
