@@ -23,6 +23,11 @@ def set_quiet(quiet: bool) -> None:
     _state["quiet"] = quiet
 
 
+def is_quiet() -> bool:
+    """Whether ``--quiet`` is on: libraries that print on their own (Warp's start-up banner) are told too."""
+    return _state["quiet"]
+
+
 def info(message: str) -> None:
     if not _state["quiet"]:
         console.print(message)

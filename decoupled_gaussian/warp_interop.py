@@ -15,6 +15,7 @@ from typing import Callable, Iterator
 import torch
 import warp as wp
 
+from . import log
 from .runtime import kernel_threads
 
 # Below this many indices a split costs more (a launch per piece and a thread hand-over, ~0.1 ms) than it saves.
@@ -55,6 +56,8 @@ class WarpLauncher:
     ``split`` for kernels written to run over part of their range."""
 
     def __init__(self, device: torch.device | str):
+        if log.is_quiet():  # --quiet: no start-up banner nor module-load lines (Warp's warnings still print)
+            wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
         wp.init()  # idempotent; Warp needs it before device queries
         device = torch.device(device)
         # by name: Warp resolves an index-less "cuda" to the current CUDA device only when given a string

@@ -3,7 +3,9 @@
 An output path that cannot take the outputs, a damaged workspace file or checkpoint, ends in one
 :class:`UserError` naming the file before anything is written. A stage killed at any moment, then rerun
 (with the same dataset or another), leaves files that agree with each other: the dataset workspace.json
-names is the one scene.ply was trained on and the one the report's last prepare entry describes.
+names is the one scene.ply was trained on and the one the report's last prepare entry describes; segment/,
+restore/ and a simulation's outputs are one run's whole or absent, never a mix. SIGTERM ends a run with 143 and
+one line.
 """
 import json
 import os
@@ -13,7 +15,7 @@ import signal
 import subprocess
 import sys
 import tempfile
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import pytest
@@ -165,7 +167,9 @@ def test_a_checkpoint_of_another_run_is_refused(plane, other, prepared, tmp_path
 def dgs_killed(*runs: dict) -> list[int]:
     """Each run (argv, signum, at_step or at_change: see :mod:`fault_driver`) in one process that imports dgs
     once; the exit code of each (-N: killed by signal N)."""
-    runs = [{**run, "argv": [str(a) for a in run["argv"]], "signum": int(run["signum"])} for run in runs]
+    runs = [{**run, "argv": [str(a) for a in run["argv"]]} for run in runs]
+    for run in (run for run in runs if "signum" in run):
+        run["signum"] = int(run["signum"])
     out = subprocess.run([sys.executable, str(Path(__file__).with_name("fault_driver.py")), json.dumps(runs)],
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
@@ -391,3 +395,211 @@ def test_a_simulation_killed_at_any_moment_leaves_its_outputs_whole(sim_inputs, 
         assert main(simulate_argv(sim_inputs, 2, out)) == 0
         assert simulated_frames(out) == 3 and not (Path(out) / ".simulation.partial").exists(), run
     assert seen == {6, None, 3}  # kills landed before the switch, inside it, and after its marker moved in
+
+
+# ------------------------------------------------------- cause 8: segment and decouple killed, then rerun
+
+def run_outputs(folder, runs: dict[str, dict[str, bytes]]) -> str | None:
+    """Which of ``runs`` (name: an uninterrupted run's files) ``folder`` holds, byte for byte (None: no folder, which
+    reads as "not run"); never a mix of two runs or a part of one."""
+    if not Path(folder).exists():
+        return None
+    contents = folder_contents(folder)
+    matches = [name for name, files in runs.items() if files == contents]
+    assert matches, (folder, sorted(contents))
+    return matches[0]
+
+
+@dataclass
+class Kills:
+    """One stage's runs killed at their moments, rerun over ``base`` (a workspace holding the ``old`` run's outputs and
+    a later stage's folder ``derived`` made from them) with the ``new`` run's arguments: each case is the workspace a
+    kill left, its signal, the file with what it printed, and (once run) its exit code. ``branching`` is the run the
+    publication's kills forked from (fault_driver), finished uninterrupted."""
+    stage: str
+    folder: str
+    base: Path
+    derived: str
+    runs: dict[str, dict[str, bytes]]
+    old: str
+    new: str
+    cases: list[tuple[Path, int, Path]] = field(default_factory=list)
+    codes: list[int] = field(default_factory=list)
+    branching: Path | None = None
+
+    def plan(self, tmp_path, argv, working: list[dict], publishing: list[dict]) -> list[dict]:
+        """The driver's runs: ``argv(workspace)`` signalled at each of ``working`` (a fresh run each, on a copy of
+        ``base``) and at each change of ``publishing`` (branches of one run)."""
+        runs = []
+        for i, moment in enumerate(working):
+            ws, output = shutil.copytree(self.base, tmp_path / f"ws{i}"), tmp_path / f"ws{i}.log"
+            runs.append({**moment, "argv": argv(ws), "output": str(output)})
+            self.cases.append((ws, moment["signum"], output))
+        self.branching = shutil.copytree(self.base, tmp_path / "branching")
+        branches = [{**moment, "keep": str(tmp_path / f"branch{j}"), "output": str(tmp_path / f"branch{j}.log")}
+                    for j, moment in enumerate(publishing)]
+        runs.append({"argv": argv(self.branching), "output": str(tmp_path / "branching.log"), "branches": branches,
+                     "workspace": str(self.branching), "branch_codes": str(tmp_path / "branches.json")})
+        self.cases += [(Path(b["keep"]), b["signum"], Path(b["output"])) for b in branches]
+        return runs
+
+    def finished(self, codes: list[int]) -> None:
+        """The driver's exit codes for :meth:`plan`'s runs, the branches' from the file the branching run left."""
+        assert codes[-1] == 0, (self.branching.with_suffix(".log").read_text())
+        self.codes = codes[:-1] + json.loads((self.branching.parent / "branches.json").read_text())
+        assert len(self.codes) == len(self.cases)
+
+    def made(self, ws) -> str | None:
+        """Which run's outputs ``ws`` shows, once checked that they are one run's whole and that what the later stage
+        made from the old ones is gone unless they are still there."""
+        made = run_outputs(Path(ws) / self.folder, self.runs)
+        assert not (Path(ws) / self.derived).exists() or made == self.old, ws
+        return made
+
+    def state(self, ws) -> tuple:
+        """What a rerun starts from: whose outputs, the staging leftovers, the later stage's folder, the report."""
+        leftovers = tuple(p.name for p in sorted(Path(ws).glob(f".{self.folder}.*")))
+        entries = [e for e in Workspace(ws).read_report()["stages"] if e["stage"] == self.stage]
+        return self.made(ws), leftovers, (Path(ws) / self.derived).exists(), len(entries)
+
+    def check(self, rerun) -> set:
+        """Each kill exited as its signal says (SIGTERM: 143 and the one line ``terminated``, no traceback; no Warp
+        banner under --quiet) and left one run's outputs; a rerun from each state they left (the new run, every
+        other time the old one) succeeds with nothing staged left and gives that run's outputs. Returns the runs the
+        kills left."""
+        seen, states = set(), set()
+        for (ws, signum, output), code in zip(self.cases, self.codes):
+            printed = output.read_text()
+            assert "Traceback" not in printed and "Warp 1." not in printed, (ws, printed)
+            if signum == signal.SIGKILL:
+                assert code == -signal.SIGKILL, (ws, code, printed)
+            else:
+                assert code == 128 + signal.SIGTERM, (ws, code, printed)
+                # Warp's native library says so on a machine without a CUDA driver, --quiet or not
+                assert [line for line in printed.splitlines() if not line.startswith("Warp CUDA warning")] == \
+                    ["terminated"], printed
+            state = self.state(ws)
+            seen.add(state[0])
+            if state in states:
+                continue  # a rerun from the same files as another's
+            states.add(state)
+            run = self.new if len(states) % 2 == 1 else self.old
+            rerun(ws, run)
+            assert self.made(ws) == run and not list(Path(ws).glob(f".{self.folder}.*")), ws
+        assert self.made(self.branching) == self.new  # the run the branches forked from, uninterrupted
+        return seen
+
+
+def segment_argv(scene, workspace, masks: bool) -> list[str]:
+    x, y = click_on_object(scene.cameras[1])
+    argv = ["--quiet", "segment", str(workspace), "--click", f"1:{x:.1f},{y:.1f}", "--iterations", "40"]
+    return [*argv, "--masks", str(scene.dataset / "masks")] if masks else argv
+
+
+def segment_kills(sphere, tmp_path, monkeypatch) -> tuple[Kills, list[dict]]:
+    """A click segment over a --masks one: killed during the affinity training (SIGKILL, SIGTERM) and before each
+    change of its publication (SIGKILL; SIGTERM between the swap's two moves)."""
+    base = shutil.copytree(sphere.workspace, tmp_path / "base")
+    assert main(segment_argv(sphere, base, masks=True)) == 0
+    runs = {"masks": folder_contents(Workspace(base).segment.dir)}
+    derived = Workspace(base).derived_from("segment")[0]
+    plant([derived], "the masks run")
+    reference = shutil.copytree(base, tmp_path / "reference")
+    with monkeypatch.context() as m:
+        moments = Moments().install(m.setattr)
+        assert main(segment_argv(sphere, reference, masks=False)) == 0
+    runs["click"] = folder_contents(Workspace(reference).segment.dir)
+    assert "click_masks/masks.json" in set(runs["click"]) - set(runs["masks"])
+    # restore/, segment/ aside, the staged folder in, the old one out, report.json
+    assert [Path(p).name for p in moments.changes] == ["restore", "segment", ".segment.partial", ".segment.old",
+                                                       Path(moments.changes[-1]).name]
+    training = {"at_call": "decoupled_gaussian.segment.features:render_features", "at_call_n": 10}
+    kills = Kills("segment", "segment", base, derived.name, runs, "masks", "click")
+    return kills, kills.plan(tmp_path, lambda ws: segment_argv(sphere, ws, masks=False),
+                             [{"signum": signal.SIGKILL, **training}, {"signum": signal.SIGTERM, **training}],
+                             [*({"signum": signal.SIGKILL, "at_change": k} for k in range(1, 6)),
+                              {"signum": signal.SIGTERM, "at_change": 3}])
+
+
+@pytest.fixture(scope="module")
+def segmented(tmp_path_factory):
+    """A workspace as segment leaves it (the ball on the plane), and small decouple configs with and without the
+    dense interior points."""
+    log.set_quiet(True)
+    root = tmp_path_factory.mktemp("segmented")
+    ws = write_workspace(root, ball_on_plane(views=6, res=48))
+    small = replace(TINY_DECOUPLE, object_iterations=10, scene_iterations=6)
+    for name, config in (("dense", small), ("sparse", replace(small, dense=False))):
+        (root / f"{name}.json").write_text(json.dumps(config.to_json()))
+    return ws, root
+
+
+def decouple_argv(segmented, workspace, config: str) -> list[str]:
+    return ["--quiet", "decouple", str(workspace), "--config", str(segmented[1] / f"{config}.json")]
+
+
+def decouple_kills(segmented, tmp_path, monkeypatch) -> tuple[Kills, list[dict]]:
+    """A --no-dense decouple over a dense one (the cheaper run is the one killed and rerun most): killed before the
+    carving (SIGKILL, SIGTERM) and before each change of its publication (SIGKILL; SIGTERM between the swap's two
+    moves)."""
+    base = shutil.copytree(segmented[0], tmp_path / "base")
+    assert main(decouple_argv(segmented, base, "dense")) == 0
+    runs = {"dense": folder_contents(Workspace(base).restore.dir)}
+    derived = Workspace(base).derived_from("decouple")[0]
+    plant([derived], "the dense run")
+    reference = shutil.copytree(base, tmp_path / "reference")
+    with monkeypatch.context() as m:
+        moments = Moments().install(m.setattr)
+        assert main(decouple_argv(segmented, reference, "sparse")) == 0
+    runs["sparse"] = folder_contents(Workspace(reference).restore.dir)
+    assert set(runs["dense"]) - set(runs["sparse"]) == {Workspace(base).restore.interior.name}
+    assert [Path(p).name for p in moments.changes] == ["simulate", "restore", ".restore.partial", ".restore.old",
+                                                       Path(moments.changes[-1]).name]
+    carving = {"at_call": "decoupled_gaussian.restore.decouple:carve_with_unce"}
+    kills = Kills("decouple", "restore", base, derived.name, runs, "dense", "sparse")
+    return kills, kills.plan(tmp_path, lambda ws: decouple_argv(segmented, ws, "sparse"),
+                             [{"signum": signal.SIGKILL, **carving}, {"signum": signal.SIGTERM, **carving}],
+                             [*({"signum": signal.SIGKILL, "at_change": k} for k in range(1, 6)),
+                              {"signum": signal.SIGTERM, "at_change": 3}])
+
+
+@pytest.fixture(scope="module")
+def killed(sphere, segmented, tmp_path_factory):
+    """segment's and decouple's kills, run by one driver (its imports take seconds)."""
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        seg, seg_runs = segment_kills(sphere, tmp_path_factory.mktemp("segment_kills"), monkeypatch)
+        dec, dec_runs = decouple_kills(segmented, tmp_path_factory.mktemp("decouple_kills"), monkeypatch)
+    codes = dgs_killed(*seg_runs, *dec_runs)
+    seg.finished(codes[:len(seg_runs)])
+    dec.finished(codes[len(seg_runs):])
+    return {"segment": seg, "decouple": dec}
+
+
+def test_a_segment_killed_at_any_moment_leaves_one_runs_outputs(killed, sphere):
+    """segment/ (object, scene, features, masks, support, click masks: what decouple reads) is the masks run's
+    whole, none, or the click run's whole after any kill; what decouple made from the masks run is gone unless
+    segment/ is still the masks run's; a rerun (the click, or every other time the masks) gives that uninterrupted
+    run's files byte for byte, and report.json's last segment entry describes them."""
+    def rerun(ws, run):
+        assert main(segment_argv(sphere, ws, masks=run == "masks")) == 0
+        entry = [e for e in Workspace(ws).read_report()["stages"] if e["stage"] == "segment"][-1]
+        assert entry["metrics"]["label_source"] == ("masks" if run == "masks" else "click-grabcut")
+        assert entry["metrics"]["object_gaussians"] == len(read_ply(Workspace(ws).segment.object_ply))
+
+    assert killed["segment"].check(rerun) == {"masks", None, "click"}  # before the swap, inside it, after it
+
+
+def test_a_decouple_killed_at_any_moment_leaves_one_runs_outputs(killed, segmented):
+    """restore/ (object, interior points, scene: what simulate reads, and the meshes) is the dense run's whole, none,
+    or the sparse run's whole after any kill (never the sparse object beside the dense run's interior points); what
+    simulate made from the dense run is gone unless restore/ is still the dense run's; a rerun (sparse, or every
+    other time dense) gives that uninterrupted run's files byte for byte, and report.json's last decouple entry
+    describes them."""
+    def rerun(ws, run):
+        assert main(decouple_argv(segmented, ws, run)) == 0
+        entry = [e for e in Workspace(ws).read_report()["stages"] if e["stage"] == "decouple"][-1]
+        assert entry["config"]["dense"] == (run == "dense")
+        assert entry["metrics"]["object_gaussians"] == len(read_ply(Workspace(ws).restore.object_ply))
+        assert entry["metrics"]["scene_gaussians"] == len(read_ply(Workspace(ws).restore.scene_ply))
+
+    assert killed["decouple"].check(rerun) == {"dense", None, "sparse"}
