@@ -125,14 +125,9 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     kick_s = 0.04
     # every particle, wherever the kick takes it within its 0.04 s
     reach = float((obj.max(0).values - obj.min(0).values).max()) + kick_s * float(np.linalg.norm(push))
-    reference = ws.cameras()[0]
-    ref = reference.center - obj_centre
-    view_centre = None
+    ref = ws.cameras()[0].center - obj_centre
     if capture:  # azimuth 0 faces the reference camera (video.orbit_cameras)
         radius, azimuth, delta_a, frame_dt = 1.3 * float(np.linalg.norm(ref)), 0.0, 0.5, 0.01
-        if floor is not None:
-            view_centre, radius = _fall_view(obj.numpy(), push, up, np.asarray(floor[0]), metres, reference, radius)
-            ref = reference.center - view_centre
         elevation = float(np.degrees(np.arcsin(np.clip(ref @ up / np.linalg.norm(ref), -1, 1))))
     else:  # table and floor in view; look across the push, from high and far enough to see the landing beside
         # the table (from 2.5x the reference's distance at 20 degrees the duck left the frame at its side)
@@ -164,7 +159,7 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
         "frame_num": frames,
         "boundary_conditions": bcs,
         "init_azimuthm": azimuth, "init_elevation": elevation, "init_radius": radius, "move_camera": True,
-        "delta_a": delta_a, **({} if view_centre is None else {"look_at": [float(v) for v in view_centre]}),
+        "delta_a": delta_a,
     }
 
 
@@ -210,24 +205,6 @@ LANDING_MARGIN = 1.5
 """The run lasts this many times the free flight's landing time: what the object grazes on the way (the table's
 edge, the bike beside the bonsai's table) slows it, and the bonsai, held 0.1 s at the edge, was still 0.25 units
 above the floor when a run of exactly the free flight's length ended."""
-
-
-def _fall_view(obj: np.ndarray, push: np.ndarray, up: np.ndarray, floor_point: np.ndarray, metres_per_unit: float,
-               reference: Camera, radius: float) -> tuple[np.ndarray, float]:
-    """Where a capture's camera looks, and from how far, to keep the start and the landing spot in view.
-
-    The point is halfway between the object's centre and where its free flight comes down on the floor; the
-    distance is at least ``radius`` and far enough that both ends, with a fifth to spare, fit in the reference
-    camera's narrower field of view. Looking at the object alone, the bonsai flew out of the frame at its side.
-    """
-    centre = obj.mean(0)
-    flat = push - (push @ up) * up
-    landing = centre + flat * _landing_time(obj, push, up, floor_point, metres_per_unit)
-    landing -= ((landing - floor_point) @ up) * up
-    middle = 0.5 * (centre + landing)
-    half_fov = math.atan(min(reference.width / (2 * reference.fx), reference.height / (2 * reference.fy)))
-    half_span = 0.5 * float(np.linalg.norm(landing - centre)) + 0.5 * float(np.ptp(obj, axis=0).max())
-    return middle, max(radius, 1.2 * half_span / math.tan(half_fov))
 
 
 def _up_frame(up: np.ndarray) -> np.ndarray:

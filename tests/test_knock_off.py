@@ -74,29 +74,23 @@ def test_room_floor_is_the_densest_level_below_the_support(tmp_path):
     assert demo.room_floor(ws, obj, normal, 1.0) is None
 
 
-def test_the_fall_view_keeps_the_start_and_the_landing_in_every_frame():
-    """Through the simulate config's own orbit (parse_config, orbit_cameras): the object's start and where its
-    free flight lands, 1.6 m out, project inside the image of every frame of a capture's camera."""
+def test_look_at_is_the_point_every_orbit_frame_looks_at():
+    """The sim config's look_at, through parse_config and orbit_cameras: the point projects to the image centre
+    in every frame, at the configured distance, while the orbit turns about it."""
     from decoupled_gaussian.cameras import Camera, look_at
     from decoupled_gaussian.simulate.config import parse_config
     from decoupled_gaussian.simulate.video import RenderOptions, orbit_cameras
 
-    up = np.array([0.0, 0.0, 1.0])
-    obj = np.random.default_rng(0).uniform([-0.1, -0.1, 1.0], [0.1, 0.1, 1.3], (300, 3))
-    push, floor = np.array([2.5, 0.0, 1.2]), np.zeros(3)
-    eye = obj.mean(0) + [-0.3, -1.0, 0.6]  # a training view close by, looking at the object
-    reference = Camera("ref", 350.0, 350.0, 200.0, 133.0, 400, 266, look_at(eye, obj.mean(0), up))
-    centre, radius = demo._fall_view(obj, push, up, floor, 1.0, reference, 1.3 * np.linalg.norm(eye - obj.mean(0)))
-    t = demo._landing_time(obj, push, up, floor, 1.0)
-    landing = obj.mean(0) + np.array([2.5 * t, 0.0, -obj.mean(0)[2]])
-    ref = reference.center - centre
-    elevation = float(np.degrees(np.arcsin(ref @ up / np.linalg.norm(ref))))
-    cfg = parse_config({"init_radius": radius, "init_elevation": elevation, "move_camera": True, "delta_a": 0.5,
-                        "look_at": [float(v) for v in centre], "frame_num": 150})
-    for cam in orbit_cameras(cfg.camera, 151, np.asarray(cfg.camera.look_at), up, radius, reference, RenderOptions()):
-        uv, z = cam.project(np.vstack([obj.min(0), obj.max(0), landing]))
-        assert (z > 0).all() and (uv >= 0).all() and (uv[:, 0] <= 400).all() and (uv[:, 1] <= 266).all()
-    # looking at the object alone from the reference distance, as before, loses the landing
-    alone = look_at(obj.mean(0) + 1.3 * (eye - obj.mean(0)), obj.mean(0), up)
-    uv, _ = Camera("alone", 350.0, 350.0, 200.0, 133.0, 400, 266, alone).project(landing[None])
-    assert not ((uv >= 0).all() and uv[0, 0] <= 400 and uv[0, 1] <= 266)
+    up, target = np.array([0.0, 0.0, 1.0]), np.array([1.5, -0.5, 0.2])
+    reference = Camera("ref", 350.0, 350.0, 200.0, 133.0, 400, 266, look_at([0.0, -3.0, 1.0], [0.0, 0.0, 0.0], up))
+    cfg = parse_config({"init_radius": 4.0, "init_elevation": 20.0, "move_camera": True, "delta_a": 3.0,
+                        "look_at": target.tolist(), "frame_num": 30})
+    cams = orbit_cameras(cfg.camera, 31, np.asarray(cfg.camera.look_at), up, 9.9, reference, RenderOptions())
+    for cam in cams:
+        uv, z = cam.project(target[None])
+        np.testing.assert_allclose(uv[0], [200.0, 133.0], atol=1e-6)
+        assert z[0] == pytest.approx(4.0)
+    turned = np.degrees(np.arccos(np.clip((cams[0].center - target)[:2] @ (cams[-1].center - target)[:2]
+                                          / np.linalg.norm((cams[0].center - target)[:2])
+                                          / np.linalg.norm((cams[-1].center - target)[:2]), -1, 1)))
+    assert turned == pytest.approx(90.0, abs=1e-6)
