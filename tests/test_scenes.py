@@ -105,7 +105,18 @@ def test_object_views_match_raycast_and_background_is_constant(duck_scene):
     assert min(ious) >= 0.95, ious
     for cam in load_dataset(duck_scene / "gt_object").cameras:
         rgb, mask = iio.imread(cam.image_path), iio.imread(cam.mask_path)
-        assert (rgb[mask == 0] == 0).all()
+        # Anti-aliased on black: a pixel whose centre misses the object may still hold a part of it, but
+        # only next to the mask; beyond a 1 px rim the background is exactly black, and no edge is lit by
+        # the sky (TinyRenderer's white) the object was rendered in front of.
+        rim = np.zeros_like(mask, bool)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                rim |= np.roll(mask > 0, (dy, dx), (0, 1))
+        assert (rgb[~rim] == 0).all()
+        edge = rim & (mask == 0)
+        assert (rgb[edge].astype(int).sum(1) > 0).any()  # some rim pixels are partly the object
+        inner = rgb[mask > 0].astype(int).max(0)
+        assert (rgb[edge].astype(int) <= inner + 2).all()
 
 
 def test_two_objects_get_their_own_labels(pair_scene):

@@ -23,6 +23,10 @@ class SceneConfig:
     """Number of object ground-truth views, at poses outside the training set."""
     resolution: int = 128
     """Width and height of every image in pixels."""
+    supersample: int = 4
+    """Colour samples per pixel along each axis, box-filtered into the pixel (masks and depth keep one, at the
+    pixel centre): the ground truth's silhouettes are anti-aliased, as a camera's are. 1 renders one sample a
+    pixel (aliased edges). Cost in ``docs/decisions.md``, "Anti-aliased ground truth"."""
     seed: int = 0
     """Seeds the yaw and placement of the objects."""
     object_scale: float = 1.0
@@ -51,6 +55,9 @@ class SceneConfig:
             raise UserError(f"--novel-views must be 0 or more, got {self.novel_views}")
         if not 16 <= self.resolution <= 2048:
             raise UserError(f"--res must be between 16 and 2048, got {self.resolution}")
+        if not 1 <= self.supersample <= 8 or self.resolution * self.supersample > 4096:
+            raise UserError(f"supersample must be 1 to 8 with resolution x supersample at most 4096, got "
+                            f"{self.supersample} at {self.resolution} px")
         if not (math.isfinite(self.object_scale) and 0.05 <= self.object_scale <= 5.0):
             raise UserError(f"--object-scale must be between 0.05 and 5, got {self.object_scale}")
         if not 10.0 <= self.fov_deg <= 120.0 or not 0.05 <= self.fill <= 0.95:

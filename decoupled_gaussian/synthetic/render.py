@@ -29,8 +29,8 @@ def opengl_depth_to_metric(zbuf: np.ndarray, near: float = NEAR, far: float = FA
     return far * near / (far - (far - near) * zbuf)
 
 
-def render_view(p, client: int, cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """RGB ``[H, W, 3]`` uint8, z-depth ``[H, W]`` float32 metres (0 = nothing), body ids ``[H, W]`` (-1 = none)."""
+def _tiny_render(p, client: int, cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One TinyRenderer sample per pixel, at the pixel centres: RGB, z-depth (0 = nothing), body ids (-1 = none)."""
     view = OPENGL_TO_OPENCV @ cam.world_to_camera
     # TinyRenderer samples at integer window coordinates (pixel corners, y up); shifting the
     # principal point by half a pixel puts its samples on our pixel centres (u + 0.5, v + 0.5).
@@ -44,6 +44,41 @@ def render_view(p, client: int, cam: Camera) -> tuple[np.ndarray, np.ndarray, np
     depth = opengl_depth_to_metric(np.asarray(zbuf, np.float64).reshape(shape)).astype(np.float32)
     depth[seg < 0] = 0.0
     return rgb, depth, seg
+
+
+def supersampled(cam: Camera, factor: int) -> Camera:
+    """``cam`` with ``factor`` times the pixels per axis over the same field of view: its pixel centres are
+    the centres of a ``factor`` x ``factor`` grid of sub-pixels in each pixel of ``cam``."""
+    return replace(cam, fx=cam.fx * factor, fy=cam.fy * factor, cx=cam.cx * factor, cy=cam.cy * factor,
+                   width=cam.width * factor, height=cam.height * factor)
+
+
+def box_filter(image: np.ndarray, factor: int) -> np.ndarray:
+    """Mean of each ``factor`` x ``factor`` block of an ``[H*f, W*f, C]`` uint8 image, rounded to uint8."""
+    h, w = image.shape[0] // factor, image.shape[1] // factor
+    blocks = image.reshape(h, factor, w, factor, -1).astype(np.float64)
+    return np.rint(blocks.mean((1, 3))).astype(np.uint8)
+
+
+def render_view(p, client: int, cam: Camera, supersample: int = 1, background: tuple[int, int, int] | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """RGB ``[H, W, 3]`` uint8, z-depth ``[H, W]`` float32 metres (0 = nothing), body ids ``[H, W]`` (-1 = none).
+
+    The RGB is the mean of ``supersample`` x ``supersample`` samples in each pixel (a box filter over the
+    pixel's square, as a camera's sensor integrates it): with one sample a pixel the silhouettes alias, and
+    most of a restored object's error against such truth sat within 2 px of them (issue 21). Depth and body
+    ids stay one sample at the pixel centre, from the same projection: a label or a depth is not averaged.
+    Where no body is hit the samples take ``background`` (default the sky), before the filter, so an edge
+    pixel blends the object with the background it is shown on.
+    """
+    rgb, depth, seg = _tiny_render(p, client, cam)
+    if supersample > 1:
+        rgb, _, seg_hi = _tiny_render(p, client, supersampled(cam, supersample))
+    else:
+        seg_hi = seg
+    if background is not None:
+        rgb[seg_hi < 0] = background
+    return (box_filter(rgb, supersample) if supersample > 1 else rgb), depth, seg
 
 
 def set_visible(p, client: int, bodies: list[int], poses: dict[int, tuple], visible: bool) -> None:

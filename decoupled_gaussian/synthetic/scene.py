@@ -60,12 +60,13 @@ def make_scene(out_dir: str | Path, config: SceneConfig | None = None, overwrite
         poses = {b: p.getBasePositionAndOrientation(b, physicsClientId=client)
                  for b in object_bodies + scene.support_bodies}
 
-        renders = [render_view(p, client, c) for c in train]
+        ss = config.supersample
+        renders = [render_view(p, client, c, ss) for c in train]
         set_visible(p, client, object_bodies, poses, False)
-        scene_renders = [render_view(p, client, c) for c in train]
+        scene_renders = [render_view(p, client, c, ss) for c in train]
         set_visible(p, client, object_bodies, poses, True)
         set_visible(p, client, scene.support_bodies, poses, False)
-        object_renders = [render_view(p, client, c) for c in novel]
+        object_renders = [render_view(p, client, c, ss, OBJECT_BACKGROUND) for c in novel]
 
         meta = _scene_meta(config, scene, target, distance)
         rng = np.random.default_rng(config.seed + 1)

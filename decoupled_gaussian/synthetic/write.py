@@ -25,12 +25,13 @@ def _write_npy(path: Path, array: np.ndarray) -> None:
 
 def write_view_set(root: Path, cams: list[Camera], renders: list[tuple], labels: dict[int, int] | None,
                    background: tuple[int, int, int] | None, meta: dict, points=None, colors=None) -> None:
-    """One dataset under ``root``: images/, depth/, masks/ (when ``labels`` maps body id -> label), dataset.json."""
+    """One dataset under ``root``: images/, depth/, masks/ (when ``labels`` maps body id -> label), dataset.json.
+
+    ``renders`` are :func:`.render.render_view`'s, already on ``background`` where given (the sky otherwise):
+    an anti-aliased edge pixel is part background, so the background goes in before the box filter, not here.
+    """
     written = []
     for cam, (rgb, depth, seg) in zip(cams, renders):
-        if background is not None:
-            rgb = rgb.copy()
-            rgb[seg < 0] = background
         cam = replace(cam, image_path=root / "images" / f"{cam.name}.png",
                       mask_path=None if labels is None else root / "masks" / f"{cam.name}.png")
         _write_png(cam.image_path, rgb)
