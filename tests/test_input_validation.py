@@ -13,6 +13,7 @@ import shutil
 import subprocess
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -21,6 +22,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from plyfile import PlyData, PlyElement
 
+from conftest import SHARED
 from decoupled_gaussian import log
 from decoupled_gaussian.bench.runner import _stage_sections, load_suite
 from decoupled_gaussian.cameras import Camera, look_at, rigid_pose_problem
@@ -34,7 +36,7 @@ from decoupled_gaussian.presets import RunSize
 from synthetic import plane_dataset
 from synthetic_objects import object_scene
 from synthetic_restore import ball_on_plane, write_workspace
-from test_datasets import write_colmap_text, write_transforms
+from test_datasets import qvec_from_rotmat, write_colmap_text, write_transforms
 from test_ply import write_inria_with_plyfile
 
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -482,6 +484,246 @@ def test_colmap_fuzz_raises_only_user_error(colmap_models, data):
     finally:
         f.write_bytes(whole)
     assert_usable(ds)
+
+
+# ------------------------------------------------------------------------------------ COLMAP rigs and frames
+
+RIG_OFFSET = np.array([0.5, 0.0, 0.0])
+"""Camera 2's position in the rig: camera 1's frame shifted along its x axis."""
+
+
+def pose_tokens(w2c) -> str:
+    return " ".join(f"{x:.17g}" for x in [*qvec_from_rotmat(w2c[:3, :3]), *w2c[:3, 3]])
+
+
+def write_colmap_rig_text(root):
+    """A text model of a two-camera rig as COLMAP >= 3.12 writes one: rig 1 holds camera 1 (its reference) and
+    camera 2, RIG_OFFSET from it; frame 1 holds images 1 and 2 (one of each camera), frame 2 image 3 (camera 1);
+    images.txt repeats each image's pose. Returns the sparse folder and each image's world-to-camera, composed
+    here from the ring's poses and the offset."""
+    ring = ring_w2cs()
+    sparse = write_colmap_text(root, ring)
+    offset = np.eye(4)
+    offset[:3, 3] = RIG_OFFSET
+    w2cs = [ring[0], offset @ ring[0], ring[2]]
+    (sparse / "cameras.txt").write_text("1 PINHOLE 64 48 50 52 31 23\n2 PINHOLE 64 48 40 42 30 22\n")
+    (sparse / "images.txt").write_text("".join(f"{i + 1} {pose_tokens(m)} {cam} img{i}.png\n\n"
+                                               for i, (m, cam) in enumerate(zip(w2cs, (1, 2, 1)))))
+    (sparse / "rigs.txt").write_text("# rigs\n1 2 CAMERA 1 CAMERA 2 1 1 0 0 0 0.5 0 0\n")
+    (sparse / "frames.txt").write_text(f"# frames\n1 1 {pose_tokens(ring[0])} 2 CAMERA 1 1 CAMERA 2 2\n"
+                                       f"2 1 {pose_tokens(ring[2])} 1 CAMERA 1 3\n")
+    return sparse, w2cs
+
+
+def as_binary(sparse) -> None:
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(sparse))
+    for f in sparse.iterdir():
+        f.unlink()
+    rec.write_binary(str(sparse))
+
+
+@pytest.fixture
+def colmap_rig(tmp_path):
+    return tmp_path, *write_colmap_rig_text(tmp_path)
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_a_colmap_rig_loads_with_its_sensor_poses(colmap_rig, binary):
+    """pycolmap places image 2 by its frame and its camera's pose in the rig (images.txt's copy agrees)."""
+    root, sparse, w2cs = colmap_rig
+    if binary:
+        as_binary(sparse)
+        assert {f.name for f in sparse.iterdir()} >= {"rigs.bin", "frames.bin"}
+    ds = load_dataset(root)
+    assert [c.name for c in ds.cameras] == ["img0", "img1", "img2"]
+    for cam, w2c in zip(ds.cameras, w2cs):
+        np.testing.assert_allclose(cam.world_to_camera, w2c, atol=1e-9)
+    assert (ds.cameras[1].fx, ds.cameras[1].cx) == (40, 30) and (ds.cameras[2].fx, ds.cameras[2].cx) == (50, 31)
+
+
+def test_bonsai_as_text_with_rigs_and_frames_loads_with_colmaps_poses(tmp_path):
+    """A real COLMAP 3.12 model (../shared/data/bonsai: rigs.bin, frames.bin) written as text by pycolmap, without
+    its 2D points (a million, and not what this is about): every view where pycolmap puts it."""
+    import pycolmap
+
+    bonsai = SHARED / "data" / "bonsai"
+    if not (bonsai / "sparse" / "0" / "frames.bin").exists():
+        pytest.skip("../shared/data/bonsai is not available")
+    sparse = tmp_path / "sparse" / "0"
+    sparse.mkdir(parents=True)
+    (tmp_path / "images").symlink_to(bonsai / "images")
+    rec = pycolmap.Reconstruction(str(bonsai / "sparse" / "0"))
+    rec.write_text(str(sparse))
+    lines = (sparse / "images.txt").read_text().splitlines()
+    data = [no for no, line in enumerate(lines) if line and not line.startswith("#")]
+    for no in data[1::2]:  # each image's POINTS2D line, and the tracks that name them
+        lines[no] = ""
+    (sparse / "images.txt").write_text("\n".join(lines) + "\n")
+    points = [" ".join(line.split()[:8]) for line in (sparse / "points3D.txt").read_text().splitlines()
+              if line and not line.startswith("#")]
+    (sparse / "points3D.txt").write_text("\n".join(points) + "\n")
+    assert (sparse / "rigs.txt").exists() and len((sparse / "frames.txt").read_text().splitlines()) == 3 + 73
+    ds = load_dataset(tmp_path)
+    expected = {Path(im.name).stem: im.cam_from_world().matrix() for im in rec.images.values()}
+    assert len(ds.cameras) == len(expected) == 73
+    for cam in ds.cameras:
+        np.testing.assert_allclose(cam.world_to_camera[:3], expected[cam.name], atol=1e-12)
+
+
+@pytest.mark.parametrize("name, old, new, fragments", [
+    # what pycolmap did with each: a C++ check's text naming neither file nor line, an unordered_map error,
+    # 'bad optional access' raised when the pose was asked for (a traceback), or a silently different model
+    ("rigs", "1 2 CAMERA", "1 x CAMERA", ["rigs.txt: line 2: rig 1's NUM_SENSORS: 'x' is not a count"]),
+    ("rigs", "1 2 CAMERA", "1 -2 CAMERA", ["rigs.txt: line 2: rig 1's NUM_SENSORS: '-2' is not a count"]),
+    ("rigs", "1 2 CAMERA 1 CAMERA 2 1 1 0 0 0 0.5 0 0", "1 2 CAMERA 1 CAMERA",
+     ["rigs.txt: line 2: rig 1 has NUM_SENSORS 2, but the line ends inside rig 1's sensor 2 (TYPE ID HAS_POSE)"]),
+    ("rigs", "0.5 0 0\n", "0.5 0\n", ["rigs.txt: line 2: rig 1 has NUM_SENSORS 2, but the line ends inside rig 1's "
+                                      "sensor 2's pose"]),
+    ("rigs", "1 2 CAMERA", "1 1 CAMERA", ["rigs.txt: line 2: rig 1: 10 values follow its sensors (NUM_SENSORS 1"]),
+    ("rigs", "CAMERA 2 1", "LIDAR 2 1", ["rigs.txt: line 2: rig 1's sensor 2: sensor type 'LIDAR' is not one of"]),
+    ("rigs", "CAMERA 2 1 1 0", "CAMERA 2 1 0 0", ["rigs.txt: line 2: rig 1's sensor 2's pose: its quaternion",
+                                                   "is zero"]),
+    ("rigs", "CAMERA 2 1 1 0", "CAMERA 2 1 2 0", ["rigs.txt: line 2: rig 1's sensor 2's pose: its quaternion",
+                                                   "has norm 2"]),
+    ("rigs", "CAMERA 2 1 1 0 0 0 0.5 0 0", "CAMERA 2 0", ["rigs.txt: line 2: damaged COLMAP file: rig 1 holds camera "
+                                                          "2 without its pose in the rig (HAS_POSE 0)"]),
+    ("rigs", "CAMERA 2 1 1", "CAMERA 2 2 1", ["rigs.txt: line 2: rig 1's sensor 2: HAS_POSE '2' is not 0 or 1"]),
+    ("rigs", "CAMERA 1 CAMERA 2", "CAMERA 1 CAMERA 1", ["rigs.txt: line 2: rig 1 holds sensor CAMERA 1 twice"]),
+    ("rigs", "CAMERA 1 CAMERA 2", "CAMERA 7 CAMERA 2", ["rigs.txt: line 2: damaged COLMAP file: rig 1 names camera 7, "
+                                                        "which cameras.txt does not hold"]),
+    ("rigs", "1 2 CAMERA 1 CAMERA 2 1 1 0 0 0 0.5 0 0", "", ["frames.txt: line 2: damaged COLMAP file: frame 1 "
+                                                             "names rig 1, which rigs.txt does not hold"]),
+    ("frames", "\n1 1 ", "\n1 9 ", ["frames.txt: line 2: damaged COLMAP file: frame 1 names rig 9"]),
+    ("frames", "\n2 1 ", "\n1 1 ", ["frames.txt: line 3: frame 1 appears twice"]),
+    ("frames", "\n2 1 ", "\n-2 1 ", ["frames.txt: line 3: frame: '-2' is not an id (an integer from 0 to "]),
+    ("frames", "\n2 1 ", "\n99999999999 1 ", ["frames.txt: line 3: frame: '99999999999' is not an id"]),
+    ("frames", " 2 CAMERA 1 1 CAMERA 2 2", " 2 CAMERA 1 1 CAMERA 2",
+     ["frames.txt: line 2: frame 1 has NUM_DATA_IDS 2, 6 values (TYPE SENSOR_ID DATA_ID each), but 5 follow it"]),
+    ("frames", " 2 CAMERA 1 1 CAMERA 2 2", " 1 CAMERA 1 1 CAMERA 2 2", ["frames.txt: line 2: frame 1 has "
+                                                                       "NUM_DATA_IDS 1, 3 values", "but 6 follow"]),
+    ("frames", " 1 CAMERA 1 3", " 0", ["images.txt: damaged COLMAP file: image 3 is in no frame of frames.txt"]),
+    ("frames", " 1 CAMERA 1 3", " 1 CAMERA 1 9", ["frames.txt: line 3: damaged COLMAP file: frame 2 names image 9, "
+                                                  "which images.txt does not hold"]),
+    ("frames", " 1 CAMERA 1 3", " 1 CAMERA 1 1", ["frames.txt: line 3: damaged COLMAP file: image 1 is in frame 2 "
+                                                  "and frame 1"]),
+    ("frames", "CAMERA 2 2", "CAMERA 1 2", ["frames.txt: line 2: damaged COLMAP file: frame 1 holds image 2 as camera "
+                                            "1's, but images.txt gives it camera 2"]),
+    ("frames", "CAMERA 2 2", "camera 2 2", ["frames.txt: line 2: frame 1's data id: sensor type 'camera' is not"]),
+    ("frames", " 1 CAMERA 1 3", " 1 CAMERA 7 3", ["frames.txt: line 3: damaged COLMAP file: frame 2 names sensor 7, "
+                                                  "which rig 1 lacks"]),
+    ("frames", " 1 CAMERA 1 3", " 1 CAMERA 2 3", ["frames.txt: line 3: damaged COLMAP file: frame 2 holds image 3 as "
+                                                  "camera 2's, but images.txt gives it camera 1"]),
+])
+def test_bad_rigs_and_frames_txt_name_the_file_and_line(colmap_rig, name, old, new, fragments):
+    root, sparse, _ = colmap_rig
+    replace_in(sparse / f"{name}.txt", old, new)
+    raises_user_error(root, str(sparse) + "/", *fragments)
+
+
+@pytest.mark.parametrize("name, index, fragments", [
+    ("frames", 7, ["image 1's pose is not the one frames.txt gives it (frame 1)"]),  # TY
+    ("frames", 8, ["image 1's pose is not the one frames.txt gives it (frame 1)"]),  # TZ
+    ("rigs", 11, ["image 2's pose is not the one frames.txt gives it (frame 1)"]),  # camera 2's TX in the rig
+    ("frames", 3, ["frames.txt: line 2: frame 1's pose: its quaternion QW QX QY QZ has norm"]),  # QX
+])
+def test_a_pose_edited_in_frames_txt_or_images_txt_is_refused_not_taken(colmap_rig, name, index, fragments):
+    """COLMAP takes an image's pose from its frame (and its camera's pose in the rig) and ignores images.txt's
+    copy: one changed there, or a frames.txt from another model, would move a view without a word."""
+    root, sparse, _ = colmap_rig
+    path = sparse / f"{name}.txt"
+    lines = path.read_text().splitlines()
+    tokens = lines[1].split()
+    tokens[index] = repr(float(tokens[index]) + 0.01)
+    lines[1] = " ".join(tokens)
+    path.write_text("\n".join(lines) + "\n")
+    message = raises_user_error(root, *fragments)
+    if "images.txt" in message:
+        assert message.startswith(str(sparse / "images.txt")), message
+        assert "remove rigs.txt and frames.txt to take the poses from images.txt" in message
+        (sparse / "rigs.txt").unlink()
+        (sparse / "frames.txt").unlink()
+        assert len(load_dataset(root).cameras) == 3  # as the message says: images.txt's poses, without the rig
+
+
+@pytest.mark.parametrize("binary", [False, True])
+@pytest.mark.parametrize("missing", ["rigs", "frames"])
+def test_rigs_without_frames_or_frames_without_rigs_is_refused(colmap_rig, binary, missing):
+    root, sparse, _ = colmap_rig
+    if binary:
+        as_binary(sparse)
+    suffix = ".bin" if binary else ".txt"
+    (sparse / f"{missing}{suffix}").unlink()
+    raises_user_error(root, f"{sparse / (missing + suffix)}: missing beside")
+
+
+def test_a_binary_rig_camera_without_its_pose_is_named_not_a_traceback(colmap_rig):
+    """rigs.bin with HAS_POSE 0 for camera 2: pycolmap raised 'bad optional access' when asked for image 2's pose."""
+    root, sparse, _ = colmap_rig
+    as_binary(sparse)
+    raw = bytearray((sparse / "rigs.bin").read_bytes())
+    at = 8 + 8 + 8 + 8  # the rig count, rig id and sensor count, the reference sensor; then camera 2's type and id
+    assert raw[at] == 1
+    raw[at:at + 57] = b"\0"  # HAS_POSE 0, and no pose
+    (sparse / "rigs.bin").write_bytes(bytes(raw))
+    raises_user_error(root, f"{sparse / 'rigs.bin'}: damaged COLMAP file: rig 1 holds camera 2 without its pose")
+
+
+@pytest.fixture(scope="module")
+def colmap_rig_models(tmp_path_factory):
+    """The rig model in text and in binary, and the cameras it loads as."""
+    text = tmp_path_factory.mktemp("rig_text")
+    write_colmap_rig_text(text)
+    binary = tmp_path_factory.mktemp("rig_binary")
+    shutil.copytree(text, binary, dirs_exist_ok=True)
+    as_binary(binary / "sparse" / "0")
+    return {"text": text, "binary": binary}, load_dataset(text).cameras
+
+
+@FUZZ
+@given(data=st.data())
+def test_colmap_rigs_and_frames_fuzz(colmap_rig_models, data):
+    """rigs and frames (text or binary) with a token replaced, a line dropped or repeated, bytes changed, or cut
+    anywhere: one UserError naming the file, or the very model the unbroken files give (every pose there is pinned
+    by images.txt's copy, so nothing in these two files may move a view)."""
+    models, cameras = colmap_rig_models
+    kind = data.draw(st.sampled_from(["text", "binary"]))
+    root = models[kind]
+    name = data.draw(st.sampled_from(["rigs", "frames"])) + (".txt" if kind == "text" else ".bin")
+    f = root / "sparse" / "0" / name
+    whole = f.read_bytes()
+    how = data.draw(st.sampled_from(["cut", "token", "line"] if kind == "text" else ["cut", "bytes"]))
+    event(f"{name} {how}")
+    if how == "cut":
+        raw = whole[:data.draw(st.integers(0, len(whole) - 1))]
+    elif how == "bytes":
+        raw = bytearray(whole)
+        for _ in range(data.draw(st.integers(1, 4))):
+            raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
+    elif how == "token":
+        tokens = whole.decode().split(" ")
+        i = data.draw(st.integers(0, len(tokens) - 1))
+        tokens[i] = data.draw(st.sampled_from(["0", "-1", "1", "2", "1e308", "x", "", "\n", "99", "3.5", "nan",
+                                               "0 0", "-0", "CAMERA", "IMU", "4294967295"]))
+        raw = " ".join(tokens).encode()
+    else:
+        lines = whole.decode().splitlines(keepends=True)
+        i = data.draw(st.integers(0, len(lines) - 1))
+        lines[i:i + 1] = [] if data.draw(st.booleans()) else [lines[i], lines[i]]
+        raw = "".join(lines).encode()
+    f.write_bytes(bytes(raw))
+    try:
+        ds = load_dataset(root)
+    except UserError as e:
+        assert "\n" not in str(e) and str(root / "sparse" / "0") in str(e), str(e)
+        return
+    finally:
+        f.write_bytes(whole)
+    assert [c.name for c in ds.cameras] == [c.name for c in cameras]
+    for got, want in zip(ds.cameras, cameras):
+        np.testing.assert_allclose(got.world_to_camera, want.world_to_camera, atol=1e-4)
+        assert (got.fx, got.fy, got.cx, got.cy) == (want.fx, want.fy, want.cx, want.cy)
 
 
 # ---------------------------------------------------------------------------------------------- PLY values

@@ -4,6 +4,11 @@ pycolmap trusts its input: a truncated binary file can hang it, exhaust memory, 
 views missing; an ``images.txt`` without its POINTS2D lines reads as half the views; a zero quaternion
 reads as the identity rotation. So the files are walked record by record here first, and every problem
 is a :class:`UserError` naming the damaged file (and the record or line) before pycolmap sees them.
+
+COLMAP >= 3.12 also writes ``rigs`` and ``frames`` (.bin or .txt): the rigs' sensors and their poses in the
+rig, and per frame the rig's pose and the images it holds. Where they are, an image's pose is its frame's
+(images.txt/.bin repeat it, and pycolmap ignores that copy), so they are walked like the others, and an image
+whose stored pose disagrees with its frame's is refused rather than silently moved.
 """
 from __future__ import annotations
 
@@ -123,25 +128,34 @@ def _walk_cameras(f: _Records) -> set[int]:
     return ids
 
 
-def _walk_rigs(f: _Records) -> dict[int, set[tuple[int, int]]]:
-    """Each rig's sensors, (type, id)."""
-    rigs: dict[int, set[tuple[int, int]]] = {}
+Rigs = dict[int, dict[tuple[int, int], bool]]
+"""Each rig's sensors, (type, id), and whether the rig knows the sensor's pose (its reference sensor: yes)."""
+Frames = dict[int, tuple[int, list[tuple[int, int, int]]]]
+"""Each frame's rig and data ids, (sensor type, sensor id, data id: an image id for a camera)."""
+Images = dict[int, tuple[int, np.ndarray, np.ndarray]]
+"""Each image's camera, the 3D point id of each of its 2D points (:data:`_NO_POINT` for none), and the pose the
+file stores for it (QW QX QY QZ TX TY TZ)."""
+
+
+def _walk_rigs(f: _Records) -> Rigs:
+    rigs: Rigs = {}
     for i in range(f.count("rigs", 8)):
         rig_id, count = f.take("II", f"rig record {i}")
-        sensors = rigs[_new_id(f, rigs, "rig", rig_id)] = set()
+        sensors = rigs[_new_id(f, rigs, "rig", rig_id)] = {}
         if count > 0:
-            sensors.add(f.take("iI", f"rig {rig_id}'s reference sensor"))
+            sensors[f.take("iI", f"rig {rig_id}'s reference sensor")] = True
         for _ in range(count - 1):
             kind, sensor_id, has_pose = f.take("iIB", f"rig {rig_id}'s sensors")
-            sensors.add((kind, sensor_id))
+            if (kind, sensor_id) in sensors:
+                raise f.damaged(f"rig {rig_id} holds sensor {sensor_id} twice")
+            sensors[kind, sensor_id] = bool(has_pose)
             if has_pose:
                 f.skip(7, 8, f"rig {rig_id}'s sensor pose")
     return rigs
 
 
-def _walk_frames(f: _Records) -> dict[int, tuple[int, list[tuple[int, int, int]]]]:
-    """Each frame's rig and data ids, (sensor type, sensor id, data id)."""
-    frames: dict[int, tuple[int, list[tuple[int, int, int]]]] = {}
+def _walk_frames(f: _Records) -> Frames:
+    frames: Frames = {}
     for i in range(f.count("frames", 68)):
         values = f.take("II7dI", f"frame record {i}")
         data = [f.take("iIQ", f"frame {values[0]}'s data ids") for _ in range(values[-1])]
@@ -153,9 +167,8 @@ _NO_POINT = -1
 """COLMAP's id of a 2D point without a 3D point (the largest uint64 in binary files, read signed)."""
 
 
-def _walk_images(f: _Records) -> dict[int, tuple[int, np.ndarray]]:
-    """Each image's camera and the 3D point id of each of its 2D points (:data:`_NO_POINT` for none)."""
-    images: dict[int, tuple[int, np.ndarray]] = {}
+def _walk_images(f: _Records) -> Images:
+    images: Images = {}
     for i in range(f.count("images", 73)):
         values = f.take("I7dI", f"image record {i}")
         image_id = _new_id(f, images, "image", values[0])
@@ -164,7 +177,7 @@ def _walk_images(f: _Records) -> dict[int, tuple[int, np.ndarray]]:
         start = f.at
         f.skip(count, 24, f"image {image_id}'s 2D points")
         points = np.frombuffer(f.raw, dtype="<i8", count=3 * count, offset=start).reshape(count, 3)[:, 2]
-        images[image_id] = (values[-1], points)
+        images[image_id] = (values[-1], points, np.array(values[1:8]))
     return images
 
 
@@ -195,12 +208,34 @@ def _walk_points3d(f: _Records) -> tuple[np.ndarray, np.ndarray]:
 _BINARY_FILES = {"cameras.bin": _walk_cameras, "rigs.bin": _walk_rigs, "frames.bin": _walk_frames,
                  "images.bin": _walk_images, "points3D.bin": _walk_points3d}
 _REQUIRED = ("cameras.bin", "images.bin", "points3D.bin")
-_CAMERA_SENSOR = 0
-"""COLMAP's sensor type of a camera (rigs may also hold IMUs)."""
+_SENSOR_TYPES = {"CAMERA": 0, "IMU": 1}
+"""COLMAP's sensor types, as its text files name them and its binary files number them."""
+_CAMERA_SENSOR = _SENSOR_TYPES["CAMERA"]
 
 
-def _check_binary_model(model: Path) -> None:
+class _Framed(NamedTuple):
+    """What :func:`_check_stored_pose` compares, for a model with frames."""
+
+    images: Images
+    frame_of: dict[int, int]
+    """Each image's frame."""
+    suffix: str
+
+
+def _rigs_and_frames_together(model: Path, suffix: str) -> bool:
+    """Whether the model has rigs and frames; one without the other is refused (pycolmap fails on either with an
+    unordered_map or 'Rig does not exist' error that names neither file)."""
+    rigs, frames = (model / f"rigs{suffix}").exists(), (model / f"frames{suffix}").exists()
+    if rigs != frames:
+        have, lack = (f"rigs{suffix}", f"frames{suffix}") if rigs else (f"frames{suffix}", f"rigs{suffix}")
+        raise UserError(f"{model / lack}: missing beside {have} (COLMAP writes the two together; remove "
+                        f"{have} too to take the poses from images{suffix})")
+    return rigs
+
+
+def _check_binary_model(model: Path) -> _Framed | None:
     """Walk every binary file's records (the layout COLMAP's writer follows) to their exact end."""
+    _rigs_and_frames_together(model, ".bin")
     found = {}
     for name, walk in _BINARY_FILES.items():
         path = model / name
@@ -212,35 +247,54 @@ def _check_binary_model(model: Path) -> None:
         found[name] = walk(records)
         records.finish()
     points, tracks = found["points3D.bin"]
-    _check_references(model, ".bin", found["cameras.bin"], found["images.bin"], points, tracks,
-                      found.get("rigs.bin"), found.get("frames.bin"))
+    frame_of = _check_references(model, ".bin", found["cameras.bin"], found["images.bin"], points, tracks,
+                                 found.get("rigs.bin"), found.get("frames.bin"))
+    return None if frame_of is None else _Framed(found["images.bin"], frame_of, ".bin")
 
 
-def _check_references(model: Path, suffix: str, cameras: set[int], images: dict[int, tuple[int, np.ndarray]],
-                      points: np.ndarray, tracks: np.ndarray, rigs: dict | None = None, frames: dict | None = None):
+def _check_references(model: Path, suffix: str, cameras: set[int], images: Images, points: np.ndarray,
+                      tracks: np.ndarray, rigs: Rigs | None = None, frames: Frames | None = None,
+                      lines: dict[str, dict[int, int]] | None = None) -> dict[int, int] | None:
     """Check that the ids the files name in each other exist: pycolmap checks these with C++ assertions whose
-    text names neither the file nor the record, or not at all. Arguments as the walkers return them."""
+    text names neither the file nor the record, or not at all. Arguments as the walkers return them; ``lines``:
+    the line of each rig and frame id in a text model. Returns each image's frame (None: no frames)."""
 
-    def bad(name: str, problem: str) -> UserError:
-        return UserError(f"{model / (name + suffix)}: damaged COLMAP file: {problem}")
+    def bad(name: str, problem: str, record: int | None = None) -> UserError:
+        line = (lines or {}).get(name, {}).get(record)
+        where = "" if line is None else f" line {line}:"
+        return UserError(f"{model / (name + suffix)}:{where} damaged COLMAP file: {problem}")
 
     for rig_id, sensors in (rigs or {}).items():
         for kind, sensor_id in sensors:
             if kind == _CAMERA_SENSOR and sensor_id not in cameras:
-                raise bad("rigs", f"rig {rig_id} names camera {sensor_id}, which cameras{suffix} does not hold")
-    framed = set()
+                raise bad("rigs", f"rig {rig_id} names camera {sensor_id}, which cameras{suffix} does not hold",
+                          rig_id)
+    frame_of: dict[int, int] = {}
     for frame_id, (rig_id, data) in (frames or {}).items():
         if rig_id not in (rigs or {}):
-            raise bad("frames", f"frame {frame_id} names rig {rig_id}, which rigs{suffix} does not hold")
+            raise bad("frames", f"frame {frame_id} names rig {rig_id}, which rigs{suffix} does not hold", frame_id)
         for kind, sensor_id, data_id in data:
             if (kind, sensor_id) not in rigs[rig_id]:
-                raise bad("frames", f"frame {frame_id} names sensor {sensor_id}, which rig {rig_id} lacks")
-            if kind == _CAMERA_SENSOR:
-                framed.add(data_id)
-    for image_id, (camera_id, point_ids) in images.items():
+                raise bad("frames", f"frame {frame_id} names sensor {sensor_id}, which rig {rig_id} lacks", frame_id)
+            if kind != _CAMERA_SENSOR:
+                continue
+            if data_id not in images:
+                raise bad("frames", f"frame {frame_id} names image {data_id}, which images{suffix} does not hold",
+                          frame_id)
+            if images[data_id][0] != sensor_id:
+                raise bad("frames", f"frame {frame_id} holds image {data_id} as camera {sensor_id}'s, but "
+                                    f"images{suffix} gives it camera {images[data_id][0]}", frame_id)
+            if data_id in frame_of:
+                where = "twice" if frame_of[data_id] == frame_id else f"and frame {frame_of[data_id]}"
+                raise bad("frames", f"image {data_id} is in frame {frame_id} {where}", frame_id)
+            if not rigs[rig_id][kind, sensor_id]:
+                raise bad("rigs", f"rig {rig_id} holds camera {sensor_id} without its pose in the rig (HAS_POSE 0), "
+                                  f"so the pose of image {data_id} (frame {frame_id}) is unknown", rig_id)
+            frame_of[data_id] = frame_id
+    for image_id, (camera_id, point_ids, _) in images.items():
         if camera_id not in cameras:
             raise bad("images", f"image {image_id} names camera {camera_id}, which cameras{suffix} does not hold")
-        if frames is not None and image_id not in framed:
+        if frames is not None and image_id not in frame_of:
             raise bad("images", f"image {image_id} is in no frame of frames{suffix}")
         if not np.isin(point_ids[point_ids != _NO_POINT], points).all():
             raise bad("images", f"image {image_id} names 3D points that points3D{suffix} does not hold")
@@ -253,6 +307,7 @@ def _check_references(model: Path, suffix: str, cameras: set[int], images: dict[
         image_id, index = tracks[outside[0]]
         raise bad("points3D", f"a track names 2D point {index} of image {image_id}, which images{suffix} "
                               f"does not hold")
+    return None if frames is None else frame_of
 
 
 def _text_lines(path: Path) -> list[str]:
@@ -292,8 +347,9 @@ def _data_lines(path: Path):
             yield no, tokens
 
 
-def _check_text_model(model: Path) -> None:
+def _check_text_model(model: Path) -> _Framed | None:
     """Check the text files line by line, in the layout COLMAP's reader assumes without checking."""
+    framed = _rigs_and_frames_together(model, ".txt")
     path, cameras = model / "cameras.txt", set()
     for no, tokens in _data_lines(path):
         if len(tokens) < 4:
@@ -306,6 +362,11 @@ def _check_text_model(model: Path) -> None:
                             f"the line has {len(tokens) - 4}")
         _check_numbers(path, no, tokens, "isii" + "f" * count, "camera")
         cameras.add(_new_text_id(path, no, cameras, "camera", tokens[0]))
+    rigs = frames = None
+    lines: dict[str, dict[int, int]] = {}
+    if framed:
+        rigs, lines["rigs"] = _check_rigs_text(model / "rigs.txt")
+        frames, lines["frames"] = _check_frames_text(model / "frames.txt")
     images = _check_images_text(model / "images.txt")
     path, points, tracks = model / "points3D.txt", set(), []
     for no, tokens in _data_lines(path):
@@ -315,8 +376,116 @@ def _check_text_model(model: Path) -> None:
         _check_numbers(path, no, tokens, "ifffiiif" + "i" * (len(tokens) - 8), "point")
         points.add(_new_text_id(path, no, points, "point", tokens[0]))
         tracks += [int(t) for t in tokens[8:]]
-    _check_references(model, ".txt", cameras, images, np.array(sorted(points), dtype=np.int64),
-                      np.array(tracks, dtype=np.int64).reshape(-1, 2))
+    frame_of = _check_references(model, ".txt", cameras, images, np.array(sorted(points), dtype=np.int64),
+                                 np.array(tracks, dtype=np.int64).reshape(-1, 2), rigs, frames, lines)
+    return None if frame_of is None else _Framed(images, frame_of, ".txt")
+
+
+_ID_MAX = 2 ** 32 - 2
+"""The largest rig, camera, frame or image id: COLMAP's are uint32, the largest meaning 'invalid'."""
+
+
+def _text_id(path: Path, line: int, token: str, what: str, largest: int = _ID_MAX, noun: str = "an id") -> int:
+    """An id or count token, as COLMAP's unsigned ids: an integer in [0, ``largest``] (its stream reader wraps -3
+    around)."""
+    if not _parses(token, "i") or not 0 <= int(token) <= largest:
+        raise UserError(f"{path}: line {line}: {what}: {token!r} is not {noun} (an integer from 0 to {largest})")
+    return int(token)
+
+
+def _sensor(path: Path, line: int, kind: str, sensor_id: str, what: str) -> tuple[int, int]:
+    """(type, id) of a sensor written as ``TYPE ID``."""
+    if kind not in _SENSOR_TYPES:
+        raise UserError(f"{path}: line {line}: {what}: sensor type {kind!r} is not one of "
+                        f"{', '.join(_SENSOR_TYPES)}")
+    return _SENSOR_TYPES[kind], _text_id(path, line, sensor_id, f"{what}'s id")
+
+
+def _check_rotation(path: Path, line: int, tokens: list[str], what: str) -> None:
+    """``QW QX QY QZ TX TY TZ`` as finite numbers whose quaternion is a rotation (unit norm, as for images)."""
+    _check_numbers(path, line, tokens, "f" * 7, what)
+    norm = math.hypot(*(float(t) for t in tokens[:4]))
+    if not norm > 1e-12:
+        raise UserError(f"{path}: line {line}: {what}: its quaternion QW QX QY QZ is zero: no rotation")
+    if abs(norm - 1) > 1e-3:
+        raise UserError(f"{path}: line {line}: {what}: its quaternion QW QX QY QZ has norm {norm:.6g}, not 1")
+
+
+def _check_rigs_text(path: Path) -> tuple[Rigs, dict[int, int]]:
+    """``rigs.txt``: per line ``RIG_ID NUM_SENSORS``, the reference sensor ``TYPE ID``, then each other sensor as
+    ``TYPE ID HAS_POSE`` and, when HAS_POSE is 1, its pose in the rig. COLMAP's reader ignores what follows the
+    sensors it counted, so a miscounted line loses sensors silently; here the line must end with them. Returns what
+    :func:`_walk_rigs` does and the line of each rig."""
+    rigs: Rigs = {}
+    lines: dict[int, int] = {}
+    for no, tokens in _data_lines(path):
+        if len(tokens) < 2:
+            raise UserError(f"{path}: line {no}: a rig needs RIG_ID NUM_SENSORS and then its sensors, the line has "
+                            f"{len(tokens)} value")
+        rig_id = _text_id(path, no, tokens[0], "rig")
+        count = _text_id(path, no, tokens[1], f"rig {rig_id}'s NUM_SENSORS", noun="a count")
+        at, sensors = 2, {}
+
+        def take(n: int, what: str) -> list[str]:
+            nonlocal at
+            if at + n > len(tokens):
+                raise UserError(f"{path}: line {no}: rig {rig_id} has NUM_SENSORS {count}, but the line ends "
+                                f"inside {what}")
+            at += n
+            return tokens[at - n:at]
+
+        for k in range(count):
+            what = f"rig {rig_id}'s sensor {k + 1}"
+            if k == 0:
+                key, has_pose = _sensor(path, no, *take(2, f"{what} (the reference: TYPE ID)"), what), True
+            else:
+                kind, sensor_id, flag = take(3, f"{what} (TYPE ID HAS_POSE)")
+                key = _sensor(path, no, kind, sensor_id, what)
+                if flag not in ("0", "1"):
+                    raise UserError(f"{path}: line {no}: {what}: HAS_POSE {flag!r} is not 0 or 1")
+                has_pose = flag == "1"
+                if has_pose:
+                    _check_rotation(path, no, take(7, f"{what}'s pose QW QX QY QZ TX TY TZ"), f"{what}'s pose")
+            if key in sensors:
+                raise UserError(f"{path}: line {no}: rig {rig_id} holds sensor {_kind_name(key[0])} {key[1]} twice")
+            sensors[key] = has_pose
+        if at != len(tokens):
+            raise UserError(f"{path}: line {no}: rig {rig_id}: {len(tokens) - at} values follow its sensors "
+                            f"(NUM_SENSORS {count}: is it right?)")
+        rigs[_new_text_id(path, no, rigs, "rig", tokens[0])] = sensors
+        lines[rig_id] = no
+    return rigs, lines
+
+
+def _kind_name(kind: int) -> str:
+    return next(name for name, number in _SENSOR_TYPES.items() if number == kind)
+
+
+def _check_frames_text(path: Path) -> tuple[Frames, dict[int, int]]:
+    """``frames.txt``: per line ``FRAME_ID RIG_ID``, the rig's pose ``QW QX QY QZ TX TY TZ``, ``NUM_DATA_IDS`` and
+    that many ``TYPE SENSOR_ID DATA_ID`` triples (for a camera, the data id is an image's). Returns what
+    :func:`_walk_frames` does and the line of each frame."""
+    frames: Frames = {}
+    lines: dict[int, int] = {}
+    for no, tokens in _data_lines(path):
+        if len(tokens) < 10:
+            raise UserError(f"{path}: line {no}: a frame needs FRAME_ID RIG_ID QW QX QY QZ TX TY TZ NUM_DATA_IDS and "
+                            f"then its data ids, the line has {len(tokens)} values")
+        frame_id = _text_id(path, no, tokens[0], "frame")
+        rig_id = _text_id(path, no, tokens[1], f"frame {frame_id}'s rig")
+        _check_rotation(path, no, tokens[2:9], f"frame {frame_id}'s pose")
+        count = _text_id(path, no, tokens[9], f"frame {frame_id}'s NUM_DATA_IDS", noun="a count")
+        if len(tokens) != 10 + 3 * count:
+            raise UserError(f"{path}: line {no}: frame {frame_id} has NUM_DATA_IDS {count}, {3 * count} values "
+                            f"(TYPE SENSOR_ID DATA_ID each), but {len(tokens) - 10} follow it")
+        data = []
+        for k in range(10, len(tokens), 3):
+            kind, sensor_id = _sensor(path, no, tokens[k], tokens[k + 1], f"frame {frame_id}'s data id")
+            data.append((kind, sensor_id, _text_id(path, no, tokens[k + 2], f"frame {frame_id}'s data id",
+                                                   2 ** 64 - 1)))
+        frames[_new_text_id(path, no, frames, "frame", tokens[0])] = (rig_id, data)
+        lines[frame_id] = no
+    return frames, lines
 
 
 def _new_text_id(path: Path, line: int, ids: set, kind: str, token: str) -> int:
@@ -326,7 +495,7 @@ def _new_text_id(path: Path, line: int, ids: set, kind: str, token: str) -> int:
     return value
 
 
-def _check_images_text(path: Path) -> dict[int, tuple[int, np.ndarray]]:
+def _check_images_text(path: Path) -> Images:
     """``images.txt`` takes two lines per image: the pose, then its 2D points (an empty line when none).
 
     COLMAP's reader takes the line after a pose line as its points whatever it holds, so a file written
@@ -348,28 +517,68 @@ def _check_images_text(path: Path) -> dict[int, tuple[int, np.ndarray]]:
         if no == len(lines):
             raise UserError(f"{path}: line {no}: image {image_id} has no POINTS2D line after it (the file "
                             f"ends; each image takes two lines, the second may be empty)")
-        points = lines[no].split()
+        point_ids = _points2d(lines[no].split())
         no += 1
-        if len(points) % 3 or not all(_parses(t, "ffi"[j % 3]) for j, t in enumerate(points)):
+        if point_ids is None:
             raise UserError(f"{path}: line {no}: the POINTS2D line of image {image_id} is not (X, Y, POINT3D_ID) "
                             f"triples; each image takes two lines, its pose and then its 2D points (an empty "
                             f"line when it has none), and this file looks written without them")
-        images[image_id] = (int(tokens[8]), np.array([int(t) for t in points[2::3]], dtype=np.int64))
+        images[image_id] = (int(tokens[8]), point_ids, np.array([float(t) for t in tokens[1:8]]))
     return images
 
 
+def _points2d(tokens: list[str]) -> np.ndarray | None:
+    """The 3D point ids of a POINTS2D line, ``X Y POINT3D_ID`` triples with finite X, Y and 64-bit integer ids;
+    None when it is not one. numpy parses the tokens (a real model's images.txt holds millions)."""
+    if len(tokens) % 3:
+        return None
+    try:
+        xy = np.array([tokens[0::3], tokens[1::3]], dtype=np.float64)
+        ids = np.array(tokens[2::3], dtype=np.int64)
+    except (ValueError, OverflowError):
+        return None
+    return ids.reshape(-1) if np.isfinite(xy).all() else None
+
+
 def _read_reconstruction(model: Path):
+    """pycolmap's reconstruction, once the files are checked, and what :func:`_check_stored_pose` needs."""
     import pycolmap
 
-    if (model / "cameras.bin").exists():
-        _check_binary_model(model)
-    else:
-        _check_text_model(model)
+    framed = _check_binary_model(model) if (model / "cameras.bin").exists() else _check_text_model(model)
     try:
-        return pycolmap.Reconstruction(str(model))
-    except Exception as e:  # what the checks leave to pycolmap: rigs.txt and frames.txt, and a few invariants
+        return pycolmap.Reconstruction(str(model)), framed
+    except Exception as e:  # what the checks leave to pycolmap: a few invariants
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise UserError(f"{model}: not a readable COLMAP model ({first})") from None
+
+
+def _quat_to_rotation(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+POSE_TOLERANCE = 1e-4
+"""How far an image's stored pose may be from its frame's (rotation entries; translation, relative beyond 1):
+rounding in files written with fewer digits, never a pose someone changed."""
+
+
+def _check_stored_pose(model: Path, framed: _Framed, image_id: int, w2c: np.ndarray) -> None:
+    """With frames, an image's pose is its frame's (and its sensor's in the rig): pycolmap ignores the copy in
+    images.txt/.bin, so a pose edited there (or a frames file left from another model) would go unnoticed."""
+    _, _, stored = framed.images[image_id]
+    norm = np.linalg.norm(stored[:4])
+    if np.isfinite(stored).all() and norm > 1e-12:
+        rotation, translation = _quat_to_rotation(stored[:4]), stored[4:]
+        scale = max(1.0, float(np.linalg.norm(w2c[:3, 3])))
+        if (np.abs(rotation - w2c[:3, :3]).max() <= POSE_TOLERANCE
+                and np.abs(translation - w2c[:3, 3]).max() <= POSE_TOLERANCE * scale):
+            return
+    suffix = framed.suffix
+    raise UserError(f"{model / ('images' + suffix)}: image {image_id}'s pose is not the one frames{suffix} gives it "
+                    f"(frame {framed.frame_of[image_id]}), which COLMAP takes; correct one of them, or remove "
+                    f"rigs{suffix} and frames{suffix} to take the poses from images{suffix}")
 
 
 def _camera_intrinsics(model: Path, camera_id: int, cam) -> tuple[float, ...]:
@@ -390,7 +599,10 @@ def _camera_intrinsics(model: Path, camera_id: int, cam) -> tuple[float, ...]:
 
 def _world_to_camera(model: Path, image_id: int, im) -> np.ndarray:
     """The image's pose, refused where its quaternion is not a rotation (pycolmap does not normalise it)."""
-    pose = im.cam_from_world()
+    try:
+        pose = im.cam_from_world()
+    except (RuntimeError, ValueError) as e:  # a rig without its sensor's pose (refused by the checks, too)
+        raise UserError(f"{model}: image {image_id} ({im.name}): no pose ({e})") from None
     q = np.asarray(pose.rotation.quat, dtype=np.float64)
     where = f"{model}: image {image_id} ({im.name})"
     norm = math.hypot(*q) if np.isfinite(q).all() else math.nan
@@ -408,7 +620,7 @@ def _world_to_camera(model: Path, image_id: int, im) -> np.ndarray:
 
 def read_colmap(root: Path, model: Path, downscale: int = 1, skip_missing: bool = False) -> Dataset:
     """Load a COLMAP model; images come from ``root/images`` (``images_N`` when downscaled)."""
-    rec = _read_reconstruction(model)
+    rec, framed = _read_reconstruction(model)
     image_dir = root / ("images" if downscale == 1 else f"images_{downscale}")
     cams, missing = [], []
     for image_id in sorted(rec.images):
@@ -418,6 +630,8 @@ def read_colmap(root: Path, model: Path, downscale: int = 1, skip_missing: bool 
         cam = rec.cameras[im.camera_id]
         fx, fy, cx, cy, *dist = _camera_intrinsics(model, im.camera_id, cam)
         w2c = _world_to_camera(model, image_id, im)
+        if framed is not None:
+            _check_stored_pose(model, framed, image_id, w2c)
         path = image_dir / im.name
         if not os.path.isfile(path):
             missing.append(str(path))
