@@ -56,19 +56,31 @@ def _files(names):
 
 
 def test_a_stage_code_names_every_module_its_packages_import():
-    """Follow the imports of every package a stage's code names (the runner's single files are only the steps
-    run there, not all it imports): each module reached must be hashed, or a change in it would reuse a stale
-    result. simulate/validation.py is not followed: the tests' and benchmarks' units scenes, no stage runs it."""
-    not_followed = {graph.PACKAGE / "simulate" / "validation.py"}
+    """Follow the imports of every package and module a stage's code names (but the runner, whose named file is
+    only the steps run there, not all it imports): each module reached must be hashed, or a change in it would
+    reuse a stale result. simulate/validation.py is not followed: the tests' and benchmarks' units scenes, no
+    stage runs it."""
+    not_followed = {graph.PACKAGE / "simulate" / "validation.py", graph.PACKAGE / "bench" / "runner.py"}
     for stage in STAGES:
         hashed = _files(CORE + stage.code + graph.UNHASHED)
-        todo, seen = list(_files(n for n in stage.code if (graph.PACKAGE / n).is_dir()) - not_followed), set()
+        todo, seen = list(_files(stage.code) - not_followed), set()
         while todo:
             f = todo.pop()
             if f not in seen:
                 seen.add(f)
                 todo.extend(_imported_modules(f) - not_followed)
         assert seen <= hashed, (stage.name, sorted(str(f.relative_to(graph.PACKAGE)) for f in seen - hashed))
+
+
+def test_our_restore_code_is_in_no_baseline_nor_the_gt_object():
+    """A change in a module only our restoration runs (decouple, Poisson, proxy, footprint, the stage) reruns
+    ours and its ablations, not the baselines nor the GT object's fit."""
+    ours_only = {graph.PACKAGE / "restore" / f for f in ("decouple.py", "footprint.py", "poisson.py", "proxy.py",
+                                                        "stage.py")}
+    by_name = {s.name.split("/")[0] + (f"/{s.each}" if s.each else ""): s for s in STAGES}
+    assert ours_only <= _files(by_name["restore/ablation"].code)
+    for name in ("restore/baseline", "gt_object"):
+        assert not ours_only & _files(by_name[name].code), name
 
 
 @pytest.fixture

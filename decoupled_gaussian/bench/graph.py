@@ -18,7 +18,9 @@ and ``stage.json``; it reruns only when its key changes. The key holds:
   file under the packages and modules the stage names in ``code`` (paths
   relative to ``decoupled_gaussian/``), plus :data:`CORE`. A stage names
   its own package and the modules outside it that it calls into (all but
-  :data:`UNHASHED`).
+  :data:`UNHASHED`); one that runs only a part of another stage's package
+  (the baselines, the GT object: of restore) names those modules and what
+  they import, so the rest of that package can change without rerunning it.
   ``bench/runner.py`` is named only by the stages whose work is done in it
   (evaluation, the GT object, the drop), not by those it only hands a
   folder to.
@@ -57,7 +59,15 @@ module its packages import."""
 PREPARE = ("prepare", "normals.py", "densify_ops.py")
 """Preparation: its package, the normal voting and the densification ops."""
 RESTORE = ("restore", "normals.py", "densify_ops.py")
-"""Restoration: its package, the normal voting and the pruning op (the mask folders are read by ``io``)."""
+"""Our restoration: its package, the normal voting and the pruning op (the mask folders are read by ``io``)."""
+BASELINE = ("bench/baselines.py", "simulate/filling.py", "restore/config.py", "restore/inpaint.py",
+            "restore/scene_texture.py", "restore/texture.py", "densify_ops.py")
+"""The baselines: theirs, PhysGaussian's filling, and the parts of restore they share with ours (the configs, the
+inpainter, the scene texture fit and its parameters): a change in the rest of restore (decouple, footprint,
+Poisson, proxy, the stage) reruns ours and its ablations, not them."""
+GT_OBJECT = ("bench/runner.py", "restore/config.py", "restore/mesh2gaussians.py", "restore/object.py",
+             "restore/texture.py", "densify_ops.py")
+"""The GT object's fit, in the runner: the mesh as Gaussians and our object texture step (carving)."""
 EVAL = ("bench/runner.py", "bench/metrics.py", "bench/lpips.py", "bench/fid.py", "restore/inpaint.py")
 """The evaluation steps: in the runner, on the metrics, the LPIPS and FID networks and restore's mask dilation."""
 
@@ -109,7 +119,7 @@ class Stage:
                 "code": code_digest(self.code)}
 
 
-_DROP = ("simulate", "support.py", "bench/runner.py", "bench/metrics.py")
+_DROP = ("simulate", "support.py", "bench/runner.py", "bench/metrics.py", "bench/fid.py")
 
 STAGES: tuple[Stage, ...] = (
     Stage("scene", config=("scene",), code=("synthetic",)),
@@ -117,12 +127,11 @@ STAGES: tuple[Stage, ...] = (
     Stage("segment", after=("scene", "prepare"), config=("segment",), code=("segment", "support.py")),
     Stage("restore/{method}", each="ablation", after=("segment",), config=("decouple",), inputs=("method",),
           code=RESTORE, folder="methods/{method}"),
-    Stage("restore/{method}", each="baseline", after=("segment",), config=("{method}",), inputs=("method",),
-          code=RESTORE + ("bench/baselines.py", "simulate/filling.py"), folder="methods/{method}"),
+    Stage("restore/{method}", each="baseline", after=("segment",), config=("{method}", "decouple.seed"),
+          inputs=("method",), code=BASELINE, folder="methods/{method}"),
     Stage("eval/{method}", each="method", after=("restore/{method}",), config=("eval",), inputs=("lpips", "fid"),
           code=EVAL),
-    Stage("gt_object", after=("scene",), config=("gt_object", "decouple.seed"), inputs=("label",),
-          code=("bench/runner.py",) + RESTORE),
+    Stage("gt_object", after=("scene",), config=("gt_object", "decouple.seed"), inputs=("label",), code=GT_OBJECT),
     Stage("eval/gt_object", after=("gt_object",), config=("eval",), inputs=("lpips", "fid"), code=EVAL),
     Stage("drop/{method}", each="dropped", after=("restore/{method}", "restore/ours"), config=("drop",), code=_DROP),
     Stage("drop/gt_object", after=("gt_object", "restore/ours"), config=("drop",), code=_DROP),

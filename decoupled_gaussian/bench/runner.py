@@ -236,19 +236,28 @@ def _digest(key) -> str:
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def cached(stage_dir: Path, key, run: Callable[[Path], dict], timings: dict, name: str) -> dict:
-    """Run ``run(stage_dir)`` unless the folder holds a finished result for the same ``key``.
+def finished(stage_dir: Path, key) -> dict | None:
+    """The result in ``stage_dir`` when it was made for the same ``key``, else None."""
+    marker = stage_dir / STAGE_FILE
+    if marker.exists():
+        done = json.loads(marker.read_text())
+        if done.get("key") == _digest(key):
+            return done["result"]
+    return None
+
+
+def cached(stage_dir: Path, key, run: Callable[[Path], dict], timings: dict, name: str, force: bool = False) -> dict:
+    """Run ``run(stage_dir)`` unless the folder holds a finished result for the same ``key`` (or ``force``).
 
     The returned result carries ``key`` (this stage's hash, for the stages that
     depend on it) and ``seconds`` (of the run that made it, also when reused).
     """
     digest = _digest(key)
+    done = None if force else finished(stage_dir, key)
+    if done is not None:
+        timings[name] = done["seconds"]
+        return done
     marker = stage_dir / STAGE_FILE
-    if marker.exists():
-        done = json.loads(marker.read_text())
-        if done.get("key") == digest:
-            timings[name] = done["result"]["seconds"]
-            return done["result"]
     shutil.rmtree(stage_dir, ignore_errors=True)
     stage_dir.mkdir(parents=True)
     log.info(f"[bold]{stage_dir.parent.name}/{stage_dir.name}[/bold]")
@@ -259,6 +268,39 @@ def cached(stage_dir: Path, key, run: Callable[[Path], dict], timings: dict, nam
     write_json(marker, {"key": digest, "settings": key, "result": result})
     timings[name] = result["seconds"]
     return result
+
+
+def rerun_names() -> dict[str, str]:
+    """What ``--rerun`` takes, each with what it picks: a method (its stages), the GT object (its fit, evaluation
+    and drop), a step (all its stages) or one stage by its name."""
+    names = {m: "method" for m in METHODS}
+    names["gt_object"] = "the GT object"
+    for stage in STAGES:
+        names.setdefault(stage.step, "step")
+        for one in ([stage.for_method(m) for m in METHODS] if stage.each else [stage]):
+            names.setdefault(one.name, "stage")
+    return names
+
+
+def check_rerun(rerun: tuple[str, ...], methods: tuple[str, ...], where: str = "--rerun") -> tuple[str, ...]:
+    """``rerun`` when every name is one :func:`rerun_names` knows and no method outside ``methods``; else a
+    one-line :class:`UserError`."""
+    known = rerun_names()
+    for name in rerun:
+        if name not in known:
+            steps = sorted(n for n, kind in known.items() if kind == "step")
+            raise UserError(f"{where}: no method or stage named {name!r} (methods: {', '.join(METHODS)}, gt_object; "
+                            f"steps: {', '.join(steps)}; or one stage, e.g. restore/ours)")
+        method = name.split("/", 1)[-1]
+        if method in METHODS and method not in methods:
+            raise UserError(f"{where}: {name!r}: the suite does not run {method} (its methods: {', '.join(methods)})")
+    return tuple(rerun)
+
+
+def picked(stage: Stage, rerun: tuple[str, ...]) -> bool:
+    """Whether ``--rerun`` names ``stage``: by its name, its step, or its method (the GT object's stages by
+    ``gt_object``)."""
+    return any(name in (stage.name, stage.step, stage.name.split("/", 1)[-1]) for name in rerun)
 
 
 # --------------------------------------------------------------------------- method outputs
@@ -550,8 +592,8 @@ class CaseRun:
     """One case's walk of the stage graph (:data:`.graph.STAGES`): each stage's result and folder as it ends."""
 
     def __init__(self, case: Case, root: Path, lpips_path: str | Path | None, fid_path: str | Path | None = None,
-                 device: str = "cpu"):
-        self.case, self.root, self.device = case, root, device
+                 device: str = "cpu", rerun: tuple[str, ...] = ()):
+        self.case, self.root, self.device, self.rerun = case, root, device, tuple(rerun)
         self.lpips = None if lpips_path is None else load_lpips(lpips_path)
         self.lpips_key = None if lpips_path is None else file_sha256(lpips_path)
         self.fid = None if fid_path is None else load_fid_inception(fid_path)
@@ -560,6 +602,8 @@ class CaseRun:
         self.results: dict[str, dict] = {}
         self.folders: dict[str, Path] = {}
         self.timings: dict[str, float] = {}
+        self.ran: list[str] = []
+        """The stages that ran in this walk (the others reused their folders), in order."""
 
     def runs_of(self, stage: Stage) -> list[Stage]:
         """The stage itself, or its run for each method that its ``each`` picks (:mod:`.graph`)."""
@@ -577,14 +621,18 @@ class CaseRun:
         return [stage.for_method(m) for m in methods]
 
     def run(self, stage: Stage) -> None:
-        """Run one stage, or reuse its folder when its key is unchanged."""
+        """Run one stage, or reuse its folder when its key is unchanged, it is not named by ``--rerun`` and
+        none of the stages it runs after ran (a forced rerun keeps their keys, so their followers must be told)."""
         inputs = {"method": stage.method, "lpips": self.lpips_key, "fid": self.fid_key}
         if "segment" in self.results:
             inputs["label"] = self.results["segment"]["label"]
         key = stage.key({name: self.results[name]["key"] for name in stage.after}, self.config, inputs)
         folder = self.root / stage.path
+        force = picked(stage, self.rerun) or any(name in self.ran for name in stage.after)
+        if force or finished(folder, key) is None:
+            self.ran.append(stage.name)
         self.results[stage.name] = cached(folder, key, lambda d: STEPS[stage.step](self, stage, d), self.timings,
-                                          stage.name)
+                                          stage.name, force)
         self.folders[stage.name] = folder
 
     def upstream(self, stage: Stage) -> list[Path]:
@@ -607,7 +655,8 @@ class CaseRun:
             metrics[m] = {**dict.fromkeys(METRICS), "seconds": self.results[f"restore/{m}"]["seconds"]}
             for stage in (f"eval/{m}", f"interaction/{m}"):
                 metrics[m].update(_measured(self.results.get(stage, {})))
-        return {"metrics": metrics, "reference": _measured(self.results["eval/gt_object"]), "timings": self.timings}
+        return {"metrics": metrics, "reference": _measured(self.results["eval/gt_object"]), "timings": self.timings,
+                "ran": self.ran}
 
 
 def _make_scene(run: CaseRun, stage: Stage, out: Path) -> dict:
@@ -670,16 +719,18 @@ case's run, the stage and its folder, returning the stage's result."""
 
 
 def run_case(case: Case, out: str | Path, lpips_path: str | Path | None = DEFAULT_WEIGHTS,
-             quiet: bool | None = None, fid_path: str | Path | None = None, device: str = "cpu") -> dict:
+             quiet: bool | None = None, fid_path: str | Path | None = None, device: str = "cpu",
+             rerun: tuple[str, ...] = ()) -> dict:
     """Every stage of one case, as :data:`.graph.STAGES` declares them; returns :meth:`CaseRun.report`.
 
     LPIPS is measured with the network in ``lpips_path`` (None: not at all); the evaluations are cached on
     that file's SHA-256, so another network re-evaluates and a moved checkout does not. FID and Motion-FID
-    likewise with the Inception weights in ``fid_path`` (None: not at all)."""
+    likewise with the Inception weights in ``fid_path`` (None: not at all). ``rerun``: methods, steps or
+    stages to run even when their folders are current (:func:`picked`), and everything after them."""
     if quiet is not None:  # worker processes: no interleaved progress bars
         log.set_quiet(quiet)
     configure_threads()
-    run = CaseRun(case, Path(out) / "cases" / case.name, lpips_path, fid_path, device)
+    run = CaseRun(case, Path(out) / "cases" / case.name, lpips_path, fid_path, device, rerun)
     for stage in STAGES:
         for one in run.runs_of(stage):
             run.run(one)
@@ -704,24 +755,27 @@ def mean_over_cases(cases: dict) -> dict:
 
 def _run_case_entry(args) -> tuple[str, dict | None, str | None]:
     """Process-pool/Ray entry: (case name, result or None, error message or None)."""
-    case, out, lpips_path, quiet, fid_path, device = args
+    case, out, lpips_path, quiet, fid_path, device, rerun = args
     try:
-        return case.name, run_case(case, out, lpips_path, quiet, fid_path, device), None
+        return case.name, run_case(case, out, lpips_path, quiet, fid_path, device, rerun), None
     except UserError as e:
         return case.name, None, str(e)
 
 
 def run_suite(suite_path: str | Path, out: str | Path, workers: int = 1, ray_address: str | None = None,
               lpips_weights: str | Path | None = DEFAULT_WEIGHTS, only: list[str] | None = None,
-              fid_weights: str | Path | None = None, device: str = "cpu") -> dict:
+              fid_weights: str | Path | None = None, device: str = "cpu", rerun: tuple[str, ...] = ()) -> dict:
     """Run every case (in parallel processes, or as Ray tasks) and write results.json, the table and plots.
 
     ``device``: where prepare, segment, our restore, the GT object's fit and the drops run; the baselines and
     the metrics (Open3D, small renders) run on the CPU.
 
     ``lpips_weights``: the LPIPS network (default: the set-up's AlexNet v0.1); None leaves LPIPS out.
-    ``fid_weights``: the user's FID Inception weights (:mod:`.fid`); None leaves FID and Motion-FID out."""
+    ``fid_weights``: the user's FID Inception weights (:mod:`.fid`); None leaves FID and Motion-FID out.
+    ``rerun``: methods, steps or stages run again in every case although cached, and all after them
+    (``--rerun``)."""
     suite = load_suite(suite_path)
+    rerun = check_rerun(tuple(rerun), suite.methods)
     lpips = None
     if lpips_weights is not None:
         load_lpips(lpips_weights)  # fail before hours of work
@@ -743,11 +797,11 @@ def run_suite(suite_path: str | Path, out: str | Path, workers: int = 1, ray_add
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    jobs = [(c, str(out), lpips_weights, True, fid_weights, device) for c in cases]
+    jobs = [(c, str(out), lpips_weights, True, fid_weights, device, rerun) for c in cases]
     if ray_address is not None:
         done = _run_ray(jobs, ray_address)
     elif workers == 1 or len(jobs) == 1:
-        done = [_run_case_entry((c, str(out), lpips_weights, None, fid_weights, device)) for c in cases]
+        done = [_run_case_entry((c, str(out), lpips_weights, None, fid_weights, device, rerun)) for c in cases]
     else:
         with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
             done = list(pool.map(_run_case_entry, jobs))
@@ -756,6 +810,7 @@ def run_suite(suite_path: str | Path, out: str | Path, workers: int = 1, ray_add
                "mean": mean_over_cases({n: r["metrics"] for n, r in by_case.items()}),
                "reference": {n: r["reference"] for n, r in by_case.items()},
                "timings": {n: r["timings"] for n, r in by_case.items()},
+               "ran": {n: r["ran"] for n, r in by_case.items()},
                "errors": {n: e for n, _, e in done if e is not None},
                "lpips": lpips, "fid": fid, "wall_s": round(time.time() - t0, 1)}
     write_json(out / "results.json", results)

@@ -14,6 +14,7 @@ EXAMPLE = """examples:
   dgs bench run benchmarks/suites/default.json out/bench --cases duck_table --lpips-weights my_lpips_vgg.pt
   dgs bench run benchmarks/suites/smoke.json out/bench_smoke --no-lpips
   dgs bench run benchmarks/suites/default.json out/bench --fid-weights pt_inception-2015-12-05-6726825d.pth
+  dgs bench run benchmarks/suites/default.json out/bench --rerun ours --rerun eval
 
 writes OUT/results.json ({"cases": {CASE: {METHOD: {METRIC: v}}}, "mean": {METHOD: {METRIC: v}}, ...}),
 OUT/table.md (the paper's Table 3) and OUT/metrics.png; stages are cached in OUT/cases/CASE/.
@@ -32,7 +33,8 @@ def add_parser(subparsers) -> None:
         description="For every case of SUITE.json: make the scene, prepare, segment (with the scene's label "
         "maps), restore with ours, PhysGaussian-, GIC- and VR-GS-style baselines and the ablations, measure "
         "scene and object restoration against the ground truth, drop each object onto our restored scene "
-        "and compare with the GT object's drop. A rerun redoes only the stages whose settings changed.",
+        "and compare with the GT object's drop. A rerun redoes only the stages whose settings or code changed "
+        "(and those --rerun names).",
         epilog=EXAMPLE,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -51,6 +53,11 @@ def add_parser(subparsers) -> None:
                    help="measure FID and Motion-FID with these Inception weights: pytorch-fid's "
                    "pt_inception-2015-12-05-6726825d.pth state dict (never downloaded; without it they read n/a)")
     p.add_argument("--cases", metavar="NAMES", default=None, help="comma-separated case names to run (default: all)")
+    p.add_argument("--rerun", metavar="METHOD|STAGE", action="append", default=[],
+                   help="run these again although their cached results are current, and every stage after them: "
+                   "a method (ours, gic, ...: its restore, evaluation, drop and interaction; gt_object: the GT "
+                   "object's), a step (scene, prepare, segment, restore, eval, gt_object, drop, interaction: all "
+                   "its stages) or one stage (restore/ours); comma-separated or repeated")
     add_device_flag(p)
     p.set_defaults(func=run)
 
@@ -61,7 +68,9 @@ def run(args) -> int:
 
     only = [c.strip() for c in args.cases.split(",") if c.strip()] if args.cases else None
     lpips = None if args.no_lpips else args.lpips_weights or DEFAULT_WEIGHTS
-    results = run_suite(args.suite, args.out, args.workers, args.ray, lpips, only, args.fid_weights, args.device)
+    rerun = tuple(n.strip() for arg in args.rerun for n in arg.split(",") if n.strip())
+    results = run_suite(args.suite, args.out, args.workers, args.ray, lpips, only, args.fid_weights, args.device,
+                        rerun)
     print(markdown(results))
     log.info(f"results in {args.out / 'results.json'}, table {args.out / 'table.md'}, plots {args.out / 'metrics.png'}")
     return 1 if results["errors"] else 0
