@@ -3,8 +3,10 @@
 Table 3 has three blocks: scene restoration (VR-GS vs ours), object
 restoration (PhysGaussian, GIC vs ours) and the object–scene interaction
 (PhysGaussian, GIC, the ablations and ours). We add SSIM, the full-image
-PSNR, the flow error and the rest pose, a time block, and the GT object's
-figures as the upper bound. LPIPS is measured unless the run turned it off;
+PSNR, the flow error and the rest pose, a time block, and the figures of
+the GT object whose drop the interaction block compares against: the GT mesh
+as Gaussians, a reference and not an upper bound (:data:`GT_OBJECT_NOTE`).
+LPIPS is measured unless the run turned it off;
 FID and Motion-FID only with the user's Inception weights (``--fid-weights``).
 The table names each network's file or says why its columns read n/a.
 """
@@ -17,7 +19,13 @@ from .schema import ABLATIONS, METRICS
 
 LABELS = {"ours": "**Ours**", "physgaussian": "PhysGaussian", "gic": "GIC", "vrgs": "VR-GS",
           "ours_no_dense": "w/o dense P_O", "ours_no_proxy": "w/o proxy P_O", "ours_no_joint": "w/o joint W",
-          "ours_no_unce": "w/o UNCE", "gt_object": "GT object (upper bound)"}
+          "ours_no_unce": "w/o UNCE", "gt_object": "GT mesh as Gaussians (reference)"}
+GT_OBJECT_NOTE = ("GT mesh as Gaussians: the exact object mesh remeshed, one flattened Gaussian per triangle, its "
+                  "opacity and colour fitted for gt_object.iterations steps to the masked training views and to the "
+                  "novel views it is scored on; its drop is the interaction block's truth. A reference, not an upper "
+                  "bound: its texture is one colour per triangle and its fit short, and a trained cloud can score "
+                  "above it.")
+"""Why the GT object's row is not called an upper bound (issue 21: it scored below ours, 24.48 against 27.60 dB)."""
 ABLATION_ROWS = [m for m in ABLATIONS if m != "ours"]
 BLOCKS = [
     ("Scene Restoration (training views vs gt_scene)", ["vrgs"] + ABLATION_ROWS + ["ours"],
@@ -86,7 +94,7 @@ def markdown(results: dict) -> str:
     n = len(results["cases"])
     lines = [f"# Decoupling benchmark: {results.get('suite', '')}", "",
              f"Mean over {n} case(s): {', '.join(results['cases'])}. Wall time {results.get('wall_s', 0):.0f} s.",
-             "", _lpips_note(results.get("lpips")), "", _fid_note(results.get("fid")), ""]
+             "", _lpips_note(results.get("lpips")), "", _fid_note(results.get("fid")), "", GT_OBJECT_NOTE, ""]
     lines += table_rows(results["mean"], _mean_reference(results.get("reference", {})))
     for name, err in results.get("errors", {}).items():
         lines.append(f"- case {name} failed: {err}")
