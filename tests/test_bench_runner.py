@@ -134,6 +134,30 @@ def test_shipped_suites_are_valid():
     assert len(load_suite(root / "smoke.json").cases) == 1
 
 
+def test_wide_suite_goes_beyond_the_default_and_every_scene_settles():
+    """The wide suite (issue 21): at least 8 cases outside the default suite, other random_urdfs objects,
+    every support, several seeds and two objects together; each scene's objects come to rest on its support
+    (settle_scene raises otherwise), which is what make-scene would meet first."""
+    from pathlib import Path
+
+    from decoupled_gaussian.synthetic.config import SUPPORTS
+    from decoupled_gaussian.synthetic.physics import settle_scene
+
+    root = Path(__file__).parent.parent / "benchmarks" / "suites"
+    wide, default = load_suite(root / "wide.json"), load_suite(root / "default.json")
+    scenes = [c.config("scene") for c in wide.cases]
+    assert len(wide.cases) >= 8 and wide.methods == default.methods
+    assert not {(s.objects, s.support, s.seed) for s in scenes} & \
+        {(c.config("scene").objects, c.config("scene").support, c.config("scene").seed) for c in default.cases}
+    assert {s.support for s in scenes} == set(SUPPORTS)
+    assert len({o for s in scenes for o in s.objects if o.startswith("random_urdfs/")}) >= 5
+    assert len({s.seed for s in scenes}) == len(scenes) and sum(len(s.objects) == 2 for s in scenes) >= 2
+    for case, scene in zip(wide.cases, scenes):
+        settled = settle_scene(scene)
+        settled.close()
+        assert len(settled.objects) == len(scene.objects), case.name
+
+
 def test_cache_reruns_a_stage_only_when_its_settings_change(tmp_path):
     calls = []
 
