@@ -21,13 +21,13 @@ def test_tiny_demo_writes_every_output_and_reuses_stages(tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert set(report["stage_s"]) == {"scene", "prepare", "segment", "decouple", "simulate"}
     assert "vs ground truth" in printed
-    # the benchmark's metrics against the ground truth; the comments give what the tiny demo measures
+    # the benchmark's metrics against the (anti-aliased) ground truth; the comments give what the tiny demo measures
     restored, raw = report["vs_ground_truth"]["restored"], report["vs_ground_truth"]["raw"]
-    assert restored["scene_psnr_mask"] > 28 and restored["scene_psnr_full"] > 27  # 31.4 and 30.3 dB
-    assert restored["scene_psnr_mask"] > raw["scene_psnr_mask"] + 3  # the hole filled: 24.8 dB raw (segmented)
-    assert restored["scene_ssim_mask"] > 0.85 and raw["scene_ssim_mask"] < 0.82  # 0.91 and 0.77
-    assert restored["scene_cd"] < raw["scene_cd"] / 3  # 3.3 and 20.9 ‰ of the scene extent
-    # the object alone: restored 20.1 dB, SSIM 0.82, Chamfer 7.4 ‰; raw 22.2 dB, 0.91, 9.5 ‰
+    assert restored["scene_psnr_mask"] > 28 and restored["scene_psnr_full"] > 27  # 36.3 and 35.3 dB
+    assert restored["scene_psnr_mask"] > raw["scene_psnr_mask"] + 3  # the hole filled: 26.6 dB raw (segmented)
+    assert restored["scene_ssim_mask"] > 0.85 and raw["scene_ssim_mask"] < 0.88  # 0.97 and 0.83
+    assert restored["scene_cd"] < raw["scene_cd"] / 3  # 2.7 and 24.8 ‰ of the scene extent
+    # the object alone: restored 21.1 dB, SSIM 0.83, Chamfer 6.8 ‰; raw 23.8 dB, 0.90, 9.0 ‰
     for m, (psnr, ssim, cd) in ((restored, (17, 0.75, 12)), (raw, (19, 0.85, 14))):
         assert m["object_psnr"] > psnr and m["object_ssim"] > ssim and m["object_cd"] < cd
     ws = out / "workspace"
