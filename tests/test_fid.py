@@ -256,10 +256,10 @@ def test_the_cli_passes_the_weights_to_the_suite(monkeypatch, tmp_path):
 
     seen = {}
 
-    def fake_run_suite(suite, out, workers, ray, lpips, only, fid_weights):
-        seen.update(lpips=lpips, fid=fid_weights)
+    def fake_run_suite(suite, out, workers, ray, lpips, only, fid_weights, device="cpu", rerun=()):
+        seen.update(lpips=lpips, fid=fid_weights, device=device, rerun=rerun)
         return {"suite": "s", "cases": {}, "mean": {}, "reference": {}, "errors": {}, "lpips": None, "fid": None}
 
     monkeypatch.setattr(runner, "run_suite", fake_run_suite)
     assert main(["bench", "run", "suite.json", str(tmp_path), "--no-lpips", "--fid-weights", "w.pth"]) == 0
-    assert seen["lpips"] is None and str(seen["fid"]) == "w.pth"
+    assert seen["lpips"] is None and str(seen["fid"]) == "w.pth" and seen["device"] == "cpu" and seen["rerun"] == ()
