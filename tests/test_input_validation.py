@@ -39,7 +39,8 @@ from synthetic_restore import ball_on_plane, write_workspace
 from test_datasets import qvec_from_rotmat, write_colmap_text, write_transforms
 from test_ply import write_inria_with_plyfile
 
-FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+FUZZ = settings(max_examples=150, deadline=None, derandomize=True,  # CI runs the same cases every time
+               suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
 def raises_user_error(path, *fragments) -> str:

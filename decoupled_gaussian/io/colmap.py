@@ -571,7 +571,8 @@ def _check_stored_pose(model: Path, framed: _Framed, image_id: int, w2c: np.ndar
     norm = np.linalg.norm(stored[:4])
     if np.isfinite(stored).all() and norm > 1e-12:
         rotation, translation = _quat_to_rotation(stored[:4]), stored[4:]
-        scale = max(1.0, float(np.linalg.norm(w2c[:3, 3])))
+        # relative to the smaller of the two: a byte changed into 1e154 in either must not widen the tolerance
+        scale = max(1.0, min(float(np.linalg.norm(w2c[:3, 3])), float(np.linalg.norm(translation))))
         if (np.abs(rotation - w2c[:3, :3]).max() <= POSE_TOLERANCE
                 and np.abs(translation - w2c[:3, 3]).max() <= POSE_TOLERANCE * scale):
             return
