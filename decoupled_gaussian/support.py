@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .cameras import perpendicular
 from .errors import UserError
 
 
@@ -164,7 +165,7 @@ def support_rim(object_points: np.ndarray, plane: SupportPlane, band: float, sla
     on_plane = np.abs(d) <= band
     if base.sum() < 3 or not on_plane.any():
         return rim
-    e1 = np.cross(plane.normal, [1.0, 0.0, 0.0] if abs(plane.normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 = perpendicular(plane.normal)
     e1 /= np.linalg.norm(e1)
     flat = np.stack([pts @ e1, pts @ np.cross(plane.normal, e1)], axis=1)
     try:
