@@ -14,7 +14,7 @@ import torch
 
 from decoupled_gaussian.cameras import camera_up
 from decoupled_gaussian.errors import UserError
-from decoupled_gaussian.gaussians import GaussianCloud
+from decoupled_gaussian.gaussians import GaussianCloud, rotmat_to_quat
 from decoupled_gaussian.render.helpers import camera_tensors
 from decoupled_gaussian.render.rasterize import rasterize
 from decoupled_gaussian.segment.config import SegmentConfig
@@ -254,6 +254,40 @@ def test_a_level_plane_too_small_to_be_a_surface_gives_way_to_the_dominant_one(d
     # and the dominant plane (the cloth, which the click is not above) is all that is left
     cfg = SegmentConfig(plane_level_min_fraction=0.9)
     assert fit_plane_prior(r, cam, [click], rough, cfg, 2.2, up=camera_up(cams)) is None
+
+
+def flat_face(cells: int, size: tuple[float, float], rotation, centre):
+    """A grey rectangle of flat Gaussians, ``size`` (w, h), turned by ``rotation`` (its normal the last column)."""
+    m, _, s, _, _ = checker_plane_gaussians(cells=cells, half=0.5)
+    rotation = torch.tensor(rotation, dtype=torch.float32)
+    m = (m * torch.tensor([size[0], size[1], 0.0])) @ rotation.T + torch.tensor(centre, dtype=torch.float32)
+    return m, rotmat_to_quat(rotation[None]).expand(len(m), 4), s * torch.tensor([size[0], size[1], 1.0])
+
+
+def test_the_level_plane_is_looked_for_below_the_click_not_on_the_objects_top():
+    """A box (0.4 high, 1.1 wide) on a table hardly wider, clicked on its side, with a rough mask of the click's
+    disc only (bonsai's rough GrabCut mask was 34 px): the box's top is the larger level surface in the search,
+    and the click lies below it, so taking it turned the prior off. The table under the click is the plane."""
+    table, box, height = 0.7, 0.55, 0.4
+    to_x, to_y = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]], [[1, 0, 0], [0, 0, 1], [0, -1, 0]]
+    faces = [flat_face(40, (2 * table, 2 * table), np.eye(3), [0, 0, 0]),
+             flat_face(24, (2 * box, 2 * box), np.eye(3), [0, 0, height])]
+    faces += [flat_face(24, (height, 2 * box), r, c) for r, c in
+              ((to_x, [box, 0, height / 2]), (to_x, [-box, 0, height / 2]),
+               (to_y, [0, box, height / 2]), (to_y, [0, -box, height / 2]))]
+    means, quats, scales = (torch.cat([f[k] for f in faces]) for k in range(3))
+    cloud = GaussianCloud(means, quats, torch.log(scales), torch.logit(torch.full((len(means),), 0.95)),
+                          rgb_to_sh0(torch.full((len(means), 3), 0.5))[:, None, :])
+    cams = ring_cameras(6, 96, radius=2.0, height=1.4, fov_deg=50.0)
+    cam = cams[0]  # at +x, above the table: the box's +x side faces it
+    r = render_labels(cloud, torch.zeros(len(cloud)), cam)
+    uv, _ = cam.project(np.array([[box, 0.0, 0.4 * height]]))
+    click = Click(0, float(uv[0, 0]), float(uv[0, 1]))
+    v, u = np.mgrid[0:cam.height, 0:cam.width]
+    rough = (u + 0.5 - click.x) ** 2 + (v + 0.5 - click.y) ** 2 <= 12 ** 2
+    plane = fit_plane_prior(r, cam, [click], rough, SegmentConfig(), 2.2, up=camera_up(cams))
+    assert plane is not None and plane.normal[2] > math.cos(math.radians(1.0)) and abs(plane.offset) < 0.01
+    assert plane.click_height == pytest.approx(0.4 * height, abs=0.01)
 
 
 def test_gaussians_under_the_plane_or_far_from_the_masks_object_are_never_the_object(same_colour_scene):

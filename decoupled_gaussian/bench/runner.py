@@ -27,6 +27,7 @@ import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
 
@@ -265,7 +266,10 @@ def cached(stage_dir: Path, key, run: Callable[[Path], dict], timings: dict, nam
     result = dict(run(stage_dir))
     result.setdefault("seconds", round(time.time() - t, 3))
     result["key"] = digest
-    write_json(marker, {"key": digest, "settings": key, "result": result})
+    # when it finished, to the microsecond: the marker of a stage that ran again differs from the old one even
+    # when its result and its rounded seconds repeat (a rerun is told by the marker alone)
+    write_json(marker, {"key": digest, "settings": key, "result": result,
+                        "finished": datetime.now(timezone.utc).isoformat(timespec="microseconds")})
     timings[name] = result["seconds"]
     return result
 

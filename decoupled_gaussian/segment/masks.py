@@ -322,8 +322,8 @@ def fit_plane_prior(render: _ViewRender, cam: Camera, clicks: list[Click], rough
     """RANSAC plane of the clicked view's surface outside the rough object mask ``rough`` and within
     ``plane_search_scale`` × its radius of the click; ``None`` (with a warning) when the click lies on it.
 
-    With ``up`` (the cameras' up), a level plane under the click comes first: fitted to the surface whose
-    normals face up, kept when it faces up too, the click stands above it and it is a surface, not a ledge
+    With ``up`` (the cameras' up), a level plane under the click comes first: fitted to the surface below the
+    click whose normals face up, kept when it faces up too, the click stands above it and it is a surface, not a ledge
     (``plane_level_min_fraction``). Otherwise the dominant plane."""
     pts, covered = backproject(render.median_depth, cam), render.median_depth > 0
     near_click = np.zeros(covered.shape, bool)
@@ -352,7 +352,10 @@ def fit_plane_prior(render: _ViewRender, cam: Camera, clicks: list[Click], rough
         cos_level = np.cos(np.radians(config.plane_level_deg))
         normals = render.normal @ cam.world_to_camera[:3, :3]  # camera frame to world
         normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-9)
-        level = cand & (normals @ up >= cos_level)  # facing up: a floor or a table top, not a ceiling
+        # facing up (a floor or a table top, not a ceiling) and lower than the click: the object's own level
+        # faces (bonsai: the pot's rim and soil, above a click on its side) are not what it stands on, and a
+        # small rough mask leaves them among the candidates
+        level = cand & (normals @ up >= cos_level) & ((pts - anchor) @ up < -threshold)
         if level.sum() >= 100:
             plane = fit(pts[level])
             if plane.normal @ up >= cos_level and plane.click_height > 2 * threshold \
