@@ -12,11 +12,12 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from decoupled_gaussian.gaussians import GaussianCloud
 from decoupled_gaussian.restore.config import DecoupleConfig
 from decoupled_gaussian.restore.footprint import object_footprint
 from decoupled_gaussian.restore.poisson import Grid
 from decoupled_gaussian.restore.proxy import centre_points, object_box
-from synthetic_restore import HOLE, RADIUS, ball, flat_cloud
+from synthetic_restore import HOLE, RADIUS, ball, flat_cloud, plane, ring
 
 decouple_module = importlib.import_module("decoupled_gaussian.restore.decouple")
 
@@ -74,7 +75,7 @@ def _patch(scene, with_plane: bool):
     box = object_box(obj)
     proxy = centre_points(obj, obj.extras["normals"])
     w_o = decouple_module.object_field(proxy, config)
-    selection = decouple_module.select_scene_inputs(scene, box, w_o, config)
+    selection = decouple_module.select_scene_inputs(scene, box, w_o, [], [], config)
     grid = Grid.around(*box, 2**config.poisson_depth, config.scene_grid_scale)
     footprint = object_footprint(proxy.points, np.array([0, 0, 1.0]), 0.0, grid.cell) if with_plane else None
     w_s = decouple_module.scene_field(scene, [], selection, grid, config, footprint)
@@ -108,3 +109,35 @@ def test_the_plane_fills_the_hole_in_a_narrow_table_top():
     centres, cell = _patch(scene, with_plane=False)
     assert not _fills_the_hole_flat(centres, cell)
     assert centres[:, 2].max() > RADIUS
+
+
+def _sphere_silhouette(cam, centre: np.ndarray, radius: float) -> np.ndarray:
+    """``[H, W]`` bool: pixels whose ray passes within ``radius`` of ``centre`` (analytic)."""
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width]
+    rays = cam.backproject(u, v, np.ones(u.shape)) - cam.center
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    to_centre = centre - cam.center
+    return np.linalg.norm(to_centre) ** 2 - (rays @ to_centre) ** 2 <= radius**2
+
+
+def test_leftovers_are_scene_gaussians_inside_both_the_objects_surface_and_the_masks_hull():
+    """The object's Poisson surface (the ball) closed over more than the views show as object (a sphere of half
+    its radius, as the fox's strays stretched its surface over the wall): scene Gaussians deep inside the true
+    object are leftovers, those inside the surface that the views show beside the object are scene."""
+    config = DecoupleConfig(poisson_depth=6)
+    obj = ball()
+    w_o = decouple_module.object_field(centre_points(obj, obj.extras["normals"]), config)
+    centre = np.array([0.0, 0.0, RADIUS])
+    cameras = ring(12, 64)
+    masks = [_sphere_silhouette(cam, centre, 0.5 * RADIUS) for cam in cameras]
+    a = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+    deep = centre + 0.2 * RADIUS * np.c_[np.cos(a), np.sin(a), np.zeros(8)]
+    beside = centre + 0.85 * RADIUS * np.c_[np.cos(a), np.sin(a), np.zeros(8)]
+    probes = flat_cloud(np.r_[deep, beside], np.tile([0, 0, 1.0], (16, 1)), np.full((16, 3), 0.5), 0.01)
+    scene = GaussianCloud.concat([probes, plane(hole=HOLE)])
+    selection = decouple_module.select_scene_inputs(scene, object_box(obj), w_o, cameras, masks, config)
+    assert selection.leftovers[:16].tolist() == [True] * 8 + [False] * 8
+    assert selection.inputs[:16].tolist() == [False] * 8 + [True] * 8
+    # without views, the surface alone decides: all sixteen lie inside it
+    alone = decouple_module.select_scene_inputs(scene, object_box(obj), w_o, [], [], config)
+    assert alone.leftovers[:16].all()

@@ -154,6 +154,9 @@ class DecoupleConfig(TextureFitConfig):
     the object's surface")."""
     leftover_cells: float = 2.0
     """How far outside the object's surface (in object-grid cells) a scene Gaussian still counts as a leftover."""
+    leftover_hull_fraction: float = 0.9
+    """And in at least this fraction of the views it projects into, inside the object's mask (grown by
+    ``hull_tolerance_px``): a scene Gaussian a view shows beside the object is scene, whatever X_O says."""
     dense: bool = True
     """False (--no-dense): no interior points."""
     unce: bool = True
@@ -180,6 +183,9 @@ class DecoupleConfig(TextureFitConfig):
             raise UserError(f"decouple config: poisson_depth must be in 3..10, got {self.poisson_depth}")
         if not self.leftover_cells >= 0:
             raise UserError(f"decouple config: leftover_cells must be >= 0, got {self.leftover_cells}")
+        if not 0 <= self.leftover_hull_fraction <= 1:
+            raise UserError(f"decouple config: leftover_hull_fraction must be in [0, 1], "
+                            f"got {self.leftover_hull_fraction}")
         if not 0.5 <= self.band_low < self.band_high < 1.0:
             raise UserError("decouple config: need 0.5 <= band_low < band_high < 1")
         if self.scene_input_scale < self.scene_grid_scale:

@@ -27,7 +27,7 @@ from .config import DecoupleConfig
 from .footprint import Footprint, object_footprint
 from .inpaint import Inpainter, make_inpainter
 from .mesh2gaussians import crop_faces, isotropic_remesh, mesh_to_gaussians, select_faces
-from .object import CarveResult, carve_with_unce, carving_mask, isometric_gaussians
+from .object import CarveResult, carve_with_unce, carving_mask, isometric_gaussians, mask_votes
 from .poisson import (
     ConflictReport,
     Grid,
@@ -225,14 +225,24 @@ def object_field(proxy: ProxyPoints, config: DecoupleConfig) -> PoissonField:
 
 
 def select_scene_inputs(scene: GaussianCloud, box: tuple[np.ndarray, np.ndarray], w_o: PoissonField,
+                        cameras: list[Camera], object_masks: list[np.ndarray],
                         config: DecoupleConfig) -> SceneSelection:
     """The visible scene Gaussians around the object that W_S is built from. X_O, built first, tells apart
-    the scene Gaussians deep inside the object (segmentation leftovers of it), which are left out."""
+    the scene Gaussians deep inside the object (segmentation leftovers of it), which are left out.
+
+    A leftover must also lie inside the masks' visual hull (``leftover_hull_fraction`` of the views it projects
+    into): where the object's points are open or strayed (a head on a wall, pieces of a picture frame), its
+    Poisson surface closes over scene the views show beside the object, and X_O alone took 18.7k of the fox's
+    wall Gaussians (``docs/decisions.md``, "Leftovers inside the masks' hull")."""
     s_pts = scene.means.cpu().numpy().astype(np.float64)
     leftovers = np.zeros(len(s_pts), bool)
     if config.drop_scene_leftovers:
         near = 1.0 / (1.0 + math.exp(config.leftover_cells / logistic_width(config.band_cells, config.band_high)))
         leftovers = sample_field(w_o.values, w_o.grid, s_pts, outside=0.0) > near  # X_O at leftover_cells outside
+        views = [i for i, m in enumerate(object_masks) if np.asarray(m).any()]
+        inside, seen = mask_votes(s_pts[leftovers], [cameras[i] for i in views], [object_masks[i] for i in views],
+                                  config.hull_tolerance_px)
+        leftovers[leftovers] = inside >= config.leftover_hull_fraction * seen  # no view: X_O's verdict stands
     selected = (_in_box(s_pts, *box, config.scene_input_scale)
                 & (scene.opacities.cpu().numpy() >= config.min_scene_opacity) & ~leftovers)
     if selected.sum() < 10:
@@ -336,7 +346,7 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     clock.lap("proxy")
     w_o = object_field(proxy.points, config)
     clock.lap("poisson_object")
-    selection = select_scene_inputs(scene, box, w_o, config)
+    selection = select_scene_inputs(scene, box, w_o, cameras, object_masks, config)
     log.info(f"Poisson: scene from {int(selection.inputs.sum())} Gaussians, "
              f"object from {len(proxy.points.points)} points")
     scene_grid = Grid.around(*box, 2 ** config.poisson_depth, config.scene_grid_scale)

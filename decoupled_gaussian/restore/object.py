@@ -81,17 +81,25 @@ def isometric_gaussians(surface: np.ndarray, surface_colors: np.ndarray, interio
                          torch.full((n,), logit), sh, {"interior": flag})
 
 
+def mask_votes(points: np.ndarray, cameras: list[Camera], masks: list, tolerance: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(inside, seen)`` counts ``[N]`` of world ``points [N, 3]``: the views whose image they project into, and
+    those of them whose mask, grown by ``tolerance`` pixels, holds them (the masks' visual hull, vote by vote)."""
+    inside, seen = np.zeros(len(points), np.int64), np.zeros(len(points), np.int64)
+    for cam, mask in zip(cameras, masks):
+        col, row, _, ok = cam.pixels(points)
+        mask = torch.as_tensor(mask).float().cpu()
+        grown = (F.max_pool2d(mask[None, None], 2 * tolerance + 1, 1, tolerance)[0, 0] > 0).numpy()
+        seen += ok
+        inside += ok & grown[row, col]
+    return inside, seen
+
+
 def outside_masks(means: torch.Tensor, cameras: list[Camera], masks: list[torch.Tensor],
                   tolerance: int) -> torch.Tensor:
     """``[N]`` bool: the centre projects, in some view, into the image but farther than ``tolerance`` pixels
     from that view's mask: a view says it is not the object (outside the masks' visual hull)."""
-    points = means.detach().cpu().double().numpy()
-    out = np.zeros(len(points), bool)
-    for cam, mask in zip(cameras, masks):
-        col, row, _, seen = cam.pixels(points)
-        grown = (F.max_pool2d(mask.float()[None, None], 2 * tolerance + 1, 1, tolerance)[0, 0] > 0).cpu().numpy()
-        out |= seen & ~grown[row, col]
-    return torch.from_numpy(out).to(means.device)
+    inside, seen = mask_votes(means.detach().cpu().double().numpy(), cameras, masks, tolerance)
+    return torch.from_numpy(inside < seen).to(means.device)
 
 
 def carving_mask(mask: np.ndarray, projected: np.ndarray, min_width: int) -> np.ndarray:
