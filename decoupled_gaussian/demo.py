@@ -101,8 +101,8 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
 
     The demo's generated scene is covered all round, so its camera orbits wide across the push. A
     ``capture`` is only reconstructed where its photos looked: the camera starts at the first training
-    view's direction, elevation and distance (a little farther, to see the fall) and turns slowly, and
-    the frames are shorter so the fall stays in view for a while; its floor is :func:`room_floor`, and with
+    view's direction, elevation and distance (a little farther, to see the fall), turns slowly and moves
+    along with the object (``follow``), and the frames are shorter; its floor is :func:`room_floor`, and with
     one the run lasts until the object has landed on it.
     """
     grid_lim = 1.0
@@ -160,6 +160,7 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
         "boundary_conditions": bcs,
         "init_azimuthm": azimuth, "init_elevation": elevation, "init_radius": radius, "move_camera": True,
         "delta_a": delta_a,
+        "follow": capture,  # a capture is seen only near its photos: the camera goes along with the object
     }
 
 

@@ -10,6 +10,8 @@ key or an out-of-range value raises UserError naming the key. Our extensions:
   :mod:`decoupled_gaussian.simulate.units` converts a world config into the box.
 - ``metres_per_unit``: metres per world unit (world units only); without it the simulate stage takes
   it from the dataset or estimates it from the object (:func:`decoupled_gaussian.simulate.stage.scale_of`).
+- ``look_at`` and ``follow``: the orbit camera's centre, and whether each frame's camera moves along with
+  the object (:class:`CameraConfig`).
 
 - ``materials``: a list of material blocks, block k for object k (several
   objects on one grid, each its own material). A block takes the same keys as
@@ -70,6 +72,10 @@ class CameraConfig:
     look_at: tuple[float, float, float] | None = None
     """World point the orbit turns about and looks at (not in PhysGaussian); None: the objects' centre. A fall off a
     table needs the landing spot in view as well as the start."""
+    follow: bool = False
+    """Move each frame's orbit camera along with the object's centre of mass, smoothed (not in PhysGaussian;
+    :class:`~decoupled_gaussian.simulate.video.FrameCameras`): a capture is reconstructed only near its photos, so
+    the camera has to stay near and go where the object goes."""
 
 
 @dataclass(frozen=True)
@@ -304,6 +310,10 @@ def parse_config(d: dict, where: str = "config") -> SimConfig:
             if not isinstance(value, bool) and value not in (0, 1):
                 raise UserError(f"{where}.move_camera = {value!r} must be true or false")
             camera[key] = bool(value)
+        elif key == "follow":
+            if not isinstance(value, bool):
+                raise UserError(f"{where}.follow = {value!r} must be true or false")
+            camera[key] = value
         elif key == "look_at":
             camera[key] = None if value is None else vector(f"{where}.look_at", value, 3)
         else:

@@ -52,6 +52,7 @@ from decoupled_gaussian.simulate.setup import (
 from decoupled_gaussian.simulate.solver import FrameState, Particles
 from decoupled_gaussian.simulate.units import BoxUnits, config_in_box, gravity_magnitude
 from decoupled_gaussian.simulate.video import (
+    FrameCameras,
     RenderOptions,
     VideoWriter,
     orbit_cameras,
@@ -459,10 +460,11 @@ def scene_boundary(scene: GaussianCloud | None, space: SimSpace, cfg: SimConfig,
 
 
 def frame_cameras(inputs: SimInputs, cfg: SimConfig, objects: ObjectParticles, up: np.ndarray, n_frames: int,
-                  render: RenderOptions) -> list[Camera]:
+                  render: RenderOptions) -> FrameCameras:
     """One camera per frame on the config's orbit around its ``look_at`` point (default: the objects' centre), at
     the reference camera's distance from it (the input's camera ``default_camera_index``), or three object sizes
-    away without cameras."""
+    away without cameras; with the config's ``follow`` each is moved along with the object as the frames are
+    rendered (:class:`~decoupled_gaussian.simulate.video.FrameCameras`)."""
     centre = (objects.cloud.means.mean(0).double().numpy() if cfg.camera.look_at is None
               else np.asarray(cfg.camera.look_at, dtype=np.float64))
     reference = None
@@ -477,16 +479,18 @@ def frame_cameras(inputs: SimInputs, cfg: SimConfig, objects: ObjectParticles, u
                         "camera's distance (3 object sizes without cameras); set init_radius in the config")
     radius = (np.linalg.norm(reference.center - centre) if reference is not None
               else 3.0 * float((pts.max(0).values - pts.min(0).values).norm()))
-    return orbit_cameras(cfg.camera, n_frames, centre, up, radius, reference, render)
+    return FrameCameras(orbit_cameras(cfg.camera, n_frames, centre, up, radius, reference, render),
+                        cfg.camera.follow, cfg.frame_dt)
 
 
 class FrameRecorder:
     """The run's ``on_frame``: each frame rendered into the video, kept for the contact sheet when picked and
     written as a PLY every ``ply_every`` frames; with the centre of mass and the seconds spent simulating
-    (between frames) and rendering."""
+    (between frames) and rendering. Each frame's camera comes from ``cameras`` given that frame's centre of mass
+    (the follow camera needs it), so the video and the contact sheet show the same images."""
 
     def __init__(self, files: SimulateFiles, video: VideoWriter, bar: log.Bar, cloud0_sim: GaussianCloud,
-                 space: SimSpace, scene: GaussianCloud | None, cameras: list[Camera], render: RenderOptions,
+                 space: SimSpace, scene: GaussianCloud | None, cameras: FrameCameras, render: RenderOptions,
                  device: str, up: np.ndarray):
         self.files, self.video, self.bar = files, video, bar
         self.cloud0_sim, self.space, self.scene, self.cameras = cloud0_sim, space, scene, cameras
@@ -514,8 +518,8 @@ class FrameRecorder:
         self.com.append((self.mass[:, None] * x_all).sum(0) / self.mass.sum())
         self.lowest = min(self.lowest, float((x_all @ self.up).min()))
         full = world if self.scene is None else GaussianCloud.concat([self.scene, world])
-        img = render_frame(full.to(self.device) if self.device != "cpu" else full, self.cameras[state.index],
-                           self.background)
+        camera = self.cameras.camera(state.index, self.com[-1].numpy())
+        img = render_frame(full.to(self.device) if self.device != "cpu" else full, camera, self.background)
         self.video.append(img)
         if state.index in self.picks:
             self.sheet[state.index] = img
@@ -578,6 +582,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
         units["object_mass_kg"] = float(recorder.mass.sum()) * units["metres_per_box_unit"]
     metrics["units"] = units
     metrics["lowest_particle_along_up"] = recorder.lowest
+    metrics["camera"] = cameras.record()
     timings = {"setup_s": setup_s, "simulate_s": recorder.simulate_s, "render_s": recorder.render_s,
                "total_s": time.time() - t0}
     write_json(files.summary, {"metrics": metrics, "timings": timings,

@@ -4,12 +4,17 @@ The camera follows PhysGaussian's config keys (``init_azimuthm``,
 ``init_elevation``, ``init_radius``, ``move_camera``, ``delta_a/e/r``): it
 orbits a target point about the world's up direction, azimuth 0 being the
 side of the reference camera (``default_camera_index``) when one exists.
+With the config's ``follow`` (ours) each frame's orbit camera is moved along
+with the object (:class:`FrameCameras`): a capture is reconstructed only near
+its photos, so a camera far enough to see a whole fall shows a small patch of
+scene in a black void, and a fixed near one loses the object within frames.
 Frames are written with imageio-ffmpeg to a temp file renamed on success, so
 an interrupted run never leaves a truncated MP4.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -99,6 +104,99 @@ def orbit_cameras(cam: CameraConfig, n_frames: int, target: np.ndarray, up: np.n
         eye = target + r * (math.cos(e) * (math.cos(a) * e1 + math.sin(a) * e2) + math.sin(e) * up)
         out.append(Camera(f"frame_{f:04d}", fx, fy, cx, cy, w, h, look_at(eye, target, up)))
     return out
+
+
+FOLLOW_TIME_S = 0.05
+"""Time constant of the follow (seconds): the camera's target settles within a few of these after the object's
+velocity changes. In free fall it trails the centre of mass by g·τ² (2.5 cm at 9.8 m/s²). On the fox's knock-off
+(docs/decisions.md, the follow camera; 270 × 480 px frames) 0.05 s kept the projected centre of mass within 46 px
+of its start, 0.08 s within 69 px, 0.03 s within 31 px but with 0.85 of the landing's jolt passed on."""
+
+
+class FollowTarget:
+    """A critically damped follow of the centre of mass, one frame at a time (causal: frame f sees frames ≤ f).
+
+    The target p tracks the centre of mass c with the object's own velocity fed forward: the error e = p − c obeys
+    e'' = −ω²e − 2ωe' − c'' (ω = 1/τ), so an object at constant velocity is followed without lag, an accelerating one
+    with a lag of |c''|/ω², and a sudden change of the object's velocity (the kick, a landing) reaches the camera
+    spread over a few τ and without oscillation (critical damping). Between frames c is taken to move at the constant
+    velocity its two frames imply, and e is advanced by the exact solution of the homogeneous equation, so the
+    result does not depend on how the frame time is split. Frame 0 starts at rest on the centre of mass.
+    """
+
+    def __init__(self, start: np.ndarray, frame_dt: float, time_s: float = FOLLOW_TIME_S):
+        if not (frame_dt > 0 and time_s > 0):
+            raise ValueError(f"frame_dt = {frame_dt} and time_s = {time_s} must be > 0")
+        self.omega, self.dt = 1.0 / time_s, frame_dt
+        self.com = np.asarray(start, dtype=np.float64).copy()
+        self.velocity = np.zeros(3)  # the object's, over the last frame
+        self.error = np.zeros(3)  # e = p − c
+        self.error_rate = np.zeros(3)  # e'
+
+    def step(self, com: np.ndarray) -> np.ndarray:
+        """The target [3] for the next frame's centre of mass `com` [3]."""
+        com = np.asarray(com, dtype=np.float64)
+        velocity = (com - self.com) / self.dt
+        e, de = self.error, self.error_rate - (velocity - self.velocity)  # c' jumped; p' did not
+        b, decay = de + self.omega * e, math.exp(-self.omega * self.dt)  # e(t) = (e + b t) exp(−ωt)
+        self.error, self.error_rate = (e + b * self.dt) * decay, (de - self.omega * b * self.dt) * decay
+        self.com, self.velocity = com, velocity
+        return com + self.error
+
+
+def follow_targets(com: np.ndarray, frame_dt: float, time_s: float = FOLLOW_TIME_S) -> np.ndarray:
+    """[F, 3] follow targets of a centre-of-mass track `com` [F, 3] (:class:`FollowTarget`; row 0 = com[0])."""
+    com = np.asarray(com, dtype=np.float64)
+    follow = FollowTarget(com[0], frame_dt, time_s)
+    return np.stack([com[0]] + [follow.step(c) for c in com[1:]])
+
+
+def shifted(camera: Camera, shift: np.ndarray) -> Camera:
+    """The camera moved by `shift` [3] (world): same orientation and intrinsics, so whatever it looked at from its
+    distance, it sees moved by `shift` at the same pixels and distance."""
+    w2c = camera.world_to_camera.copy()
+    w2c[:3, 3] -= w2c[:3, :3] @ np.asarray(shift, dtype=np.float64)
+    return dataclasses.replace(camera, world_to_camera=w2c)
+
+
+class FrameCameras:
+    """The camera of each frame, asked for in frame order while the simulation runs (the simulate stage's
+    ``FrameRecorder``): the orbit's camera (:func:`orbit_cameras`), or with ``follow`` that camera moved by how far
+    the follow target (:class:`FollowTarget`) has moved from the frame-0 centre of mass. The orbit keeps turning
+    about its own target; the follow adds the object's displacement, so each frame keeps the orbit camera's
+    orientation and distance and frame 0 is the orbit camera itself."""
+
+    def __init__(self, orbit: list[Camera], follow: bool, frame_dt: float, time_s: float = FOLLOW_TIME_S):
+        self.orbit, self.follow, self.frame_dt, self.time_s = orbit, follow, frame_dt, time_s
+        self.shifts: list[np.ndarray] = []
+        """Per frame so far: how far the camera was moved (world units; zeros without follow)."""
+        self._target: FollowTarget | None = None
+        self._start: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.orbit)
+
+    def camera(self, index: int, com: np.ndarray) -> Camera:
+        """Frame `index`'s camera, given that frame's centre of mass `com` [3] (world units)."""
+        if index != len(self.shifts):
+            raise ValueError(f"frame {index} asked for after {len(self.shifts)} frames: cameras go in frame order")
+        if not self.follow:
+            self.shifts.append(np.zeros(3))
+            return self.orbit[index]
+        com = np.asarray(com, dtype=np.float64)
+        if self._target is None:
+            self._target, self._start = FollowTarget(com, self.frame_dt, self.time_s), com.copy()
+            self.shifts.append(np.zeros(3))
+            return self.orbit[index]
+        self.shifts.append(self._target.step(com) - self._start)
+        return shifted(self.orbit[index], self.shifts[-1])
+
+    def record(self) -> dict:
+        """The mode for simulation.json: orbit or follow, with the follow's time constant and per-frame shifts."""
+        if not self.follow:
+            return {"mode": "orbit"}
+        return {"mode": "follow", "follow_time_s": self.time_s,
+                "shift": [[float(v) for v in s] for s in self.shifts]}
 
 
 def _intrinsics(reference: Camera | None, options: RenderOptions) -> tuple[int, int, float, float, float, float]:
