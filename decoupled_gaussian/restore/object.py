@@ -87,8 +87,8 @@ def mask_votes(points: np.ndarray, cameras: list[Camera], masks: list, tolerance
     inside, seen = np.zeros(len(points), np.int64), np.zeros(len(points), np.int64)
     for cam, mask in zip(cameras, masks):
         col, row, _, ok = cam.pixels(points)
-        mask = torch.as_tensor(mask).float().cpu()
-        grown = (F.max_pool2d(mask[None, None], 2 * tolerance + 1, 1, tolerance)[0, 0] > 0).numpy()
+        mask = torch.as_tensor(mask)
+        grown = (F.max_pool2d(mask.float()[None, None], 2 * tolerance + 1, 1, tolerance)[0, 0] > 0).cpu().numpy()
         seen += ok
         inside += ok & grown[row, col]
     return inside, seen
@@ -98,7 +98,8 @@ def outside_masks(means: torch.Tensor, cameras: list[Camera], masks: list[torch.
                   tolerance: int) -> torch.Tensor:
     """``[N]`` bool: the centre projects, in some view, into the image but farther than ``tolerance`` pixels
     from that view's mask: a view says it is not the object (outside the masks' visual hull)."""
-    inside, seen = mask_votes(means.detach().cpu().double().numpy(), cameras, masks, tolerance)
+    points = means.detach().cpu().double().numpy()
+    inside, seen = mask_votes(points, cameras, masks, tolerance)
     return torch.from_numpy(inside < seen).to(means.device)
 
 
