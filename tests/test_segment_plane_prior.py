@@ -23,6 +23,7 @@ from decoupled_gaussian.segment.masks import (
     PlanePrior,
     SegmentInputs,
     backproject,
+    click_ball,
     drop_unlabelled,
     fit_plane_prior,
     negative_regions,
@@ -288,6 +289,27 @@ def test_the_level_plane_is_looked_for_below_the_click_not_on_the_objects_top():
     plane = fit_plane_prior(r, cam, [click], rough, SegmentConfig(), 2.2, up=camera_up(cams))
     assert plane is not None and plane.normal[2] > math.cos(math.radians(1.0)) and abs(plane.offset) < 0.01
     assert plane.click_height == pytest.approx(0.4 * height, abs=0.01)
+
+
+def test_the_click_balls_radius_is_the_objects_width_though_the_mask_shows_the_wall_behind():
+    """A sphere 2.5 units in front of a wall, its mask the silhouette grown by 3 px (as a canopy's mask holds
+    gaps onto the wall): the mask's surface points reach the wall, its lateral radius stays the sphere's."""
+    sm, sq, ss = sphere_gaussians(N_SPHERE)
+    wm, wq, ws = flat_face(40, (3.0, 3.0), [[0, 0, 1], [0, 1, 0], [-1, 0, 0]], [SPHERE_CENTRE[0] - 2.5, 0, 0.2])
+    means, quats, scales = torch.cat([sm, wm]), torch.cat([sq, wq]), torch.cat([ss, ws])
+    cloud = GaussianCloud(means, quats, torch.log(scales), torch.logit(torch.full((len(means),), 0.95)),
+                          rgb_to_sh0(torch.full((len(means), 3), 0.5))[:, None, :])
+    cam = ring_cameras(6, 96, radius=2.0, height=0.3, fov_deg=50.0)[0]  # at +x, the wall behind the sphere
+    r = render_labels(cloud, torch.zeros(len(cloud)), cam)
+    mask = cv2.dilate(sphere_silhouette(cam).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    centre, radius = click_ball(mask, r, cam)
+    assert np.linalg.norm(centre - SPHERE_CENTRE) < SPHERE_RADIUS  # on the surface the view sees
+    grown = SPHERE_RADIUS + 3 * np.linalg.norm(SPHERE_CENTRE - cam.center) / cam.fx  # 3 px at the sphere
+    assert SPHERE_RADIUS * 0.8 < radius < grown
+    # measured in 3D, the same mask reaches the wall: the radius the lift's reach used to come from
+    v, u = np.nonzero(mask & (r.median_depth > 0))
+    in_3d = np.linalg.norm(cam.backproject(u, v, r.median_depth[v, u]) - centre, axis=-1)
+    assert np.percentile(in_3d, 95) > 2.0
 
 
 def test_gaussians_under_the_plane_or_far_from_the_masks_object_are_never_the_object(same_colour_scene):

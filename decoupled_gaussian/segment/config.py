@@ -65,7 +65,9 @@ class SegmentConfig(SupportSearch):
     selection_reach: float = 2.0
     """Selected Gaussians farther from the click masks' object than this times its radius (the 95th percentile
     of the lifted Gaussians' distances from their median) are floaters, not the object: bonsai's selection held
-    Gaussians 15 units out, which made the support search span the room."""
+    Gaussians 15 units out, which made the support search span the room. The masks lift nothing beyond this
+    times the clicked masks' lateral radius either (``masks.click_ball``): through the gaps of bonsai's canopy
+    its click mask showed the wall, and the lifted wall grew into every view's mask."""
     plane_search_scale: float = 3.0
     """The prior's plane is fitted to the clicked view's surface points within this times the rough object
     radius of the click (the first GrabCut's), so a nearby table wins over a distant floor."""

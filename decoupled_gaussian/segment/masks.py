@@ -403,6 +403,23 @@ def object_ball(points: np.ndarray, scale: float) -> tuple[np.ndarray, float]:
     return centre, scale * float(np.percentile(np.linalg.norm(points - centre, axis=1), 95))
 
 
+def click_ball(mask: np.ndarray, render: _ViewRender, cam: Camera) -> tuple[np.ndarray, float] | None:
+    """Centre and lateral radius of a clicked view's object mask: the median surface point under the mask, and
+    the 95th-percentile distance of the mask's pixels from it, measured across the view at its depth.
+
+    The radius is read across the view, not along it: a leafy object's mask holds gaps where the wall behind
+    shows (bonsai's canopy), and those pixels' surface lies metres behind the object, while the mask's outline
+    still bounds how wide the object is. ``None`` when the mask covers no surface."""
+    covered = mask & (render.median_depth > 0)
+    if not covered.any():
+        return None
+    v, u = np.nonzero(covered)
+    depth = render.median_depth[v, u]
+    across = cam.backproject(u, v, np.full(len(u), np.median(depth)))
+    radius = float(np.percentile(np.linalg.norm(across - np.median(across, axis=0), axis=-1), 95))
+    return np.median(cam.backproject(u, v, depth), axis=0), radius
+
+
 @dataclass
 class ClickGrabCut:
     """SAM-free masks from clicks (positive and negative), written to ``out_dir`` for the user to edit."""
@@ -461,7 +478,9 @@ class ClickGrabCut:
             negatives[i] = negative_regions(labels, pos[i], neg[i], fraction)
             for c in neg[i]:
                 negatives[i] |= _disc(labels.shape, c.x, c.y, cfg.click_radius)
-        return _ClickedViews(masks, {i: renders[i].depth for i in views}, negatives)
+        balls = [b for b in (click_ball(masks[i], renders[i], cams[i]) for i in views) if b is not None]
+        ball = None if not balls else (np.median([b[0] for b in balls], axis=0), max(b[1] for b in balls))
+        return _ClickedViews(masks, {i: renders[i].depth for i in views}, negatives, ball)
 
     def _lift_rounds(self, inputs: SegmentInputs, images: list[np.ndarray], pos: dict[int, list[Click]],
                      neg: dict[int, list[Click]], clicked: "_ClickedViews"
@@ -474,6 +493,8 @@ class ClickGrabCut:
         vetoed = lift_masks(cloud, cams, negatives, depths, cfg.lift_depth_tolerance).numpy() > 0
         if self.plane is not None:
             vetoed |= self.plane.height(means) <= self.plane.tolerance  # on the plane: never the object
+        if clicked.ball is not None:  # nor beyond the clicked masks' reach: what their gaps showed behind it
+            vetoed |= np.linalg.norm(means - clicked.ball[0], axis=1) > cfg.selection_reach * clicked.ball[1]
         for _ in log.track(range(cfg.grabcut_rounds), "click masks"):
             votes = lift_masks(cloud, cams, masks, depths, cfg.lift_depth_tolerance)
             chosen = (votes.numpy() >= 0.5) & ~vetoed
@@ -521,6 +542,7 @@ class _ClickedViews:
     masks: dict[int, np.ndarray]
     depths: dict[int, np.ndarray]
     negatives: dict[int, np.ndarray]
+    ball: tuple[np.ndarray, float] | None = None  # the clicked masks' centre and lateral radius (click_ball)
 
 
 # ---------------------------------------------------------------- SAM2 (optional)
