@@ -8,6 +8,8 @@ kernel on the calling thread alone, :meth:`WarpLauncher.split` spreads one launc
 from __future__ import annotations
 
 import os
+import sys
+import tempfile
 from concurrent.futures import ThreadPoolExecutor, wait
 from contextlib import contextmanager
 from typing import Callable, Iterator
@@ -42,6 +44,52 @@ def _forget_pool() -> None:
 os.register_at_fork(after_in_child=_forget_pool)  # a forked child has none of the pool's threads: it starts its own
 
 
+CUDA_DRIVER_NOTE = "Warp CUDA warning: Could not find or load the NVIDIA CUDA driver"
+"""What Warp's native library prints when it initialises on a machine without a CUDA driver, quiet or not."""
+
+_initialised = False
+
+
+def init_warp() -> None:
+    """``wp.init()``; under ``--quiet`` without its start-up banner and module-load lines (a log level) nor its
+    native no-CUDA-driver note.
+
+    The note is an unconditional ``fprintf(stderr)`` in the native library's initialisation (neither a Warp
+    setting nor an environment variable turns it off), so the first initialisation runs with file descriptor 2
+    caught in a temporary file, and whatever else was written meanwhile (another thread's lines, a native error)
+    is written out after it.
+    """
+    global _initialised
+    if not log.is_quiet():
+        wp.init()  # idempotent
+        return
+    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+    if _initialised:
+        return
+    sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr to catch
+        wp.init()
+        _initialised = True
+        return
+    with tempfile.TemporaryFile() as caught:
+        os.dup2(caught.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+        caught.seek(0)
+        text = caught.read().decode(errors="replace")
+    _initialised = True
+    rest = [line for line in text.splitlines(keepends=True) if not line.startswith(CUDA_DRIVER_NOTE)]
+    if rest:
+        sys.stderr.write("".join(rest))
+        sys.stderr.flush()
+
+
 def to_warp(t: torch.Tensor, dtype=None) -> wp.array:
     """A Warp array viewing the tensor's memory (no copy), with elements of ``dtype`` (e.g. ``wp.vec3``).
 
@@ -56,9 +104,7 @@ class WarpLauncher:
     ``split`` for kernels written to run over part of their range."""
 
     def __init__(self, device: torch.device | str):
-        if log.is_quiet():  # --quiet: no start-up banner nor module-load lines (Warp's warnings still print)
-            wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
-        wp.init()  # idempotent; Warp needs it before device queries
+        init_warp()  # Warp needs it before device queries
         device = torch.device(device)
         # by name: Warp resolves an index-less "cuda" to the current CUDA device only when given a string
         self.device = wp.device_from_torch(str(device))
