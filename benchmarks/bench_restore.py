@@ -69,8 +69,7 @@ def main() -> None:
     if not args.skip_run:
         decouple_workspace(args.workspace, config, args.scene / "masks")
     wall = time.time() - t0
-    report = json.loads((args.workspace / "report.json").read_text())
-    entry = [s for s in report["stages"] if s["stage"] == "decouple"][-1]
+    entry = [s for s in Workspace(args.workspace).read_report()["stages"] if s["stage"] == "decouple"][-1]
     rdir = args.workspace / "restore"
     restored, patch = read_ply(rdir / "scene.ply"), read_ply(rdir / "patch.ply")
     g_o = read_ply(rdir / "object.ply")

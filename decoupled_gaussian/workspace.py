@@ -3,8 +3,8 @@
 Stages take their paths and shared readers from here, never from another
 stage's module, so that each file name is written once. The layout:
 
-    workspace.json, report.json       which dataset (dgs prepare); one entry per stage run
-    gaussians/                        scene.ply (prepared), triangulated.ply (+ .json, cached initial points)
+    workspace.json, report.json       which dataset (dgs prepare); one entry per stage run (a view: below)
+    gaussians/                        scene.ply (prepared), record.json, triangulated.ply (+ .json, cached points)
     prepare/                          checkpoint.pt (while interrupted), colmap/ (the triangulation's)
     segment/                          see :class:`SegmentFiles`
     restore/                          see :class:`RestoreFiles`
@@ -17,6 +17,14 @@ half-written file and a stage can be rerun alone. A stage's outputs appear
 together when it completes (prepare's in ``publish_prepared``, segment's and
 restore's as a :class:`~decoupled_gaussian.io.atomic.StagedFolder`), and what the
 later stages made from the previous ones goes first (:meth:`Workspace.derived_from`).
+
+Each stage run's record (its config, timings and metrics: what a replay and the viewer read) is a
+``record.json`` among its outputs, written before they are published, so that a record and the outputs it
+describes appear together (:meth:`Workspace.publish_stage`) and no kill leaves new outputs beside an older
+run's record. ``report.json`` is the history of every run, rebuilt from the records after each publication;
+:meth:`Workspace.read_report` adds to it the records it lacks (a kill between a publication and its rewrite,
+a deleted report.json), so every reader sees the record of the outputs that are there as its stage's last
+entry. A workspace from before records (report.json alone) reads as it did.
 """
 from __future__ import annotations
 
@@ -26,7 +34,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -35,7 +43,7 @@ from . import log
 from .cameras import Camera, scaled_cameras, split_views
 from .errors import UserError
 from .gaussians import GaussianCloud
-from .io.atomic import output_folder, write_json
+from .io.atomic import StagedFolder, output_folder, write_json
 from .io.dataset import Dataset
 from .io.load import load_dataset
 from .io.ply import read_ply
@@ -43,6 +51,9 @@ from .io.validate import json_list, json_object, number, read_json, string, vect
 
 SIM_CONFIG = "sim.json"
 """A simulation config kept beside its runs (dgs run's in simulate/, the viewer's in view/)."""
+
+STAGE_RECORD = "record.json"
+"""A stage run's report entry, kept among the outputs it describes."""
 
 
 def require_file(path: Path, what: str) -> Path:
@@ -84,6 +95,32 @@ class InFolder:
         return self if section is None else section.dir.joinpath(*self.parts)
 
 
+def _canonical(value) -> str:
+    """One text per JSON value (keys sorted), so entries read from two files compare equal when they are."""
+    return json.dumps(value, sort_keys=True)
+
+
+def _same(a, b) -> bool:
+    return _canonical(a) == _canonical(b)
+
+
+def _new_entry(stage: str, config: dict, timings: dict, metrics: dict) -> dict:
+    """One stage run's record, as report.json has always held it."""
+    return {"stage": stage, "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "config": config, "timings": timings,
+            "metrics": metrics}
+
+
+def _entry(where: str, entry, fields: str) -> dict:
+    """``entry`` once checked to be a stage run's record (report.json's entries, a stage's record.json); errors
+    name it ``where``, and its fields after ``fields``."""
+    json_object(where, entry)
+    string(f"{fields}stage", entry.get("stage"))
+    config = json_object(f"{fields}config", entry.get("config", {}))
+    if config.get("background") is not None:
+        vector(f"{fields}config.background", config["background"], 3)
+    return entry
+
+
 @dataclass(frozen=True)
 class PrepareFiles:
     """What ``dgs prepare`` and ``dgs import-ply`` write (``dir`` is the workspace root)."""
@@ -99,6 +136,8 @@ class PrepareFiles:
     """The triangulation's COLMAP database and matches."""
     checkpoint = InFolder("prepare", "checkpoint.pt")
     """Training state while a run is interrupted (``--resume``)."""
+    record = InFolder("gaussians", STAGE_RECORD)
+    """The prepare (or import-ply) run that trained scene.ply; written before scene.ply moves in."""
 
 
 @dataclass(frozen=True)
@@ -121,6 +160,8 @@ class SegmentFiles:
     support_json = InFolder("support.json")
     """Plane, gravity and object box (read with :meth:`support`)."""
     contact_sheet = InFolder("contact_sheet.png")
+    record = InFolder(STAGE_RECORD)
+    """The segment run whose outputs these are (config, timings, metrics)."""
 
     def support(self) -> Support:
         """The support plane and gravity, normalised; UserError naming the file when it is missing or malformed."""
@@ -163,6 +204,8 @@ class RestoreFiles:
     scene_poisson_ply = InFolder("scene_poisson.ply")
     object_poisson_ply = InFolder("object_poisson.ply")
     scene_patch_ply = InFolder("scene_patch.ply")
+    record = InFolder(STAGE_RECORD)
+    """The decouple run whose outputs these are (config, timings, metrics)."""
 
     def read(self) -> RestoredClouds:
         """The restored object, its interior points and the restored scene; UserError naming a missing file."""
@@ -194,6 +237,18 @@ class SimulateFiles:
     frames = InFolder("frames")
     config = InFolder(SIM_CONFIG)
     """The config ``dgs run`` simulated with (what the viewer starts from)."""
+    record = InFolder(STAGE_RECORD)
+    """The simulate run's record when it ran on a workspace: written after its outputs (run() publishes them), so
+    it counts only while its metrics and timings are simulation.json's (:meth:`describes`)."""
+
+    def describes(self, record: dict) -> bool:
+        """Whether ``record`` is the run whose simulation.json is here (the same metrics and timings)."""
+        try:
+            summary = json.loads(self.summary.read_text())
+        except (OSError, ValueError):
+            return False
+        return isinstance(summary, dict) and _same(record.get("metrics"), summary.get("metrics")) and \
+            _same(record.get("timings"), summary.get("timings"))
 
     def frame_ply(self, index: int) -> Path:
         """Frame ``index``'s object Gaussians (world frame, INRIA layout; frame 0 = the initial state)."""
@@ -246,33 +301,82 @@ class Workspace:
     def report_path(self) -> Path:
         return self.root / "report.json"
 
-    def read_report(self) -> dict:
-        """``report.json`` (no stages when absent); UserError naming it when it is not a report."""
+    def _records(self) -> tuple[tuple[Path, Callable[[dict], bool]], ...]:
+        """Where each stage keeps its record, in pipeline order, each with when it counts (:meth:`stage_records`)."""
+        return ((self.prepare.record, lambda record: self.prepare.scene_ply.is_file()),
+                (self.segment.record, lambda record: True), (self.restore.record, lambda record: True),
+                (self.simulate.record, self.simulate.describes),
+                (self.view.simulate.record, self.view.simulate.describes))
+
+    def _record_of(self, stage: str) -> Path:
+        return {"prepare": self.prepare.record, "import-ply": self.prepare.record, "segment": self.segment.record,
+                "decouple": self.restore.record, "simulate": self.simulate.record}[stage]
+
+    def stage_records(self) -> list[dict]:
+        """The records of the stage outputs that are in the workspace, in pipeline order (prepare or import-ply,
+        segment, decouple, dgs run's simulation, the viewer's); UserError naming a damaged one.
+
+        A record arrives with its outputs (in the folder swap; prepare's just before scene.ply, so it counts once
+        scene.ply is there), so one that is there describes them. A simulation publishes its outputs before its
+        record is written: its record counts only while it is the run in simulation.json beside it, and a kill
+        between the two leaves none."""
+        records = []
+        for path, counts in self._records():
+            if path.is_file():
+                record = _entry(f"{path}", read_json(path), f"{path}: ")
+                if counts(record):
+                    records.append(record)
+        return records
+
+    def _report_file(self) -> dict:
+        """``report.json`` as written (no stages when absent); UserError naming it when it is not a report."""
         path = self.report_path
         if not path.exists():
             return {"stages": []}
         report = json_object(f"{path}", read_json(path))
         for i, entry in enumerate(json_list(f"{path}: stages", report.get("stages"))):
-            json_object(f"{path}: stages[{i}]", entry)
-            string(f"{path}: stages[{i}].stage", entry.get("stage"))
-            config = json_object(f"{path}: stages[{i}].config", entry.get("config", {}))
-            if config.get("background") is not None:
-                vector(f"{path}: stages[{i}].config.background", config["background"], 3)
+            _entry(f"{path}: stages[{i}]", entry, f"{path}: stages[{i}].")
         return report
 
-    def append_report(self, stage: str, config: dict, timings: dict, metrics: dict) -> None:
-        """Record one stage run: its config, timings (s) and metrics, with a timestamp."""
+    def read_report(self) -> dict:
+        """The report: ``report.json``'s entries, then each stage record it lacks (in pipeline order); the one reader
+        of both, so that the last entry of a stage whose outputs are here is their record even when report.json is
+        missing or a kill came before its rewrite. UserError naming a damaged report.json or record."""
+        report = self._report_file()
+        known = {_canonical(e) for e in report["stages"]}
+        report["stages"] += [r for r in self.stage_records() if _canonical(r) not in known]
+        return report
+
+    def _write_report(self, entry: dict | None = None) -> None:
+        """Rewrite report.json as :meth:`read_report` reads it, with ``entry`` (a record kept outside the workspace's
+        stage folders: a simulation's ``--out``) last if it lacks it."""
         report = self.read_report()
-        report["stages"].append(
-            {
-                "stage": stage,
-                "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                "config": config,
-                "timings": timings,
-                "metrics": metrics,
-            }
-        )
+        if entry is not None and _canonical(entry) not in {_canonical(e) for e in report["stages"]}:
+            report["stages"].append(entry)
         write_json(self.report_path, report)
+
+    def publish_stage(self, staged: StagedFolder, stage: str, config: dict, timings: dict, metrics: dict) -> Path:
+        """Publish a finished run of ``stage`` ("segment", "decouple"): its record (config, timings in s, metrics,
+        a timestamp) goes into the staged folder, the folder is swapped in (what later stages made from the old
+        outputs removed first: :meth:`derived_from`), then report.json is rewritten. Returns the folder."""
+        write_json(staged.path / STAGE_RECORD, _new_entry(stage, config, timings, metrics))
+        folder = staged.publish(self.derived_from(stage))
+        self._write_report()
+        return folder
+
+    def record_stage(self, stage: str, config: dict, timings: dict, metrics: dict,
+                     folder: str | os.PathLike | None = None) -> None:
+        """Record a run of ``stage`` whose outputs are not a staged folder: prepare or import-ply (called before
+        scene.ply moves in, so the scene never appears beside another run's record) or a simulation (called once
+        its outputs are in ``folder``, WORKSPACE/simulate by default); then rewrite report.json."""
+        entry = _new_entry(stage, config, timings, metrics)
+        write_json(self._record_of(stage) if folder is None else Path(folder) / STAGE_RECORD, entry)
+        self._write_report(entry)
+
+    def append_report(self, stage: str, config: dict, timings: dict, metrics: dict) -> None:
+        """Add an entry to report.json alone, for a run that keeps no outputs in the workspace (stage outputs record
+        themselves: :meth:`publish_stage`, :meth:`record_stage`)."""
+        self._write_report(_new_entry(stage, config, timings, metrics))
 
     def write_dataset_info(self, dataset_path: Path, downscale: int, resolution_scale: float) -> None:
         """Record which dataset the workspace is prepared from, for :meth:`dataset`."""

@@ -4,8 +4,9 @@ An output path that cannot take the outputs, a damaged workspace file or checkpo
 :class:`UserError` naming the file before anything is written. A stage killed at any moment, then rerun
 (with the same dataset or another), leaves files that agree with each other: the dataset workspace.json
 names is the one scene.ply was trained on and the one the report's last prepare entry describes; segment/,
-restore/ and a simulation's outputs are one run's whole or absent, never a mix. SIGTERM ends a run with 143 and
-one line.
+restore/ and a simulation's outputs are one run's whole or absent, never a mix, and a stage's record (its
+record.json, which the report's last entry of the stage is) is always the run whose outputs are there. SIGTERM
+ends a run with 143 and one line.
 """
 import json
 import os
@@ -18,6 +19,7 @@ import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from decoupled_gaussian import log
@@ -28,7 +30,7 @@ from decoupled_gaussian.prepare import train as train_mod
 from decoupled_gaussian.restore import stage as restore_stage
 from decoupled_gaussian.restore.stage import decouple_workspace
 from decoupled_gaussian.segment import stage as segment_stage
-from decoupled_gaussian.workspace import Workspace
+from decoupled_gaussian.workspace import STAGE_RECORD, Workspace
 from fault_driver import Moments
 from synthetic import plane_dataset
 from synthetic_objects import click_on_object, object_scene
@@ -207,10 +209,21 @@ def prepared_from(workspace) -> str | None:
         if folder.exists():
             assert dataset is not None and (folder / "made_from.txt").read_text() == dataset, folder
     if dataset is not None:
-        entry = [e for e in ws.read_report()["stages"] if e["stage"] == "prepare"][-1]
-        assert entry["metrics"]["dataset"] == dataset
-        assert len(read_ply(scene)) == entry["metrics"]["gaussians"]
+        record = json.loads(ws.prepare.record.read_text())
+        assert record["metrics"]["dataset"] == dataset
+        assert len(read_ply(scene)) == record["metrics"]["gaussians"]
+        assert last_entry(ws, "prepare") == record
     return dataset
+
+
+def last_entry(ws: Workspace, stage: str, report: dict | None = None) -> dict:
+    """The last entry of ``stage`` in ``report`` (the workspace's report as its readers see it by default)."""
+    return [e for e in (report or ws.read_report())["stages"] if e["stage"] == stage][-1]
+
+
+def report_file(ws: Workspace) -> dict:
+    """report.json as written (not the view :meth:`Workspace.read_report` makes of it and the records)."""
+    return json.loads(ws.report_path.read_text())
 
 
 def test_a_prepare_killed_at_any_moment_leaves_a_consistent_workspace(plane, other, prepared, tmp_path,
@@ -244,6 +257,8 @@ def test_a_prepare_killed_at_any_moment_leaves_a_consistent_workspace(plane, oth
         resume = ["--resume"] if Workspace(ws).prepare.checkpoint.exists() else []
         assert main(["--quiet", "prepare", str(other), str(ws), *TINY, *resume]) == 0
         assert prepared_from(ws) == new and not Workspace(ws).segment.dir.exists(), run
+        assert last_entry(Workspace(ws), "prepare", report_file(Workspace(ws))) == \
+            json.loads(Workspace(ws).prepare.record.read_text())  # the rerun rewrote report.json
     assert seen == {old, None}  # the kills did land before and inside the switch (the last change completes it)
 
 
@@ -397,14 +412,75 @@ def test_a_simulation_killed_at_any_moment_leaves_its_outputs_whole(sim_inputs, 
     assert seen == {6, None, 3}  # kills landed before the switch, inside it, and after its marker moved in
 
 
+def simulated_run(workspace) -> tuple[int | None, bool]:
+    """How many frames WORKSPACE/simulate's complete run has (None: none), and whether a simulate record counts (it
+    then is that run's, and the report's last simulate entry)."""
+    ws = Workspace(workspace)
+    frames = json.loads(ws.simulate.summary.read_text())["metrics"]["frames"] if ws.simulate.summary.exists() \
+        else None
+    records = [r for r in ws.stage_records() if r["stage"] == "simulate"]
+    for r in records:
+        assert frames is not None and r["metrics"]["frames"] == frames and ws.simulate.describes(r), workspace
+        assert last_entry(ws, "simulate") == r
+    return frames, bool(records)
+
+
+def test_a_workspace_simulation_killed_at_any_moment_keeps_no_record_but_its_own(sim_inputs, tmp_path, monkeypatch):
+    """A simulation on a workspace publishes its outputs before it writes its record (the swap is run()'s), so a
+    kill between the two leaves the new simulation.json beside the previous run's record: after a kill at each
+    change, a record that counts is the run in simulation.json, the previous one stops counting once its outputs
+    go, and a rerun records itself (record.json, the last simulate entry of report.json)."""
+    from test_simulate_stage import _workspace
+
+    ws = _workspace(tmp_path / "base", np.array([0.0, 0.0, 1.0]), d=-0.2)[0].root
+
+    def argv(workspace, frames: int) -> list[str]:
+        return ["--quiet", "simulate", str(workspace), "--config", str(sim_inputs / f"sim{frames}.json"),
+                "--width", "16", "--height", "16"]
+
+    assert main(argv(ws, 5)) == 0 and simulated_run(ws) == (6, True)
+    reference = shutil.copytree(ws, tmp_path / "reference")
+    with monkeypatch.context() as m:
+        moments = Moments().install(m.setattr)
+        assert main(argv(reference, 2)) == 0
+    assert simulated_run(reference) == (3, True)
+    assert Path(moments.changes[-2]).name.startswith(f".{STAGE_RECORD}.")  # its temp file moved in; report.json last
+    runs = [{"signum": signal.SIGKILL, "at_change": k, "argv": argv(shutil.copytree(ws, tmp_path / f"ws{k}"), 2)}
+            for k in range(1, len(moments.changes) + 1)]
+    seen = set()
+    for run, code in zip(runs, dgs_killed(*runs)):
+        assert code == -signal.SIGKILL, (run, code)
+        seen.add(simulated_run(run["argv"][2]))
+        assert main(run["argv"]) == 0 and simulated_run(run["argv"][2]) == (3, True)
+        w = Workspace(run["argv"][2])
+        assert last_entry(w, "simulate", report_file(w)) == json.loads(w.simulate.record.read_text())
+    # before the swap, inside it, between it and the record (the old record no longer counts), after the record
+    assert seen == {(6, True), (None, False), (3, False), (3, True)}
+
+
 # ------------------------------------------------------- cause 8: segment and decouple killed, then rerun
 
+def stage_outputs(folder) -> dict[str, bytes]:
+    """A stage folder's files but its record (whose time and timings are each run's own)."""
+    return {name: data for name, data in folder_contents(folder).items() if name != STAGE_RECORD}
+
+
+PATH_METRICS = ("outputs", "mask_source")
+"""Metrics that name files of the workspace a run was in (copies of one workspace differ in them)."""
+
+
+def describing(record: dict) -> dict:
+    """What of a stage's record a rerun of the same run repeats: all but its time, timings and the paths."""
+    return {"stage": record["stage"], "config": record["config"],
+            "metrics": {k: v for k, v in record["metrics"].items() if k not in PATH_METRICS}}
+
+
 def run_outputs(folder, runs: dict[str, dict[str, bytes]]) -> str | None:
-    """Which of ``runs`` (name: an uninterrupted run's files) ``folder`` holds, byte for byte (None: no folder, which
-    reads as "not run"); never a mix of two runs or a part of one."""
+    """Which of ``runs`` (name: an uninterrupted run's files but its record) ``folder`` holds, byte for byte (None: no
+    folder, which reads as "not run"); never a mix of two runs or a part of one."""
     if not Path(folder).exists():
         return None
-    contents = folder_contents(folder)
+    contents = stage_outputs(folder)
     matches = [name for name, files in runs.items() if files == contents]
     assert matches, (folder, sorted(contents))
     return matches[0]
@@ -415,12 +491,14 @@ class Kills:
     """One stage's runs killed at their moments, rerun over ``base`` (a workspace holding the ``old`` run's outputs and
     a later stage's folder ``derived`` made from them) with the ``new`` run's arguments: each case is the workspace a
     kill left, its signal, the file with what it printed, and (once run) its exit code. ``branching`` is the run the
-    publication's kills forked from (fault_driver), finished uninterrupted."""
+    publication's kills forked from (fault_driver), finished uninterrupted. ``records``: each run's record as
+    :func:`describing` gives it."""
     stage: str
     folder: str
     base: Path
     derived: str
     runs: dict[str, dict[str, bytes]]
+    records: dict[str, dict]
     old: str
     new: str
     cases: list[tuple[Path, int, Path]] = field(default_factory=list)
@@ -450,10 +528,15 @@ class Kills:
         assert len(self.codes) == len(self.cases)
 
     def made(self, ws) -> str | None:
-        """Which run's outputs ``ws`` shows, once checked that they are one run's whole and that what the later stage
-        made from the old ones is gone unless they are still there."""
+        """Which run's outputs ``ws`` shows, once checked that they are one run's whole with that run's record beside
+        them, which the report's last entry of the stage is (the kill before report.json's rewrite included), and
+        that what the later stage made from the old outputs is gone unless they are still there."""
         made = run_outputs(Path(ws) / self.folder, self.runs)
         assert not (Path(ws) / self.derived).exists() or made == self.old, ws
+        if made is not None:
+            record = json.loads((Path(ws) / self.folder / STAGE_RECORD).read_text())
+            assert describing(record) == self.records[made], (ws, made)
+            assert last_entry(Workspace(ws), self.stage) == record, ws
         return made
 
     def state(self, ws) -> tuple:
@@ -464,9 +547,9 @@ class Kills:
 
     def check(self, rerun) -> set:
         """Each kill exited as its signal says (SIGTERM: 143 and the one line ``terminated``, no traceback; no Warp
-        banner under --quiet) and left one run's outputs; a rerun from each state they left (the new run, every
-        other time the old one) succeeds with nothing staged left and gives that run's outputs. Returns the runs the
-        kills left."""
+        banner nor native note under --quiet) and left one run's outputs; a rerun from each state they left (the new
+        run, every other time the old one) succeeds with nothing staged left and gives that run's outputs. Returns
+        the runs the kills left."""
         seen, states = set(), set()
         for (ws, signum, output), code in zip(self.cases, self.codes):
             printed = output.read_text()
@@ -475,9 +558,7 @@ class Kills:
                 assert code == -signal.SIGKILL, (ws, code, printed)
             else:
                 assert code == 128 + signal.SIGTERM, (ws, code, printed)
-                # Warp's native library says so on a machine without a CUDA driver, --quiet or not
-                assert [line for line in printed.splitlines() if not line.startswith("Warp CUDA warning")] == \
-                    ["terminated"], printed
+                assert printed.splitlines() == ["terminated"], printed  # nor Warp's no-CUDA-driver note
             state = self.state(ws)
             seen.add(state[0])
             if state in states:
@@ -486,6 +567,8 @@ class Kills:
             run = self.new if len(states) % 2 == 1 else self.old
             rerun(ws, run)
             assert self.made(ws) == run and not list(Path(ws).glob(f".{self.folder}.*")), ws
+            record = json.loads((Path(ws) / self.folder / STAGE_RECORD).read_text())
+            assert last_entry(Workspace(ws), self.stage, report_file(Workspace(ws))) == record, ws
         assert self.made(self.branching) == self.new  # the run the branches forked from, uninterrupted
         return seen
 
@@ -501,20 +584,23 @@ def segment_kills(sphere, tmp_path, monkeypatch) -> tuple[Kills, list[dict]]:
     change of its publication (SIGKILL; SIGTERM between the swap's two moves)."""
     base = shutil.copytree(sphere.workspace, tmp_path / "base")
     assert main(segment_argv(sphere, base, masks=True)) == 0
-    runs = {"masks": folder_contents(Workspace(base).segment.dir)}
+    runs = {"masks": stage_outputs(Workspace(base).segment.dir)}
+    records = {"masks": describing(json.loads(Workspace(base).segment.record.read_text()))}
     derived = Workspace(base).derived_from("segment")[0]
     plant([derived], "the masks run")
     reference = shutil.copytree(base, tmp_path / "reference")
     with monkeypatch.context() as m:
         moments = Moments().install(m.setattr)
         assert main(segment_argv(sphere, reference, masks=False)) == 0
-    runs["click"] = folder_contents(Workspace(reference).segment.dir)
+    runs["click"] = stage_outputs(Workspace(reference).segment.dir)
+    records["click"] = describing(json.loads(Workspace(reference).segment.record.read_text()))
+    assert records["click"]["metrics"]["label_source"] == "click-grabcut" != records["masks"]["metrics"]["label_source"]
     assert "click_masks/masks.json" in set(runs["click"]) - set(runs["masks"])
     # restore/, segment/ aside, the staged folder in, the old one out, report.json
     assert [Path(p).name for p in moments.changes] == ["restore", "segment", ".segment.partial", ".segment.old",
                                                        Path(moments.changes[-1]).name]
     training = {"at_call": "decoupled_gaussian.segment.features:render_features", "at_call_n": 10}
-    kills = Kills("segment", "segment", base, derived.name, runs, "masks", "click")
+    kills = Kills("segment", "segment", base, derived.name, runs, records, "masks", "click")
     return kills, kills.plan(tmp_path, lambda ws: segment_argv(sphere, ws, masks=False),
                              [{"signum": signal.SIGKILL, **training}, {"signum": signal.SIGTERM, **training}],
                              [*({"signum": signal.SIGKILL, "at_change": k} for k in range(1, 6)),
@@ -544,19 +630,22 @@ def decouple_kills(segmented, tmp_path, monkeypatch) -> tuple[Kills, list[dict]]
     moves)."""
     base = shutil.copytree(segmented[0], tmp_path / "base")
     assert main(decouple_argv(segmented, base, "dense")) == 0
-    runs = {"dense": folder_contents(Workspace(base).restore.dir)}
+    runs = {"dense": stage_outputs(Workspace(base).restore.dir)}
+    records = {"dense": describing(json.loads(Workspace(base).restore.record.read_text()))}
     derived = Workspace(base).derived_from("decouple")[0]
     plant([derived], "the dense run")
     reference = shutil.copytree(base, tmp_path / "reference")
     with monkeypatch.context() as m:
         moments = Moments().install(m.setattr)
         assert main(decouple_argv(segmented, reference, "sparse")) == 0
-    runs["sparse"] = folder_contents(Workspace(reference).restore.dir)
+    runs["sparse"] = stage_outputs(Workspace(reference).restore.dir)
+    records["sparse"] = describing(json.loads(Workspace(reference).restore.record.read_text()))
+    assert records["sparse"]["config"]["dense"] is False and records["dense"]["config"]["dense"] is True
     assert set(runs["dense"]) - set(runs["sparse"]) == {Workspace(base).restore.interior.name}
     assert [Path(p).name for p in moments.changes] == ["simulate", "restore", ".restore.partial", ".restore.old",
                                                        Path(moments.changes[-1]).name]
     carving = {"at_call": "decoupled_gaussian.restore.decouple:carve_with_unce"}
-    kills = Kills("decouple", "restore", base, derived.name, runs, "dense", "sparse")
+    kills = Kills("decouple", "restore", base, derived.name, runs, records, "dense", "sparse")
     return kills, kills.plan(tmp_path, lambda ws: decouple_argv(segmented, ws, "sparse"),
                              [{"signum": signal.SIGKILL, **carving}, {"signum": signal.SIGTERM, **carving}],
                              [*({"signum": signal.SIGKILL, "at_change": k} for k in range(1, 6)),

@@ -471,4 +471,4 @@ def test_workspace_outputs_appear_together_and_keep_the_config_beside_them(tmp_p
     assert json.loads(out.summary.read_text())["metrics"]["frames"] == 2
     assert json.loads(out.config.read_text())["frame_num"] == 3  # the config beside the outputs is kept
     assert sorted(p.name for p in out.dir.iterdir()) == sorted(["frames", "contact_sheet.png", "simulation.mp4",
-                                                                "simulation.json", "sim.json"])
+                                                                "simulation.json", "sim.json", "record.json"])

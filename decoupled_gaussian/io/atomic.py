@@ -122,7 +122,9 @@ class StagedFolder:
     The outputs go to :attr:`path`, a hidden folder next to ``folder``; :meth:`publish` moves the old folder
     aside, moves this one in and deletes the old. A crash between the two moves leaves no folder, which reads
     as "not run", and the hidden leftovers are cleared by the next run. A failed run's partial outputs stay in
-    :attr:`path` (an error message may point the user at them) until the stage runs again.
+    :attr:`path` (an error message may point the user at them) until the stage runs again. Whatever describes the
+    outputs (a stage's record: :meth:`~decoupled_gaussian.workspace.Workspace.publish_stage`) is written into
+    :attr:`path` too, before :meth:`publish`, so that it moves in with them.
     """
 
     def __init__(self, folder: str | os.PathLike):

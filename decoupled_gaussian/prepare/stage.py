@@ -67,7 +67,7 @@ def publish_prepared(ws: Workspace, staged_scene: Path, source: tuple[Path, int]
     """
     for path in (*ws.derived_from("prepare"), ws.prepare.info, ws.prepare.scene_ply):
         remove_path(path)
-    ws.append_report(stage, config.to_json(), timings, metrics)
+    ws.record_stage(stage, config.to_json(), timings, metrics)
     ws.write_dataset_info(Path(source[0]), source[1], config.resolution_scale)
     os.replace(staged_scene, ws.prepare.scene_ply)
     remove_path(ws.prepare.checkpoint)

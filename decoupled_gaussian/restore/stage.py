@@ -130,14 +130,14 @@ def decouple_workspace(workspace: str | Path, config: DecoupleConfig, masks_dir:
     t = time.time()
     staged = StagedFolder(ws.restore.dir)  # every output appears together, and only this run's
     write_outputs(RestoreFiles(staged.path), result, config.dense)
-    staged.publish(ws.derived_from("decouple"))
     out = ws.restore
     timings = {"load_s": load_s, **result.timings, "write_s": time.time() - t, "total_s": time.time() - t0}
     metrics = {**result.metrics, "mask_source": source, "training_views": len(cameras),
                "outputs": {p.name: str(p) for p in (out.object_ply, out.interior, out.scene_ply, out.patch_ply,
                                                     out.proxy_points_ply, out.scene_poisson_ply,
                                                     out.object_poisson_ply, out.scene_patch_ply)}}
-    ws.append_report("decouple", {**config.to_json(), "test_every": test_every, "device": device}, timings, metrics)
+    ws.publish_stage(staged, "decouple", {**config.to_json(), "test_every": test_every, "device": device}, timings,
+                     metrics)
     log.info(f"decouple: object {len(result.object)} Gaussians ({len(result.interior)} interior), "
              f"scene patch {len(result.patch)} Gaussians -> {out.dir} in {timings['total_s']:.1f} s")
     return DecoupleStageResult(out.dir, result, source)

@@ -226,12 +226,11 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     split, support = without_support_rim(inputs, split, support)
     clock.lap("support")
     masks = write_outputs(SegmentFiles(staged.path), inputs, model, split, support)
-    staged.publish(ws.derived_from("segment"))
     clock.lap("write")
     label_iou = {name: _mean_iou(masks, labels, split.selection.query_class, idx)
                  for name, idx in (("train", train), ("heldout", test))}
     metrics = _metrics(ws.segment, source, inputs.cloud, model, split, support, label_iou, negatives)
-    ws.append_report("segment", config.to_json(), {**clock.timings, "total_s": clock.total()}, metrics)
+    ws.publish_stage(staged, "segment", config.to_json(), {**clock.timings, "total_s": clock.total()}, metrics)
     return SegmentResult(ws.segment.object_ply, ws.segment.scene_ply, support.plane, split.selection, split.clicks,
                          metrics)
 

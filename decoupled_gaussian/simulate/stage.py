@@ -676,6 +676,6 @@ def simulate_stage(cfg: SimConfig, out: str | Path | None = None, workspace: str
     result = run(inputs, cfg, out, render, device, fall_depth, metres_per_unit)
     if workspace is not None:
         t = result.metrics["timings"]
-        Workspace(workspace).append_report("simulate", config_json or {}, t,
-                                           {k: v for k, v in result.metrics.items() if k != "timings"})
+        Workspace(workspace).record_stage("simulate", config_json or {}, t,
+                                          {k: v for k, v in result.metrics.items() if k != "timings"}, result.out_dir)
     return result
