@@ -104,7 +104,7 @@ def _same(a, b) -> bool:
     return _canonical(a) == _canonical(b)
 
 
-def _new_entry(stage: str, config: dict, timings: dict, metrics: dict) -> dict:
+def stage_entry(stage: str, config: dict, timings: dict, metrics: dict) -> dict:
     """One stage run's record, as report.json has always held it."""
     return {"stage": stage, "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "config": config, "timings": timings,
             "metrics": metrics}
@@ -238,8 +238,8 @@ class SimulateFiles:
     config = InFolder(SIM_CONFIG)
     """The config ``dgs run`` simulated with (what the viewer starts from)."""
     record = InFolder(STAGE_RECORD)
-    """The simulate run's record when it ran on a workspace: written after its outputs (run() publishes them), so
-    it counts only while its metrics and timings are simulation.json's (:meth:`describes`)."""
+    """The simulate run's record when it ran on a workspace: one of its staged outputs, published with them before
+    simulation.json; it counts only while its metrics and timings are simulation.json's (:meth:`describes`)."""
 
     def describes(self, record: dict) -> bool:
         """Whether ``record`` is the run whose simulation.json is here (the same metrics and timings)."""
@@ -309,17 +309,15 @@ class Workspace:
                 (self.view.simulate.record, self.view.simulate.describes))
 
     def _record_of(self, stage: str) -> Path:
-        return {"prepare": self.prepare.record, "import-ply": self.prepare.record, "segment": self.segment.record,
-                "decouple": self.restore.record, "simulate": self.simulate.record}[stage]
+        return {"prepare": self.prepare.record, "import-ply": self.prepare.record}[stage]
 
     def stage_records(self) -> list[dict]:
         """The records of the stage outputs that are in the workspace, in pipeline order (prepare or import-ply,
         segment, decouple, dgs run's simulation, the viewer's); UserError naming a damaged one.
 
         A record arrives with its outputs (in the folder swap; prepare's just before scene.ply, so it counts once
-        scene.ply is there), so one that is there describes them. A simulation publishes its outputs before its
-        record is written: its record counts only while it is the run in simulation.json beside it, and a kill
-        between the two leaves none."""
+        scene.ply is there), so one that is there describes them. A simulation's record is one of its staged
+        outputs, moved in before simulation.json; it counts only while it is the run in simulation.json beside it."""
         records = []
         for path, counts in self._records():
             if path.is_file():
@@ -359,24 +357,27 @@ class Workspace:
         """Publish a finished run of ``stage`` ("segment", "decouple"): its record (config, timings in s, metrics,
         a timestamp) goes into the staged folder, the folder is swapped in (what later stages made from the old
         outputs removed first: :meth:`derived_from`), then report.json is rewritten. Returns the folder."""
-        write_json(staged.path / STAGE_RECORD, _new_entry(stage, config, timings, metrics))
+        write_json(staged.path / STAGE_RECORD, stage_entry(stage, config, timings, metrics))
         folder = staged.publish(self.derived_from(stage))
         self._write_report()
         return folder
 
-    def record_stage(self, stage: str, config: dict, timings: dict, metrics: dict,
-                     folder: str | os.PathLike | None = None) -> None:
-        """Record a run of ``stage`` whose outputs are not a staged folder: prepare or import-ply (called before
-        scene.ply moves in, so the scene never appears beside another run's record) or a simulation (called once
-        its outputs are in ``folder``, WORKSPACE/simulate by default); then rewrite report.json."""
-        entry = _new_entry(stage, config, timings, metrics)
-        write_json(self._record_of(stage) if folder is None else Path(folder) / STAGE_RECORD, entry)
+    def record_stage(self, stage: str, config: dict, timings: dict, metrics: dict) -> None:
+        """Record a run of prepare or import-ply, whose outputs are not a staged folder (called before scene.ply
+        moves in, so the scene never appears beside another run's record); then rewrite report.json."""
+        entry = stage_entry(stage, config, timings, metrics)
+        write_json(self._record_of(stage), entry)
         self._write_report(entry)
+
+    def report_published(self, record: Path) -> None:
+        """Rewrite report.json once a stage that stages its own outputs (a simulation, whose record is among them)
+        has published them; ``record`` last if it lacks it (a simulation's ``--out`` outside the workspace)."""
+        self._write_report(read_json(record))
 
     def append_report(self, stage: str, config: dict, timings: dict, metrics: dict) -> None:
         """Add an entry to report.json alone, for a run that keeps no outputs in the workspace (stage outputs record
         themselves: :meth:`publish_stage`, :meth:`record_stage`)."""
-        self._write_report(_new_entry(stage, config, timings, metrics))
+        self._write_report(stage_entry(stage, config, timings, metrics))
 
     def write_dataset_info(self, dataset_path: Path, downscale: int, resolution_scale: float) -> None:
         """Record which dataset the workspace is prepared from, for :meth:`dataset`."""

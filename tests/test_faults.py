@@ -426,10 +426,10 @@ def simulated_run(workspace) -> tuple[int | None, bool]:
 
 
 def test_a_workspace_simulation_killed_at_any_moment_keeps_no_record_but_its_own(sim_inputs, tmp_path, monkeypatch):
-    """A simulation on a workspace publishes its outputs before it writes its record (the swap is run()'s), so a
-    kill between the two leaves the new simulation.json beside the previous run's record: after a kill at each
-    change, a record that counts is the run in simulation.json, the previous one stops counting once its outputs
-    go, and a rerun records itself (record.json, the last simulate entry of report.json)."""
+    """A simulation on a workspace stages its record with its outputs and moves it in before simulation.json: after a
+    kill at each change, the folder holds the previous run with its record, no complete run, or the new run with
+    its record (also when the kill came before report.json's rewrite), and a rerun records itself (record.json,
+    the last simulate entry of report.json)."""
     from test_simulate_stage import _workspace
 
     ws = _workspace(tmp_path / "base", np.array([0.0, 0.0, 1.0]), d=-0.2)[0].root
@@ -444,7 +444,7 @@ def test_a_workspace_simulation_killed_at_any_moment_keeps_no_record_but_its_own
         moments = Moments().install(m.setattr)
         assert main(argv(reference, 2)) == 0
     assert simulated_run(reference) == (3, True)
-    assert Path(moments.changes[-2]).name.startswith(f".{STAGE_RECORD}.")  # its temp file moved in; report.json last
+    assert Path(moments.changes[-1]).name.startswith(".report.json.")  # report.json's rewrite comes last
     runs = [{"signum": signal.SIGKILL, "at_change": k, "argv": argv(shutil.copytree(ws, tmp_path / f"ws{k}"), 2)}
             for k in range(1, len(moments.changes) + 1)]
     seen = set()
@@ -454,8 +454,8 @@ def test_a_workspace_simulation_killed_at_any_moment_keeps_no_record_but_its_own
         assert main(run["argv"]) == 0 and simulated_run(run["argv"][2]) == (3, True)
         w = Workspace(run["argv"][2])
         assert last_entry(w, "simulate", report_file(w)) == json.loads(w.simulate.record.read_text())
-    # before the swap, inside it, between it and the record (the old record no longer counts), after the record
-    assert seen == {(6, True), (None, False), (3, False), (3, True)}
+    # before the swap, inside it, after it
+    assert seen == {(6, True), (None, False), (3, True)}
 
 
 # ------------------------------------------------------- cause 8: segment and decouple killed, then rerun

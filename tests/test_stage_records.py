@@ -12,7 +12,7 @@ import torch
 
 from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.io.atomic import StagedFolder
-from decoupled_gaussian.workspace import STAGE_RECORD, Workspace
+from decoupled_gaussian.workspace import STAGE_RECORD, Workspace, stage_entry
 
 
 def publish(ws: Workspace, folder, stage: str, config: dict, metrics: dict):
@@ -29,9 +29,16 @@ def prepared(ws: Workspace, config: dict, metrics: dict) -> None:
 
 
 def simulated(ws: Workspace, frames: int, total_s: float) -> None:
-    """simulation.json as a simulation leaves it in WORKSPACE/simulate (its outputs are in before its record)."""
+    """simulation.json as a simulation leaves it in WORKSPACE/simulate."""
     ws.simulate.dir.mkdir(parents=True, exist_ok=True)
     ws.simulate.summary.write_text(json.dumps({"metrics": {"frames": frames}, "timings": {"total_s": total_s}}))
+
+
+def simulation_record(ws: Workspace, config: dict, timings: dict, metrics: dict, folder=None) -> None:
+    """A simulation's record.json as run() publishes it among its outputs, then report.json rewritten."""
+    path = (ws.simulate.dir if folder is None else folder) / STAGE_RECORD
+    path.write_text(json.dumps(stage_entry("simulate", config, timings, metrics)))
+    ws.report_published(path)
 
 
 def record(path) -> dict:
@@ -44,7 +51,7 @@ def test_records_go_with_their_outputs_and_report_json_is_rebuilt_from_them(tmp_
     publish(ws, ws.segment.dir, "segment", {"seed": 0}, {"label_source": "masks"})
     publish(ws, ws.restore.dir, "decouple", {"dense": True}, {"object_gaussians": 4})
     simulated(ws, 3, 0.5)
-    ws.record_stage("simulate", {"frame_num": 2}, {"total_s": 0.5}, {"frames": 3})
+    simulation_record(ws, {"frame_num": 2}, {"total_s": 0.5}, {"frames": 3})
     records = [json.loads(p.read_text()) for p in (ws.prepare.record, ws.segment.record, ws.restore.record,
                                                    ws.simulate.record)]
     assert [r["stage"] for r in records] == ["prepare", "segment", "decouple", "simulate"]
@@ -116,17 +123,17 @@ def test_a_workspace_from_before_records_reads_as_it_did(tmp_path):
 
 
 def test_a_simulation_record_counts_only_beside_its_own_simulation(tmp_path):
-    """A simulation's outputs are in before its record: killed between the two, the folder holds the new
-    simulation.json beside the previous run's record, which then no longer counts."""
+    """A record beside another run's simulation.json (one written there by hand, or by an older version that
+    wrote the record after the outputs) no longer counts."""
     ws = Workspace(tmp_path / "ws", writable=True)
     simulated(ws, 6, 0.75)
-    ws.record_stage("simulate", {"frame_num": 5}, {"total_s": 0.75}, {"frames": 6})
+    simulation_record(ws, {"frame_num": 5}, {"total_s": 0.75}, {"frames": 6})
     six = record(ws.simulate.dir)
     assert ws.stage_records() == [six] and ws.simulate.describes(six)
-    simulated(ws, 3, 0.5)  # the next run's outputs, its record not written yet
+    simulated(ws, 3, 0.5)  # another run's simulation.json beside the record
     assert ws.stage_records() == [] and not ws.simulate.describes(six)
     assert ws.read_report()["stages"] == [six]  # the history keeps the run
-    ws.record_stage("simulate", {"frame_num": 2}, {"total_s": 0.5}, {"frames": 3})
+    simulation_record(ws, {"frame_num": 2}, {"total_s": 0.5}, {"frames": 3})
     assert ws.stage_records() == [record(ws.simulate.dir)] and ws.read_report()["stages"][-1]["config"] == \
         {"frame_num": 2}
     shutil.rmtree(ws.simulate.dir)
@@ -136,5 +143,5 @@ def test_a_simulation_record_counts_only_beside_its_own_simulation(tmp_path):
     out = tmp_path / "elsewhere"
     out.mkdir()
     (out / "simulation.json").write_text(json.dumps({"metrics": {"frames": 2}, "timings": {"total_s": 0.25}}))
-    ws.record_stage("simulate", {"frame_num": 1}, {"total_s": 0.25}, {"frames": 2}, out)
+    simulation_record(ws, {"frame_num": 1}, {"total_s": 0.25}, {"frames": 2}, out)
     assert json.loads(ws.report_path.read_text())["stages"][-1] == record(out)

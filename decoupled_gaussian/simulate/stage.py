@@ -60,7 +60,7 @@ from decoupled_gaussian.simulate.video import (
     sheet_indices,
 )
 from decoupled_gaussian.support import SupportSearch, fit_support_plane
-from decoupled_gaussian.workspace import SimulateFiles, Workspace, read_interior, require_file
+from decoupled_gaussian.workspace import SimulateFiles, Workspace, read_interior, require_file, stage_entry
 
 ASSUMED_OBJECT_HEIGHT_M = 0.3
 """Metres an object of unknown scale is taken to stand, along up (see :func:`scale_of`).
@@ -536,15 +536,17 @@ class FrameRecorder:
 
 
 def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOptions | None = None,
-        device: str = "cpu", fall_depth: float = 1.0, metres_per_unit: float | None = None) -> SimulateResult:
+        device: str = "cpu", fall_depth: float = 1.0, metres_per_unit: float | None = None,
+        record_config: dict | None = None) -> SimulateResult:
     """Simulate the inputs with a parsed config and write the video, the contact sheet and frame PLYs.
 
-    ``metres_per_unit`` (``--metres-per-unit``) overrides the config's and the dataset's scale.
+    ``metres_per_unit`` (``--metres-per-unit``) overrides the config's and the dataset's scale. With
+    ``record_config`` (the config as given, for a workspace's report) the run's record.json is one of the outputs.
 
     The outputs appear together when the run completes (:func:`staged_outputs`): they are written in a hidden
     folder inside ``out_dir`` and then replace the previous run's, simulation.json last, so a simulation.json
     always describes the frames, video and contact sheet beside it, and a run killed midway leaves the previous
-    outputs whole (or, killed while they are swapped, no simulation.json: no complete run). Only those four
+    outputs whole (or, killed while they are swapped, no simulation.json: no complete run). Only those five
     entries are replaced, never the whole folder: ``out_dir`` may be a folder of the user's (``--out .``) or
     WORKSPACE/simulate, which also keeps the sim.json ``dgs run`` and the viewer start from. frames/ is
     simulate's own: it is replaced whole, so no frame of a longer previous run stays.
@@ -585,6 +587,8 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
     metrics["camera"] = cameras.record()
     timings = {"setup_s": setup_s, "simulate_s": recorder.simulate_s, "render_s": recorder.render_s,
                "total_s": time.time() - t0}
+    if record_config is not None:
+        write_json(files.record, stage_entry("simulate", record_config, timings, metrics))
     write_json(files.summary, {"metrics": metrics, "timings": timings,
                                "outputs": {"video": files.video.name, "contact_sheet": files.contact_sheet.name,
                                            "frames": [p.name for p in recorder.plys]}})
@@ -598,7 +602,7 @@ def staged_outputs(out_dir: str | Path) -> StagedOutputs:
     complete set."""
     names = SimulateFiles(Path(out_dir))
     return StagedOutputs(out_dir, tuple(p.name for p in (names.frames, names.contact_sheet, names.video,
-                                                         names.summary)), SIMULATION_STAGE)
+                                                         names.record, names.summary)), SIMULATION_STAGE)
 
 
 def staged_files(out_dir: str | Path) -> SimulateFiles:
@@ -673,9 +677,8 @@ def simulate_stage(cfg: SimConfig, out: str | Path | None = None, workspace: str
         if workspace is None:
             raise UserError("--out DIR is needed without a WORKSPACE")
         out = Workspace(workspace, writable=True).simulate.dir
-    result = run(inputs, cfg, out, render, device, fall_depth, metres_per_unit)
+    result = run(inputs, cfg, out, render, device, fall_depth, metres_per_unit,
+                 None if workspace is None else config_json or {})
     if workspace is not None:
-        t = result.metrics["timings"]
-        Workspace(workspace).record_stage("simulate", config_json or {}, t,
-                                          {k: v for k, v in result.metrics.items() if k != "timings"}, result.out_dir)
+        Workspace(workspace).report_published(SimulateFiles(result.out_dir).record)
     return result
