@@ -336,6 +336,7 @@ def apply_grid_condition(g: GridCondition, xn: wp.vec3, v: wp.vec3) -> wp.vec3:
 
 @wp.kernel
 def apply_particle_conditions(
+    offset: int,  # the first particle of this launch (WarpLauncher.split)
     conds: wp.array(dtype=ParticleCondition),
     times: wp.array(dtype=float),  # the solver's device clock: times[0] is the substep's t
     dt: float,
@@ -345,7 +346,7 @@ def apply_particle_conditions(
     obj: wp.array(dtype=wp.int32),
     damage: wp.array(dtype=float),
 ):
-    p = wp.tid()
+    p = wp.tid() + offset
     t = times[0]
     xp = x[p]
     vp = v[p]

@@ -117,11 +117,15 @@ def check_run_length(frame_num: int, frame_dt: float, dt: float, where: str = "c
                         "render; lower frame_num")
 
 
-def simulation_bytes(n_grid: int, n_particles: int, scene: bool) -> int:
-    """The bytes a solver allocates: its grids (and their block flags) and its particle state."""
+def simulation_bytes(n_grid: int, n_particles: int, scene: bool, grid_parts: int = 1) -> int:
+    """The bytes a solver allocates: its grids (and their block flags) and its particle state; ``grid_parts``: its
+    P2G accumulators, each beyond the first another momentum grid (``MPMSolver.p2g_parts``)."""
     blocks = -(-n_grid // 4)
-    nodes = n_grid**3
-    return nodes * (GRID_NODE_BYTES + (SCENE_NODE_BYTES if scene else 0)) + 4 * blocks**3 + PARTICLE_BYTES * n_particles
+    return n_grid**3 * _node_bytes(scene, grid_parts) + 4 * blocks**3 + PARTICLE_BYTES * n_particles
+
+
+def _node_bytes(scene: bool, grid_parts: int) -> int:
+    return GRID_NODE_BYTES + (SCENE_NODE_BYTES if scene else 0) + 16 * (grid_parts - 1)
 
 
 def available_memory(device: str) -> tuple[int, str]:
@@ -150,13 +154,13 @@ def _size(n: float) -> str:
     return f"{n / 1e3:.3g} kB"
 
 
-def check_memory(n_grid: int, n_particles: int, scene: bool, device: str) -> None:
+def check_memory(n_grid: int, n_particles: int, scene: bool, device: str, grid_parts: int = 1) -> None:
     """Refuse a grid and particle count whose buffers need more memory than ``device`` has free, before any of it
     is allocated (n_grid 10000 would ask for terabytes)."""
-    need = simulation_bytes(n_grid, n_particles, scene)
+    need = simulation_bytes(n_grid, n_particles, scene, grid_parts)
     free, where = available_memory(device)
     if need > free:
         raise UserError(f"n_grid = {n_grid} with {n_particles} particles needs about {_size(need)} "
-                        f"({n_grid}^3 nodes x {GRID_NODE_BYTES + (SCENE_NODE_BYTES if scene else 0)} bytes + "
+                        f"({n_grid}^3 nodes x {_node_bytes(scene, grid_parts)} bytes + "
                         f"{PARTICLE_BYTES} bytes a particle), more than the {_size(free)} free ({where}); "
                         "lower n_grid")

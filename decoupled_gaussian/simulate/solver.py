@@ -18,6 +18,12 @@ particle touched are updated and cleared, not the whole n_grid³ grid, and the
 particles are kept sorted by grid block so the transfers walk memory in order
 (``in_input_order`` maps results back to the caller's order).
 
+On the CPU, where Warp runs a launch on one thread, each kernel of the substep is split over ``DGS_THREADS``
+threads (``WarpLauncher.split``): the grid update by blocks and G2P by particles, each writing only its own
+nodes' or particles' state; P2G scatters the particles' :data:`P2G_PARTS` fixed blocks into as many grid
+accumulators, which the grid update sums in block order. Every thread count thus computes the same sums in the same
+order: bit-identical states (tests/test_mpm_threads.py). On CUDA each kernel is one launch, as before.
+
 Nothing in a substep reads back from the device: its time is a device clock's
 (:func:`begin_substep`), the grid update is launched over every block and
 returns at the untouched ones' flags, and the error code is read once per
@@ -49,10 +55,22 @@ from decoupled_gaussian.simulate.checks import (
 )
 from decoupled_gaussian.simulate.kinematics import polar_rotation
 from decoupled_gaussian.simulate.materials import Material, MaterialParams, update_material
-from decoupled_gaussian.warp_interop import WarpLauncher, to_warp
+from decoupled_gaussian.warp_interop import SPLIT_MIN, WarpLauncher, to_warp
 
 BLOCK = wp.constant(4)
 """Edge of a grid block in nodes; blocks are the unit of sparse update and clearing."""
+
+P2G_PARTS = 2
+"""Grid accumulators of a CPU P2G (``MPMSolver.p2g_parts``): the particles are cut into this many blocks, each
+scattered into its own copy of the grid by one thread, and the copies summed in block order by the grid update.
+Warp's CPU ``atomic_add`` is a plain read-add-write, so two threads must never share an accumulator; and the count is
+fixed, not the thread count, so every ``DGS_THREADS`` sums the same numbers in the same order (bit-identical runs).
+Each one beyond the first is a copy of the momentum grid (16 bytes a node: 34 MB at n_grid 128): two use both cores
+of the machine this project runs on; more cores run G2P and the grid update on all of them, P2G on two."""
+
+PIECES_PER_THREAD = 4
+"""Pieces per thread of the split per-particle and per-block launches: the work per index is uneven (sand's return
+mapping costs more than jelly's, the touched blocks lie together), and interleaved pieces share it out."""
 
 ERR_OUTSIDE = wp.constant(1)
 ERR_CFL = wp.constant(2)
@@ -128,8 +146,18 @@ def stencil_base(xp: wp.vec3, n: int) -> wp.vec3i:
     return b
 
 
+@wp.func
+def grid_part(p: int, n_p: int, parts: int) -> int:
+    """The P2G part (grid accumulator) of particle ``p``: part ``b`` holds particles ``[n_p·b // parts,
+    n_p·(b + 1) // parts)``, the pieces :meth:`WarpLauncher.split` cuts ``n_p`` into when it cuts ``parts`` pieces,
+    so no two threads ever scatter into one accumulator. In int64: ``(p + 1)·parts`` would overflow int32 at
+    hundreds of millions of particles."""
+    return int((wp.int64(p + 1) * wp.int64(parts) - wp.int64(1)) // wp.int64(n_p))
+
+
 @wp.kernel
 def p2g(
+    offset: int,
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     C: wp.array(dtype=wp.mat33),
@@ -139,11 +167,14 @@ def p2g(
     inv_dx: float,
     dt: float,
     n: int,
-    grid: wp.array3d(dtype=wp.vec4),
+    parts: int,
+    grid: wp.array4d(dtype=wp.vec4),
     flags: wp.array3d(dtype=wp.int32),
     err: wp.array(dtype=wp.int32),
 ):
-    p = wp.tid()
+    """Scatter into ``grid[part]``, the particle's accumulator (``grid_part``); the grid update sums them."""
+    p = wp.tid() + offset
+    part = grid_part(p, x.shape[0], parts)
     xp = x[p] * inv_dx
     base = stencil_base(xp, n)
     if base[0] < 0:
@@ -162,7 +193,8 @@ def p2g(
                 dpos = (wp.vec3(float(i), float(j), float(k)) - fx) * dx
                 weight = w[i, 0] * w[j, 1] * w[k, 2]
                 mom = weight * (mv + affine * dpos)
-                wp.atomic_add(grid, base[0] + i, base[1] + j, base[2] + k, wp.vec4(mom[0], mom[1], mom[2], weight * m))
+                wp.atomic_add(grid, part, base[0] + i, base[1] + j, base[2] + k,
+                              wp.vec4(mom[0], mom[1], mom[2], weight * m))
     for a in range(2):
         for b in range(2):
             for c in range(2):
@@ -212,16 +244,21 @@ def end_substep(counter: wp.array(dtype=wp.int32), status: wp.array(dtype=wp.int
 
 @wp.func
 def update_node(i: int, j: int, k: int, prm: GridParams, times: wp.array(dtype=float),
-                grid: wp.array3d(dtype=wp.vec4), scene_mask: wp.array3d(dtype=wp.uint8),
+                grid: wp.array4d(dtype=wp.vec4), scene_mask: wp.array3d(dtype=wp.uint8),
                 conds: wp.array(dtype=bcm.GridCondition), grid_v: wp.array3d(dtype=wp.vec3)):
     if i >= prm.n or j >= prm.n or k >= prm.n:
         return
-    g = grid[i, j, k]
+    # the reduction of P2G's accumulators, in part order (the same sum whichever thread scattered which part),
+    # each zeroed as it is read: clear for the next P2G
+    g = grid[0, i, j, k]
+    grid[0, i, j, k] = wp.vec4(0.0)
+    for part in range(1, grid.shape[0]):
+        g += grid[part, i, j, k]
+        grid[part, i, j, k] = wp.vec4(0.0)
     m = g[3]
     if m <= 0.0:
         grid_v[i, j, k] = wp.vec3(0.0)
         return
-    grid[i, j, k] = wp.vec4(0.0)
     t = times[0]
     v = wp.vec3(g[0], g[1], g[2]) / m + prm.dt * prm.gravity
     v = v * prm.damping
@@ -250,18 +287,19 @@ def update_node(i: int, j: int, k: int, prm: GridParams, times: wp.array(dtype=f
 
 @wp.kernel
 def grid_update(
+    offset: int,
     prm: GridParams,
     flags: wp.array3d(dtype=wp.int32),
     times: wp.array(dtype=float),
-    grid: wp.array3d(dtype=wp.vec4),
+    grid: wp.array4d(dtype=wp.vec4),
     scene_mask: wp.array3d(dtype=wp.uint8),
     conds: wp.array(dtype=bcm.GridCondition),
     grid_v: wp.array3d(dtype=wp.vec3),
 ):
-    """Node velocities of the blocks P2G touched into grid_v; the momentum grid is zeroed on the way (it is clear
-    for the next P2G). Launched over every block (× ``prm.lanes``), untouched ones return at their flag: a fixed
-    launch size, where a list of the touched blocks would need their count on the host."""
-    tid = wp.tid()
+    """Node velocities of the blocks P2G touched into grid_v, from the sum of P2G's accumulators, which are zeroed
+    on the way (they are clear for the next P2G). Launched over every block (× ``prm.lanes``), untouched ones return
+    at their flag: a fixed launch size, where a list of the touched blocks would need their count on the host."""
+    tid = wp.tid() + offset
     blk = tid // prm.lanes
     nb = prm.blocks_per_axis
     bi, bj, bk = blk // (nb * nb), (blk // nb) % nb, blk % nb
@@ -273,8 +311,8 @@ def grid_update(
 
 
 @wp.kernel
-def clear_flags(nb: int, flags: wp.array3d(dtype=wp.int32)):
-    b = wp.tid()
+def clear_flags(offset: int, nb: int, flags: wp.array3d(dtype=wp.int32)):
+    b = wp.tid() + offset
     flags[b // (nb * nb), (b // nb) % nb, b % nb] = 0
 
 
@@ -288,6 +326,7 @@ class G2PParams:
 
 @wp.kernel
 def g2p(
+    offset: int,
     prm: G2PParams,
     times: wp.array(dtype=float),
     grid_v: wp.array3d(dtype=wp.vec3),
@@ -304,7 +343,7 @@ def g2p(
     damage: wp.array(dtype=float),
     err: wp.array(dtype=wp.int32),
 ):
-    p = wp.tid()
+    p = wp.tid() + offset
     xp = x[p] * prm.inv_dx
     base = stencil_base(xp, prm.n)
     if base[0] < 0:
@@ -347,6 +386,7 @@ def g2p(
 
 @wp.kernel
 def init_stress(
+    offset: int,
     materials: wp.array(dtype=MaterialParams),
     mat: wp.array(dtype=wp.int32),
     dt: float,
@@ -358,7 +398,7 @@ def init_stress(
     damage: wp.array(dtype=float),
 ):
     """Stress of the initial state; the polar rotation is warm-started from an exact (SVD) one."""
-    p = wp.tid()
+    p = wp.tid() + offset
     u = update_material(materials[mat[p]], F[p], wp.quat_from_matrix(R0[p]), plastic[p], damage[p], 0.0, dt)
     F[p] = u.F
     tau[p] = u.tau
@@ -388,13 +428,24 @@ class MPMSolver:
     """
 
     def __init__(self, particles: Particles, materials: list[Material], boundary_conditions: list,
-                 options: SolverOptions, device: str = "cpu", capture: bool | None = None):
+                 options: SolverOptions, device: str = "cpu", capture: bool | None = None,
+                 p2g_parts: int | None = None):
         """``capture``: replay each run of substeps as a captured graph (default: on CUDA; CPU graphs give the
-        same results, which tests/test_mpm.py checks)."""
+        same results, which tests/test_mpm.py checks). ``p2g_parts``: grid accumulators of P2G (default
+        :data:`P2G_PARTS` on the CPU from :data:`SPLIT_MIN` particles, else 1: one launch, CUDA's atomics)."""
         self.options, self.device, self.materials = options, device, list(materials)
         self.boundary_conditions = list(boundary_conditions)
         self.time, self.substep = 0.0, 0
         dev = torch.device(device)
+        n_p = particles.x.shape[0] if particles.x.dim() == 2 else 0
+        if p2g_parts is None:
+            p2g_parts = P2G_PARTS if dev.type == "cpu" and n_p >= SPLIT_MIN else 1
+        if p2g_parts < 1:
+            raise ValueError(f"p2g_parts = {p2g_parts}: needs >= 1")
+        self.p2g_parts = int(p2g_parts)
+        self.on_phase: Callable[[str], None] | None = None
+        """Called with each phase's name after its launches in a launched substep (benchmarks/bench_mpm.py)."""
+        self._serial = False  # while capturing on the CPU: one thread records every launch
         # CUDA graphs cannot be captured on the legacy default stream, which is torch's: the solver works on a
         # stream of its own, ordered after the caller's work and before what the caller does next (_own_stream)
         self._stream = torch.cuda.Stream(device=dev) if dev.type == "cuda" else None
@@ -449,7 +500,7 @@ class MPMSolver:
             raise UserError(f"particles: need x [N, 3] and vol [N], got {tuple(particles.x.shape)} and "
                             f"{tuple(particles.vol.shape)}")
         scene = any(isinstance(bc, bcm.SceneDirichlet) for bc in self.boundary_conditions)
-        check_memory(self.options.n_grid, n_p, scene, self.device)
+        check_memory(self.options.n_grid, n_p, scene, self.device, grid_parts=self.p2g_parts)
 
     def _init_particles(self, particles: Particles) -> None:
         """The per-particle state, copied from the caller's tensors (the solver updates it in place)."""
@@ -495,7 +546,7 @@ class MPMSolver:
         f32, dev = self._f32, torch.device(self.device)
         n, nb = self.options.n_grid, -(-self.options.n_grid // 4)
         self.blocks_per_axis = nb
-        self.grid = torch.zeros(n, n, n, 4, **f32)
+        self.grid = torch.zeros(self.p2g_parts, n, n, n, 4, **f32)  # [part]: P2G's accumulators, summed into [0]
         self.grid_v = torch.zeros(n, n, n, 3, **f32)
         self.flags = torch.zeros(nb, nb, nb, dtype=torch.int32, device=dev)
         self.scene_mask = torch.zeros(1, 1, 1, dtype=torch.uint8, device=dev)
@@ -549,9 +600,9 @@ class MPMSolver:
         """The stress the first P2G scatters (later substeps get theirs from G2P), with the polar rotation
         warm-started from an exact one."""
         R0 = self.rotations().contiguous()
-        self._launch(init_stress, dim=self.x.shape[0],
-                     inputs=[self._materials_wp, self._wmat, self.options.dt, to_warp(R0, wp.mat33),
-                             self._wF, self._wtau, self._wq, self._wplastic, self._wdamage])
+        self._split(init_stress, self.x.shape[0],
+                    [self._materials_wp, self._wmat, self.options.dt, to_warp(R0, wp.mat33), self._wF, self._wtau,
+                     self._wq, self._wplastic, self._wdamage])
 
     @staticmethod
     def _ints(t: torch.Tensor | None, n: int, dev: torch.device) -> torch.Tensor:
@@ -590,7 +641,7 @@ class MPMSolver:
         g2p_prm = G2PParams()
         g2p_prm.inv_dx, g2p_prm.dt, g2p_prm.n, g2p_prm.rpic = 1.0 / o.dx, o.dt, o.n_grid, o.rpic_damping
         self._p2g_args = [self._wx, self._wv, self._wC, self._wtau, self._wmass, self._wvol, 1.0 / o.dx, o.dt,
-                          o.n_grid, self._wgrid, self._wflags, self._werr]
+                          o.n_grid, self.p2g_parts, self._wgrid, self._wflags, self._werr]
         grid = self._grid_params()
         n_blocks = self.blocks_per_axis ** 3
         self._grid_dim = n_blocks * grid.lanes
@@ -604,18 +655,38 @@ class MPMSolver:
         self.capture = self._launch.device.is_cuda if capture is None else bool(capture)
         self._graphs: dict[int, object] = {}  # captured runs of substeps by their length
 
+    def _split(self, kernel, dim: int, inputs: list, pieces: int = PIECES_PER_THREAD) -> None:
+        """``kernel(offset, *inputs)`` over ``[0, dim)`` on the CPU's threads (one thread while a capture records
+        the launches, one launch on CUDA): for kernels that write only their own index's outputs. (And the error
+        code: two threads raising different codes at once may keep either, a plain read-max-write on the CPU; the
+        substep that first raised one is counted by ``end_substep`` all the same.)"""
+        self._launch.split(kernel, dim, inputs, pieces, 1 if self._serial else None)
+
+    def _p2g(self) -> None:
+        """P2G's :attr:`p2g_parts` blocks of particles on as many threads as divide them (at most the launcher's),
+        each thread's blocks in turn: ``split`` cuts ``parts·pieces_per_thread = p2g_parts`` pieces, the blocks of
+        ``grid_part``, so a thread scatters only into its own blocks' accumulators."""
+        parts, threads = self.p2g_parts, 1 if self._serial else self._launch.threads
+        runners = max(d for d in range(1, min(parts, threads) + 1) if parts % d == 0)
+        self._launch.split(p2g, self.x.shape[0], self._p2g_args, parts // runners, runners)
+
     def _launch_substep(self, t: float | None) -> None:
         """One substep's launches, reading nothing back. ``t`` (host time) skips the particle conditions while
         none is active; None, under capture, launches them every substep (the kernel checks their windows)."""
-        n_p = self.x.shape[0]
+        n_p, phase = self.x.shape[0], self.on_phase or _no_phase
         self._launch(begin_substep, 1, self._begin_args)
         if self._pwindows and (t is None or any(t0 <= t < t1 for t0, t1 in self._pwindows)):
-            self._launch(bcm.apply_particle_conditions, n_p, self._pcond_args)
-        self._launch(p2g, n_p, self._p2g_args)
-        self._launch(grid_update, self._grid_dim, self._grid_args)
-        self._launch(clear_flags, self.blocks_per_axis ** 3, self._clear_args)
-        self._launch(g2p, n_p, self._g2p_args)
+            self._split(bcm.apply_particle_conditions, n_p, self._pcond_args)
+            phase("conditions")
+        self._p2g()
+        phase("p2g")
+        self._split(grid_update, self._grid_dim, self._grid_args)
+        phase("grid_update")
+        self._split(clear_flags, self.blocks_per_axis ** 3, self._clear_args, 1)
+        phase("grid_clear")
+        self._split(g2p, n_p, self._g2p_args)
         self._launch(end_substep, 1, [self._wcounter, self._wstatus])
+        phase("g2p")
 
     def _run_substeps(self, k: int) -> None:
         """``k`` substeps: one replay of a graph captured at the first run of that length, or launched one by one."""
@@ -625,9 +696,14 @@ class MPMSolver:
             return
         graph = self._graphs.get(k)
         if graph is None:
-            with wp.ScopedCapture(device=self._launch.device, stream=self._launch.stream) as capture:
-                for _ in range(k):
-                    self._launch_substep(None)
+            # a CPU capture records launches; it is not made to record them from several threads at once
+            self._serial = self._launch.device.is_cpu
+            try:
+                with wp.ScopedCapture(device=self._launch.device, stream=self._launch.stream) as capture:
+                    for _ in range(k):
+                        self._launch_substep(None)
+            finally:
+                self._serial = False
             graph = self._graphs[k] = capture.graph
         wp.capture_launch(graph, stream=self._launch.stream)
 
@@ -712,6 +788,10 @@ class MPMSolver:
     def rotations(self) -> torch.Tensor:  # [N, 3, 3]
         """Rotation of each particle's polar decomposition of F (for Gaussian kinematics)."""
         return polar_rotation(self.F)
+
+
+def _no_phase(name: str) -> None:
+    pass
 
 
 @dataclass
