@@ -9,9 +9,11 @@ the load of a shared machine falls on all of them alike:
 - ``single``: the one-launch path (``p2g_parts=1``, one thread), as before issue 22;
 - ``threads=T`` for each ``--threads`` T: the split substep (``P2G_PARTS`` accumulators) on T threads.
 
-Each substep is timed whole and by phase (``MPMSolver.on_phase``): particle conditions, P2G, the reduction of the
-P2G accumulators, the grid update, the clearing of the block flags (``grid_clear``; the momentum grid itself is
-zeroed as the grid update reads it) and G2P. On CUDA one solver (captured graphs) and no phases.
+Each substep is timed whole and by phase (``MPMSolver.on_phase``): particle conditions, P2G, the grid update, the
+clearing of the block flags (``grid_clear``; the momentum grid itself is zeroed as the grid update reads it) and G2P
+(with the substep's end). The reduction of the P2G accumulators is part of the grid update, which reads them
+node by node: its cost is the grid update of ``threads=1`` less that of ``single``, printed as ``reduction``.
+Ratios are ``threads=1`` over each ``threads=T``, of the same run. On CUDA one solver (captured graphs), no phases.
 
     .venv/bin/python benchmarks/bench_mpm.py [--out benchmarks/results/bench_mpm.json] [--device cpu]
         [--cases 100000:128,20000:64] [--threads 1,2] [--repeats 50]
@@ -36,7 +38,7 @@ from decoupled_gaussian.simulate import boundary as bc
 from decoupled_gaussian.simulate.materials import Material
 from decoupled_gaussian.simulate.solver import MPMSolver, Particles, SolverOptions
 
-PHASES = ("conditions", "p2g", "reduction", "grid_update", "grid_clear", "g2p")
+PHASES = ("conditions", "p2g", "grid_update", "grid_clear", "g2p")
 
 
 def make_solver(n_particles: int, n_grid: int, device: str, seed: int = 0, **kwargs) -> MPMSolver:
@@ -120,6 +122,9 @@ def print_case(r: dict) -> None:
         if len(rows) > 2 and vals[1]:  # threads=1 over threads=T, same run
             ratios = "".join(f"{vals[1] / v:11.2f}x" if v else f"{'-':>12}" for v in vals[2:])
         print(f"  {key:<20}{cells}{ratios}", flush=True)
+    if len(rows) > 1 and "grid_update" in rows[1]["phases_ms_median"]:
+        extra = rows[1]["phases_ms_median"]["grid_update"] - rows[0]["phases_ms_median"]["grid_update"]
+        print(f"  {'(reduction)':<20}{'-':>12}{extra:12.2f}   grid_update of threads=1 less single's")
 
 
 def main() -> None:

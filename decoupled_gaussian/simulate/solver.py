@@ -68,9 +68,15 @@ fixed, not the thread count, so every ``DGS_THREADS`` sums the same numbers in t
 Each one beyond the first is a copy of the momentum grid (16 bytes a node: 34 MB at n_grid 128): two use both cores
 of the machine this project runs on; more cores run G2P and the grid update on all of them, P2G on two."""
 
-PIECES_PER_THREAD = 4
-"""Pieces per thread of the split per-particle and per-block launches: the work per index is uneven (sand's return
-mapping costs more than jelly's, the touched blocks lie together), and interleaved pieces share it out."""
+PIECES_PER_THREAD = 2
+"""Pieces per thread of the split per-particle launches. Interleaved pieces share out uneven work (sand's return
+mapping costs more than jelly's, and the block-sorted particles keep each material together), but every piece is a
+launch: on this 2-core machine, busy with two other runs, a 20k-particle substep on two threads took 14.5 ms with one
+piece a thread, 15.0 with two, 15.7 with four and 17.1 with eight (docs/decisions.md, issue 22)."""
+
+GRID_PIECES_PER_THREAD = 4
+"""Pieces per thread of the split grid update: the touched blocks lie together wherever the object is in the grid
+(one half of the block range may hold all of them), so the blocks are dealt out in finer interleaved pieces."""
 
 ERR_OUTSIDE = wp.constant(1)
 ERR_CFL = wp.constant(2)
@@ -655,12 +661,12 @@ class MPMSolver:
         self.capture = self._launch.device.is_cuda if capture is None else bool(capture)
         self._graphs: dict[int, object] = {}  # captured runs of substeps by their length
 
-    def _split(self, kernel, dim: int, inputs: list, pieces: int = PIECES_PER_THREAD) -> None:
+    def _split(self, kernel, dim: int, inputs: list, pieces: int | None = None) -> None:
         """``kernel(offset, *inputs)`` over ``[0, dim)`` on the CPU's threads (one thread while a capture records
         the launches, one launch on CUDA): for kernels that write only their own index's outputs. (And the error
         code: two threads raising different codes at once may keep either, a plain read-max-write on the CPU; the
         substep that first raised one is counted by ``end_substep`` all the same.)"""
-        self._launch.split(kernel, dim, inputs, pieces, 1 if self._serial else None)
+        self._launch.split(kernel, dim, inputs, pieces or PIECES_PER_THREAD, 1 if self._serial else None)
 
     def _p2g(self) -> None:
         """P2G's :attr:`p2g_parts` blocks of particles on as many threads as divide them (at most the launcher's),
@@ -680,7 +686,7 @@ class MPMSolver:
             phase("conditions")
         self._p2g()
         phase("p2g")
-        self._split(grid_update, self._grid_dim, self._grid_args)
+        self._split(grid_update, self._grid_dim, self._grid_args, GRID_PIECES_PER_THREAD)
         phase("grid_update")
         self._split(clear_flags, self.blocks_per_axis ** 3, self._clear_args, 1)
         phase("grid_clear")
