@@ -7,7 +7,8 @@ One substep reads in the order of the algorithm:
    quadratic B-splines (MLS-MPM, Hu et al. 2018 eq. 16–17);
 3. grid update on the touched blocks only: v = mv/m + Δt g, damping, scene
    Dirichlet nodes, colliders, cuboids and the bounding box; the momentum
-   grid is zeroed as it is read, so it is clear for the next P2G;
+   grid is zeroed as it is read, so it is clear for the next P2G, and on the
+   CPU so is each block's flag (on CUDA ``clear_flags`` clears them after);
 4. G2P: v, APIC C, x += Δt v, F ← (I + Δt C) F, then in the same pass the
    return mapping and the Kirchhoff stress of the next substep.
 
@@ -314,6 +315,8 @@ def grid_update(
     for loc in range(tid % prm.lanes, BLOCK * BLOCK * BLOCK, prm.lanes):
         update_node(bi * BLOCK + loc // (BLOCK * BLOCK), bj * BLOCK + (loc // BLOCK) % BLOCK, bk * BLOCK + loc % BLOCK,
                     prm, times, grid, scene_mask, conds, grid_v)
+    if prm.lanes == 1:  # the block's one thread (the CPU) clears its flag; CUDA's 64 lanes leave it to clear_flags
+        flags[bi, bj, bk] = 0
 
 
 @wp.kernel
@@ -650,7 +653,7 @@ class MPMSolver:
                           o.n_grid, self.p2g_parts, self._wgrid, self._wflags, self._werr]
         grid = self._grid_params()
         n_blocks = self.blocks_per_axis ** 3
-        self._grid_dim = n_blocks * grid.lanes
+        self._grid_dim, self._grid_lanes = n_blocks * grid.lanes, grid.lanes
         self._grid_args = [grid, self._wflags, self._wtimes, self._wgrid, self._wscene, self._gconds, self._wgrid_v]
         self._clear_args = [self.blocks_per_axis, self._wflags]
         self._g2p_args = [g2p_prm, self._wtimes, self._wgrid_v, self._materials_wp, self._wmat, self._whold,
@@ -688,8 +691,9 @@ class MPMSolver:
         phase("p2g")
         self._split(grid_update, self._grid_dim, self._grid_args, GRID_PIECES_PER_THREAD)
         phase("grid_update")
-        self._split(clear_flags, self.blocks_per_axis ** 3, self._clear_args, 1)
-        phase("grid_clear")
+        if self._grid_lanes > 1:
+            self._launch(clear_flags, self.blocks_per_axis ** 3, [0, *self._clear_args])
+            phase("grid_clear")
         self._split(g2p, n_p, self._g2p_args)
         self._launch(end_substep, 1, [self._wcounter, self._wstatus])
         phase("g2p")
