@@ -57,18 +57,47 @@ class RunFolder:
     report = InFolder("report.json")
 
 
+def made_with(ws: Workspace, stages: tuple[str, ...], config: dict, metrics: dict | None = None) -> bool:
+    """Whether the workspace's last run of ``stages`` had ``config`` and the ``metrics`` given (the clicks).
+
+    Only what this run sets is compared: a key this run leaves to the stage (None: a resolved default, such as
+    the background) or one the record predates (a field added since) is no difference, so a code update does
+    not retrain; a preset or click that differs is. A workspace without that stage's entry reads as made
+    otherwise."""
+    entries = [e for e in ws.read_report()["stages"] if e["stage"] in stages]
+    if not entries:
+        return False
+    last = entries[-1]
+    return _agrees(last["config"], _as_json(config)) and \
+        all(_as_json(last["metrics"].get(k)) == _as_json(v) for k, v in (metrics or {}).items())
+
+
+def _agrees(recorded, wanted) -> bool:
+    if isinstance(wanted, dict) and isinstance(recorded, dict):
+        return all(k not in recorded or _agrees(recorded[k], v) for k, v in wanted.items() if v is not None)
+    return wanted is None or recorded == wanted
+
+
+def _as_json(value):
+    return json.loads(json.dumps(value))
+
+
 @dataclass
 class StageTimer:
-    """Runs named steps, skips finished ones, and records wall times for the summary."""
+    """Runs named steps, skips finished ones made with the same settings, and records wall times for the summary."""
 
     force: bool = False
     timings: dict = field(default_factory=dict)
 
-    def step(self, name: str, done: Path, run: Callable[[], object]) -> None:
+    def step(self, name: str, done: Path, run: Callable[[], object], made_as: Callable[[], bool] | None = None) -> None:
+        """``run()`` unless ``done`` exists and ``made_as()`` (when given) says its run had this run's settings: a
+        second ``dgs run`` with another click or preset must not reuse the first one's segmentation."""
         if done.exists() and not self.force:
-            log.info(f"[dim]{name}: reusing {done}[/dim]")
-            self.timings[name] = 0.0
-            return
+            if made_as is None or made_as():
+                log.info(f"[dim]{name}: reusing {done}[/dim]")
+                self.timings[name] = 0.0
+                return
+            log.info(f"{name}: {done} was made with other settings; running it again")
         log.info(f"[bold]{name}[/bold]")
         t = time.time()
         run()
@@ -312,23 +341,29 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, 
     (:func:`knock_off_config`).
     """
     ws = Workspace(ws_dir, writable=True)
+    prepare_config = size.prepare_config(seed)
     timer.step("prepare", ws.prepare.scene_ply, lambda: prepare(
-        dataset, ws_dir, size.prepare_config(seed), downscale=downscale, accept_poses=accept_poses, device=device))
+        dataset, ws_dir, prepare_config, downscale=downscale, accept_poses=accept_poses, device=device),
+        lambda: made_with(ws, ("prepare", "import-ply"), prepare_config.to_json()))
+    clicks, negatives = click_for(ws)
+    segment_config = size.segment_config(seed)
 
     def run_segment():
-        clicks, negatives = click_for(ws)
         log.info("clicking " + ", ".join(f"view {c.view} at ({c.x:.1f}, {c.y:.1f})" for c in clicks))
         segment(ws_dir, ClickGrabCut(clicks, negatives, out_dir=ws.segment.click_masks),
-                size.segment_config(seed), clicks=clicks,
+                segment_config, clicks=clicks,
                 negatives=negatives, up=up, device=device)
 
-    timer.step("segment", ws.segment.object_ply, run_segment)
-    timer.step("decouple", ws.restore.object_ply, lambda: decouple_workspace(
-        ws_dir, size.decouple_config(seed), device=device))
+    timer.step("segment", ws.segment.object_ply, run_segment, lambda: made_with(
+        ws, ("segment",), segment_config.to_json(),
+        {"clicks": [[c.view, c.x, c.y] for c in clicks], "negative_clicks": [[c.view, c.x, c.y] for c in negatives]}))
+    decouple_config = size.decouple_config(seed)
+    timer.step("decouple", ws.restore.object_ply, lambda: decouple_workspace(ws_dir, decouple_config, device=device),
+               lambda: made_with(ws, ("decouple",), decouple_config.to_json()))
     video = ws.simulate.video
+    cfg_json = sim_config or knock_off_config(ws, size, floor, capture, metres_per_unit)
 
     def run_simulate():
-        cfg_json = sim_config or knock_off_config(ws, size, floor, capture, metres_per_unit)
         write_json(ws.simulate.config, cfg_json)
         simulate_stage(parse_config(cfg_json, str(ws.simulate.config)), workspace=ws_dir,
                        render=RenderOptions(width=size.video_size,  # height: the training views' aspect
@@ -336,7 +371,8 @@ def run_pipeline(dataset: Path, ws_dir: Path, size: RunSize, timer: StageTimer, 
                        fall_depth=FALL_DEPTH, seed=seed, config_json=cfg_json, metres_per_unit=metres_per_unit,
                        device=device)
 
-    timer.step("simulate", ws.simulate.summary, run_simulate)  # moved in last: the outputs are all there
+    timer.step("simulate", ws.simulate.summary, run_simulate,  # moved in last: the outputs are all there
+               lambda: made_with(ws, ("simulate",), cfg_json))
     return video
 
 
@@ -397,8 +433,8 @@ def restoration_vs_truth(ws: Workspace, scene_dir: Path) -> dict | None:
     clouds, when the dataset is a benchmark scene with ground truth; None for a user's capture."""
     if not (scene_dir / "gt_geometry" / "meta.json").exists():
         return None
-    test_every = next((e["config"].get("test_every", 8) for e in ws.read_report()["stages"]
-                       if e["stage"] == "prepare"), 8)
+    test_every = next((e["config"].get("test_every", 8) for e in reversed(ws.read_report()["stages"])
+                       if e["stage"] == "prepare"), 8)  # the last preparation's: the one in the workspace
     data = load_case_data(scene_dir, ws.root, 1, test_every, ws.background().tolist())
     restored = ws.restore.read()
     methods = {"restored": Restored(restored.object, restored.interior, restored.scene),
