@@ -13,7 +13,9 @@ Each substep is timed whole and by phase (``MPMSolver.on_phase``): particle cond
 clearing of the block flags (``grid_clear``; the momentum grid itself is zeroed as the grid update reads it) and G2P
 (with the substep's end). The reduction of the P2G accumulators is part of the grid update, which reads them
 node by node: its cost is the grid update of ``threads=1`` less that of ``single``, printed as ``reduction``.
-Ratios are ``threads=1`` over each ``threads=T``, of the same run. On CUDA one solver (captured graphs), no phases.
+Ratios are ``threads=1`` over each ``threads=T``, of the same run. ``cpu`` is the process's CPU time a substep,
+all threads together: what splitting adds to the work, whether or not a core was free to run the second thread.
+On CUDA one solver (captured graphs), no phases.
 
     .venv/bin/python benchmarks/bench_mpm.py [--out benchmarks/results/bench_mpm.json] [--device cpu]
         [--cases 100000:128,20000:64] [--threads 1,2] [--repeats 50]
@@ -85,6 +87,7 @@ def time_case(n_particles: int, n_grid: int, device: str, threads: list[int], re
         if device == "cpu":
             clocks[name] = solvers[name].on_phase = PhaseClock(device)
     whole: dict[str, list[float]] = defaultdict(list)
+    cpu: dict[str, list[float]] = defaultdict(list)  # the process's CPU time: every thread's work
     phases: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for _ in range(repeats):
         for name, _, _ in configs:
@@ -92,16 +95,18 @@ def time_case(n_particles: int, n_grid: int, device: str, threads: list[int], re
             if clock:
                 clock.start()
             wp.synchronize_device(device)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             solver.step(1)
             wp.synchronize_device(device)
             whole[name].append((time.perf_counter() - t0) * 1e3)
+            cpu[name].append((time.process_time() - c0) * 1e3)
             for phase, ms in (clock.ms if clock else {}).items():
                 phases[name][phase].append(ms)
     rows = []
     for name, t, kwargs in configs:
         s = solvers[name]
         rows.append({"config": name, "threads": s._launch.threads, "p2g_parts": s.p2g_parts, **summary(whole[name]),
+                     "cpu_ms_per_substep_median": statistics.median(cpu[name]),
                      "phases_ms_median": {p: statistics.median(phases[name][p]) for p in PHASES if phases[name][p]}})
     base = rows[-1]  # the most threads: the figures gpu_check.py and the tables read
     return {"n_particles": n_particles, "n_grid": n_grid, "repeats": repeats,
@@ -113,8 +118,9 @@ def print_case(r: dict) -> None:
     head = f"N={r['n_particles']} n_grid={r['n_grid']}"
     print(f"{head:<22}" + "".join(f"{row['config']:>12}" for row in rows)
           + ("".join(f"{'ratio ' + row['config'][8:]:>12}" for row in rows[2:]) if len(rows) > 2 else ""))
-    for key in ("total",) + PHASES:
-        vals = [row["ms_per_substep_median"] if key == "total" else row["phases_ms_median"].get(key) for row in rows]
+    for key in ("total", "cpu") + PHASES:
+        vals = [row["ms_per_substep_median"] if key == "total" else row["cpu_ms_per_substep_median"] if key == "cpu"
+                else row["phases_ms_median"].get(key) for row in rows]
         if all(v is None for v in vals):
             continue
         cells = "".join(f"{v:12.2f}" if v is not None else f"{'-':>12}" for v in vals)
