@@ -69,6 +69,13 @@ fixed, not the thread count, so every ``DGS_THREADS`` sums the same numbers in t
 Each one beyond the first is a copy of the momentum grid (16 bytes a node: 34 MB at n_grid 128): two use both cores
 of the machine this project runs on; more cores run G2P and the grid update on all of them, P2G on two."""
 
+
+def default_p2g_parts(device: str, n_particles: int) -> int:
+    """The P2G grid accumulators a solver of ``n_particles`` on ``device`` uses: :data:`P2G_PARTS` on the CPU
+    from :data:`SPLIT_MIN` particles, else 1 (one launch, CUDA's atomics); the stage's memory check counts them."""
+    return P2G_PARTS if torch.device(device).type == "cpu" and n_particles >= SPLIT_MIN else 1
+
+
 PIECES_PER_THREAD = 2
 """Pieces per thread of the split per-particle launches. Interleaved pieces share out uneven work (sand's return
 mapping costs more than jelly's, and the block-sorted particles keep each material together), but every piece is a
@@ -448,7 +455,7 @@ class MPMSolver:
         dev = torch.device(device)
         n_p = particles.x.shape[0] if particles.x.dim() == 2 else 0
         if p2g_parts is None:
-            p2g_parts = P2G_PARTS if dev.type == "cpu" and n_p >= SPLIT_MIN else 1
+            p2g_parts = default_p2g_parts(device, n_p)
         if p2g_parts < 1:
             raise ValueError(f"p2g_parts = {p2g_parts}: needs >= 1")
         self.p2g_parts = int(p2g_parts)

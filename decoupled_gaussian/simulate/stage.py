@@ -49,7 +49,7 @@ from decoupled_gaussian.simulate.setup import (
     has_extent,
     rotation_between,
 )
-from decoupled_gaussian.simulate.solver import FrameState, Particles
+from decoupled_gaussian.simulate.solver import FrameState, Particles, default_p2g_parts
 from decoupled_gaussian.simulate.units import BoxUnits, config_in_box, gravity_magnitude
 from decoupled_gaussian.simulate.video import (
     FrameCameras,
@@ -561,7 +561,8 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
     up = np.asarray(inputs.up, dtype=np.float64)
     up = up / np.linalg.norm(up)
     objects = gather_objects(inputs.objects, cfg.opacity_threshold)
-    check_memory(cfg.options.n_grid, len(objects.points), inputs.scene is not None, device)  # before any grid
+    check_memory(cfg.options.n_grid, len(objects.points), inputs.scene is not None, device,  # before any grid
+                 default_p2g_parts(device, len(objects.points)))
     space = _sim_area_space(cfg, objects.points, up, _grid_padding(cfg), fall_depth)
     cfg, units = box_config(cfg, inputs, objects.points, up, space, metres_per_unit)
     cloud0_sim = space.cloud_to_sim(objects.cloud)
