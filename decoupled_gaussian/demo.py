@@ -94,11 +94,11 @@ class StageTimer:
         second ``dgs run`` with another click or preset must not reuse the first one's segmentation."""
         if done.exists() and not self.force:
             if made_as is None or made_as():
-                log.info(f"[dim]{name}: reusing {done}[/dim]")
+                log.info(f"{name}: reusing {done}", "dim")
                 self.timings[name] = 0.0
                 return
             log.info(f"{name}: {done} was made with other settings; running it again")
-        log.info(f"[bold]{name}[/bold]")
+        log.info(name, "bold")
         t = time.time()
         run()
         self.timings[name] = round(time.time() - t, 2)

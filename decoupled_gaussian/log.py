@@ -28,9 +28,11 @@ def is_quiet() -> bool:
     return _state["quiet"]
 
 
-def info(message: str) -> None:
+def info(message: str, style: str = "") -> None:
+    """A progress message, plain text in ``style`` (a rich style such as "bold"): a path in it such as
+    ``scan[/x]`` is printed as written, never read as markup (rich raised MarkupError after a stage's work)."""
     if not _state["quiet"]:
-        console.print(message)
+        console.print(escape(message), style=style or None, soft_wrap=True)
 
 
 def warn(message: str) -> None:
@@ -79,7 +81,8 @@ class Bar:
         if self._plain and (time.time() - self._last_print > 30 or self.completed == self.total):
             # logs (CI, nohup) get a line every 30 s instead of a live bar
             self._last_print = time.time()
-            console.print(f"{self.description}: {self.completed}/{self.total if self.total else '?'} {info or ''}")
+            total = self.total if self.total else "?"
+            console.print(escape(f"{self.description}: {self.completed}/{total} {info or ''}"))
         if self._progress is not None:
             kwargs = {} if info is None else {"info": info}
             self._progress.update(self._task, advance=advance, **kwargs)

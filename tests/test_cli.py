@@ -47,6 +47,15 @@ def test_user_errors_and_warnings_print_brackets_as_written(tmp_path, capsys):
     assert str(odd) in capsys.readouterr().err  # rich markup would crash on [/x] and swallow [view]
     log.warn("pip install 'decoupled-gaussian[view]'")
     assert "decoupled-gaussian[view]" in capsys.readouterr().err
+    quiet = log.is_quiet()
+    log.set_quiet(False)
+    try:
+        log.info(f"wrote {odd}")  # progress messages too: a workspace under scan[/x] once raised MarkupError here
+        log.info(f"segment: reusing {odd}", "dim")
+    finally:
+        log.set_quiet(quiet)
+    err = capsys.readouterr().err
+    assert f"wrote {odd}" in err and f"segment: reusing {odd}" in err
 
 
 def test_atomic_write_keeps_old_file_on_failure(tmp_path):

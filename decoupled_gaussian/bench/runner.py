@@ -261,7 +261,7 @@ def cached(stage_dir: Path, key, run: Callable[[Path], dict], timings: dict, nam
     marker = stage_dir / STAGE_FILE
     shutil.rmtree(stage_dir, ignore_errors=True)
     stage_dir.mkdir(parents=True)
-    log.info(f"[bold]{stage_dir.parent.name}/{stage_dir.name}[/bold]")
+    log.info(f"{stage_dir.parent.name}/{stage_dir.name}", "bold")
     t = time.time()
     result = dict(run(stage_dir))
     result.setdefault("seconds", round(time.time() - t, 3))
