@@ -314,7 +314,9 @@ def write_demo_sheet(ws: Workspace, out: Path, video: Path, device: str = "cpu")
     mask = cv2.resize(cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE), size, interpolation=cv2.INTER_NEAREST) > 0
     overlay = image.copy()
     overlay[mask] = (0.5 * overlay[mask] + 0.5 * np.array([255, 40, 40])).astype(np.uint8)
-    scene = _render_cloud(read_ply(ws.restore.scene_ply), cam, device=device)
+    # over the colour the scene was trained on, as the video is: a capture's is black, and white showed every
+    # patch of room its photos never covered as a white blotch
+    scene = _render_cloud(read_ply(ws.restore.scene_ply), cam, tuple(ws.background().tolist()), device)
     obj = read_ply(ws.restore.object_ply)
     pts = obj.means.double().numpy()
     centre, radius = pts.mean(0), float(np.linalg.norm(pts - pts.mean(0), axis=1).max())
