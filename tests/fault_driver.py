@@ -50,6 +50,7 @@ class Moments:
         setattr_(train.Trainer, "train_step", self._stepping(train.Trainer.train_step))
         setattr_(simulate_stage.FrameRecorder, "__call__", self._framing(simulate_stage.FrameRecorder.__call__))
         setattr_(stage, "run_training", self._working(stage.run_training))
+        setattr_(stage, "publish_prepared", self._publishing(stage.publish_prepared))
         setattr_(simulate_stage, "simulate_config", self._working(simulate_stage.simulate_config))
         setattr_(atomic.StagedFolder, "publish", self._publishing(atomic.StagedFolder.publish))
         if self.at_call:
@@ -93,7 +94,8 @@ class Moments:
         return work
 
     def _publishing(self, publish):
-        """segment's and decouple's work is over when they publish their staged folder."""
+        """segment's and decouple's work is over when they publish their staged folder, prepare's and import-ply's
+        (which may train nothing: ``--flatten-iterations 0``) when they publish their scene."""
         def publishing(*args, **kw):
             self._worked = True
             if self.branches:

@@ -692,3 +692,128 @@ def test_a_decouple_killed_at_any_moment_leaves_one_runs_outputs(killed, segment
         assert entry["metrics"]["scene_gaussians"] == len(read_ply(Workspace(ws).restore.scene_ply))
 
     assert killed["decouple"].check(rerun) == {"dense", None, "sparse"}
+
+
+# ------------------------------------------------------------------- cause 8: import-ply killed, then rerun
+
+PREPARING = ("prepare", "import-ply")
+"""The stages whose record is gaussians/record.json (the scene segment reads)."""
+
+
+def checker_ply(path: Path, cells: int) -> Path:
+    """A 3DGS PLY as another trainer would leave it: ``cells``² flat Gaussians tiling the checker plane of
+    :func:`synthetic.plane_dataset`, degree-0 colours, no normals."""
+    from decoupled_gaussian.gaussians import GaussianCloud
+    from decoupled_gaussian.sh import rgb_to_sh0
+    from synthetic import checker_plane_gaussians
+
+    means, quats, scales, opacities, rgb = checker_plane_gaussians(cells)
+    write_ply(path, GaussianCloud(means, quats, scales.log(), opacities.logit(), rgb_to_sh0(rgb)[:, None]))
+    return path
+
+
+def import_argv(ply: Path, dataset: Path, workspace: Path, flatten: int) -> list[str]:
+    return ["--quiet", "import-ply", str(ply), str(dataset), str(workspace), "--resolution-scale", "0.5",
+            "--flatten-iterations", str(flatten)]
+
+
+def imported(workspace) -> dict:
+    """What an uninterrupted import-ply run left in ``workspace``: scene.ply's bytes, workspace.json, its record."""
+    ws = Workspace(workspace)
+    return {"scene": ws.prepare.scene_ply.read_bytes(), "info": json.loads(ws.prepare.info.read_text()),
+            "record": describing(json.loads(ws.prepare.record.read_text()))}
+
+
+def imported_run(workspace, runs: dict[str, dict]) -> str | None:
+    """Which of ``runs`` (:func:`imported`) prepared the workspace (None: it reads as not prepared, workspace.json or
+    scene.ply missing, and segment says so), once checked that what segment reads agrees: a scene.ply there is one
+    run's byte for byte with that run's record beside it (the report's last prepare or import-ply entry),
+    workspace.json beside it is that run's own (dataset, scales), and what later stages made is gone unless it was
+    made from that run's dataset."""
+    ws = Workspace(workspace)
+    made = None
+    if ws.prepare.scene_ply.exists():  # its record counts (Workspace.stage_records), workspace.json or not
+        scene = ws.prepare.scene_ply.read_bytes()
+        made = next((name for name, run in runs.items() if run["scene"] == scene), None)
+        assert made is not None, workspace
+        record = json.loads(ws.prepare.record.read_text())
+        assert describing(record) == runs[made]["record"], workspace
+        assert [e for e in ws.read_report()["stages"] if e["stage"] in PREPARING][-1] == record, workspace
+    if made is not None and ws.prepare.info.exists():
+        assert json.loads(ws.prepare.info.read_text()) == runs[made]["info"], workspace
+    else:
+        made = None
+        assert main(["--quiet", "segment", str(workspace), "--click", "0:8,8"]) == 2, workspace
+    for folder in ws.derived_from("prepare"):
+        if folder.exists():
+            assert made is not None and (folder / "made_from.txt").read_text() == runs[made]["info"]["dataset"], folder
+    return made
+
+
+def test_an_import_ply_killed_at_any_moment_leaves_one_runs_preparation(plane, other, tmp_path, monkeypatch, capsys):
+    """A workspace imported from one PLY (256 Gaussians, the plane dataset), with later stages' folders made from it,
+    gets another PLY (400 Gaussians, another dataset, 4 flatten steps), killed by SIGKILL and by SIGTERM mid-flatten
+    and before each file change of its publication: the workspace is always the old import whole, one that reads as
+    not prepared, or the new one whole (scene.ply, workspace.json, record.json and report.json's last entry of the
+    same run; no later-stage folder beside a scene it was not made from); SIGTERM ends with 143 and one line; a
+    rerun from each state (the new PLY, every other time the old) gives that uninterrupted run's files byte for
+    byte, with nothing staged left."""
+    old_ply, new_ply = checker_ply(tmp_path / "old.ply", 16), checker_ply(tmp_path / "new.ply", 20)
+    argv = {"old": lambda ws: import_argv(old_ply, plane, ws, 0), "new": lambda ws: import_argv(new_ply, other, ws, 4)}
+    base = tmp_path / "base"
+    assert main(argv["old"](base)) == 0
+    runs = {"old": imported(base)}
+    plant_derived(base)
+    reference = shutil.copytree(base, tmp_path / "reference")
+    with monkeypatch.context() as m:
+        moments = Moments().install(m.setattr)
+        assert main(argv["new"](reference)) == 0
+    runs["new"] = imported(reference)
+    assert [runs[r]["record"]["metrics"]["gaussians"] for r in ("old", "new")] == [256, 400]
+    assert runs["new"]["record"]["metrics"]["source_ply"] == str(new_ply)
+    assert imported_run(reference, runs) == "new"
+    # the staged scene written; segment/, restore/, simulate/, workspace.json, scene.ply removed; record.json,
+    # report.json, workspace.json written; the staged scene moved in
+    names = [Path(p).name for p in moments.changes]
+    assert names[1:6] == ["segment", "restore", "simulate", "workspace.json", "scene.ply"], names
+    assert len(names) == 10 and names[-1] == ".staged.scene.ply", names
+    # mid-flatten and before the staged scene is written, a run each; the publication's changes (the rest), branches
+    # of one run forked as it starts publishing (fault_driver), which then finishes uninterrupted
+    signals = (signal.SIGKILL, signal.SIGTERM)
+    cases = [{"signum": signum, **moment} for moment in ({"at_step": 2}, {"at_change": 1}) for signum in signals]
+    for i, case in enumerate(cases):
+        case.update(argv=argv["new"](shutil.copytree(base, tmp_path / f"ws{i}")), output=str(tmp_path / f"ws{i}.log"))
+    branches = [{"signum": signum, "at_change": k} for k in range(2, len(names) + 1) for signum in signals]
+    for j, branch in enumerate(branches):
+        branch.update(keep=str(tmp_path / f"branch{j}"), output=str(tmp_path / f"branch{j}.log"))
+    branching = shutil.copytree(base, tmp_path / "branching")
+    codes = dgs_killed(*cases, {"argv": argv["new"](branching), "output": str(tmp_path / "branching.log"),
+                                "branches": branches, "workspace": str(branching),
+                                "branch_codes": str(tmp_path / "branches.json")})
+    assert codes[-1] == 0 and imported_run(branching, runs) == "new", (tmp_path / "branching.log").read_text()
+    codes = codes[:-1] + json.loads((tmp_path / "branches.json").read_text())
+    seen, states = set(), set()
+    for case, code in zip([*cases, *branches], codes, strict=True):
+        ws = Path(case["keep"]) if "keep" in case else Path(case["argv"][4])
+        printed = Path(case["output"]).read_text()
+        assert "Traceback" not in printed, (case, printed)
+        if case["signum"] == signal.SIGKILL:
+            assert code == -signal.SIGKILL, (case, code, printed)
+        else:
+            assert code == 128 + signal.SIGTERM and printed.splitlines() == ["terminated"], (case, code, printed)
+        made = imported_run(ws, runs)
+        seen.add(made)
+        files = tuple(sorted(str(p.relative_to(ws)) for p in ws.rglob("*") if not p.name.endswith(".tmp")))
+        entries = len([e for e in report_file(Workspace(ws))["stages"] if e["stage"] in PREPARING]) \
+            if Workspace(ws).report_path.exists() else 0
+        if (made, files, entries) in states:
+            continue  # a rerun from the same files as another's
+        states.add((made, files, entries))
+        run = "new" if len(states) % 2 == 1 else "old"
+        assert main(argv[run](ws)) == 0
+        assert imported_run(ws, runs) == run and not Workspace(ws).segment.dir.exists(), case
+        assert not (ws / "gaussians" / ".staged.scene.ply").exists(), case
+        record = json.loads(Workspace(ws).prepare.record.read_text())
+        assert [e for e in report_file(Workspace(ws))["stages"] if e["stage"] in PREPARING][-1] == record, case
+    capsys.readouterr()  # the not-prepared workspaces' refusals
+    assert seen == {"old", None}  # before the switch and inside it (the last change completes it)
