@@ -880,6 +880,62 @@ def test_a_tsdf_too_coarse_is_named_not_the_masks(tmp_path, capsys, resolution):
     assert "masks" not in err
 
 
+def test_a_tsdf_too_fine_for_any_machine_is_refused_with_its_size(tmp_path, capsys):
+    """100000³ voxels would be 4.8e16 bytes: one line naming the flag and the estimate, before any output."""
+    ws = write_workspace(tmp_path, ball_on_plane(views=4, res=32))
+    refused(capsys, ["decouple", ws, "--tsdf-resolution", 100000], "--tsdf-resolution", "100000",
+            "4.8e+07 GB", "at most 1024")
+    assert not (ws / "restore").exists()
+
+
+def test_a_tsdf_larger_than_the_free_memory_is_refused(monkeypatch):
+    """Within the bound, the TSDF must also fit what the host has free: 1024³ (51.5 GB) does not fit 10 GB, 512³
+    (6.4 GB) does."""
+    from decoupled_gaussian.restore.config import DecoupleConfig
+    from decoupled_gaussian.simulate import checks
+
+    monkeypatch.setattr(checks, "available_memory", lambda device: (10 * 10**9, "a test's figure"))
+    with pytest.raises(UserError, match=r"--tsdf-resolution\) 1024 needs about 51.5 GB .*10 GB free \(a test's"):
+        DecoupleConfig(tsdf_resolution=1024).validate()
+    DecoupleConfig(tsdf_resolution=512).validate()
+
+
+def test_the_tsdf_estimate_is_what_open3d_allocates():
+    """Open3D makes (and zeroes) the whole volume at once: the process grows by TSDF_VOXEL_BYTES a voxel."""
+    import open3d as o3d
+
+    from decoupled_gaussian.restore.config import DecoupleConfig
+
+    def resident() -> int:
+        return int(Path("/proc/self/statm").read_text().split()[1]) * 4096
+
+    config = DecoupleConfig(tsdf_resolution=160)
+    before = resident()
+    volume = o3d.pipelines.integration.UniformTSDFVolume(
+        length=1.0, resolution=config.tsdf_resolution, sdf_trunc=0.04,
+        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
+    grown = resident() - before
+    del volume
+    assert 0.97 < grown / config.tsdf_bytes() < 1.03, (grown, config.tsdf_bytes())
+
+
+@pytest.mark.parametrize("config, fragments", [
+    ({"inpaint_dilation": 100_001}, ["inpaint_dilation 100001", "1e+10-byte kernel", "at most 4096"]),
+    ({"ransac_iterations": 10**9}, ["ransac_iterations 1000000000", "300 GB", "at most 1000000"]),
+])
+def test_sizes_that_allocate_up_front_have_an_upper_bound(config, fragments):
+    """A dilation square's kernel is size² bytes, RANSAC draws all its trials at once: a value that would ask for
+    gigabytes is one line, not a MemoryError."""
+    from decoupled_gaussian.restore.config import DecoupleConfig
+    from decoupled_gaussian.segment.config import SegmentConfig
+
+    cls = DecoupleConfig if "inpaint_dilation" in config else SegmentConfig
+    with pytest.raises(UserError) as e:
+        cls(**config).validate()
+    assert "\n" not in str(e.value) and all(f in str(e.value) for f in fragments), str(e.value)
+    cls(**{k: 4096 if k == "inpaint_dilation" else 10**6 for k in config}).validate()
+
+
 # ---------------------------------------------------------------- fuzzing --settings, bench suites, masks
 
 RUN_SIZE_KEYS = [f.name for f in dataclasses.fields(RunSize)]

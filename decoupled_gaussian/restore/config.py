@@ -6,6 +6,20 @@ from dataclasses import asdict, dataclass
 from ..configs import PhotometricFit, config_from_json
 from ..errors import UserError
 
+TSDF_VOXEL_BYTES = 48
+"""Bytes of one voxel of Open3D's ``UniformTSDFVolume`` with RGB8 colour (:func:`proxy.fuse_tsdf`), all allocated
+and zeroed when the volume is made: the process's resident memory grew by 48.0 bytes a voxel at 64³, 128³ and 256³
+(``docs/decisions.md``, "Upper bounds of the decouple and segment grid sizes")."""
+
+MAX_TSDF_RESOLUTION = 1024
+"""The finest TSDF: 1024³ voxels × 48 bytes = 48 GiB, as fine as the finest Poisson grid ``poisson_depth`` allows
+(2^10 cells a side; the presets pair the two, and the finest preset takes 256). A finer one outgrows a workstation's
+memory, and each view's integration visits every voxel; what the machine has free is checked as well."""
+
+MAX_INPAINT_DILATION = 4096
+"""The widest dilation square (its kernel is size² bytes): 4096 grows a mask by 2048 px each way, across the whole
+of a 4K view; 1e5 would ask for a 10 GB kernel. The paper's is 21."""
+
 
 @dataclass(frozen=True)
 class TextureFitConfig(PhotometricFit):
@@ -178,6 +192,26 @@ class DecoupleConfig(TextureFitConfig):
             return self.projected_min_width_px
         return 1 if masks_estimated else 3
 
+    def tsdf_bytes(self) -> int:
+        """What Open3D's TSDF volume of proxy.fuse_tsdf allocates at ``tsdf_resolution``."""
+        return self.tsdf_resolution ** 3 * TSDF_VOXEL_BYTES
+
+    def check_tsdf_memory(self) -> None:
+        """Refuse a TSDF finer than :data:`MAX_TSDF_RESOLUTION`, or one that needs more memory than is free (the
+        volume is on the host whatever the device), before anything is allocated: Open3D zeroes every voxel when
+        it makes the volume, so too large a one ends in the OOM killer, not an exception."""
+        n = self.tsdf_resolution
+        need = f"needs about {self.tsdf_bytes() / 1e9:.3g} GB ({n}³ voxels × {TSDF_VOXEL_BYTES} bytes in Open3D's TSDF)"
+        if n > MAX_TSDF_RESOLUTION:
+            raise UserError(f"decouple config: tsdf_resolution (--tsdf-resolution) {n} {need}; at most "
+                            f"{MAX_TSDF_RESOLUTION} (default 128)")
+        from ..simulate.checks import available_memory
+
+        free, where = available_memory("cpu")
+        if self.tsdf_bytes() > free:
+            raise UserError(f"decouple config: tsdf_resolution (--tsdf-resolution) {n} {need}, more than the "
+                            f"{free / 1e9:.3g} GB free ({where}); lower it (default 128)")
+
     def validate(self) -> None:
         if not 3 <= self.poisson_depth <= 10:
             raise UserError(f"decouple config: poisson_depth must be in 3..10, got {self.poisson_depth}")
@@ -200,6 +234,7 @@ class DecoupleConfig(TextureFitConfig):
         if self.projected_min_width_px is not None and self.projected_min_width_px < 1:
             raise UserError(f"decouple config: projected_min_width_px must be at least 1 or null, "
                             f"got {self.projected_min_width_px}")
+        self.check_tsdf_memory()
         if not self.tsdf_resolution >= 4 * self.tsdf_trunc_voxels > 0:  # the object must span more than its band
             raise UserError(f"decouple config: tsdf_resolution {self.tsdf_resolution} is too coarse: the TSDF finds a "
                             f"surface within tsdf_trunc_voxels ({self.tsdf_trunc_voxels:g}) of it, so it needs at "
@@ -207,6 +242,10 @@ class DecoupleConfig(TextureFitConfig):
         for name in ("color_neighbours", "prune_every", "inpaint_dilation"):
             if getattr(self, name) < 1:
                 raise UserError(f"decouple config: {name} must be at least 1, got {getattr(self, name)}")
+        if self.inpaint_dilation > MAX_INPAINT_DILATION:
+            raise UserError(f"decouple config: inpaint_dilation {self.inpaint_dilation} would need a "
+                            f"{self.inpaint_dilation ** 2:.3g}-byte kernel ({self.inpaint_dilation}² px); at most "
+                            f"{MAX_INPAINT_DILATION} (the paper's is 21)")
         if self.patch_opacity is not None and not 0 < self.patch_opacity < 1:
             raise UserError(f"decouple config: patch_opacity must be in (0, 1) or null, got {self.patch_opacity}")
         for name in ("object_iterations", "scene_iterations", "conflict_iterations", "hull_tolerance_px"):

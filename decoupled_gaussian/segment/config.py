@@ -7,6 +7,16 @@ from ..configs import config_from_json
 from ..errors import UserError
 from ..support import SupportSearch
 
+RANSAC_TRIAL_BYTES = 300
+"""Memory of one RANSAC trial of :func:`~decoupled_gaussian.support.ransac_plane`, which draws all of them at once
+(three points, a normal, an offset): its traced peak was 457 MB at 10^6 trials on 2000 points, 160 MB of it the
+fixed scoring block (``docs/decisions.md``, "Upper bounds of the decouple and segment grid sizes")."""
+
+MAX_RANSAC_ITERATIONS = 10**6
+"""The most RANSAC trials (about 300 MB): enough to draw an all-inlier triple with 95% probability from a plane of
+1.4% of the points (1 - (1 - w³)^T), where the default 1000 needs 14%. Each trial also scores every point, so 10^6
+took 45 s on 2000 points."""
+
 
 @dataclass(frozen=True)
 class SegmentConfig(SupportSearch):
@@ -112,5 +122,10 @@ class SegmentConfig(SupportSearch):
         if self.rim_band < 0 or not 0 < self.base_slab <= 1:
             raise UserError(f"segment config: need rim_band ≥ 0 and 0 < base_slab ≤ 1, got {self.rim_band}, "
                             f"{self.base_slab}")
+        if self.ransac_iterations > MAX_RANSAC_ITERATIONS:
+            raise UserError(f"segment config: ransac_iterations {self.ransac_iterations} would draw about "
+                            f"{self.ransac_iterations * RANSAC_TRIAL_BYTES / 1e9:.3g} GB of trial planes "
+                            f"({RANSAC_TRIAL_BYTES} bytes a trial) at once; at most {MAX_RANSAC_ITERATIONS} "
+                            "(default 1000)")
         if self.feature_iterations < 0 or self.grabcut_rounds < 1:
             raise UserError("segment config: feature_iterations must be ≥ 0 and grabcut_rounds ≥ 1")
