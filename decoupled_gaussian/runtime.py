@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Iterator
 
 from .errors import UserError
@@ -66,3 +67,24 @@ def adam(param_groups: list[dict], **kwargs):
     groups = [{**g, "params": list(g["params"])} for g in param_groups]  # a generator would be spent below
     devices = {p.device.type for g in groups for p in g["params"]}
     return torch.optim.Adam(groups, fused=devices <= {"cpu", "cuda"}, **kwargs)
+
+
+def available_memory(device: str) -> tuple[int, str]:
+    """Free bytes on ``device`` and where that figure comes from: the CUDA driver, or for the CPU the kernel's
+    MemAvailable, lowered to the cgroup's limit when the process runs in a container with a smaller one."""
+    if str(device).startswith("cuda"):
+        import torch  # here: the CLI's start-up reads this module without the numerical libraries
+
+        free, _ = torch.cuda.mem_get_info(torch.device(device))
+        return int(free), f"free on {device}"
+    meminfo = Path("/proc/meminfo")
+    if not meminfo.exists():  # not Linux: the physical memory is the best bound there is
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"), "physical memory"
+    fields = dict(line.split(":", 1) for line in meminfo.read_text().splitlines() if ":" in line)
+    free, where = int(fields["MemAvailable"].split()[0]) * 1024, "MemAvailable in /proc/meminfo"
+    limit, used = Path("/sys/fs/cgroup/memory.max"), Path("/sys/fs/cgroup/memory.current")
+    if limit.exists() and used.exists() and limit.read_text().strip() != "max":
+        left = int(limit.read_text()) - int(used.read_text())
+        if left < free:
+            free, where = left, "left under the cgroup's memory.max"
+    return free, where

@@ -891,10 +891,10 @@ def test_a_tsdf_too_fine_for_any_machine_is_refused_with_its_size(tmp_path, caps
 def test_a_tsdf_larger_than_the_free_memory_is_refused(monkeypatch):
     """Within the bound, the TSDF must also fit what the host has free: 1024³ (51.5 GB) does not fit 10 GB, 512³
     (6.4 GB) does."""
+    from decoupled_gaussian import runtime
     from decoupled_gaussian.restore.config import DecoupleConfig
-    from decoupled_gaussian.simulate import checks
 
-    monkeypatch.setattr(checks, "available_memory", lambda device: (10 * 10**9, "a test's figure"))
+    monkeypatch.setattr(runtime, "available_memory", lambda device: (10 * 10**9, "a test's figure"))
     with pytest.raises(UserError, match=r"--tsdf-resolution\) 1024 needs about 51.5 GB .*10 GB free \(a test's"):
         DecoupleConfig(tsdf_resolution=1024).validate()
     DecoupleConfig(tsdf_resolution=512).validate()

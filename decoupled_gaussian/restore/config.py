@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+from .. import runtime
 from ..configs import PhotometricFit, config_from_json
 from ..errors import UserError
 
@@ -205,9 +206,7 @@ class DecoupleConfig(TextureFitConfig):
         if n > MAX_TSDF_RESOLUTION:
             raise UserError(f"decouple config: tsdf_resolution (--tsdf-resolution) {n} {need}; at most "
                             f"{MAX_TSDF_RESOLUTION} (default 128)")
-        from ..simulate.checks import available_memory
-
-        free, where = available_memory("cpu")
+        free, where = runtime.available_memory("cpu")
         if self.tsdf_bytes() > free:
             raise UserError(f"decouple config: tsdf_resolution (--tsdf-resolution) {n} {need}, more than the "
                             f"{free / 1e9:.3g} GB free ({where}); lower it (default 128)")

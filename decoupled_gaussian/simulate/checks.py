@@ -9,12 +9,11 @@ substep that goes wrong, naming the quantity.
 from __future__ import annotations
 
 import math
-import os
-from pathlib import Path
 
 import torch
 
 from decoupled_gaussian.errors import UserError
+from decoupled_gaussian.runtime import available_memory
 from decoupled_gaussian.simulate.materials import Material
 
 CFL_SAFETY = 0.8
@@ -126,25 +125,6 @@ def simulation_bytes(n_grid: int, n_particles: int, scene: bool, grid_parts: int
 
 def _node_bytes(scene: bool, grid_parts: int) -> int:
     return GRID_NODE_BYTES + (SCENE_NODE_BYTES if scene else 0) + 16 * (grid_parts - 1)
-
-
-def available_memory(device: str) -> tuple[int, str]:
-    """Free bytes on ``device`` and where that figure comes from: the CUDA driver, or for the CPU the kernel's
-    MemAvailable, lowered to the cgroup's limit when the process runs in a container with a smaller one."""
-    if str(device).startswith("cuda"):
-        free, _ = torch.cuda.mem_get_info(torch.device(device))
-        return int(free), f"free on {device}"
-    meminfo = Path("/proc/meminfo")
-    if not meminfo.exists():  # not Linux: the physical memory is the best bound there is
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"), "physical memory"
-    fields = dict(line.split(":", 1) for line in meminfo.read_text().splitlines() if ":" in line)
-    free, where = int(fields["MemAvailable"].split()[0]) * 1024, "MemAvailable in /proc/meminfo"
-    limit, used = Path("/sys/fs/cgroup/memory.max"), Path("/sys/fs/cgroup/memory.current")
-    if limit.exists() and used.exists() and limit.read_text().strip() != "max":
-        left = int(limit.read_text()) - int(used.read_text())
-        if left < free:
-            free, where = left, "left under the cgroup's memory.max"
-    return free, where
 
 
 def _size(n: float) -> str:
