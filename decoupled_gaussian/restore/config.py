@@ -171,7 +171,11 @@ class DecoupleConfig(TextureFitConfig):
     """How far outside the object's surface (in object-grid cells) a scene Gaussian still counts as a leftover."""
     leftover_hull_fraction: float = 0.9
     """And in at least this fraction of the views it projects into, inside the object's mask (grown by
-    ``hull_tolerance_px``): a scene Gaussian a view shows beside the object is scene, whatever X_O says."""
+    ``leftover_tolerance_px``): a scene Gaussian a view shows beside the object is scene, whatever X_O says."""
+    leftover_tolerance_px: int = 2
+    """How far outside a view's mask a leftover may project: it sits on the object's surface, and click-GrabCut
+    masks fall a pixel or two short of the silhouette at low resolution (the demo's duck: 119 of its 172
+    leftovers within 1 px, all 172 within 2 px; ``docs/decisions.md``)."""
     dense: bool = True
     """False (--no-dense): no interior points."""
     unce: bool = True
@@ -247,7 +251,8 @@ class DecoupleConfig(TextureFitConfig):
                             f"{MAX_INPAINT_DILATION} (the paper's is 21)")
         if self.patch_opacity is not None and not 0 < self.patch_opacity < 1:
             raise UserError(f"decouple config: patch_opacity must be in (0, 1) or null, got {self.patch_opacity}")
-        for name in ("object_iterations", "scene_iterations", "conflict_iterations", "hull_tolerance_px"):
+        for name in ("object_iterations", "scene_iterations", "conflict_iterations", "hull_tolerance_px",
+                     "leftover_tolerance_px"):
             if getattr(self, name) < 0:
                 raise UserError(f"decouple config: {name} must be ≥ 0, got {getattr(self, name)}")
         if self.inpainter not in ("telea", "lama"):

@@ -241,7 +241,7 @@ def select_scene_inputs(scene: GaussianCloud, box: tuple[np.ndarray, np.ndarray]
         leftovers = sample_field(w_o.values, w_o.grid, s_pts, outside=0.0) > near  # X_O at leftover_cells outside
         views = [i for i, m in enumerate(object_masks) if np.asarray(m).any()]
         inside, seen = mask_votes(s_pts[leftovers], [cameras[i] for i in views], [object_masks[i] for i in views],
-                                  config.hull_tolerance_px)
+                                  config.leftover_tolerance_px)
         leftovers[leftovers] = inside >= config.leftover_hull_fraction * seen  # no view: X_O's verdict stands
     selected = (_in_box(s_pts, *box, config.scene_input_scale)
                 & (scene.opacities.cpu().numpy() >= config.min_scene_opacity) & ~leftovers)
