@@ -233,7 +233,7 @@ def select_scene_inputs(scene: GaussianCloud, box: tuple[np.ndarray, np.ndarray]
     A leftover must also lie inside the masks' visual hull (``leftover_hull_fraction`` of the views it projects
     into): where the object's points are open or strayed (a head on a wall, pieces of a picture frame), its
     Poisson surface closes over scene the views show beside the object, and X_O alone took 18.7k of the fox's
-    wall Gaussians (``docs/decisions.md``, "Leftovers inside the masks' hull")."""
+    wall Gaussians (``docs/decisions.md``, "Bonsai's and the fox's segment and decouple on real captures")."""
     s_pts = scene.means.cpu().numpy().astype(np.float64)
     leftovers = np.zeros(len(s_pts), bool)
     if config.drop_scene_leftovers:
