@@ -10,6 +10,7 @@ import importlib
 
 import numpy as np
 import pytest
+import torch
 from scipy.spatial import cKDTree
 
 from decoupled_gaussian.gaussians import GaussianCloud
@@ -141,3 +142,67 @@ def test_leftovers_are_scene_gaussians_inside_both_the_objects_surface_and_the_m
     # without views, the surface alone decides: all sixteen lie inside it
     alone = decouple_module.select_scene_inputs(scene, object_box(obj), w_o, [], [], config)
     assert alone.leftovers[:16].all()
+
+
+def _disc(radius: float, step: float, rgb) -> GaussianCloud:
+    u = np.arange(-radius, radius + 1e-9, step)
+    x, y = np.meshgrid(u, u)
+    p = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)]
+    p = p[np.hypot(p[:, 0], p[:, 1]) <= radius]
+    return flat_cloud(p, np.tile([0, 0, 1.0], (len(p), 1)), np.tile(rgb, (len(p), 1)), 1.2 * step)
+
+
+def _wall(y: float, step: float, rgb) -> GaussianCloud:
+    u, z = np.arange(-2, 2 + 1e-9, step), np.arange(-1.5, 2 + 1e-9, step)
+    x, zz = np.meshgrid(u, z)
+    p = np.c_[x.ravel(), np.full(x.size, y), zz.ravel()]
+    return flat_cloud(p, np.tile([0, -1.0, 0], (len(p), 1)), np.tile(rgb, (len(p), 1)), 1.2 * step)
+
+
+def test_inpainting_on_a_small_table_is_seeded_from_the_table_alone():
+    """The bonsai's case: the object covers most of a small table top, and the dilated mask reaches over the
+    table's far edge onto the wall behind. Telea over the whole border fills the hidden table with the wall's
+    colour; seeded from the table's own pixels it stays table-coloured, and only table pixels carry loss."""
+    from decoupled_gaussian.cameras import Camera, look_at
+    from decoupled_gaussian.render.helpers import camera_tensors
+    from decoupled_gaussian.render.rasterize import rasterize
+    from decoupled_gaussian.restore.inpaint import TeleaInpainter, dilate_mask
+    from decoupled_gaussian.restore.scene_texture import inpaint_views, support_pixels
+
+    table_rgb, wall_rgb = np.array([0.45, 0.2, 0.5]), np.array([0.1, 0.6, 0.9])
+    table, wall, obj = _disc(0.45, 0.02, table_rgb), _wall(1.0, 0.04, wall_rgb), ball()
+    res = 128
+    f = 0.5 * res / np.tan(np.radians(25))
+    cam = Camera("c", f, f, res / 2, res / 2, res, res, look_at([0, -1.6, 0.9], [0, 0, 0.2], [0, 0, 1]))
+    viewmat, K, w, h = camera_tensors(cam)
+
+    def render(c: GaussianCloud, colors: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return rasterize(c.means, c.quats, c.scales, c.opacities, colors, viewmat, K, w, h)[0]
+
+    scene = GaussianCloud.concat([table.without_extras(), wall.without_extras()])
+    layout = GaussianCloud.concat([obj.without_extras(), scene])
+    scene_colors = torch.from_numpy(np.r_[np.tile(table_rgb, (len(table), 1)),
+                                          np.tile(wall_rgb, (len(wall), 1))]).float()
+    image = render(layout, torch.cat([torch.tensor([[1.0, 0.0, 0.0]]).expand(len(obj), 3), scene_colors]))
+    truth = render(scene, scene_colors).numpy()  # the scene without the object
+    mask = render(obj, torch.ones(len(obj), 1))[..., 0].numpy() > 0.5
+    # which surface each restored pixel shows: the table (1) or the wall (0)
+    on_table = render(scene, torch.cat([torch.ones(len(table), 1), torch.zeros(len(wall), 1)]))[..., 0].numpy() > 0.5
+    hole = dilate_mask(mask, 21)
+    assert (hole & ~on_table).sum() > 100  # the dilated mask does reach the wall in this view
+
+    footprint = object_footprint(obj.means.numpy(), np.array([0, 0, 1.0]), 0.0, 0.02)
+    support = support_pixels(scene, [cam], footprint, reach=3.0)[0]
+    assert (support & ~on_table).sum() == 0 and support[on_table].mean() > 0.95
+
+    seeded = inpaint_views([image], [mask], TeleaInpainter(), 21, [support])
+    plain = inpaint_views([image], [mask], TeleaInpainter(), 21)
+    loss = seeded.masks[0].numpy()
+    np.testing.assert_array_equal(loss, hole & support)
+    hidden_table = hole & on_table
+    green = [v.images[0].numpy()[hidden_table, 1] for v in (seeded, plain)]  # table 0.2, wall 0.6
+    green_truth = truth[hidden_table, 1]
+    # no hidden table pixel is more wall-coloured than the true scene's own rim, where the table thins out
+    assert green[0].max() <= green_truth.max() and np.abs(green[0] - green_truth).mean() < 0.03
+    assert green[1].max() > 0.5 and np.abs(green[1] - green_truth).mean() > 0.04  # the fault this replaces

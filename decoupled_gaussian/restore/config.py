@@ -38,6 +38,11 @@ class TextureFitConfig(PhotometricFit):
     """Path of a big-lama TorchScript file, for inpainter 'lama'."""
     inpaint_radius: int = 5
     """Neighbourhood radius of OpenCV's Telea inpainting."""
+    inpaint_from_support: bool = True
+    """On a support plane, inpaint from the support's pixels around the object alone (see scene_texture.py);
+    False: from everything around the dilated mask, as the paper."""
+    support_reach: float = 3.0
+    """How far around the footprint, in footprint radii, the support's surface seeds the inpainting."""
 
 
 @dataclass(frozen=True)
@@ -255,6 +260,8 @@ class DecoupleConfig(TextureFitConfig):
                      "leftover_tolerance_px"):
             if getattr(self, name) < 0:
                 raise UserError(f"decouple config: {name} must be ≥ 0, got {getattr(self, name)}")
+        if not self.support_reach > 1:  # the footprint itself is hidden: the seeds lie beyond it
+            raise UserError(f"decouple config: support_reach must be > 1 (footprint radii), got {self.support_reach}")
         if self.inpainter not in ("telea", "lama"):
             raise UserError(f"--inpainter must be 'telea' or 'lama', got '{self.inpainter}'")
         if self.inpainter == "lama" and not self.lama_checkpoint:

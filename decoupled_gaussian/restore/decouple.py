@@ -52,7 +52,7 @@ from .proxy import (
     silhouette_offset,
     tsdf_voxel,
 )
-from .scene_texture import InpaintedViews, fine_tune_patch, inpaint_views, texture_from_nearest
+from .scene_texture import InpaintedViews, fine_tune_patch, inpaint_views, support_pixels, texture_from_nearest
 from .texture import TextureParams
 
 if TYPE_CHECKING:
@@ -304,11 +304,12 @@ def carving_masks(object_masks: list[np.ndarray], views: list[LayoutView] | None
 
 
 def inpainted_views(images: list[torch.Tensor], object_masks: list[np.ndarray], inpainter: Inpainter | None,
-                    config: DecoupleConfig) -> InpaintedViews:
-    """(6) The training views with the object inpainted away: the targets of the scene texture (§4.2.4)."""
+                    config: DecoupleConfig, support: list[np.ndarray] | None = None) -> InpaintedViews:
+    """(6) The training views with the object inpainted away: the targets of the scene texture (§4.2.4),
+    seeded from the ``support`` pixels when the object stands on a plane (see scene_texture.py)."""
     inpainter = inpainter or make_inpainter(config.inpainter, config.lama_checkpoint, config.inpaint_radius)
     return inpaint_views([im.cpu() for im in images], [np.asarray(m, bool) for m in object_masks], inpainter,
-                         config.inpaint_dilation)
+                         config.inpaint_dilation, support)
 
 
 def textured_patch(patch: GaussianCloud, kept_scene: GaussianCloud, cameras: list[Camera], targets: InpaintedViews,
@@ -365,7 +366,11 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     carved = carve_with_unce(g_o.to(device), cameras, [im.to(device) for im in images],
                              [torch.from_numpy(m).to(device) for m in masks.masks], config)
     clock.lap("object_carving")
-    targets = inpainted_views(images, object_masks, inpainter, config)
+    support_masks = None
+    if footprint is not None and config.inpaint_from_support:
+        untextured = GaussianCloud.concat([kept_scene.without_extras(), patch.gaussians.without_extras()])
+        support_masks = support_pixels(untextured, cameras, footprint, config.support_reach)
+    targets = inpainted_views(images, object_masks, inpainter, config, support_masks)
     clock.lap("inpainting")
     patch = replace(patch, gaussians=textured_patch(patch.gaussians, kept_scene, cameras, targets, config, device,
                                                     background))

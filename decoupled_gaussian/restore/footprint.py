@@ -50,6 +50,15 @@ class Footprint:
         hit[inside] = self.mask[ij[inside, 0], ij[inside, 1]]
         return hit & (np.abs(self.heights(points)) <= self.band)
 
+    def surrounds(self, points: np.ndarray, reach: float) -> np.ndarray:
+        """[M] bool: the points lie within ``band`` of the plane and, in it, within ``reach`` times the
+        footprint's radius of its centre: the support's surface around the object, which the views see."""
+        uv = np.asarray(points, np.float64) @ self.basis.T
+        cells = self.origin + np.argwhere(self.mask) * self.cell
+        centre = cells.mean(0)
+        radius = float(np.linalg.norm(cells - centre, axis=1).max()) + self.cell
+        return (np.linalg.norm(uv - centre, axis=1) <= reach * radius) & (np.abs(self.heights(points)) <= self.band)
+
     def points(self) -> tuple[np.ndarray, np.ndarray]:
         """Oriented points ``[K, 3]`` (cell centres on the plane) and their normals ``[K, 3]`` (the plane's)."""
         ij = np.argwhere(self.mask)

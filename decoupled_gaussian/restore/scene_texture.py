@@ -7,6 +7,14 @@ then only the patch's SH (and, without a fixed opacity, its opacity) are fine-tu
 alongside and fixed, against those images inside the dilated masks (outside
 them the render is replaced by the target, so those pixels carry no loss).
 The restored scene is raw S plus the patch.
+
+On a support plane the inpainting is seeded from the support alone. A real
+capture's object hides most of its small support (the bonsai's stand fills its
+table top), so the dilated mask's border runs over the wall, the floor and the
+bike behind, and Telea carried their colours onto the table: the patch learnt
+pink, blue and black facets. With the footprint known, each view's pixels whose
+restored surface is the support around the object are the only known ones,
+and only the pixels inside the dilated mask where that surface shows carry loss.
 """
 from __future__ import annotations
 
@@ -20,9 +28,10 @@ from scipy.spatial import cKDTree
 from .. import log
 from ..cameras import Camera
 from ..gaussians import GaussianCloud
-from ..render.helpers import render_sh
+from ..render.helpers import render_planar, render_sh
 from ..render.losses import photometric_loss
 from .config import DecoupleConfig
+from .footprint import Footprint
 from .inpaint import Inpainter, dilate_mask
 from .texture import TextureParams
 
@@ -48,14 +57,42 @@ class InpaintedViews:
 
 
 def inpaint_views(images: list[torch.Tensor], object_masks: list[np.ndarray], inpainter: Inpainter,
-                  dilation: int) -> InpaintedViews:
+                  dilation: int, support: list[np.ndarray] | None = None) -> InpaintedViews:
+    """Each view with M_O^GT dilated by ``dilation`` inpainted; the loss masks are the dilated masks.
+
+    With ``support`` (per view, the pixels whose restored surface is the support around the object, see
+    :func:`support_pixels`), only the support outside the dilated mask is known to the inpainter, and the loss
+    masks are the dilated masks' support pixels; a view with no known support pixel gets an empty loss mask."""
     out_img, out_mask = [], []
-    for img, m in log.track(list(zip(images, object_masks)), f"inpainting ({inpainter.name})"):
+    for i, (img, m) in enumerate(log.track(list(zip(images, object_masks)), f"inpainting ({inpainter.name})")):
         d = dilate_mask(m, dilation) if m.any() else np.zeros_like(m, bool)
-        filled = inpainter.inpaint(img.numpy(), d) if d.any() else img.numpy()
+        unknown, loss = d, d
+        if support is not None and d.any():
+            known = support[i] & ~d
+            loss = d & support[i] if known.any() else np.zeros_like(d)
+            unknown = ~known
+        filled = inpainter.inpaint(img.numpy(), unknown) if loss.any() else img.numpy()
         out_img.append(torch.from_numpy(np.ascontiguousarray(filled, np.float32)))
-        out_mask.append(torch.from_numpy(d))
+        out_mask.append(torch.from_numpy(loss))
     return InpaintedViews(out_img, out_mask)
+
+
+@torch.no_grad()
+def support_pixels(restored: GaussianCloud, cameras: list[Camera], footprint: Footprint,
+                   reach: float) -> list[np.ndarray]:
+    """Per view ``[H, W]`` bool: the pixels whose median surface in ``restored`` (the kept scene and the
+    untextured patch) lies on the footprint's plane, within ``reach`` footprint radii of it
+    (:meth:`Footprint.surrounds`)."""
+    masks = []
+    for cam in log.track(cameras, "finding the support in each view"):
+        colors = torch.zeros(len(restored), 1, device=restored.device)
+        out = render_planar(restored.means, restored.quats, restored.scales, restored.opacities, colors, cam)
+        depth = out.median_depth[..., 0].cpu().numpy().astype(np.float64)
+        v, u = np.nonzero(depth > 0)
+        on = np.zeros(depth.shape, bool)
+        on[v, u] = footprint.surrounds(cam.backproject(u, v, depth[v, u]), reach)
+        masks.append(on)
+    return masks
 
 
 def fine_tune_patch(patch: GaussianCloud, fixed: GaussianCloud | None, cameras: list[Camera], views: InpaintedViews,
