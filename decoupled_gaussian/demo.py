@@ -25,6 +25,7 @@ from .cameras import Camera, look_at, perpendicular
 from .errors import UserError
 from .io.atomic import atomic_path, write_json
 from .io.images import load_image, write_contact_sheet
+from .io.masks import MaskFolder
 from .io.ply import read_ply
 from .prepare.stage import prepare
 from .presets import RunSize
@@ -306,11 +307,12 @@ def _render_cloud(cloud, cam: Camera, background=(1.0, 1.0, 1.0), device: str = 
 
 def write_demo_sheet(ws: Workspace, out: Path, video: Path, device: str = "cpu") -> Path:
     """Input view, selection overlay, restored scene, restored object from below, and 4 simulation frames."""
-    cams = ws.cameras()
-    cam = cams[0]
+    # the first view with a mask: a training view (the held-out ones have none), so the overlay is its own
+    # view's mask and the restored scene is shown where it was fitted
+    masks = MaskFolder(ws.segment.masks)
+    cam, mask_path = next((c, m) for c in ws.cameras() if (m := masks.find(c)) is not None)
     size = (cam.width, cam.height)
     image = (load_image(cam) * 255).round().astype(np.uint8)
-    mask_path = sorted(ws.segment.masks.glob("*.png"))[0]
     mask = cv2.resize(cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE), size, interpolation=cv2.INTER_NEAREST) > 0
     overlay = image.copy()
     overlay[mask] = (0.5 * overlay[mask] + 0.5 * np.array([255, 40, 40])).astype(np.uint8)
