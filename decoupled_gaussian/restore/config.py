@@ -151,6 +151,14 @@ class DecoupleConfig(TextureFitConfig):
     """Object Gaussians with σ ≤ this are removed ..."""
     prune_every: int = 100
     """... every this many steps."""
+    carve_visibility_every: int = 100
+    """Every this many carving steps, a visibility pass over the masked training views holds out of the fit
+    the Gaussians that none of them shows (object.visibility_weights; 0: never, every step renders all of
+    G_O). The surface's opacity changes as carving goes on, and with it what lies hidden behind it."""
+    carve_visibility_weight: float = 1 / 255
+    """A Gaussian is held out while every view blends less than this of it, summed over the view's pixels:
+    taking it out changes no view by more than one 8-bit level at one pixel, in total. Not in the paper; the
+    dense interior behind an opaque surface is blended 0 (transmittance there is below the rasterizer's 1e-4)."""
 
     # --- scene texture (§4.2.4)
     scene_iterations: int = 1000
@@ -247,6 +255,9 @@ class DecoupleConfig(TextureFitConfig):
             raise UserError(f"decouple config: tsdf_resolution {self.tsdf_resolution} is too coarse: the TSDF finds a "
                             f"surface within tsdf_trunc_voxels ({self.tsdf_trunc_voxels:g}) of it, so it needs at "
                             f"least {4 * self.tsdf_trunc_voxels:g} voxels across the object's cube (default 128)")
+        if self.carve_visibility_every < 0 or not self.carve_visibility_weight >= 0:
+            raise UserError("decouple config: carve_visibility_every and carve_visibility_weight must be >= 0, got "
+                            f"{self.carve_visibility_every} and {self.carve_visibility_weight}")
         for name in ("color_neighbours", "prune_every", "inpaint_dilation"):
             if getattr(self, name) < 1:
                 raise UserError(f"decouple config: {name} must be at least 1, got {getattr(self, name)}")

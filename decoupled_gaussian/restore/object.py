@@ -25,6 +25,16 @@ already make its pixels opaque, or when its ≥ 0.55 px blur (the rasterizer's
 rim: removing those hollows the interior that simulation fills with
 particles and strips the surface layer (duck/table at 128 px: 37,479 of
 37,678 surface Gaussians went, at 64 px all but 26 of 8,293).
+
+Our change (``carve_visibility_every``): once the surface is opaque, most of
+G_O (the dense interior) is hidden from every training view, yet each step
+would project, sort and step all of it. Every k steps one visibility pass
+renders every masked view and takes, per Gaussian, the most any view blends
+of it (:func:`visibility_weights`); the fit holds out those below
+``carve_visibility_weight`` until the next pass (:meth:`TextureParams.hold_out`):
+they are not rendered and keep their opacity, SH and Adam moments, and stay
+in G_O for the simulation. The prune still looks at all of G_O: a held-out
+Gaussian is faint only if it already was when held out.
 """
 from __future__ import annotations
 
@@ -41,8 +51,9 @@ from .. import log
 from ..cameras import Camera
 from ..devices import to_device
 from ..gaussians import GaussianCloud
-from ..render.helpers import render_sh
+from ..render.helpers import camera_tensors, render_sh
 from ..render.losses import photometric_loss, psnr
+from ..render.rasterize import rasterize
 from ..sh import num_coeffs, rgb_to_sh0
 from .config import DecoupleConfig
 from .texture import TextureParams
@@ -123,12 +134,39 @@ def unce(alpha: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return -((1 - mask) * torch.log((1 - alpha).clamp_min(1e-6))).sum()
 
 
+def visibility_weights(cloud: GaussianCloud, cameras: list[Camera]) -> torch.Tensor:
+    """``[N]``: per Gaussian, the most that any of ``cameras`` blends of it, Σ_p T_i(p)·α_i(p) over the view's
+    pixels (its blending weights, summed).
+
+    An image is linear in the Gaussians' colours with these weights as coefficients, so they are the gradient
+    of the summed image of all-ones colours, which the rasterizer's backward already gives (no extra kernel).
+    Summed over pixels rather than the largest at one pixel: taking Gaussian i out of a view changes pixel p by
+    w_i(p)·(c_i − what lies behind it there), at most w_i(p) for colours in [0, 1], so a Gaussian whose sum stays
+    below a threshold changes the whole view, in L1, by less than that; the one-pixel peak would let a wide faint
+    Gaussian through that paints many pixels a little. Exactly 0 where the view's rasterizer skips it at every
+    pixel (behind transmittance 1e-4, α below 1/255, or off-screen)."""
+    n = len(cloud)
+    best = torch.zeros(n, dtype=torch.float32, device=cloud.device)
+    if n == 0:
+        return best
+    ones = torch.ones(n, 1, dtype=torch.float32, device=cloud.device, requires_grad=True)
+    means, quats, scales, opacities = (t.detach() for t in (cloud.means, cloud.quats, cloud.scales, cloud.opacities))
+    with torch.enable_grad():
+        for cam in cameras:
+            viewmat, K, width, height = camera_tensors(cam)
+            image, _, _ = rasterize(means, quats, scales, opacities, ones, viewmat, K, width, height)
+            (weights,) = torch.autograd.grad(image.sum(), ones)
+            best = torch.maximum(best, weights[:, 0])
+    return best
+
+
 @dataclass
 class CarveResult:
     cloud: GaussianCloud
     pruned: int
     steps: int
     final_psnr: float | None
+    held_out: int = 0  # Gaussians the last visibility pass held out of the fit (carve_visibility_every)
 
 
 def carve_with_unce(cloud: GaussianCloud, cameras: list[Camera], images: list[torch.Tensor], masks: list[torch.Tensor],
@@ -144,9 +182,18 @@ def carve_with_unce(cloud: GaussianCloud, cameras: list[Camera], images: list[to
     prunable = (outside_masks(cloud.means, [cameras[i] for i in valid], [masks[i] for i in valid],
                               config.hull_tolerance_px) if config.prune_outside_masks_only else None)
     gen = torch.Generator().manual_seed(config.seed)
-    pruned, last = 0, None
+    pruned, last, hidden = 0, None, None
+    every = config.carve_visibility_every
     with log.Bar(iterations, "object carving (UNCE)") as bar:
         for step in range(1, iterations + 1):
+            prune_now = config.unce and step % config.prune_every == 0
+            if every and (step - 1) % every == 0:
+                tex.hold_out(None)
+                weights = visibility_weights(tex.cloud(), [cameras[j] for j in valid])
+                hidden = weights < config.carve_visibility_weight
+                if bool(hidden.all()):  # nothing in view at all: nothing to fit, keep the step well-defined
+                    hidden[:] = False
+                tex.hold_out(hidden)
             i = valid[int(torch.randint(len(valid), (1,), generator=gen))]
             bg = to_device(torch.rand(3, generator=gen), images[i].device)
             m = masks[i].float()[..., None]
@@ -157,14 +204,20 @@ def carve_with_unce(cloud: GaussianCloud, cameras: list[Camera], images: list[to
             if w:
                 loss = loss + w * unce(alpha[..., 0], m[..., 0])
             tex.step(loss)
-            if config.unce and step % config.prune_every == 0:
+            if prune_now:  # over all of G_O, the held-out Gaussians too (module doc)
+                tex.hold_out(None)
                 with torch.no_grad():
                     faint = torch.sigmoid(tex.params["opacity_logits"]) <= config.prune_opacity
                     if prunable is not None:
                         faint &= prunable
                         prunable = prunable[~faint]
                     pruned += tex.prune(faint)
+                if hidden is not None:
+                    hidden = hidden[~faint]
+                    tex.hold_out(hidden)
             if step % 10 == 0 or step == iterations:
                 last = psnr(img.detach().clamp(0, 1), target)
-                bar.update(10 if step % 10 == 0 else step % 10, info=f"PSNR {last:.2f}  N {len(tex)}")
-    return CarveResult(tex.cloud().detach(), pruned, iterations, last)
+                bar.update(10 if step % 10 == 0 else step % 10, info=f"PSNR {last:.2f}  N {len(tex)}/{tex.total()}")
+    held = int(hidden.sum()) if hidden is not None else 0
+    tex.hold_out(None)
+    return CarveResult(tex.cloud().detach(), pruned, iterations, last, held)
