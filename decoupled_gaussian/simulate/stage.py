@@ -463,8 +463,8 @@ def frame_cameras(inputs: SimInputs, cfg: SimConfig, objects: ObjectParticles, u
                   render: RenderOptions) -> FrameCameras:
     """One camera per frame on the config's orbit around its ``look_at`` point (default: the objects' centre), at
     the reference camera's distance from it (the input's camera ``default_camera_index``), or three object sizes
-    away without cameras; with the config's ``follow`` each is moved along with the object as the frames are
-    rendered (:class:`~decoupled_gaussian.simulate.video.FrameCameras`)."""
+    away without cameras; with the config's ``follow`` each pans and tilts about its centre (levelled on ``up``)
+    to keep the object in view as the frames are rendered (:class:`~decoupled_gaussian.simulate.video.FrameCameras`)."""
     centre = (objects.cloud.means.mean(0).double().numpy() if cfg.camera.look_at is None
               else np.asarray(cfg.camera.look_at, dtype=np.float64))
     reference = None
@@ -480,7 +480,7 @@ def frame_cameras(inputs: SimInputs, cfg: SimConfig, objects: ObjectParticles, u
     radius = (np.linalg.norm(reference.center - centre) if reference is not None
               else 3.0 * float((pts.max(0).values - pts.min(0).values).norm()))
     return FrameCameras(orbit_cameras(cfg.camera, n_frames, centre, up, radius, reference, render),
-                        cfg.camera.follow, cfg.frame_dt)
+                        cfg.camera.follow, cfg.frame_dt, up)
 
 
 class FrameRecorder:

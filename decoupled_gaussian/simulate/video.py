@@ -4,10 +4,12 @@ The camera follows PhysGaussian's config keys (``init_azimuthm``,
 ``init_elevation``, ``init_radius``, ``move_camera``, ``delta_a/e/r``): it
 orbits a target point about the world's up direction, azimuth 0 being the
 side of the reference camera (``default_camera_index``) when one exists.
-With the config's ``follow`` (ours) each frame's orbit camera is moved along
-with the object (:class:`FrameCameras`): a capture is reconstructed only near
-its photos, so a camera far enough to see a whole fall shows a small patch of
-scene in a black void, and a fixed near one loses the object within frames.
+With the config's ``follow`` (ours) each frame's orbit camera pans and tilts
+about its own centre to keep the object where frame 0 shows it
+(:class:`FrameCameras`): a capture is reconstructed only near its photos, so a
+camera far enough to see a whole fall shows a small patch of scene in a black
+void, a fixed near one loses the object within frames, and one that travels
+with the object leaves the photographed viewpoints.
 Frames are written with imageio-ffmpeg to a temp file renamed on success, so
 an interrupted run never leaves a truncated MP4.
 """
@@ -151,25 +153,109 @@ def follow_targets(com: np.ndarray, frame_dt: float, time_s: float = FOLLOW_TIME
     return np.stack([com[0]] + [follow.step(c) for c in com[1:]])
 
 
-def shifted(camera: Camera, shift: np.ndarray) -> Camera:
-    """The camera moved by `shift` [3] (world): same orientation and intrinsics, so whatever it looked at from its
-    distance, it sees moved by `shift` at the same pixels and distance."""
-    w2c = camera.world_to_camera.copy()
-    w2c[:3, 3] -= w2c[:3, :3] @ np.asarray(shift, dtype=np.float64)
+PAN_MIN_COS = 1e-6
+"""A pan/tilt pose must keep its optical axis at least this cosine away from the vertical (about 0.2 millidegrees):
+closer, the camera's heading is undefined and a level 'right' axis cannot be formed."""
+
+
+def heading_pitch(forward: np.ndarray, up: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> tuple[float, float]:
+    """The azimuth (about `up`, from `e1` toward `e2`) and elevation (radians) of a world direction."""
+    f = np.asarray(forward, dtype=np.float64)
+    return math.atan2(f @ e2, f @ e1), math.atan2(f @ up, math.hypot(f @ e1, f @ e2))
+
+
+def level_rotation(heading: float, pitch: float, up: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
+    """World-to-camera rotation [3, 3] (OpenCV rows: right, down, forward) of a level camera looking along heading
+    and pitch: its right axis is horizontal, as :func:`~decoupled_gaussian.cameras.look_at` makes it."""
+    h = math.cos(heading) * e1 + math.sin(heading) * e2
+    forward = math.cos(pitch) * h + math.sin(pitch) * up
+    right = np.cross(h, up)  # = forward × up normalised, for cos(pitch) > 0
+    return np.stack([right, np.cross(forward, right), forward])
+
+
+def _oriented(camera: Camera, rotation: np.ndarray) -> Camera:
+    """The camera turned about its own centre to the world-to-camera `rotation` [3, 3]."""
+    w2c = np.eye(4)
+    w2c[:3, :3] = rotation
+    w2c[:3, 3] = -rotation @ camera.center
     return dataclasses.replace(camera, world_to_camera=w2c)
+
+
+class PanTilt:
+    """Turning a camera about its own centre, as on a tripod, so that a target is seen where a start point was.
+
+    The camera's orientation is split into a level pose (heading about ``up`` and pitch, right axis horizontal) and
+    a fixed roll about its optical axis (zero for the orbit's :func:`look_at` cameras; a reference camera's own).
+    The pan changes the heading, the tilt the pitch, so the roll and a level horizon are kept. Given the start
+    point's ray in the level camera's axes (a, b, c), the pitch θ that gives the target ray its elevation z solves
+    c·sinθ − b·cosθ = z, and the heading then turns the ray's horizontal part onto the target's: the rotation maps
+    the target ray onto the start ray exactly (a camera-fixed ray, so the same pixel). Of the two pitches the one
+    that keeps the ray in front of the camera's heading is taken, and it must stay short of the vertical.
+    """
+
+    def __init__(self, up: np.ndarray):
+        self.up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+        self.e1 = horizontal_axis(self.up)
+        self.e2 = np.cross(self.up, self.e1)
+
+    def angles(self, camera: Camera, start: np.ndarray, target: np.ndarray) -> tuple[float, float] | None:
+        """(pan, tilt) in radians that bring `target` [3] to the pixel where `camera` sees `start` [3]; None where
+        no level pose does: the start or the target at the camera centre, the start not in front of the camera,
+        the target (nearly) straight above or below the camera, or a pose that would have to look past the
+        vertical, or the camera itself looking (nearly) straight up or down."""
+        centre = camera.center
+        s, t = np.asarray(start, dtype=np.float64) - centre, np.asarray(target, dtype=np.float64) - centre
+        scale = max(1.0, float(np.abs(centre).max()))
+        if np.linalg.norm(s) <= 1e-12 * scale or np.linalg.norm(t) <= 1e-12 * scale:
+            return None
+        heading0, pitch0 = heading_pitch(camera.world_to_camera[2, :3], self.up, self.e1, self.e2)
+        if math.cos(pitch0) < PAN_MIN_COS:
+            return None
+        a, b, c = level_rotation(heading0, pitch0, self.up, self.e1, self.e2) @ (s / np.linalg.norm(s))
+        t /= np.linalg.norm(t)
+        z, horizontal, rho = float(t @ self.up), math.hypot(t @ self.e1, t @ self.e2), math.hypot(b, c)
+        if c <= 0 or horizontal < PAN_MIN_COS or abs(z) >= rho:
+            return None
+        pitch = math.atan2(b, c) + math.asin(z / rho)
+        if math.cos(pitch) < PAN_MIN_COS:
+            return None
+        heading = math.atan2(t @ self.e2, t @ self.e1) + math.atan2(a, b * math.sin(pitch) + c * math.cos(pitch))
+        pan = math.remainder(heading - heading0, 2 * math.pi)
+        return pan, pitch - pitch0
+
+    def turned(self, camera: Camera, pan: float, tilt: float) -> Camera:
+        """`camera` panned by `pan` about ``up`` and tilted by `tilt` (radians, the pitch clamped short of the
+        vertical), its roll about the optical axis kept; unchanged when it looks straight up or down."""
+        heading0, pitch0 = heading_pitch(camera.world_to_camera[2, :3], self.up, self.e1, self.e2)
+        if math.cos(pitch0) < PAN_MIN_COS:
+            return camera
+        limit = math.acos(PAN_MIN_COS)
+        pitch = min(limit, max(-limit, pitch0 + tilt))
+        level0 = level_rotation(heading0, pitch0, self.up, self.e1, self.e2)
+        roll = camera.world_to_camera[:3, :3] @ level0.T  # a rotation about the optical axis
+        return _oriented(camera, roll @ level_rotation(heading0 + pan, pitch, self.up, self.e1, self.e2))
 
 
 class FrameCameras:
     """The camera of each frame, asked for in frame order while the simulation runs (the simulate stage's
-    ``FrameRecorder``): the orbit's camera (:func:`orbit_cameras`), or with ``follow`` that camera moved by how far
-    the follow target (:class:`FollowTarget`) has moved from the frame-0 centre of mass. The orbit keeps turning
-    about its own target; the follow adds the object's displacement, so each frame keeps the orbit camera's
-    orientation and distance and frame 0 is the orbit camera itself."""
+    ``FrameRecorder``): the orbit's camera (:func:`orbit_cameras`), or with ``follow`` that camera panned and tilted
+    about its own centre (:class:`PanTilt`) so that the follow target (:class:`FollowTarget`) is seen at the pixel
+    where the orbit camera sees the frame-0 centre of mass. The camera stays where the orbit puts it, near the
+    photographed viewpoints: a capture's Gaussians look right only from there (a camera moved along with the
+    object went below the bonsai's table and in front of the fox's unphotographed room). Frame 0 is the orbit
+    camera itself. Where no level pan/tilt reaches the target (:meth:`PanTilt.angles`), the previous frame's pan and
+    tilt are kept (those frames are recorded as held)."""
 
-    def __init__(self, orbit: list[Camera], follow: bool, frame_dt: float, time_s: float = FOLLOW_TIME_S):
+    def __init__(self, orbit: list[Camera], follow: bool, frame_dt: float, up: np.ndarray,
+                 time_s: float = FOLLOW_TIME_S):
         self.orbit, self.follow, self.frame_dt, self.time_s = orbit, follow, frame_dt, time_s
-        self.shifts: list[np.ndarray] = []
-        """Per frame so far: how far the camera was moved (world units; zeros without follow)."""
+        self.pan_tilt = PanTilt(up)
+        self.pans: list[float] = []
+        """Per frame so far: the pan about ``up`` from the orbit camera (radians; zeros without follow)."""
+        self.tilts: list[float] = []
+        """Per frame so far: the change of pitch from the orbit camera (radians; zeros without follow)."""
+        self.held: list[int] = []
+        """The frames that kept the previous frame's pan and tilt (no level pose reached the target)."""
         self._target: FollowTarget | None = None
         self._start: np.ndarray | None = None
 
@@ -178,25 +264,31 @@ class FrameCameras:
 
     def camera(self, index: int, com: np.ndarray) -> Camera:
         """Frame `index`'s camera, given that frame's centre of mass `com` [3] (world units)."""
-        if index != len(self.shifts):
-            raise ValueError(f"frame {index} asked for after {len(self.shifts)} frames: cameras go in frame order")
-        if not self.follow:
-            self.shifts.append(np.zeros(3))
+        if index != len(self.pans):
+            raise ValueError(f"frame {index} asked for after {len(self.pans)} frames: cameras go in frame order")
+        if not self.follow or self._target is None:
+            if self.follow:
+                com = np.asarray(com, dtype=np.float64)
+                self._target, self._start = FollowTarget(com, self.frame_dt, self.time_s), com.copy()
+            self.pans.append(0.0)
+            self.tilts.append(0.0)
             return self.orbit[index]
-        com = np.asarray(com, dtype=np.float64)
-        if self._target is None:
-            self._target, self._start = FollowTarget(com, self.frame_dt, self.time_s), com.copy()
-            self.shifts.append(np.zeros(3))
-            return self.orbit[index]
-        self.shifts.append(self._target.step(com) - self._start)
-        return shifted(self.orbit[index], self.shifts[-1])
+        angles = self.pan_tilt.angles(self.orbit[index], self._start, self._target.step(com))
+        if angles is None:
+            self.held.append(index)
+            angles = self.pans[-1], self.tilts[-1]
+        self.pans.append(angles[0])
+        self.tilts.append(angles[1])
+        return self.pan_tilt.turned(self.orbit[index], *angles)
 
     def record(self) -> dict:
-        """The mode for simulation.json: orbit or follow, with the follow's time constant and per-frame shifts."""
+        """The mode for simulation.json: orbit, or follow with its time constant, the per-frame pan and tilt from
+        the orbit camera (degrees) and the frames that held the previous frame's."""
         if not self.follow:
             return {"mode": "orbit"}
         return {"mode": "follow", "follow_time_s": self.time_s,
-                "shift": [[float(v) for v in s] for s in self.shifts]}
+                "pan_deg": [math.degrees(a) for a in self.pans], "tilt_deg": [math.degrees(a) for a in self.tilts],
+                "held_frames": list(self.held)}
 
 
 def _intrinsics(reference: Camera | None, options: RenderOptions) -> tuple[int, int, float, float, float, float]:
