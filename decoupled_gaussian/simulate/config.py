@@ -73,9 +73,9 @@ class CameraConfig:
     """World point the orbit turns about and looks at (not in PhysGaussian); None: the objects' centre. A fall off a
     table needs the landing spot in view as well as the start."""
     follow: bool = False
-    """Move each frame's orbit camera along with the object's centre of mass, smoothed (not in PhysGaussian;
-    :class:`~decoupled_gaussian.simulate.video.FrameCameras`): a capture is reconstructed only near its photos, so
-    the camera has to stay near and go where the object goes."""
+    """Pan and tilt each frame's orbit camera about its own centre to keep the object's smoothed centre of mass in
+    view (not in PhysGaussian; :class:`~decoupled_gaussian.simulate.video.FrameCameras`): a capture is reconstructed
+    only near its photos, so the camera has to stay where they were taken and turn to where the object goes."""
 
 
 @dataclass(frozen=True)
