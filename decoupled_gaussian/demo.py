@@ -131,9 +131,9 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
 
     The demo's generated scene is covered all round, so its camera orbits wide across the push. A
     ``capture`` is only reconstructed where its photos looked: the camera starts at the first training
-    view's direction, elevation and distance (a little farther, to see the fall), turns slowly and moves
-    along with the object (``follow``), and the frames are shorter; its floor is :func:`room_floor`, and with
-    one the run lasts until the object has landed on it.
+    view's direction, elevation and distance (a little farther, to see the fall), turns slowly and pans to
+    keep the object in view (``follow``) from where the photos were taken, and the frames are shorter; its
+    floor is :func:`room_floor`, and with one the run lasts until the object has landed on it.
     """
     grid_lim = 1.0
     obj = read_ply(ws.restore.object_ply).means.double()
@@ -195,9 +195,14 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
 
 
 def _launch_velocity(ws: Workspace, obj_centre: np.ndarray, normal: np.ndarray, offset: float, up: np.ndarray,
-                     metres_per_unit: float, speed: float = 2.5, lift: float = 1.2) -> tuple[np.ndarray, float | None]:
-    """World velocity (world units/s) of ``speed`` m/s toward the support's nearest edge (or off a wall) plus
-    ``lift`` m/s up, and how far that edge is (world units; None off a wall or without support Gaussians).
+                     metres_per_unit: float, speed: float = 2.5, lift: float = 1.2,
+                     wall_speed: float = 0.6) -> tuple[np.ndarray, float | None]:
+    """World velocity (world units/s) of ``speed`` m/s toward the support's nearest edge plus ``lift`` m/s up,
+    and how far that edge is (world units; None off a wall or without support Gaussians).
+
+    Off a wall the push is ``wall_speed`` m/s straight out, without lift: the photos of a wall-mounted object
+    were taken close in front of it (the fox's from 0.28 m), and the table's 2.5 m/s with lift threw the fox's
+    head over the camera, into the room no photo saw; at 0.6 m/s it drops down the wall in front of it.
 
     The nearest edge is the direction along the support plane in which its Gaussians (their 98th percentile,
     so a few floaters do not count) reach least far from the object. With g = 9.8 m/s² the duck flies
@@ -212,7 +217,7 @@ def _launch_velocity(ws: Workspace, obj_centre: np.ndarray, normal: np.ndarray, 
     edge = None
     if np.linalg.norm(off_wall) > 0.5:
         away = off_wall - (off_wall @ up) * up
-        away /= np.linalg.norm(away)
+        return away / np.linalg.norm(away) * wall_speed / metres_per_unit, None
     elif len(on_plane):
         angles = np.radians(np.arange(0.0, 360.0, 5.0))
         dirs = np.outer(np.cos(angles), e1) + np.outer(np.sin(angles), np.cross(up, e1))

@@ -94,3 +94,22 @@ def test_look_at_is_the_point_every_orbit_frame_looks_at():
                                           / np.linalg.norm((cams[0].center - target)[:2])
                                           / np.linalg.norm((cams[-1].center - target)[:2]), -1, 1)))
     assert turned == pytest.approx(90.0, abs=1e-6)
+
+
+def test_launch_off_a_wall_is_a_gentle_push_straight_out_and_off_a_table_toward_its_near_edge(tmp_path):
+    R = _turn(4)
+    up = R[:, 2]
+    rng = np.random.default_rng(2)
+    ws = Workspace(tmp_path / "ws")
+    ws.segment.dir.mkdir(parents=True, exist_ok=True)
+    # a table top 0.8 long in x, 0.4 in y: from its centre the nearest edge lies along ±y
+    top = np.c_[rng.uniform(-0.4, 0.4, 3000), rng.uniform(-0.2, 0.2, 3000), np.zeros(3000)] @ R.T
+    write_ply(ws.segment.scene_ply, flat_cloud(top, np.tile(up, (len(top), 1)), np.full((len(top), 3), 0.5), 0.01))
+    push, edge = demo._launch_velocity(ws, np.zeros(3), up, 0.0, up, 0.1)
+    assert push @ up == pytest.approx(12.0)  # 1.2 m/s up at 0.1 m a unit
+    assert abs(push @ R[:, 1]) == pytest.approx(25.0, rel=0.01) and edge == pytest.approx(0.2, abs=0.01)
+    # a wall whose normal is horizontal: 0.6 m/s along it, nothing up
+    wall_normal = R[:, 0]
+    push, edge = demo._launch_velocity(ws, np.zeros(3), wall_normal, 0.0, up, 0.1)
+    np.testing.assert_allclose(push, 6.0 * wall_normal, atol=1e-9)
+    assert edge is None
