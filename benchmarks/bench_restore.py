@@ -17,9 +17,15 @@ maps as M_O^GT, then measures against the scene's ground truth:
   penalised for being inside);
 * time of each step (report.json).
 
+``--carving-ab STEPS`` first carves STEPS steps dense (``carve_visibility_every=0``: every step renders all
+of G_O) and STEPS steps as configured, on the same inputs in the same process, then the real carving: the
+comparison's times come from the same load on a shared machine. The JSON's ``carving_ab`` holds the three
+runs, the stage's time without the two short ones, and an estimate of the dense stage's (its per-step cost
+over the first STEPS steps, for every step). The stage's own ``object_carving`` timing holds all three.
+
     .venv/bin/python benchmarks/bench_restore.py --scene out/duck_table --workspace out/duck_ws \\
         [--set KEY=JSON ...] [--object-iterations N] [--scene-iterations N] \\
-        [--out benchmarks/results/bench_restore.json]
+        [--carving-ab] [--out benchmarks/results/bench_restore.json]
 """
 from __future__ import annotations
 
@@ -40,10 +46,12 @@ from decoupled_gaussian.io.images import load_image, load_mask
 from decoupled_gaussian.io.load import load_dataset
 from decoupled_gaussian.io.ply import read_ply
 from decoupled_gaussian.render.losses import psnr
+from decoupled_gaussian.restore import decouple as decouple_module
 from decoupled_gaussian.restore.config import DecoupleConfig
 from decoupled_gaussian.restore.inpaint import dilate_mask, make_inpainter
 from decoupled_gaussian.restore.scene_texture import fine_tune_patch, inpaint_views
 from decoupled_gaussian.restore.stage import decouple_workspace
+from decoupled_gaussian.runtime import configure_threads
 from decoupled_gaussian.workspace import Workspace
 
 
@@ -58,17 +66,38 @@ def main() -> None:
     ap.add_argument("--baseline-iterations", type=int, default=None,
                     help="inpaint-only baseline steps (default: scene's)")
     ap.add_argument("--skip-run", action="store_true", help="measure the existing restore/ outputs")
+    ap.add_argument("--carving-ab", type=int, default=0, metavar="STEPS",
+                    help="first carve STEPS steps dense (no visibility hold-out) and as configured, in the same "
+                         "run (module doc)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_restore.json"))
     args = ap.parse_args()
     log.set_quiet(True)
+    configure_threads()  # one torch thread, as the CLI (runtime.configure_threads)
     config = DecoupleConfig.from_json({k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)})
     steps = {"object_iterations": args.object_iterations, "scene_iterations": args.scene_iterations}
     config = replace(config, **{k: v for k, v in steps.items() if v is not None})
 
+    ab = {}
+    if args.carving_ab:
+        carve = decouple_module.carve_with_unce
+
+        def both(cloud, cameras, images, masks, cfg, *a, **k):
+            runs = (("dense", replace(cfg, carve_visibility_every=0), args.carving_ab),
+                    ("held_out", cfg, args.carving_ab), ("held_out_full", cfg, None))
+            for name, c, steps in runs:
+                t = time.time()
+                res = carve(cloud, cameras, images, masks, c, *a, iterations=steps, **k)
+                ab[name] = {"carving_s": time.time() - t, "steps": res.steps, "gaussians": len(res.cloud),
+                            "pruned": res.pruned, "held_out_at_end": res.held_out, "final_train_psnr": res.final_psnr}
+            return res
+
+        decouple_module.carve_with_unce = both
     t0 = time.time()
     if not args.skip_run:
         decouple_workspace(args.workspace, config, args.scene / "masks")
     wall = time.time() - t0
+    if args.carving_ab:
+        decouple_module.carve_with_unce = carve
     entry = [s for s in Workspace(args.workspace).read_report()["stages"] if s["stage"] == "decouple"][-1]
     rdir = args.workspace / "restore"
     restored, patch = read_ply(rdir / "scene.ply"), read_ply(rdir / "patch.ply")
@@ -132,6 +161,13 @@ def main() -> None:
              "restored_surface_only": object_chamfer(surface_only.means.numpy(), mesh, osamples, height),
              "raw": object_chamfer(raw_o.means.numpy(), mesh, osamples, height)}
 
+    if ab:
+        extra = ab["dense"]["carving_s"] + ab["held_out"]["carving_s"]
+        ab["decouple_s"] = wall - extra  # the stage as configured, without the two short comparison runs
+        ab["dense_over_held_out_per_step"] = ab["dense"]["carving_s"] / ab["held_out"]["carving_s"]
+        # the dense stage's time if its per-step cost over the first steps held for the whole run (an estimate)
+        ab["decouple_s_dense_estimate"] = (ab["decouple_s"] - ab["held_out_full"]["carving_s"]
+                                           + ab["dense"]["carving_s"] * config.object_iterations / args.carving_ab)
     out = {
         "benchmark": "decouple stage acceptance (issue 7)", "scene": str(args.scene), "workspace": str(args.workspace),
         "machine": platform.platform(), "processor": platform.processor(), "device": "cpu",
@@ -145,7 +181,7 @@ def main() -> None:
         "scene_chamfer_ok": bool(scene_geometry["chamfer_over_height"] is not None
                                  and scene_geometry["chamfer_over_height"] <= 0.02),
         "object_novel_psnr": o_psnr, "object_psnr_beats_raw": o_psnr["restored"] > o_psnr["raw"],
-        "object_chamfer": o_geo,
+        "object_chamfer": o_geo, "carving_ab": ab or None,
         "object_chamfer_ratio_solid": o_geo["restored"]["chamfer_solid"] / o_geo["raw"]["chamfer_solid"],
         "object_chamfer_ratio_surface": o_geo["restored"]["chamfer_surface"] / o_geo["raw"]["chamfer_surface"],
         "object_chamfer_ratio_surface_only": (o_geo["restored_surface_only"]["chamfer_surface"]
