@@ -104,7 +104,7 @@ def test_the_plane_fills_the_hole_in_a_narrow_table_top():
     scene = _small_table(top=HOLE + 0.1)
     centres, cell = _patch(scene, with_plane=True)
     assert _fills_the_hole_flat(centres, cell)
-    assert np.abs(centres[:, 2]).max() < 0.5 * cell  # only the disc: nothing of the sides, nothing over the ball
+    assert np.abs(centres[:, 2]).max() < 1e-6  # the disc on the plane: nothing of the sides, nothing over the ball
     assert np.hypot(centres[:, 0], centres[:, 1]).max() < RADIUS + 4 * cell
     # Poisson alone on the same inputs does not: the patch arches over the ball instead
     centres, cell = _patch(scene, with_plane=False)
@@ -193,10 +193,13 @@ def test_inpainting_on_a_small_table_is_seeded_from_the_table_alone():
     assert (hole & ~on_table).sum() > 100  # the dilated mask does reach the wall in this view
 
     footprint = object_footprint(obj.means.numpy(), np.array([0, 0, 1.0]), 0.0, 0.02)
-    support = support_pixels(scene, [cam], footprint, reach=3.0)[0]
+    pixels = support_pixels(scene, layout, [cam], footprint, reach=3.0)
+    support, photographed = pixels.restored[0], pixels.photographed[0]
     assert (support & ~on_table).sum() == 0 and support[on_table].mean() > 0.95
+    # the ball is not support, but where its foot meets the table, within the band
+    assert (photographed & mask).sum() < 0.02 * mask.sum() and photographed[on_table & ~mask].mean() > 0.95
 
-    seeded = inpaint_views([image], [mask], TeleaInpainter(), 21, [support])
+    seeded = inpaint_views([image], [mask], TeleaInpainter(), 21, pixels)
     plain = inpaint_views([image], [mask], TeleaInpainter(), 21)
     loss = seeded.masks[0].numpy()
     np.testing.assert_array_equal(loss, hole & support)
@@ -206,3 +209,17 @@ def test_inpainting_on_a_small_table_is_seeded_from_the_table_alone():
     # no hidden table pixel is more wall-coloured than the true scene's own rim, where the table thins out
     assert green[0].max() <= green_truth.max() and np.abs(green[0] - green_truth).mean() < 0.03
     assert green[1].max() > 0.5 and np.abs(green[1] - green_truth).mean() > 0.04  # the fault this replaces
+
+    # a click mask that misses the ball's left part (as the bonsai's missed parts of its stand): those pixels beside
+    # the dilated mask show the table once restored but the ball in the photo, and must not seed the fill with red
+    cols = np.nonzero(mask.any(0))[0]
+    partial = mask.copy()
+    partial[:, : cols[0] + int(0.45 * (cols[-1] - cols[0]))] = False
+    missed = mask & ~dilate_mask(partial, 21)
+    assert missed.sum() > 50
+    filled = inpaint_views([image], [partial], TeleaInpainter(), 21, pixels).images[0].numpy()
+    unchecked = inpaint_views([image], [partial], TeleaInpainter(), 21,
+                              type(pixels)(pixels.restored, pixels.restored)).images[0].numpy()
+    region = dilate_mask(partial, 21) & on_table
+    red = [np.quantile(np.abs(f[region, 0] - truth[region, 0]), 0.9) for f in (filled, unchecked)]
+    assert red[0] < 0.15 and red[1] > 0.4, red  # 0.11 against 0.54: the rest is the table's translucent rim

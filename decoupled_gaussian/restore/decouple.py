@@ -52,7 +52,14 @@ from .proxy import (
     silhouette_offset,
     tsdf_voxel,
 )
-from .scene_texture import InpaintedViews, fine_tune_patch, inpaint_views, support_pixels, texture_from_nearest
+from .scene_texture import (
+    InpaintedViews,
+    SupportPixels,
+    fine_tune_patch,
+    inpaint_views,
+    support_pixels,
+    texture_from_nearest,
+)
 from .texture import TextureParams
 
 if TYPE_CHECKING:
@@ -111,10 +118,11 @@ def scene_patch(x_s: np.ndarray, grid: Grid, lo: np.ndarray, hi: np.ndarray, con
         raise UserError("the scene surface does not pass under the object; nothing to patch")
     verts, faces = isotropic_remesh(verts, faces, config.remesh_edge_cells * grid.cell, config.remesh_iterations)
     verts, faces = crop_faces(verts, faces, c - half, c + half)
-    if footprint is not None:
+    if footprint is not None:  # flat on the plane: Poisson sags where it closes a wide hole (bonsai: by its band)
         verts, faces = select_faces(verts, faces, footprint.covers(verts[faces].mean(1)))
         if len(faces) == 0:
             raise UserError("the scene surface does not pass through the object's footprint on its support plane")
+        verts = footprint.onto_plane(verts)
     return verts, faces
 
 
@@ -280,16 +288,27 @@ def dense_interior(fields: JointFields, grid: Grid, config: DecoupleConfig) -> n
 
 def patch_under_object(fields: JointFields, grid: Grid, object_points: np.ndarray, kept_scene: GaussianCloud,
                        config: DecoupleConfig, footprint: Footprint | None = None) -> Patch:
-    """(4) M_S under the object's points, as flattened Gaussians coloured from the nearest kept scene Gaussians.
+    """(4) M_S under the object's points, as flattened Gaussians coloured from the nearest kept scene Gaussians,
+    on a support plane from the nearest of its visible ring around the footprint (:meth:`Footprint.ring`).
 
     The patch learns from the scene that will be kept: leftovers of the object would colour it (the demo's
     table showed a yellow duck print) and, rendered in front of it while fine-tuning, hide it from the loss.
+    Under a wide object the nearest kept Gaussians lie in the table, below the hidden top (bonsai: pale).
     """
+    source = kept_scene
     if footprint is not None:  # the box must reach down to the plane, which the object may not touch
         object_points = np.concatenate([object_points, footprint.points()[0]])
+        ring = footprint.ring(kept_scene.means.cpu().numpy(), config.support_reach)
+        if ring.sum() >= RING_MIN_GAUSSIANS:
+            source = kept_scene.subset(torch.from_numpy(ring))
     vertices, faces = scene_patch(fields.scene, grid, object_points.min(0), object_points.max(0), config, footprint)
     gaussians = mesh_to_gaussians(vertices, faces, config.flat_scale, config.sh_degree)
-    return Patch(vertices, faces, texture_from_nearest(gaussians, kept_scene, config.patch_opacity))
+    return Patch(vertices, faces, texture_from_nearest(gaussians, source, config.patch_opacity))
+
+
+RING_MIN_GAUSSIANS = 10
+"""Fewer visible support Gaussians around the footprint than this: the patch takes its colours from the whole kept
+scene, as without a plane."""
 
 
 def carving_masks(object_masks: list[np.ndarray], views: list[LayoutView] | None, masks_estimated: bool,
@@ -304,7 +323,7 @@ def carving_masks(object_masks: list[np.ndarray], views: list[LayoutView] | None
 
 
 def inpainted_views(images: list[torch.Tensor], object_masks: list[np.ndarray], inpainter: Inpainter | None,
-                    config: DecoupleConfig, support: list[np.ndarray] | None = None) -> InpaintedViews:
+                    config: DecoupleConfig, support: SupportPixels | None = None) -> InpaintedViews:
     """(6) The training views with the object inpainted away: the targets of the scene texture (§4.2.4),
     seeded from the ``support`` pixels when the object stands on a plane (see scene_texture.py)."""
     inpainter = inpainter or make_inpainter(config.inpainter, config.lama_checkpoint, config.inpaint_radius)
@@ -369,7 +388,8 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     support_masks = None
     if footprint is not None and config.inpaint_from_support:
         untextured = GaussianCloud.concat([kept_scene.without_extras(), patch.gaussians.without_extras()])
-        support_masks = support_pixels(untextured, cameras, footprint, config.support_reach)
+        photographed = GaussianCloud.concat([obj.without_extras(), scene.without_extras()])
+        support_masks = support_pixels(untextured, photographed, cameras, footprint, config.support_reach)
     targets = inpainted_views(images, object_masks, inpainter, config, support_masks)
     clock.lap("inpainting")
     patch = replace(patch, gaussians=textured_patch(patch.gaussians, kept_scene, cameras, targets, config, device,

@@ -50,6 +50,16 @@ class Footprint:
         hit[inside] = self.mask[ij[inside, 0], ij[inside, 1]]
         return hit & (np.abs(self.heights(points)) <= self.band)
 
+    def onto_plane(self, points: np.ndarray) -> np.ndarray:
+        """The points ``[M, 3]`` moved along the normal onto the plane."""
+        points = np.asarray(points, np.float64)
+        return points - self.heights(points)[:, None] * self.normal
+
+    def ring(self, points: np.ndarray, reach: float) -> np.ndarray:
+        """[M] bool: the points of the support's visible surface around the footprint (:meth:`surrounds`, and
+        not over the footprint itself, which no view saw)."""
+        return self.surrounds(points, reach) & ~self.covers(points)
+
     def surrounds(self, points: np.ndarray, reach: float) -> np.ndarray:
         """[M] bool: the points lie within ``band`` of the plane and, in it, within ``reach`` times the
         footprint's radius of its centre: the support's surface around the object, which the views see."""

@@ -15,6 +15,9 @@ bike behind, and Telea carried their colours onto the table: the patch learnt
 pink, blue and black facets. With the footprint known, each view's pixels whose
 restored surface is the support around the object are the only known ones,
 and only the pixels inside the dilated mask where that surface shows carry loss.
+A known pixel must show the support in the photo too: click masks miss parts of
+the object (the bonsai's stand beside its mask), and those would seed the fill
+with the object's colours.
 """
 from __future__ import annotations
 
@@ -56,20 +59,30 @@ class InpaintedViews:
     masks: list[torch.Tensor]  # [H, W] bool, dilated M_O^GT
 
 
+@dataclass
+class SupportPixels:
+    """Per view ``[H, W]`` bool, from :func:`support_pixels`: where the restored scene's surface is the support
+    around the object (``restored``), and where the photo's own surface is (``photographed``, the object
+    included: its base and the stand's sides standing on the plane are not support)."""
+
+    restored: list[np.ndarray]
+    photographed: list[np.ndarray]
+
+
 def inpaint_views(images: list[torch.Tensor], object_masks: list[np.ndarray], inpainter: Inpainter,
-                  dilation: int, support: list[np.ndarray] | None = None) -> InpaintedViews:
+                  dilation: int, support: SupportPixels | None = None) -> InpaintedViews:
     """Each view with M_O^GT dilated by ``dilation`` inpainted; the loss masks are the dilated masks.
 
-    With ``support`` (per view, the pixels whose restored surface is the support around the object, see
-    :func:`support_pixels`), only the support outside the dilated mask is known to the inpainter, and the loss
-    masks are the dilated masks' support pixels; a view with no known support pixel gets an empty loss mask."""
+    With ``support``, the inpainter knows only the pixels outside the dilated mask that show the support in the
+    photo and in the restored scene, and the loss masks are the dilated masks' restored support pixels; a view
+    with no known support pixel gets an empty loss mask."""
     out_img, out_mask = [], []
     for i, (img, m) in enumerate(log.track(list(zip(images, object_masks)), f"inpainting ({inpainter.name})")):
         d = dilate_mask(m, dilation) if m.any() else np.zeros_like(m, bool)
         unknown, loss = d, d
         if support is not None and d.any():
-            known = support[i] & ~d
-            loss = d & support[i] if known.any() else np.zeros_like(d)
+            known = support.restored[i] & support.photographed[i] & ~d
+            loss = d & support.restored[i] if known.any() else np.zeros_like(d)
             unknown = ~known
         filled = inpainter.inpaint(img.numpy(), unknown) if loss.any() else img.numpy()
         out_img.append(torch.from_numpy(np.ascontiguousarray(filled, np.float32)))
@@ -78,21 +91,22 @@ def inpaint_views(images: list[torch.Tensor], object_masks: list[np.ndarray], in
 
 
 @torch.no_grad()
-def support_pixels(restored: GaussianCloud, cameras: list[Camera], footprint: Footprint,
-                   reach: float) -> list[np.ndarray]:
-    """Per view ``[H, W]`` bool: the pixels whose median surface in ``restored`` (the kept scene and the
-    untextured patch) lies on the footprint's plane, within ``reach`` footprint radii of it
-    (:meth:`Footprint.surrounds`)."""
-    masks = []
+def support_pixels(restored: GaussianCloud, photographed: GaussianCloud, cameras: list[Camera],
+                   footprint: Footprint, reach: float) -> SupportPixels:
+    """The pixels whose median surface lies on the footprint's plane within ``reach`` footprint radii of it
+    (:meth:`Footprint.surrounds`), in ``restored`` (the kept scene and the patch) and in ``photographed`` (the
+    segmented object and the raw scene)."""
+    out = SupportPixels([], [])
     for cam in log.track(cameras, "finding the support in each view"):
-        colors = torch.zeros(len(restored), 1, device=restored.device)
-        out = render_planar(restored.means, restored.quats, restored.scales, restored.opacities, colors, cam)
-        depth = out.median_depth[..., 0].cpu().numpy().astype(np.float64)
-        v, u = np.nonzero(depth > 0)
-        on = np.zeros(depth.shape, bool)
-        on[v, u] = footprint.surrounds(cam.backproject(u, v, depth[v, u]), reach)
-        masks.append(on)
-    return masks
+        for cloud, masks in ((restored, out.restored), (photographed, out.photographed)):
+            colors = torch.zeros(len(cloud), 1, device=cloud.device)
+            r = render_planar(cloud.means, cloud.quats, cloud.scales, cloud.opacities, colors, cam)
+            depth = r.median_depth[..., 0].cpu().numpy().astype(np.float64)
+            v, u = np.nonzero(depth > 0)
+            on = np.zeros(depth.shape, bool)
+            on[v, u] = footprint.surrounds(cam.backproject(u, v, depth[v, u]), reach)
+            masks.append(on)
+    return out
 
 
 def fine_tune_patch(patch: GaussianCloud, fixed: GaussianCloud | None, cameras: list[Camera], views: InpaintedViews,
