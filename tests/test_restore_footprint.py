@@ -166,8 +166,9 @@ def test_inpainting_on_a_small_table_is_seeded_from_the_table_alone():
     from decoupled_gaussian.cameras import Camera, look_at
     from decoupled_gaussian.render.helpers import camera_tensors
     from decoupled_gaussian.render.rasterize import rasterize
+    from decoupled_gaussian.restore.footprint import support_pixels
     from decoupled_gaussian.restore.inpaint import TeleaInpainter, dilate_mask
-    from decoupled_gaussian.restore.scene_texture import inpaint_views, support_pixels
+    from decoupled_gaussian.restore.scene_texture import inpaint_views
 
     table_rgb, wall_rgb = np.array([0.45, 0.2, 0.5]), np.array([0.1, 0.6, 0.9])
     table, wall, obj = _disc(0.45, 0.02, table_rgb), _wall(1.0, 0.04, wall_rgb), ball()

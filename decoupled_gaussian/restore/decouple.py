@@ -24,7 +24,7 @@ from ..gaussians import GaussianCloud
 from ..normals import voted_normals
 from ..timing import StepTimer
 from .config import DecoupleConfig
-from .footprint import Footprint, object_footprint
+from .footprint import Footprint, object_footprint, support_pixels
 from .inpaint import Inpainter, make_inpainter
 from .mesh2gaussians import crop_faces, isotropic_remesh, mesh_to_gaussians, select_faces
 from .object import CarveResult, carve_with_unce, carving_mask, isometric_gaussians, mask_votes
@@ -57,7 +57,6 @@ from .scene_texture import (
     SupportPixels,
     fine_tune_patch,
     inpaint_views,
-    support_pixels,
     texture_from_nearest,
 )
 from .texture import TextureParams

@@ -11,15 +11,24 @@ known: oriented points on the plane over that footprint join the scene's
 Poisson inputs, and the patch M_S is the part of the scene surface over the
 footprint, near the plane, rather than everything in the object's box (which,
 on a capture, also holds the wall, the bike and the table's sides behind the
-object).
+object). The same footprint tells, in each view, which pixels show the support
+around it (:func:`support_pixels`): the scene texture's inpainting is seeded
+from them (scene_texture.py).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 from scipy import ndimage
 from scipy.spatial import Delaunay, QhullError
+
+from .. import log
+from ..cameras import Camera
+from ..gaussians import GaussianCloud
+from ..render.helpers import render_planar
+from .scene_texture import SupportPixels
 
 
 @dataclass(frozen=True)
@@ -122,3 +131,22 @@ def object_footprint(object_points: np.ndarray, normal: np.ndarray, offset: floa
     mask[ij[:, 0], ij[:, 1]] = True
     mask = ndimage.binary_dilation(mask, iterations=grow_cells)
     return Footprint(normal, offset, basis, origin, cell, mask, band)
+
+
+@torch.no_grad()
+def support_pixels(restored: GaussianCloud, photographed: GaussianCloud, cameras: list[Camera],
+                   footprint: Footprint, reach: float) -> SupportPixels:
+    """The pixels whose median surface lies on the footprint's plane within ``reach`` footprint radii of it
+    (:meth:`Footprint.surrounds`), in ``restored`` (the kept scene and the patch) and in ``photographed`` (the
+    segmented object and the raw scene)."""
+    out = SupportPixels([], [])
+    for cam in log.track(cameras, "finding the support in each view"):
+        for cloud, masks in ((restored, out.restored), (photographed, out.photographed)):
+            colors = torch.zeros(len(cloud), 1, device=cloud.device)
+            r = render_planar(cloud.means, cloud.quats, cloud.scales, cloud.opacities, colors, cam)
+            depth = r.median_depth[..., 0].cpu().numpy().astype(np.float64)
+            v, u = np.nonzero(depth > 0)
+            on = np.zeros(depth.shape, bool)
+            on[v, u] = footprint.surrounds(cam.backproject(u, v, depth[v, u]), reach)
+            masks.append(on)
+    return out

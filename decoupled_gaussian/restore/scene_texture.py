@@ -31,10 +31,9 @@ from scipy.spatial import cKDTree
 from .. import log
 from ..cameras import Camera
 from ..gaussians import GaussianCloud
-from ..render.helpers import render_planar, render_sh
+from ..render.helpers import render_sh
 from ..render.losses import photometric_loss
 from .config import DecoupleConfig
-from .footprint import Footprint
 from .inpaint import Inpainter, dilate_mask
 from .texture import TextureParams
 
@@ -61,9 +60,9 @@ class InpaintedViews:
 
 @dataclass
 class SupportPixels:
-    """Per view ``[H, W]`` bool, from :func:`support_pixels`: where the restored scene's surface is the support
-    around the object (``restored``), and where the photo's own surface is (``photographed``, the object
-    included: its base and the stand's sides standing on the plane are not support)."""
+    """Per view ``[H, W]`` bool, from :func:`.footprint.support_pixels`: where the restored scene's surface is
+    the support around the object (``restored``), and where the photo's own surface is (``photographed``, the
+    object included: its base and the stand's sides standing on the plane are not support)."""
 
     restored: list[np.ndarray]
     photographed: list[np.ndarray]
@@ -88,25 +87,6 @@ def inpaint_views(images: list[torch.Tensor], object_masks: list[np.ndarray], in
         out_img.append(torch.from_numpy(np.ascontiguousarray(filled, np.float32)))
         out_mask.append(torch.from_numpy(loss))
     return InpaintedViews(out_img, out_mask)
-
-
-@torch.no_grad()
-def support_pixels(restored: GaussianCloud, photographed: GaussianCloud, cameras: list[Camera],
-                   footprint: Footprint, reach: float) -> SupportPixels:
-    """The pixels whose median surface lies on the footprint's plane within ``reach`` footprint radii of it
-    (:meth:`Footprint.surrounds`), in ``restored`` (the kept scene and the patch) and in ``photographed`` (the
-    segmented object and the raw scene)."""
-    out = SupportPixels([], [])
-    for cam in log.track(cameras, "finding the support in each view"):
-        for cloud, masks in ((restored, out.restored), (photographed, out.photographed)):
-            colors = torch.zeros(len(cloud), 1, device=cloud.device)
-            r = render_planar(cloud.means, cloud.quats, cloud.scales, cloud.opacities, colors, cam)
-            depth = r.median_depth[..., 0].cpu().numpy().astype(np.float64)
-            v, u = np.nonzero(depth > 0)
-            on = np.zeros(depth.shape, bool)
-            on[v, u] = footprint.surrounds(cam.backproject(u, v, depth[v, u]), reach)
-            masks.append(on)
-    return out
 
 
 def fine_tune_patch(patch: GaussianCloud, fixed: GaussianCloud | None, cameras: list[Camera], views: InpaintedViews,
