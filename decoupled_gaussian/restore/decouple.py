@@ -425,7 +425,8 @@ def _metrics(proxy: FittedProxy, selection: SceneSelection, dense_points: int, i
         "interior_points_kept": len(interior), "patch_gaussians": len(patch.gaussians), "patch_faces": len(patch.faces),
         "scene_gaussians": len(restored), "grid_cell_scene": w_s.grid.cell, "grid_cell_object": w_o.grid.cell,
         "isometric_scale": float(carved.cloud.scales[0, 0]) if len(carved.cloud) else None,
-        "carving_final_psnr": carved.final_psnr, "carving_mask_width_px": masks.width,
+        "carving_final_psnr": carved.final_psnr, "carving_held_out": carved.held_out,
+        "carving_mask_width_px": masks.width,
         "carving_pixels_added": masks.pixels_added,
         "conflicts": conflicts.to_json() if conflicts else None,
     }
