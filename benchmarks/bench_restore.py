@@ -18,9 +18,10 @@ maps as M_O^GT, then measures against the scene's ground truth:
 * time of each step (report.json).
 
 ``--carving-ab STEPS`` first carves STEPS steps dense (``carve_visibility_every=0``: every step renders all
-of G_O) and STEPS steps as configured, on the same inputs in the same process, then the real carving: the
-comparison's times come from the same load on a shared machine. The JSON's ``carving_ab`` holds the three
-runs, the stage's time without the two short ones, and an estimate of the dense stage's (its per-step cost
+of G_O) and STEPS steps with the hold-out (as configured, or every 300 steps when it is off), on the same
+inputs in the same process, then the real carving: the comparison's times come from the same load on a shared
+machine. The JSON's ``carving_ab`` holds the three runs, the stage's time without the two short ones, and an
+estimate of the dense stage's (its per-step cost
 over the first STEPS steps, for every step). The stage's own ``object_carving`` timing holds all three.
 
     .venv/bin/python benchmarks/bench_restore.py --scene out/duck_table --workspace out/duck_ws \\
@@ -82,8 +83,9 @@ def main() -> None:
         carve = decouple_module.carve_with_unce
 
         def both(cloud, cameras, images, masks, cfg, *a, **k):
+            held = cfg if cfg.carve_visibility_every else replace(cfg, carve_visibility_every=300)
             runs = (("dense", replace(cfg, carve_visibility_every=0), args.carving_ab),
-                    ("held_out", cfg, args.carving_ab), ("held_out_full", cfg, None))
+                    ("held_out", held, args.carving_ab), ("held_out_full", held, None))
             for name, c, steps in runs:
                 t = time.time()
                 res = carve(cloud, cameras, images, masks, c, *a, iterations=steps, **k)

@@ -151,13 +151,14 @@ class DecoupleConfig(TextureFitConfig):
     """Object Gaussians with σ ≤ this are removed ..."""
     prune_every: int = 100
     """... every this many steps."""
-    carve_visibility_every: int = 300
+    carve_visibility_every: int = 0
     """Every this many carving steps, a visibility pass over the masked training views holds out of the fit
     the Gaussians that none of them shows (object.visibility_weights; 0: never, every step renders all of
     G_O). The surface's opacity changes as carving goes on, and with it what lies hidden behind it; a pass
     renders every view forward and back at the whole of G_O (duck/table, 128 px, 42 views: about 45 held-out
     steps' time), so every 300 steps costs some 15 % (``docs/decisions.md``, "Carving holds out what no view
-    sees")."""
+    sees"). Off by default: on the demo it made carving slower and the object worse (same section); 300 on
+    the 128 px duck/table made a carving step 1.78× faster."""
     carve_visibility_weight: float = 1 / 255
     """A Gaussian is held out while every view blends less than this of it, summed over the view's pixels:
     taking it out changes no view by more than one 8-bit level at one pixel, in total. Not in the paper; the
