@@ -20,9 +20,11 @@ from .gaussians import quat_to_rotmat
 Params = dict[str, torch.nn.Parameter]
 
 
-def _rewrite(params: Params, optimizer: torch.optim.Optimizer, values: dict[str, torch.Tensor],
-             moments: Callable[[torch.Tensor], torch.Tensor]) -> None:
-    """Swap each parameter for ``values[name]`` and map its Adam moments with ``moments``."""
+def rewrite(params: Params, optimizer: torch.optim.Optimizer, values: dict[str, torch.Tensor],
+            moments: Callable[[str, str, torch.Tensor], torch.Tensor]) -> None:
+    """Swap each parameter for ``values[name]`` and its Adam moments for ``moments(name, key, old)`` (``key``:
+    ``exp_avg`` or ``exp_avg_sq``); the step count stays, one per tensor, and Adam's bias correction goes on
+    from it."""
     for group in optimizer.param_groups:
         old = group["params"][0]
         name = group.get("name")
@@ -32,7 +34,7 @@ def _rewrite(params: Params, optimizer: torch.optim.Optimizer, values: dict[str,
         state = optimizer.state.pop(old, None)
         if state:
             for key in ("exp_avg", "exp_avg_sq"):
-                state[key] = moments(state[key]).contiguous()
+                state[key] = moments(name, key, state[key]).contiguous()
             optimizer.state[new] = state
         group["params"][0] = new
         params[name] = new
@@ -41,13 +43,13 @@ def _rewrite(params: Params, optimizer: torch.optim.Optimizer, values: dict[str,
 def remove(params: Params, optimizer: torch.optim.Optimizer, mask: torch.Tensor) -> None:
     """Drop the Gaussians where ``mask [N]`` is True."""
     keep = ~mask
-    _rewrite(params, optimizer, {k: v[keep] for k, v in params.items()}, lambda m: m[keep])
+    rewrite(params, optimizer, {k: v[keep] for k, v in params.items()}, lambda name, key, m: m[keep])
 
 
 def _append(params: Params, optimizer: torch.optim.Optimizer, rows: dict[str, torch.Tensor]) -> None:
     n_new = next(iter(rows.values())).shape[0]
     values = {k: torch.cat([v.detach(), rows[k]]) for k, v in params.items()}
-    _rewrite(params, optimizer, values, lambda m: torch.cat([m, m.new_zeros((n_new,) + m.shape[1:])]))
+    rewrite(params, optimizer, values, lambda name, key, m: torch.cat([m, m.new_zeros((n_new,) + m.shape[1:])]))
 
 
 def duplicate(params: Params, optimizer: torch.optim.Optimizer, mask: torch.Tensor) -> None:
@@ -74,4 +76,4 @@ def reset_opacity(params: Params, optimizer: torch.optim.Optimizer, value: float
     """Clamp opacities to at most ``value`` and clear their Adam moments (3DGS opacity reset)."""
     cap = math.log(value / (1 - value))
     clamped = torch.clamp_max(params["opacity_logits"].detach(), cap)
-    _rewrite(params, optimizer, {"opacity_logits": clamped}, torch.zeros_like)
+    rewrite(params, optimizer, {"opacity_logits": clamped}, lambda name, key, m: torch.zeros_like(m))

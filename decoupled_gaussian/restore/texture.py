@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from ..densify_ops import remove
+from ..densify_ops import remove, rewrite
 from ..gaussians import GaussianCloud
 from ..runtime import adam
 from .config import DecoupleConfig
@@ -55,7 +55,6 @@ class TextureParams:
         self._restore()
         if mask is None or not bool(mask.any()):
             return
-        keep = ~mask
         rows = {name: t[mask] for name, t in {**self.geometry, **self.extras}.items()}
         values = {name: p.detach()[mask] for name, p in self.params.items()}
         moments = {}
@@ -65,10 +64,7 @@ class TextureParams:
             if state:
                 moments[name] = {k: state[k][mask] for k in ("exp_avg", "exp_avg_sq")}
         self.held = {"mask": mask.clone(), "rows": rows, "values": values, "moments": moments}
-        self._replace_params({name: p.detach()[keep] for name, p in self.params.items()},
-                             lambda name, key, m: m[keep])
-        self.geometry = {k: v[keep] for k, v in self.geometry.items()}
-        self.extras = {k: v[keep] for k, v in self.extras.items()}
+        self._drop(mask)
 
     def _restore(self) -> None:
         """Put the held-out rows back between the others, in their original order."""
@@ -84,26 +80,13 @@ class TextureParams:
 
         self.geometry = {k: merged(v, held["rows"][k]) for k, v in self.geometry.items()}
         self.extras = {k: merged(v, held["rows"][k]) for k, v in self.extras.items()}
+
         def moments(name: str, key: str, m: torch.Tensor) -> torch.Tensor:
             out = held["moments"].get(name)  # none if held out before Adam's first step: its moments start at 0
             return merged(m, out[key] if out else m.new_zeros((int(mask.sum()),) + m.shape[1:]))
 
-        self._replace_params({name: merged(p.detach(), held["values"][name]) for name, p in self.params.items()},
-                             moments)
-
-    def _replace_params(self, values: dict[str, torch.Tensor], moments) -> None:
-        """Swap each parameter for ``values[name]``, its Adam moments for ``moments(name, key, old)`` (the step
-        count stays: it is one per tensor, and Adam's bias correction goes on from it)."""
-        for group in self.optimizer.param_groups:
-            old, name = group["params"][0], group["name"]
-            new = torch.nn.Parameter(values[name].contiguous(), requires_grad=old.requires_grad)
-            state = self.optimizer.state.pop(old, None)
-            if state:
-                for key in ("exp_avg", "exp_avg_sq"):
-                    state[key] = moments(name, key, state[key]).contiguous()
-                self.optimizer.state[new] = state
-            group["params"][0] = new
-            self.params[name] = new
+        rewrite(self.params, self.optimizer,
+                {name: merged(p.detach(), held["values"][name]) for name, p in self.params.items()}, moments)
 
     def cloud(self) -> GaussianCloud:
         """The current cloud (differentiable in opacity and SH)."""
@@ -112,15 +95,19 @@ class TextureParams:
         return GaussianCloud(g["means"], g["quats"], g["log_scales"], opacity,
                              torch.cat([p["sh_dc"], p["sh_rest"]], 1), dict(self.extras))
 
+    def _drop(self, mask: torch.Tensor) -> None:
+        """Take the rows where ``mask`` holds out of the fit: parameters, Adam moments, geometry and extras."""
+        remove(self.params, self.optimizer, mask)
+        keep = ~mask
+        self.geometry = {k: v[keep] for k, v in self.geometry.items()}
+        self.extras = {k: v[keep] for k, v in self.extras.items()}
+
     def prune(self, mask: torch.Tensor) -> int:
         """Remove the Gaussians where ``mask`` holds (over those in the fit; held-out ones stay); returns how many
         went."""
         n = int(mask.sum())
         if n:
-            remove(self.params, self.optimizer, mask)
-            keep = ~mask
-            self.geometry = {k: v[keep] for k, v in self.geometry.items()}
-            self.extras = {k: v[keep] for k, v in self.extras.items()}
+            self._drop(mask)
             if self.held is not None:
                 fit = ~self.held["mask"]
                 survivors = torch.ones_like(fit)
