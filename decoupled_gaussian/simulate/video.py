@@ -166,11 +166,9 @@ def heading_pitch(forward: np.ndarray, up: np.ndarray, e1: np.ndarray, e2: np.nd
 
 def level_rotation(heading: float, pitch: float, up: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
     """World-to-camera rotation [3, 3] (OpenCV rows: right, down, forward) of a level camera looking along heading
-    and pitch: its right axis is horizontal, as :func:`~decoupled_gaussian.cameras.look_at` makes it."""
+    and pitch: :func:`~decoupled_gaussian.cameras.look_at`'s, so an orbit camera has no roll against it."""
     h = math.cos(heading) * e1 + math.sin(heading) * e2
-    forward = math.cos(pitch) * h + math.sin(pitch) * up
-    right = np.cross(h, up)  # = forward × up normalised, for cos(pitch) > 0
-    return np.stack([right, np.cross(forward, right), forward])
+    return look_at(np.zeros(3), math.cos(pitch) * h + math.sin(pitch) * up, up)[:3, :3]
 
 
 def _oriented(camera: Camera, rotation: np.ndarray) -> Camera:
