@@ -209,16 +209,15 @@ def _launch_velocity(ws: Workspace, obj_centre: np.ndarray, normal: np.ndarray, 
     2·lift/g = 0.24 s and 0.6 m: past the demo table's near edge (0.5 m from its centre, 1 m wide). The
     old "away from the table's centre" picked an arbitrary direction for a duck near the centre.
     """
+    off_wall = normal - (normal @ up) * up  # a wall-mounted object (support not facing up) is pushed off the wall
+    if np.linalg.norm(off_wall) > 0.5:  # already horizontal
+        return off_wall / np.linalg.norm(off_wall) * wall_speed / metres_per_unit, None
     scene = read_ply(ws.segment.scene_ply).means.double().numpy()
     on_plane = scene[np.abs(scene @ normal + offset) < 0.01 / metres_per_unit]  # within 1 cm
-    off_wall = normal - (normal @ up) * up  # a wall-mounted object (support not facing up) is pushed off the wall
     e1 = perpendicular(up)
     e1 /= np.linalg.norm(e1)
     edge = None
-    if np.linalg.norm(off_wall) > 0.5:
-        away = off_wall - (off_wall @ up) * up
-        return away / np.linalg.norm(away) * wall_speed / metres_per_unit, None
-    elif len(on_plane):
+    if len(on_plane):
         angles = np.radians(np.arange(0.0, 360.0, 5.0))
         dirs = np.outer(np.cos(angles), e1) + np.outer(np.sin(angles), np.cross(up, e1))
         reach = np.percentile((on_plane - obj_centre) @ dirs.T, 98, axis=0)
