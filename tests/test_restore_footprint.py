@@ -13,12 +13,15 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
+from decoupled_gaussian.cameras import Camera, look_at
 from decoupled_gaussian.gaussians import GaussianCloud
 from decoupled_gaussian.restore.config import DecoupleConfig
-from decoupled_gaussian.restore.footprint import object_footprint
+from decoupled_gaussian.restore.footprint import object_footprint, support_pixels
+from decoupled_gaussian.restore.inpaint import TeleaInpainter, dilate_mask
 from decoupled_gaussian.restore.poisson import Grid
 from decoupled_gaussian.restore.proxy import centre_points, object_box
-from synthetic_restore import HOLE, RADIUS, ball, flat_cloud, plane, ring
+from decoupled_gaussian.restore.scene_texture import inpaint_views
+from synthetic_restore import HOLE, RADIUS, _render, ball, flat_cloud, plane, ring
 
 decouple_module = importlib.import_module("decoupled_gaussian.restore.decouple")
 
@@ -163,23 +166,14 @@ def test_inpainting_on_a_small_table_is_seeded_from_the_table_alone():
     """The bonsai's case: the object covers most of a small table top, and the dilated mask reaches over the
     table's far edge onto the wall behind. Telea over the whole border fills the hidden table with the wall's
     colour; seeded from the table's own pixels it stays table-coloured, and only table pixels carry loss."""
-    from decoupled_gaussian.cameras import Camera, look_at
-    from decoupled_gaussian.render.helpers import camera_tensors
-    from decoupled_gaussian.render.rasterize import rasterize
-    from decoupled_gaussian.restore.footprint import support_pixels
-    from decoupled_gaussian.restore.inpaint import TeleaInpainter, dilate_mask
-    from decoupled_gaussian.restore.scene_texture import inpaint_views
-
     table_rgb, wall_rgb = np.array([0.45, 0.2, 0.5]), np.array([0.1, 0.6, 0.9])
     table, wall, obj = _disc(0.45, 0.02, table_rgb), _wall(1.0, 0.04, wall_rgb), ball()
     res = 128
     f = 0.5 * res / np.tan(np.radians(25))
     cam = Camera("c", f, f, res / 2, res / 2, res, res, look_at([0, -1.6, 0.9], [0, 0, 0.2], [0, 0, 1]))
-    viewmat, K, w, h = camera_tensors(cam)
 
     def render(c: GaussianCloud, colors: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            return rasterize(c.means, c.quats, c.scales, c.opacities, colors, viewmat, K, w, h)[0]
+        return _render(c, cam, colors)[0]
 
     scene = GaussianCloud.concat([table.without_extras(), wall.without_extras()])
     layout = GaussianCloud.concat([obj.without_extras(), scene])
