@@ -21,12 +21,12 @@ maps as M_O^GT, then measures against the scene's ground truth:
 of G_O) and STEPS steps with the hold-out (as configured, or every 300 steps when it is off), on the same
 inputs in the same process, then the real carving: the comparison's times come from the same load on a shared
 machine. The JSON's ``carving_ab`` holds the three runs, the stage's time without the two short ones, and an
-estimate of the dense stage's (its per-step cost
-over the first STEPS steps, for every step). The stage's own ``object_carving`` timing holds all three.
+estimate of the dense stage's (its per-step cost over the first STEPS steps, for every step). The stage's own
+``object_carving`` timing holds all three.
 
     .venv/bin/python benchmarks/bench_restore.py --scene out/duck_table --workspace out/duck_ws \\
         [--set KEY=JSON ...] [--object-iterations N] [--scene-iterations N] \\
-        [--carving-ab] [--out benchmarks/results/bench_restore.json]
+        [--carving-ab STEPS] [--out benchmarks/results/bench_restore.json]
 """
 from __future__ import annotations
 
@@ -68,8 +68,8 @@ def main() -> None:
                     help="inpaint-only baseline steps (default: scene's)")
     ap.add_argument("--skip-run", action="store_true", help="measure the existing restore/ outputs")
     ap.add_argument("--carving-ab", type=int, default=0, metavar="STEPS",
-                    help="first carve STEPS steps dense (no visibility hold-out) and as configured, in the same "
-                         "run (module doc)")
+                    help="first carve STEPS steps dense (no visibility hold-out) and with the hold-out, in the "
+                         "same run (module doc)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_restore.json"))
     args = ap.parse_args()
     log.set_quiet(True)
