@@ -8,7 +8,8 @@ same), then the later stages run as the CLI runs them, each in its own process
 under ``/usr/bin/time`` for its peak resident memory, with the source run's
 click masks (``--masks``) and simulation config so only the size changes.
 
-    .venv/bin/python benchmarks/bench_stage_scale.py out/run_bonsai [--sizes 200000,1000000] [--quality default]
+    .venv/bin/python benchmarks/bench_stage_scale.py out/run_bonsai [--sizes 200000,1000000]
+        [--quality draft|default|high]
 """
 from __future__ import annotations
 
@@ -58,11 +59,14 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("out/bench_stage_scale"))
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_stage_scale.json"))
     ap.add_argument("--stages", default="segment,decouple,simulate")
+    ap.add_argument("--quality", default="default", choices=("draft", "default", "high"),
+                    help="the segment and decouple stages' preset (sized by the capture, as dgs run sizes them)")
     args = ap.parse_args()
     src = args.run / "workspace"
     dgs = [sys.executable, "-m", "decoupled_gaussian.cli", "--quiet"]
     cloud = read_ply(src / "gaussians" / "scene.ply")
-    results = {"source": str(src), "source_gaussians": len(cloud), "load_average_start": os.getloadavg(), "rows": []}
+    results = {"source": str(src), "quality": args.quality, "source_gaussians": len(cloud),
+               "load_average_start": os.getloadavg(), "rows": []}
     for n in (int(v) for v in args.sizes.split(",")):
         ws = args.work / f"ws_{n}"
         shutil.rmtree(ws, ignore_errors=True)
@@ -70,9 +74,10 @@ def main() -> None:
         for name in ("workspace.json", "report.json"):
             shutil.copy(src / name, ws / name)
         write_ply(ws / "gaussians" / "scene.ply", resampled(cloud, n))
+        masks = ["--quality", args.quality, "--masks", str(src / "segment" / "click_masks")]
         commands = {
-            "segment": [*dgs, "segment", str(ws), "--masks", str(src / "segment" / "click_masks")],
-            "decouple": [*dgs, "decouple", str(ws), "--masks", str(src / "segment" / "click_masks")],
+            "segment": [*dgs, "segment", str(ws), *masks],
+            "decouple": [*dgs, "decouple", str(ws), *masks],
             "simulate": [*dgs, "simulate", str(ws), "--config", str(src / "simulate" / "sim.json")],
         }
         for stage in args.stages.split(","):
