@@ -198,15 +198,20 @@ def p2g(
     w = bspline_weights(fx)
     m = mass[p]
     dx = 1.0 / inv_dx
-    # MLS-MPM eq. 16–17: the stress enters as an affine momentum term.
-    affine = (-dt * vol[p] * 4.0 * inv_dx * inv_dx) * tau[p] + m * C[p]
-    mv = m * v[p]
+    # MLS-MPM eq. 16–17: the stress enters as an affine momentum term, node momentum weight·(mv + A·dpos) with
+    # dpos = ((i, j, k) − fx)·dx. Expanded as mv − dx·A·fx plus i, j, k times A's columns (times dx), it is built
+    # up by vector adds along the stencil instead of a matrix-vector product at each of its 27 nodes.
+    a = (dx * ((-dt * vol[p] * 4.0 * inv_dx * inv_dx) * tau[p] + m * C[p]))
+    at = wp.transpose(a)  # rows: A's columns
+    m_base = m * v[p] - a * fx
     for i in range(3):
+        m_i = m_base + float(i) * at[0]
         for j in range(3):
+            m_ij = m_i + float(j) * at[1]
+            w_ij = w[i, 0] * w[j, 1]
             for k in range(3):
-                dpos = (wp.vec3(float(i), float(j), float(k)) - fx) * dx
-                weight = w[i, 0] * w[j, 1] * w[k, 2]
-                mom = weight * (mv + affine * dpos)
+                weight = w_ij * w[k, 2]
+                mom = weight * (m_ij + float(k) * at[2])
                 wp.atomic_add(grid, part, base[0] + i, base[1] + j, base[2] + k,
                               wp.vec4(mom[0], mom[1], mom[2], weight * m))
     for a in range(2):
@@ -367,16 +372,25 @@ def g2p(
     fx = xp - wp.vec3(float(base[0]), float(base[1]), float(base[2]))
     w = bspline_weights(fx)
     dx = 1.0 / prm.inv_dx
+    # APIC: C = 4/Δx² Σ w·gv·dposᵀ with dpos = ((i, j, k) − fx)·Δx, i.e. 4/Δx (M − v fxᵀ) where M's columns are
+    # Σ w·gv·i, Σ w·gv·j, Σ w·gv·k: sums along the stencil's rows instead of an outer product at each node.
     new_v = wp.vec3(0.0)
-    new_C = wp.mat33(0.0)
+    m_i = wp.vec3(0.0)
+    m_j = wp.vec3(0.0)
+    m_k = wp.vec3(0.0)
     for i in range(3):
         for j in range(3):
-            for k in range(3):
-                dpos = (wp.vec3(float(i), float(j), float(k)) - fx) * dx
-                weight = w[i, 0] * w[j, 1] * w[k, 2]
-                gv = grid_v[base[0] + i, base[1] + j, base[2] + k]
-                new_v += weight * gv
-                new_C += (4.0 * prm.inv_dx * prm.inv_dx * weight) * wp.outer(gv, dpos)
+            w_ij = w[i, 0] * w[j, 1]
+            t0 = w[0, 2] * grid_v[base[0] + i, base[1] + j, base[2]]
+            t1 = w[1, 2] * grid_v[base[0] + i, base[1] + j, base[2] + 1]
+            t2 = w[2, 2] * grid_v[base[0] + i, base[1] + j, base[2] + 2]
+            row = w_ij * (t0 + t1 + t2)
+            new_v += row
+            m_i += float(i) * row
+            m_j += float(j) * row
+            m_k += w_ij * (t1 + 2.0 * t2)
+    moments = wp.mat33(m_i[0], m_j[0], m_k[0], m_i[1], m_j[1], m_k[1], m_i[2], m_j[2], m_k[2])
+    new_C = (4.0 * prm.inv_dx) * (moments - wp.outer(new_v, fx))
     if prm.rpic > 0.0:
         skew = 0.5 * (new_C - wp.transpose(new_C))
         new_C = (1.0 - prm.rpic) * new_C + prm.rpic * skew
