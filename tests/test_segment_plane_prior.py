@@ -26,6 +26,7 @@ from decoupled_gaussian.segment.masks import (
     click_ball,
     drop_unlabelled,
     fit_plane_prior,
+    masks_left_out,
     negative_regions,
     plane_trimap,
     render_labels,
@@ -208,6 +209,30 @@ def test_label_veto_drops_visible_gaussians_the_masks_leave_out_and_keeps_hidden
 
 class MaskDirLike:
     name = "masks"
+
+
+def test_a_mask_folders_labels_drop_what_they_leave_out_like_the_click_masks(same_colour_scene):
+    """Label maps from files (the analytic silhouettes) know nothing of the Gaussians, so the selection's veto
+    and reach come from the maps themselves: the plane they never cover goes, and so does a far cluster the
+    features took for the object (hidden from every view by nothing, so the veto alone does not catch the
+    ones no view sees), while the sphere and its hidden underside stay."""
+    cloud, cams, images = same_colour_scene
+    far = torch.tensor(SPHERE_CENTRE, dtype=torch.float32) + torch.tensor([0.0, 0.0, 6.0])
+    floaters = GaussianCloud(far + 0.02 * torch.randn(40, 3, generator=torch.Generator().manual_seed(0)),
+                             cloud.quats[:40], cloud.log_scales[:40], cloud.opacity_logits[:40], cloud.sh[:40])
+    scene = GaussianCloud.concat([cloud, floaters])
+    labels = [sphere_silhouette(cam).astype(np.int64) for cam in cams]
+    out = masks_left_out(SegmentInputs(scene, cams, images, SegmentConfig()), labels, 1)
+    means = cloud.means.numpy()
+    sphere = np.arange(len(cloud)) >= len(cloud) - N_SPHERE
+    far_plane = ~sphere & (np.linalg.norm(means[:, :2] - SPHERE_CENTRE[:2], axis=1) > 2 * SPHERE_RADIUS)
+    under = ~sphere & (np.linalg.norm(means[:, :2] - SPHERE_CENTRE[:2], axis=1) < 0.3 * SPHERE_RADIUS)
+    assert out[len(cloud):].all()  # the far cluster: beyond the masks' reach
+    assert out[:len(cloud)][far_plane].mean() > 0.9
+    assert out[:len(cloud)][sphere].mean() < 0.05 and not out[:len(cloud)][under].any()
+    everything = torch.ones(len(scene), dtype=torch.bool)
+    kept = drop_unlabelled(everything, MaskDirLike(), SegmentInputs(scene, cams, images, SegmentConfig()), labels, 1)
+    assert torch.equal(kept, torch.as_tensor(~out))
 
 
 def test_camera_up_is_the_orbits_up_and_none_when_views_disagree():

@@ -53,8 +53,8 @@ class SegmentConfig(SupportSearch):
     lift_depth_tolerance: float = 0.03
     """A Gaussian counts as seen in a view when its camera depth is within this fraction behind the rendered depth."""
     label_veto: float = 0.1
-    """A selected Gaussian seen in some views but inside the click masks in fewer than this fraction of them is
-    dropped (click sources only; 0 turns it off)."""
+    """A selected Gaussian seen in some views but inside the object's masks in fewer than this fraction of them is
+    dropped (0 turns it off)."""
     click_radius: int = 2
     """Pixels around a click marked as certain foreground (or background for negative clicks)."""
     plane_prior: bool = True

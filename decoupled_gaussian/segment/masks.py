@@ -305,16 +305,50 @@ class PlanePrior:
                 "ransac_threshold": self.threshold}
 
 
-def drop_unlabelled(selected: torch.Tensor, source: LabelSource) -> torch.Tensor:
-    """``selected [N]`` minus the Gaussians the source's label maps leave out wherever they are seen, when the
-    source knows them (``unlabelled``): features trained on 2D labels, smoothed over 3D neighbours, still pick
-    a few wall and frame Gaussians the colour of the object (fox: 116 never inside a click mask), large
-    Gaussians under the support (bonsai: the cloth's draped side, below the table top) and far floaters.
-    Gaussians no view sees near the object, such as its hidden contact cap, stay."""
+def drop_unlabelled(selected: torch.Tensor, source: LabelSource, inputs: SegmentInputs | None = None,
+                    labels: list[np.ndarray] | None = None, object_class: int | None = None) -> torch.Tensor:
+    """``selected [N]`` minus the Gaussians the source's label maps leave out wherever they are seen: features
+    trained on 2D labels, smoothed over 3D neighbours, still pick a few wall and frame Gaussians the colour of
+    the object (fox: 116 never inside a click mask), large Gaussians under the support (bonsai: the cloth's
+    draped side, below the table top) and far floaters (a resampled 200k bonsai from a folder of masks: a tenth
+    of the selection, up to 19 units out). Gaussians no view sees near the object, such as its hidden contact
+    cap, stay. A source that knows them says so (``unlabelled``: the click masks'); for the others (a folder of
+    masks, SAM 2) ``labels`` with ``object_class`` give them (:func:`masks_left_out`)."""
     unlabelled = getattr(source, "unlabelled", None)
+    if unlabelled is None and labels is not None and object_class is not None:
+        unlabelled = masks_left_out(inputs, labels, object_class)
     if unlabelled is None:
         return selected
     return selected & ~torch.as_tensor(unlabelled, device=selected.device)
+
+
+def masks_rule_out(cloud: GaussianCloud, cameras: list[Camera], masks: dict[int, np.ndarray],
+                   depths: dict[int, np.ndarray], config: SegmentConfig, chosen: np.ndarray | None = None
+                   ) -> np.ndarray:
+    """``[N]`` bool: the Gaussians seen in the views of ``masks`` but inside them in fewer than
+    ``label_veto`` of those views, and those beyond ``selection_reach`` of what the masks lift (``chosen``; by
+    default the Gaussians inside the masks in at least half the views that see them)."""
+    means = cloud.means.detach().cpu().numpy().astype(np.float64)
+    inside = lift_masks(cloud, cameras, masks, depths, config.lift_depth_tolerance).numpy()
+    out = np.zeros(len(means), bool)
+    if config.label_veto > 0:
+        seen = lift_masks(cloud, cameras, {i: np.ones_like(m) for i, m in masks.items()}, depths,
+                          config.lift_depth_tolerance).numpy() > 0
+        out |= seen & (inside < config.label_veto)
+    if chosen is None:
+        chosen = inside >= 0.5
+    if chosen.any():
+        centre, radius = object_ball(means[chosen], config.selection_reach)
+        out |= np.linalg.norm(means - centre, axis=1) > radius
+    return out
+
+
+def masks_left_out(inputs: SegmentInputs, labels: list[np.ndarray], object_class: int) -> np.ndarray:
+    """:func:`masks_rule_out` of the label maps' ``object_class``, in every view they supervise."""
+    cloud, cams = inputs.cloud, inputs.cameras
+    views = [i for i, lab in enumerate(labels) if (lab != IGNORE).any()]
+    depths = {i: render_labels(cloud, torch.zeros(len(cloud)), cams[i]).depth for i in views}
+    return masks_rule_out(cloud, cams, {i: labels[i] == object_class for i in views}, depths, inputs.config)
 
 
 def fit_plane_prior(render: _ViewRender, cam: Camera, clicks: list[Click], rough: np.ndarray,
@@ -519,19 +553,10 @@ class ClickGrabCut:
     def _left_out(self, inputs: SegmentInputs, masks: dict[int, np.ndarray], depths: dict[int, np.ndarray],
                   chosen: np.ndarray) -> np.ndarray:
         """``[N]`` bool, the Gaussians the masks rule out (see :func:`drop_unlabelled`)."""
-        cfg, cams, cloud = inputs.config, inputs.cameras, inputs.cloud
-        means = cloud.means.detach().cpu().numpy().astype(np.float64)
-        out = np.zeros(len(means), bool)
-        if cfg.label_veto > 0:
-            seen = lift_masks(cloud, cams, {i: np.ones_like(m) for i, m in masks.items()}, depths,
-                              cfg.lift_depth_tolerance).numpy() > 0
-            inside = lift_masks(cloud, cams, masks, depths, cfg.lift_depth_tolerance).numpy()
-            out |= seen & (inside < cfg.label_veto)
+        out = masks_rule_out(inputs.cloud, inputs.cameras, masks, depths, inputs.config, chosen)
         if self.plane is not None:  # nothing of the object lies under the surface it stands out of
-            out |= self.plane.height(means) < -self.plane.tolerance
-        if chosen.any():  # nor far from what the masks lifted: floaters the colour of the object
-            centre, radius = object_ball(means[chosen], cfg.selection_reach)
-            out |= np.linalg.norm(means - centre, axis=1) > radius
+            out |= self.plane.height(inputs.cloud.means.detach().cpu().numpy().astype(np.float64)) \
+                < -self.plane.tolerance
         return out
 
 

@@ -125,13 +125,14 @@ def affinity_features(inputs: SegmentInputs, labels: list[np.ndarray], train: li
 
 
 def split_object(inputs: SegmentInputs, model: AffinityModel, source: LabelSource, clicks: list[Click],
-                 negatives: list[Click]) -> ObjectSplit:
-    """The Gaussians the clicks select (less those the label source leaves unlabelled), and the rest."""
+                 negatives: list[Click], labels: list[np.ndarray]) -> ObjectSplit:
+    """The Gaussians the clicks select (less those the label maps leave out: :func:`drop_unlabelled`), and the
+    rest."""
     sel = select_object(inputs.cloud, model, inputs.cameras, clicks, inputs.config, list(negatives))
-    sel.mask = drop_unlabelled(sel.mask, source)
     if sel.query_class == 0:
         raise UserError(f"the click {clicks[0].view}:{clicks[0].x:g},{clicks[0].y:g} falls in the background class "
                         f"of the {source.name} label maps; check the masks (or click elsewhere)")
+    sel.mask = drop_unlabelled(sel.mask, source, inputs, labels, sel.query_class)
     inputs.cloud.extras["affinity"] = model.features
     return ObjectSplit(sel, clicks, inputs.cloud.subset(sel.mask), inputs.cloud.subset(~sel.mask))
 
@@ -219,7 +220,8 @@ def segment(workspace: str | Path, source: LabelSource, config: SegmentConfig, c
     train, test = split_views(inputs.cameras, config.test_every)
     model = affinity_features(inputs, labels, train)
     clock.lap("features")
-    split = split_object(inputs, model, source, list(clicks) if clicks else [auto_click(labels, train)], negatives)
+    split = split_object(inputs, model, source, list(clicks) if clicks else [auto_click(labels, train)], negatives,
+                         labels)
     clock.lap("select")
     # the support is checked before anything is written
     support = object_on_support(split, inputs.cameras, config, up, source)
