@@ -152,6 +152,27 @@ def test_a_cube_keeps_its_edges_corners_and_volume():
     assert len(v) < len(v0)
 
 
+def tube(around: int, along: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """An open cylinder of unit length along z, ``around`` × ``along`` quads, two triangles each."""
+    a = 2 * np.pi * np.arange(around) / around
+    ring = np.c_[radius * np.cos(a), radius * np.sin(a)]
+    v = np.concatenate([np.c_[ring, np.full(around, z)] for z in np.linspace(0, 1, along + 1)])
+    i, j = np.meshgrid(np.arange(along) * around, np.arange(around), indexing="ij")
+    p, q, s, t = i + j, i + (j + 1) % around, i + around + j, i + around + (j + 1) % around
+    return v, np.r_[np.c_[p.ravel(), q.ravel(), t.ravel()], np.c_[p.ravel(), t.ravel(), s.ravel()]]
+
+
+def test_a_tube_thinner_than_the_target_stays_a_manifold_tube():
+    v, f = isotropic_remesh(*tube(16, 50, 0.05), 0.2)  # 0.31 around: collapses would pinch it without the
+    assert_manifold(v, f, closed=False)  # link condition
+    edges, count = edge_face_counts(f)
+    assert len(v) - len(edges) + len(f) == 0  # still a cylinder
+    rim = np.unique(edges[count == 1])
+    assert np.all(np.isclose(v[rim, 2], 0, atol=1e-9) | np.isclose(v[rim, 2], 1, atol=1e-9))
+    assert (np.abs(v[rim, 2]) < 1e-9).sum() >= 3 and (np.abs(v[rim, 2] - 1) < 1e-9).sum() >= 3
+    assert np.hypot(v[:, 0], v[:, 1]).max() < 0.05 + 1e-9
+
+
 def bumpy_cap() -> tuple[np.ndarray, np.ndarray]:
     """An open, noisy sphere: the icosphere with radial noise and its top cut off (a boundary loop)."""
     v, f = icosphere(3)

@@ -2,9 +2,10 @@
 
 Why our own: pymeshlab's ``meshing_isotropic_explicit_remeshing`` returns one of two different meshes for the same
 input depending on the process (PyMeshLab issue #323), which breaks seeded bit-identical reruns. Here every step
-visits edges and vertices in index order or a stable sort, keeps adjacency in Python lists (never sets of objects),
-sums with ``np.bincount`` (one fixed order) and picks the closest surface point in float64 among a fixed candidate
-set, so the same input gives the same bytes in every process, whatever the hash seed or thread count.
+visits edges and vertices in index order or a stable sort, keeps adjacency in Python lists (sets only answer
+membership), sums with ``np.bincount`` (one fixed order) and finds closest points exactly in float64 with a
+single-threaded k-d tree, ties to the lowest index, so the same input gives the same bytes in every process,
+whatever the hash seed or thread count.
 
 Per iteration, with target length L: split edges longer than 4/3 L, collapse edges shorter than 4/5 L, flip edges
 towards valence 6 (4 on the boundary), relax vertices tangentially, project them back onto the input surface.
@@ -31,9 +32,8 @@ def isotropic_remesh(vertices: np.ndarray, faces: np.ndarray, edge: float,
 
     Open and closed meshes, several components: boundary vertices stay on the input boundary (corners kept),
     creases stay creases, vertices at non-manifold edges or pinched fans stay where they are, and no component
-    vanishes. Faces that
-    repeat an index or repeat another face's vertices, and vertices no face uses, are not surface and are dropped.
-    Returns vertices float64 [V', 3] and faces int64 [F', 3], oriented like the input.
+    vanishes. Faces that repeat an index or another face's vertices, and vertices no face uses, are not surface
+    and are dropped. Returns vertices float64 [V', 3] and faces int64 [F', 3], oriented like the input.
     """
     if not (math.isfinite(edge) and edge > 0):
         raise UserError(f"the remeshing edge length must be a positive number, not {edge}")
@@ -96,8 +96,8 @@ def _split_long(v: np.ndarray, f: np.ndarray, hi: float) -> tuple[np.ndarray, np
     """Splits every edge longer than ``hi`` at its midpoint, all of them at once, until none is left.
 
     A face with one long side becomes two faces, with two sides three (the quad left over cut along its shorter
-    diagonal), with three sides four. Splitting all at once gives the same mesh as splitting one by one, without
-    an order to choose; each face's children take its place in the face list.
+    diagonal), with three sides four. Splitting all at once leaves no order to choose; each face's children take
+    its place in the face list.
     """
     while True:
         edges, side, _ = _edges(f)
@@ -225,9 +225,10 @@ class _Mesh:
         new[keep] = np.arange(len(keep))
         return np.array(self.p, np.float64)[keep], new[self.faces()], keep
 
-    def collapse(self, r: int, k: int, p, shared: list[int]) -> None:
-        """Removes vertex r into k, which moves to ``p``; the faces on edge r k go, r's feature edges become k's."""
-        for x in self.ring(r):
+    def collapse(self, r: int, k: int, p, shared: list[int], on_feature: bool) -> None:
+        """Removes vertex r into k, which moves to ``p``; the faces on edge r k go, r's feature edges (if
+        ``on_feature``) become k's."""
+        for x in self.ring(r) if on_feature else ():
             if self.is_sharp(r, x):
                 self.sharp.remove((min(r, x), max(r, x)))
                 if x != k:
@@ -249,20 +250,21 @@ def _collapse_short(mesh: _Mesh, lo: float, hi: float, feature: np.ndarray, lock
     feature edge onto one of its ends, removing the other only where the feature line runs nearly straight
     (COS_FEATURE). Any other edge between two feature vertices stays: collapsing it would pinch the surface or
     fold a feature line onto another.
-    A pass after the first retries only the edges at vertices whose neighbourhood the last pass changed: the
-    others would fail again for the same reason.
+    A later pass retries an edge only if a collapse changed the faces around its ends after it last failed: else it
+    would fail again for the same reason.
     """
     feature, locked = feature.tolist(), locked.tolist()
     p, f, vf = mesh.p, mesh.f, mesh.vf
+    clock, changed, failed = 0, [0] * len(p), {}  # collapses so far, the last one at each vertex, each edge's failure
     edges = mesh.edges
     while len(edges):
         pos = np.array(p)
         length = _sq(pos[edges[:, 0]] - pos[edges[:, 1]])
         order = np.argsort(length, kind="stable")
-        order = order[length[order] < lo * lo]
-        touched = [False] * len(p)
-        for a, b in edges[order].tolist():
-            if mesh.dead[a] or mesh.dead[b] or locked[a] or locked[b]:
+        start = clock
+        for a, b in edges[order[length[order] < lo * lo]].tolist():
+            if mesh.dead[a] or mesh.dead[b] or locked[a] or locked[b] or failed.get((a, b), -1) >= max(changed[a],
+                                                                                                        changed[b]):
                 continue
             (ax, ay, az), (bx, by, bz) = p[a], p[b]
             if (ax - bx) ** 2 + (ay - by) ** 2 + (az - bz) ** 2 >= lo * lo:
@@ -280,15 +282,20 @@ def _collapse_short(mesh: _Mesh, lo: float, hi: float, feature: np.ndarray, lock
                 options = []
             for r, k, q in options:
                 if _can_collapse(mesh, r, k, q, shared, hi):
-                    mesh.collapse(r, k, q, shared)
+                    mesh.collapse(r, k, q, shared, feature[r])
+                    clock += 1
                     for i in vf[k]:
                         for x in f[i]:
-                            touched[x] = True
+                            changed[x] = clock
                     break
-        touched = np.array(touched)
-        near = sorted({i for a in np.flatnonzero(touched).tolist() for i in vf[a]})
-        edges = _edges(np.array([f[i] for i in near], np.int64))[0] if near else edges[:0]
-        edges = edges[touched[edges].any(1)]
+            else:
+                failed[a, b] = clock
+        if clock == start:
+            return
+        fresh = np.array(changed) > start
+        near = sorted({i for a in np.flatnonzero(fresh).tolist() for i in vf[a]})
+        edges = _edges(np.array([f[i] for i in near], np.int64))[0]
+        edges = edges[fresh[edges].any(1)]
 
 
 def _corner(mesh: _Mesh, r: int, k: int) -> bool:
@@ -321,8 +328,10 @@ def _can_collapse(mesh: _Mesh, r: int, k: int, q, shared: list[int], hi: float) 
         return False
     if all(i in shared for i in vf[r] + vf[k]) or any(all(i in shared for i in vf[x]) for x in opposite):
         return False
-    if len(opposite) == 2 and all(any(opposite <= set(f[i]) for i in vf[x] if i not in shared) for x in (r, k)):
-        return False
+    if len(opposite) == 2:
+        c, d = opposite
+        if all(any(c in f[i] and d in f[i] for i in vf[x] if i not in shared) for x in (r, k)):
+            return False
     moved = [i for i in vf[r] if i not in shared]
     if q != p[k]:
         moved += [i for i in vf[k] if i not in shared]
@@ -352,8 +361,11 @@ def _flip_to_valence(mesh: _Mesh, boundary: np.ndarray, locked: np.ndarray) -> N
     lowers the summed deviation of the four valences from 6 (4 on the boundary), unless edge c d exists already or
     a new face would be degenerate or fold over against the pair it replaces.
 
-    The valence test runs first on all edges at once; an edge it rejects is looked at again only if a flip earlier
-    in the pass touched one of its four vertices (nothing else changes its faces or valences)."""
+    The quads of all edges and their valence tests are worked out at once beforehand. The pass then visits, in
+    index order, only the edges that pass, and those whose quad a flip has since touched (a heap keeps them in
+    order); an edge looks up its faces again only if a flip changed them (the four outer edges of its quad)."""
+    import heapq
+
     f = mesh.faces()
     edges, side, count = _edges(f)
     excess = np.bincount(edges.ravel(), minlength=len(mesh.p)) - np.where(boundary, 4, 6)
@@ -365,9 +377,22 @@ def _flip_to_valence(mesh: _Mesh, boundary: np.ndarray, locked: np.ndarray) -> N
     forward1 = flat[s1] == edges[pair, 0]
     quads = np.c_[edges[pair], np.where(forward1, third1, third2), np.where(forward1, third2, third1)]  # a b c d
     gain = np.abs(excess[quads] + [-1, -1, 1, 1]).sum(1) < np.abs(excess[quads]).sum(1)
-    excess, locked, dirty = excess.tolist(), locked.tolist(), [False] * len(mesh.p)
-    for (a, b, c, d), good in zip(quads.tolist(), gain.tolist()):
-        if not (good or dirty[a] or dirty[b] or dirty[c] or dirty[d]) or locked[a] or locked[b] or (a, b) in mesh.sharp:
+    by_vertex = np.argsort(quads.ravel(), kind="stable") // 4  # the quads each vertex is in, ascending
+    start = np.r_[0, np.cumsum(np.bincount(quads.ravel(), minlength=len(mesh.p)))].tolist()
+    by_vertex, quads = by_vertex.tolist(), quads.tolist()
+    excess, locked, changed = excess.tolist(), locked.tolist(), set()
+    todo, last = np.flatnonzero(gain).tolist(), -1  # ascending, so already a heap
+    while todo:
+        e = heapq.heappop(todo)
+        if e == last:
+            continue
+        last = e
+        a, b, c, d = quads[e]
+        if locked[a] or locked[b] or (a, b) in mesh.sharp:
+            continue
+        ea, eb, ec, ed = excess[a], excess[b], excess[c], excess[d]
+        if (a, b) not in changed and abs(ea - 1) + abs(eb - 1) + abs(ec + 1) + abs(ed + 1) >= (
+                abs(ea) + abs(eb) + abs(ec) + abs(ed)):
             continue
         shared = [i for i in mesh.vf[a] if b in mesh.f[i]]
         if len(shared) != 2:
@@ -392,7 +417,11 @@ def _flip_to_valence(mesh: _Mesh, boundary: np.ndarray, locked: np.ndarray) -> N
         mesh.vf[a].remove(f2)
         mesh.vf[c].append(f2)
         excess[a], excess[b], excess[c], excess[d] = ea - 1, eb - 1, ec + 1, ed + 1
-        dirty[a] = dirty[b] = dirty[c] = dirty[d] = True
+        changed.update((min(x, y), max(x, y)) for x, y in ((a, c), (c, b), (b, d), (d, a)))
+        for x in (a, b, c, d):
+            for later in by_vertex[start[x]:start[x + 1]]:
+                if later > e:
+                    heapq.heappush(todo, later)
 
 
 def _relax(v: np.ndarray, f: np.ndarray, fixed: np.ndarray) -> np.ndarray:
@@ -416,47 +445,50 @@ def _relax(v: np.ndarray, f: np.ndarray, fixed: np.ndarray) -> np.ndarray:
 
 
 class _Surface:
-    """The input surface to project onto, searched exactly in float64 with scipy's k-d tree (no threads, no float32
-    ties). A triangle can hold a point within distance d of p only if its centroid lies within d plus its reach (its
-    farthest corner from the centroid) of p. So the closest point among the triangles of the 16 nearest centroids is
-    the closest of all wherever the 16th centroid lies farther than that plus the largest reach, which is almost
-    everywhere; elsewhere every triangle passing the test is checked. Triangles reaching far more than most are
-    checked for every point, so that one large face does not widen every search. A tie goes to the lowest index."""
+    """The input to project onto: its triangles for interior vertices, its boundary segments for boundary ones."""
 
     def __init__(self, v: np.ndarray, f: np.ndarray):
-        from scipy.spatial import cKDTree
-
-        self.corners = v[f]  # [F, 3, 3]
-        self.centre = self.corners.mean(1)
-        self.reach = np.sqrt(_sq(self.corners - self.centre[:, None]).max(1))
-        big = self.reach > 4 * np.median(self.reach)
-        self.big, self.small = np.flatnonzero(big), np.flatnonzero(~big)
-        self.tree, self.widest = cKDTree(self.centre[self.small]), self.reach[self.small].max()
         edges, _, count = _edges(f)
-        self.outline = v[edges[count == 1]]  # [S, 2, 3] boundary segments
+        self.faces = _Nearest(v[f])
+        self.outline = _Nearest(v[edges[count == 1]]) if (count == 1).any() else None
 
     def project(self, v: np.ndarray, boundary: np.ndarray, locked: np.ndarray) -> np.ndarray:
         """Interior vertices onto the closest point of the surface, boundary vertices onto the closest point of
         its boundary; locked vertices stay."""
         v = v.copy()
-        inner = np.flatnonzero(~boundary & ~locked)
-        for rows in np.array_split(inner, max(1, len(inner) // 8192)):
-            v[rows] = self._closest(v[rows])
-        edge = np.flatnonzero(boundary)
-        if len(edge) and len(self.outline):
-            for rows in np.array_split(edge, max(1, len(edge) * len(self.outline) // 200_000)):
-                p = v[rows, None]
-                q = _closest_on_segments(p, self.outline[None, :, 0], self.outline[None, :, 1])
-                v[rows] = q[np.arange(len(rows)), np.argmin(_sq(q - p), 1)]
+        for pieces, rows in ((self.faces, ~boundary & ~locked), (self.outline, boundary)):
+            rows = np.flatnonzero(rows)
+            for part in np.array_split(rows, max(1, len(rows) // 8192)) if pieces and len(rows) else ():
+                v[part] = pieces.closest(v[part])
         return v
 
-    def _closest(self, p: np.ndarray) -> np.ndarray:
-        """The closest point of the surface to each ``p`` [N, 3]."""
+
+class _Nearest:
+    """Closest points on a set of triangles or segments, exact in float64, with scipy's k-d tree (no threads).
+
+    A piece can hold a point within distance d of p only if its centroid lies within d plus its reach (its farthest
+    corner from the centroid) of p. So the closest point on the pieces of the 16 nearest centroids is the closest
+    of all wherever the 16th centroid lies farther than that plus the largest reach, which is almost everywhere;
+    elsewhere every piece passing the test is checked. Pieces reaching far more than most are checked for every
+    point, so that one large face does not widen every search. A tie goes to the lowest index.
+    """
+
+    def __init__(self, corners: np.ndarray):
+        from scipy.spatial import cKDTree
+
+        self.corners = corners  # [M, 3 or 2, 3]
+        self.centre = corners.mean(1)
+        self.reach = np.sqrt(_sq(corners - self.centre[:, None]).max(1))
+        big = self.reach > 4 * np.median(self.reach)
+        self.big, self.small = np.flatnonzero(big), np.flatnonzero(~big)
+        self.tree, self.widest = cKDTree(self.centre[self.small]), self.reach[self.small].max()
+
+    def closest(self, p: np.ndarray) -> np.ndarray:
+        """The closest point to each ``p`` [N, 3]."""
         n, k = len(p), min(16, len(self.small))
         gap, near = (x.reshape(n, k) for x in self.tree.query(p, k=k))
         near = self.small[near]
-        c = self.corners[near[:, 0]]
-        bound = np.sqrt(_sq(_closest_on_triangles(p, c[:, 0], c[:, 1], c[:, 2])[0] - p))
+        bound = np.sqrt(_sq(_closest_on(p, self.corners[near[:, 0]]) - p))
         q, d = self._best(p, np.repeat(np.arange(n), k), near.ravel(), bound)
         unsure = np.flatnonzero(gap[:, -1] <= d + self.widest) if k < len(self.small) else np.zeros(0, int)
         if len(unsure):
@@ -465,41 +497,39 @@ class _Surface:
             q[unsure] = self._best(p[unsure], row, self.small[np.concatenate(balls).astype(np.int64)], d[unsure])[0]
         return q
 
-    def _best(self, p: np.ndarray, row: np.ndarray, tri: np.ndarray,
+    def _best(self, p: np.ndarray, row: np.ndarray, piece: np.ndarray,
               bound: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The closest point to each ``p`` [N, 3] among the triangles ``tri`` [M] offered for it (``row`` [M]) and
+        """The closest point to each ``p`` [N, 3] on the pieces offered for it (``piece`` [M] for ``row`` [M]) and
         the large ones, and its distance. Those that cannot come within ``bound`` [N] are not looked at."""
         row = np.r_[row, np.repeat(np.arange(len(p)), len(self.big))]
-        tri = np.r_[tri, np.tile(self.big, len(p))]
-        keep = np.sqrt(_sq(self.centre[tri] - p[row])) - self.reach[tri] <= bound[row] + 1e-9 * self.widest
-        row, tri = row[keep], tri[keep]
-        c = self.corners[tri]
-        q = _closest_on_triangles(p[row], c[:, 0], c[:, 1], c[:, 2])[0]
+        piece = np.r_[piece, np.tile(self.big, len(p))]
+        keep = np.sqrt(_sq(self.centre[piece] - p[row])) - self.reach[piece] <= bound[row] + 1e-9 * self.widest
+        row, piece = row[keep], piece[keep]
+        q = _closest_on(p[row], self.corners[piece])
         gap = _sq(q - p[row])
-        order = np.lexsort((tri, gap, row))
+        order = np.lexsort((piece, gap, row))
         first = order[np.r_[True, row[order][1:] != row[order][:-1]]]
         return q[first], np.sqrt(gap[first])
 
 
-def _closest_on_segments(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The closest point to ``p`` on segment a b (broadcast over leading axes)."""
-    d = b - a
-    along, dd = _dot(p - a, d), _sq(d)
-    t = np.clip(np.divide(along, dd, out=np.zeros_like(along), where=dd > 0), 0, 1)
-    return a + t[..., None] * d
-
-
-def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray,
-                          c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The closest point to ``p`` on triangle a b c (broadcast): its projection onto the plane where that falls
-    strictly inside (second result true), else the closest point on the three sides."""
+def _closest_on(p: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """The closest point to each ``p`` [N, 3] on its triangle or segment ``corners`` [N, 3 or 2, 3]."""
+    if corners.shape[1] == 2:
+        return _closest_on_segment(p, corners[:, 0], corners[:, 1])
+    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
     n = np.cross(b - a, c - a)
     height, nn = _dot(p - a, n), _sq(n)
-    q = p - np.divide(height, nn, out=np.zeros_like(height), where=nn > 0)[..., None] * n
+    q = p - np.divide(height, nn, out=np.zeros_like(height), where=nn > 0)[:, None] * n  # onto the plane
     inside = nn > 0
     for s, t in ((a, b), (b, c), (c, a)):
         inside &= _dot(np.cross(t - s, q - s), n) > 0
-    sides = np.stack([_closest_on_segments(p, s, t) for s, t in ((a, b), (b, c), (c, a))])
-    gap = _sq(sides - p)
-    side = np.take_along_axis(sides, np.argmin(gap, 0)[None, ..., None], 0)[0]
-    return np.where(inside[..., None], q, side), inside
+    sides = np.stack([_closest_on_segment(p, s, t) for s, t in ((a, b), (b, c), (c, a))])
+    side = np.take_along_axis(sides, np.argmin(_sq(sides - p), 0)[None, :, None], 0)[0]
+    return np.where(inside[:, None], q, side)
+
+
+def _closest_on_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The closest point to each ``p`` [N, 3] on segment a b [N, 3]."""
+    d = b - a
+    along, dd = _dot(p - a, d), _sq(d)
+    return a + np.clip(np.divide(along, dd, out=np.zeros_like(along), where=dd > 0), 0, 1)[:, None] * d
