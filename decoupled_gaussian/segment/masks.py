@@ -322,12 +322,27 @@ def drop_unlabelled(selected: torch.Tensor, source: LabelSource, inputs: Segment
     return selected & ~torch.as_tensor(unlabelled, device=selected.device)
 
 
+def hull_share(points: np.ndarray, cameras: list[Camera], masks: dict[int, np.ndarray],
+               min_views: int = 3) -> np.ndarray:
+    """``[M]``: of the views in ``masks`` that ``points [M, 3]`` project into, the share whose mask holds them,
+    seen or hidden (the visual hull's test); 0 for points in fewer than ``min_views`` of them."""
+    inside = np.zeros(len(points))
+    framed = np.zeros(len(points))
+    for i, mask in masks.items():
+        col, row, _, ok = cameras[i].pixels(points)
+        framed += ok
+        inside += ok & mask[row, col]
+    return np.where(framed >= min_views, inside / np.maximum(framed, 1), 0.0)
+
+
 def masks_rule_out(cloud: GaussianCloud, cameras: list[Camera], masks: dict[int, np.ndarray],
                    depths: dict[int, np.ndarray], config: SegmentConfig, chosen: np.ndarray | None = None
                    ) -> np.ndarray:
     """``[N]`` bool: the Gaussians seen in the views of ``masks`` but inside them in fewer than
     ``label_veto`` of those views, and those beyond ``selection_reach`` of what the masks lift (``chosen``; by
-    default the Gaussians inside the masks in at least half the views that see them)."""
+    default the Gaussians inside the masks in at least half the views that see them and in at least half the
+    views they project into, :func:`hull_share`: a floater that one or two views see against the object passes
+    the first test, not the second)."""
     means = cloud.means.detach().cpu().numpy().astype(np.float64)
     inside = lift_masks(cloud, cameras, masks, depths, config.lift_depth_tolerance).numpy()
     out = np.zeros(len(means), bool)
@@ -336,7 +351,7 @@ def masks_rule_out(cloud: GaussianCloud, cameras: list[Camera], masks: dict[int,
                           config.lift_depth_tolerance).numpy() > 0
         out |= seen & (inside < config.label_veto)
     if chosen is None:
-        chosen = inside >= 0.5
+        chosen = (inside >= 0.5) & (hull_share(means, cameras, masks) >= 0.5)
     if chosen.any():
         centre, radius = object_ball(means[chosen], config.selection_reach)
         out |= np.linalg.norm(means - centre, axis=1) > radius
