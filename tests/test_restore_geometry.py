@@ -8,7 +8,7 @@ import open3d as o3d
 import pytest
 import torch
 
-from decoupled_gaussian.restore.mesh2gaussians import crop_faces, isotropic_remesh, mesh_to_gaussians, triangle_frames
+from decoupled_gaussian.restore.mesh2gaussians import crop_faces, mesh_to_gaussians, triangle_frames
 from decoupled_gaussian.restore.poisson import (
     Grid,
     indicator_field,
@@ -20,6 +20,7 @@ from decoupled_gaussian.restore.poisson import (
     resolve_conflicts,
     sample_field,
 )
+from decoupled_gaussian.restore.remesh import isotropic_remesh
 
 
 def fibonacci_sphere(n: int, r: float) -> np.ndarray:

@@ -65,8 +65,8 @@ BASELINE = ("bench/baselines.py", "simulate/filling.py", "restore/config.py", "r
 """The baselines: theirs, PhysGaussian's filling, and the parts of restore they share with ours (the configs, the
 inpainter, the scene texture fit and its parameters): a change in the rest of restore (decouple, footprint,
 Poisson, proxy, the stage) reruns ours and its ablations, not them."""
-GT_OBJECT = ("bench/runner.py", "restore/config.py", "restore/mesh2gaussians.py", "restore/object.py",
-             "restore/texture.py", "densify_ops.py")
+GT_OBJECT = ("bench/runner.py", "restore/config.py", "restore/mesh2gaussians.py", "restore/remesh.py",
+             "restore/object.py", "restore/texture.py", "densify_ops.py")
 """The GT object's fit, in the runner: the mesh as Gaussians and our object texture step (carving)."""
 EVAL = ("bench/runner.py", "bench/metrics.py", "bench/lpips.py", "bench/fid.py", "restore/inpaint.py")
 """The evaluation steps: in the runner, on the metrics, the LPIPS and FID networks and restore's mask dilation."""

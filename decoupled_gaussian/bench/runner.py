@@ -48,8 +48,9 @@ from ..prepare.config import PrepareConfig
 from ..prepare.stage import prepare
 from ..restore.config import DecoupleConfig
 from ..restore.inpaint import dilate_mask
-from ..restore.mesh2gaussians import isotropic_remesh, mesh_to_gaussians
+from ..restore.mesh2gaussians import mesh_to_gaussians
 from ..restore.object import carve_with_unce
+from ..restore.remesh import isotropic_remesh
 from ..restore.stage import decouple_workspace, object_label
 from ..runtime import configure_threads
 from ..segment.config import SegmentConfig

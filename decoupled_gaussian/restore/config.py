@@ -118,7 +118,7 @@ class DecoupleConfig(TextureFitConfig):
     remesh_edge_cells: float = 1.0
     """Target edge length of the isotropic remeshing, in W_S cells."""
     remesh_iterations: int = 5
-    """pymeshlab isotropic explicit remeshing iterations."""
+    """Isotropic remeshing iterations (:mod:`.remesh`)."""
     flat_scale: float = 1e-8
     """s1 of Mesh2Gaussians along the face normal (ε of the supplement); our rasterizer takes it as is."""
 

@@ -26,7 +26,7 @@ from ..timing import StepTimer
 from .config import DecoupleConfig
 from .footprint import Footprint, object_footprint, support_pixels
 from .inpaint import Inpainter, make_inpainter
-from .mesh2gaussians import crop_faces, isotropic_remesh, mesh_to_gaussians, select_faces
+from .mesh2gaussians import crop_faces, mesh_to_gaussians, select_faces
 from .object import CarveResult, carve_with_unce, carving_mask, isometric_gaussians, mask_votes
 from .poisson import (
     ConflictReport,
@@ -52,6 +52,7 @@ from .proxy import (
     silhouette_offset,
     tsdf_voxel,
 )
+from .remesh import isotropic_remesh
 from .scene_texture import (
     InpaintedViews,
     SupportPixels,

@@ -1,4 +1,4 @@
-"""The scene patch M_S as flattened Gaussians (suppl. "Mesh2Gaussians"), and its remeshing (§4.2.1 (3)).
+"""The scene patch M_S as flattened Gaussians (suppl. "Mesh2Gaussians"); its remeshing is :mod:`.remesh`.
 
 For a triangle v1 v2 v3 with centroid k = (v1 + v2 + v3)/3:
 r1 = (v2 − k) × (v3 − k) normalised (the face normal), r2 = (v2 − k)/|v2 − k|,
@@ -57,21 +57,6 @@ def mesh_to_gaussians(vertices: np.ndarray, faces: np.ndarray, eps: float = 1e-8
     return GaussianCloud(f32(k), rotmat_to_quat(torch.as_tensor(rot)).float(), f32(np.log(scales)),
                          torch.zeros(n), torch.zeros(n, num_coeffs(sh_degree), 3),
                          {"normals": f32(rot[:, :, 0])})
-
-
-def isotropic_remesh(vertices: np.ndarray, faces: np.ndarray, edge: float,
-                     iterations: int = 5) -> tuple[np.ndarray, np.ndarray]:
-    """pymeshlab's isotropic explicit remeshing to target edge length ``edge`` (world units)."""
-    try:
-        import pymeshlab
-    except ImportError as e:
-        raise UserError("the scene patch needs pymeshlab for isotropic remeshing (pip install pymeshlab): "
-                        f"{e}") from None
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int32)))
-    ms.meshing_isotropic_explicit_remeshing(iterations=iterations, targetlen=pymeshlab.PureValue(edge))
-    m = ms.current_mesh()
-    return m.vertex_matrix().copy(), m.face_matrix().astype(np.int64).copy()
 
 
 def crop_faces(vertices: np.ndarray, faces: np.ndarray, lo: np.ndarray,
