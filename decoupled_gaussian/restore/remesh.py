@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from ..errors import UserError
+from .mesh2gaussians import select_faces
 
 COS_FEATURE = math.sqrt(3) / 2
 """cos 30°: faces meeting at a larger angle make a crease, and a feature line turning by more than it at a vertex
@@ -66,8 +67,7 @@ def _clean(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
     f = f[np.sort(np.unique(np.sort(f, 1), axis=0, return_index=True)[1])]
     if len(f) == 0:
         raise UserError("nothing to remesh: the mesh has no triangle")
-    used, inverse = np.unique(f, return_inverse=True)
-    return v[used], inverse.reshape(-1, 3)
+    return select_faces(v, f, np.ones(len(f), bool))
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -86,6 +86,15 @@ def _edges(f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     n = int(f.max()) + 1
     keys, inverse, count = np.unique(sides[:, 0] * n + sides[:, 1], return_inverse=True, return_counts=True)
     return np.c_[keys // n, keys % n], inverse.reshape(-1, 3), count
+
+
+def _two_face_edges(side: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The edges on exactly two faces (indices into :func:`_edges`' edges) and, for each, its two face sides
+    (3·face + k), in face order."""
+    by_edge = np.argsort(side.ravel(), kind="stable")
+    start = np.r_[0, np.cumsum(count)[:-1]]
+    pair = np.flatnonzero(count == 2)
+    return pair, by_edge[start[pair]], by_edge[start[pair] + 1]
 
 
 _ROLL = np.array([0, 0, 1, 0, 2, 2, 1, 0])
@@ -140,10 +149,7 @@ def _classify(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
     boundary[edges[count == 1].ravel()] = True
     locked[edges[count > 2].ravel()] = True
     flat = f.ravel()
-    by_edge = np.argsort(side.ravel(), kind="stable")
-    start = np.r_[0, np.cumsum(count)[:-1]]
-    pair = np.flatnonzero(count == 2)
-    s1, s2 = by_edge[start[pair]], by_edge[start[pair] + 1]
+    pair, s1, s2 = _two_face_edges(side, count)
     normal = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     n1, n2 = normal[s1 // 3], normal[s2 // 3]
     crease = _dot(n1, n2) < COS_FEATURE * np.sqrt(_sq(n1) * _sq(n2))
@@ -269,7 +275,7 @@ def _collapse_short(mesh: _Mesh, lo: float, hi: float, feature: np.ndarray, lock
             (ax, ay, az), (bx, by, bz) = p[a], p[b]
             if (ax - bx) ** 2 + (ay - by) ** 2 + (az - bz) ** 2 >= lo * lo:
                 continue
-            shared = [i for i in vf[a] if b in f[i]]
+            shared = mesh.shared(a, b)
             if not 1 <= len(shared) <= 2:
                 continue
             if not feature[a] and not feature[b]:
@@ -369,9 +375,7 @@ def _flip_to_valence(mesh: _Mesh, boundary: np.ndarray, locked: np.ndarray) -> N
     f = mesh.faces()
     edges, side, count = _edges(f)
     excess = np.bincount(edges.ravel(), minlength=len(mesh.p)) - np.where(boundary, 4, 6)
-    by_edge = np.argsort(side.ravel(), kind="stable")
-    pair = np.flatnonzero(count == 2)
-    s1, s2 = (by_edge[np.r_[0, np.cumsum(count)[:-1]][pair] + j] for j in (0, 1))
+    pair, s1, s2 = _two_face_edges(side, count)
     flat = f.ravel()
     third1, third2 = (flat[s - s % 3 + (s % 3 + 2) % 3] for s in (s1, s2))
     forward1 = flat[s1] == edges[pair, 0]
@@ -394,7 +398,7 @@ def _flip_to_valence(mesh: _Mesh, boundary: np.ndarray, locked: np.ndarray) -> N
         if (a, b) not in changed and abs(ea - 1) + abs(eb - 1) + abs(ec + 1) + abs(ed + 1) >= (
                 abs(ea) + abs(eb) + abs(ec) + abs(ed)):
             continue
-        shared = [i for i in mesh.vf[a] if b in mesh.f[i]]
+        shared = mesh.shared(a, b)
         if len(shared) != 2:
             continue
         (fwd1, c), (fwd2, d) = (_oriented(mesh.f[i], a, b) for i in shared)

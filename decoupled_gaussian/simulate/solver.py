@@ -201,9 +201,9 @@ def p2g(
     # MLS-MPM eq. 16–17: the stress enters as an affine momentum term, node momentum weight·(mv + A·dpos) with
     # dpos = ((i, j, k) − fx)·dx. Expanded as mv − dx·A·fx plus i, j, k times A's columns (times dx), it is built
     # up by vector adds along the stencil instead of a matrix-vector product at each of its 27 nodes.
-    a = (dx * ((-dt * vol[p] * 4.0 * inv_dx * inv_dx) * tau[p] + m * C[p]))
-    at = wp.transpose(a)  # rows: A's columns
-    m_base = m * v[p] - a * fx
+    affine_dx = dx * ((-dt * vol[p] * 4.0 * inv_dx * inv_dx) * tau[p] + m * C[p])
+    at = wp.transpose(affine_dx)  # rows: A's columns, times dx
+    m_base = m * v[p] - affine_dx * fx
     for i in range(3):
         m_i = m_base + float(i) * at[0]
         for j in range(3):
