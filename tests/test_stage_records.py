@@ -145,3 +145,18 @@ def test_a_simulation_record_counts_only_beside_its_own_simulation(tmp_path):
     (out / "simulation.json").write_text(json.dumps({"metrics": {"frames": 2}, "timings": {"total_s": 0.25}}))
     simulation_record(ws, {"frame_num": 1}, {"total_s": 0.25}, {"frames": 2}, out)
     assert json.loads(ws.report_path.read_text())["stages"][-1] == record(out)
+
+
+def test_a_metric_that_is_not_a_number_is_written_as_null_in_standard_json(tmp_path):
+    """A record with a NaN metric (segment's feature loss after zero steps) must still parse as JSON outside
+    Python: no NaN or Infinity tokens, the value null, and report.json alike."""
+    ws = Workspace(tmp_path / "ws")
+    prepared(ws, {"iterations": 0}, {"heldout_psnr": float("nan"), "best": float("inf"), "views": [1.5, float("-inf")]})
+
+    def strict(text: str):
+        return json.loads(text, parse_constant=lambda token: pytest.fail(f"non-standard JSON token {token}"))
+
+    metrics = strict(ws.prepare.record.read_text())["metrics"]
+    assert metrics == {"heldout_psnr": None, "best": None, "views": [1.5, None]}
+    report = strict(ws.report_path.read_text())
+    assert report["stages"][0]["metrics"]["views"] == [1.5, None]

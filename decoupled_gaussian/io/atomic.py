@@ -98,10 +98,22 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
+def json_safe(data):
+    """``data`` with every NaN or infinite float as None: JSON has no such numbers, and Python's ``NaN`` token
+    breaks strict readers (JavaScript's ``JSON.parse``, jq), so a value that is not a number is written as null."""
+    if isinstance(data, float):
+        return data if data == data and abs(data) != float("inf") else None
+    if isinstance(data, dict):
+        return {k: json_safe(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [json_safe(v) for v in data]
+    return data
+
+
 def write_json(path: str | os.PathLike, data) -> None:
-    """Write ``data`` as indented JSON, atomically."""
+    """Write ``data`` as indented, standard JSON (non-finite floats as null, :func:`json_safe`), atomically."""
     with atomic_write(path, "w") as f:
-        json.dump(data, f, indent=2)
+        json.dump(json_safe(data), f, indent=2, allow_nan=False)
         f.write("\n")
 
 

@@ -39,8 +39,6 @@ class PrepareConfig(PhotometricFit, GeometryRates):
     else black."""
     lr_means_final: float = 1.6e-6
     """Final position learning rate (exponential decay), times the scene extent."""
-    lr_means_decay_steps: int | None = None
-    """Steps over which the position rate decays to ``lr_means_final``; None: the run's own length."""
     planar: bool = True
     """Enable the planar losses (flattening and depth-normal); --no-planar is plain 3DGS."""
     lambda_flat: float = 100.0

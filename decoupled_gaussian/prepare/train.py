@@ -184,7 +184,7 @@ class Trainer:
 
     def _lr_schedule(self) -> None:
         c = self.config
-        t = min(1.0, self.step / max(1, c.lr_means_decay_steps or c.iterations))
+        t = min(1.0, self.step / max(1, c.iterations))
         lr = math.exp((1 - t) * math.log(c.lr_means * self.extent) + t * math.log(c.lr_means_final * self.extent))
         for g in self.optimizer.param_groups:
             if g["name"] == "means":
