@@ -27,6 +27,31 @@ def test_ssim_matches_scikit_image():
     assert float(ssim(torch.from_numpy(a), torch.from_numpy(a))) == pytest.approx(1.0, abs=1e-6)
 
 
+def test_ssim_map_is_the_11x11_gaussian_window_with_zero_padding():
+    """The separable blur is exactly the 2D window: against scipy's 2D correlation with the outer-product window
+    and zero padding, per pixel and in float64 (the test above only bounds the mean, as skimage crops)."""
+    from scipy.ndimage import correlate
+
+    from decoupled_gaussian.render.losses import ssim_map
+
+    rng = np.random.default_rng(1)
+    a = rng.uniform(size=(23, 31, 3))
+    b = np.clip(a + rng.normal(scale=0.2, size=a.shape), 0, 1)
+    t = np.arange(11) - 5.0
+    g = np.exp(-t**2 / (2 * 1.5**2))
+    window = np.outer(g, g) / g.sum() ** 2
+
+    def blur(img):
+        return np.stack([correlate(img[..., c], window, mode="constant", cval=0.0) for c in range(3)], -1)
+
+    mx, my = blur(a), blur(b)
+    sxx, syy, sxy = blur(a * a) - mx**2, blur(b * b) - my**2, blur(a * b) - mx * my
+    c1, c2 = 0.01**2, 0.03**2
+    ref = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx**2 + my**2 + c1) * (sxx + syy + c2))
+    ours = ssim_map(torch.from_numpy(a), torch.from_numpy(b)).numpy()
+    assert np.abs(ours - ref).max() < 1e-10
+
+
 def test_psnr_of_known_mse():
     a = torch.zeros(8, 8, 3)
     assert psnr(a, a + 0.1) == pytest.approx(20.0, abs=1e-4)
