@@ -79,3 +79,41 @@ def test_dc_colour_round_trips_and_matches_degree_zero_evaluation():
     torch.testing.assert_close(sh0_to_rgb(rgb_to_sh0(rgb)), rgb)
     dirs = unit(torch.Generator().manual_seed(1), 20)
     torch.testing.assert_close(sh_to_rgb(rgb_to_sh0(rgb)[:, None], dirs, 0), rgb)
+
+
+@pytest.mark.parametrize("stored, active", [(3, 3), (3, 2), (3, 0), (1, 1), (0, 0)])
+def test_warp_sh_colours_and_their_gradients_match_the_torch_reference(stored, active):
+    """``render.sh_colors`` (Warp kernels, hand-written backward) against ``sh.sh_to_rgb`` through torch's
+    autograd: colours, and the gradients of a random loss to the means (through the view direction), the DC
+    and the rest coefficients, the inactive degrees' included (zero); some colours clamped at 0."""
+    from decoupled_gaussian.render.helpers import camera_center, sh_colors
+    from decoupled_gaussian.sh import sh_to_rgb
+
+    g = torch.Generator().manual_seed(stored * 10 + active)
+    n, k = 300, (stored + 1) ** 2
+    means = torch.randn(n, 3, generator=g)
+    sh = torch.randn(n, k, 3, generator=g) * 0.6
+    viewmat = torch.eye(4)
+    viewmat[:3, 3] = torch.tensor([0.3, -0.2, 4.0])
+    weights = torch.randn(n, 3, generator=g)
+
+    def run(fn):
+        m = means.clone().requires_grad_()
+        dc = sh[:, :1].clone().requires_grad_()
+        rest = sh[:, 1:].clone().requires_grad_()
+        colors = fn(m, dc, rest)
+        (colors * weights).sum().backward()
+        return colors.detach(), m.grad, dc.grad, rest.grad
+
+    def reference(m, dc, rest):
+        dirs = m - camera_center(viewmat)
+        dirs = dirs / dirs.norm(dim=-1, keepdim=True)
+        return sh_to_rgb(torch.cat([dc, rest], 1), dirs, active)
+
+    ours = run(lambda m, dc, rest: sh_colors(m, dc, rest, viewmat, active))
+    ref = run(reference)
+    assert (ref[0] == 0).any() and (ref[0] > 0).any()
+    for name, a, b in zip(("colours", "means", "dc", "rest"), ours, ref):
+        b = torch.zeros_like(a) if b is None else b  # torch leaves what degree 0 does not use without a gradient
+        assert a.shape == b.shape, name
+        assert torch.allclose(a, b, atol=2e-5, rtol=1e-5), (name, float((a - b).abs().max()))

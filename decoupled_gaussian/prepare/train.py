@@ -171,9 +171,8 @@ class Trainer:
         """The training render of ``camera``: :func:`render_planar`'s maps, or with ``planar`` False (before the
         depth-normal loss starts) colours alone as ``(image, meta)``, which rasterizes 3 channels instead of 7."""
         p = self.params
-        sh = torch.cat([p["sh_dc"], p["sh_rest"]], 1)
         viewmat = camera_tensors(camera)[0]
-        colors = sh_colors(p["means"], sh, viewmat, degree)
+        colors = sh_colors(p["means"], p["sh_dc"], p["sh_rest"], viewmat, degree)
         scales, opacities = torch.exp(p["log_scales"]), torch.sigmoid(p["opacity_logits"])
         if planar:
             return render_planar(p["means"], p["quats"], scales, opacities, colors, camera, self.background)

@@ -21,6 +21,8 @@ from .kernels import (
     project_kernel,
     raster_backward_kernel,
     raster_forward_kernel,
+    sh_color_backward_kernel,
+    sh_color_kernel,
     sum_gradient_parts_kernel,
     vec8,
 )
@@ -184,3 +186,42 @@ class RasterizeFunction(torch.autograd.Function):
                 to_warp(splats, vec8), to_warp(g_means2d, wp.vec2), to_warp(g_conics, wp.vec3), to_warp(g_z),
                 to_warp(g_means, wp.vec3), to_warp(g_quats, wp.vec4), to_warp(g_scales, wp.vec3)])
             return g_means, g_quats, g_scales, g_opacities, g_colors, g_means2d, None, None, None, None
+
+
+class SHColorFunction(torch.autograd.Function):
+    """3DGS's view-dependent colour ``[N, 3]`` of SH coefficients held as DC ``[N, 1, 3]`` and rest ``[N, K−1, 3]``
+    (the trainer's two parameters, so no ``[N, K, 3]`` concatenation per step), with its hand-written backward
+    to the means (through the view direction) and both coefficient blocks. It replaces a torch einsum whose
+    batched product of 1×16 rows and the basis's elementwise graph cost more than the rasterizer at 200k
+    Gaussians (``docs/decisions.md``)."""
+
+    @staticmethod
+    def forward(ctx, means, sh_dc, sh_rest, center: tuple, count: int):
+        launch = WarpLauncher(means.device)
+        n = means.shape[0]
+        colors = torch.empty(n, 3, dtype=torch.float32, device=means.device)
+        rest = sh_rest if count else sh_rest.new_zeros(1, 1, 3)  # Warp takes no zero-width arrays
+        centre = wp.vec3(*center)
+        if n:
+            launch.split(sh_color_kernel, n, [to_warp(means, wp.vec3), to_warp(sh_dc, wp.vec3), to_warp(rest, wp.vec3),
+                                              count, centre, to_warp(colors, wp.vec3)])
+        ctx.save_for_backward(means, sh_dc, rest)
+        ctx.centre, ctx.count, ctx.rest_shape = centre, count, sh_rest.shape
+        return colors
+
+    @staticmethod
+    def backward(ctx, grad_colors):
+        means, sh_dc, rest = ctx.saved_tensors
+        launch = WarpLauncher(means.device)
+        n = means.shape[0]
+        g_means = torch.empty_like(means)
+        g_dc = torch.empty_like(sh_dc)
+        g_rest = torch.empty(ctx.rest_shape, dtype=torch.float32, device=means.device)
+        g_rest[:, ctx.count:] = 0.0  # the inactive degrees
+        g_rest_arg = g_rest if ctx.count else rest  # the kernel writes none of it then
+        if n:
+            launch.split(sh_color_backward_kernel, n, [
+                to_warp(means, wp.vec3), to_warp(sh_dc, wp.vec3), to_warp(rest, wp.vec3), ctx.count, ctx.centre,
+                to_warp(grad_colors.float().contiguous(), wp.vec3), to_warp(g_means, wp.vec3),
+                to_warp(g_dc, wp.vec3), to_warp(g_rest_arg, wp.vec3)])
+        return g_means, g_dc, g_rest, None, None

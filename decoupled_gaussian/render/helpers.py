@@ -13,7 +13,8 @@ import torch
 from ..cameras import Camera
 from ..devices import to_device
 from ..gaussians import quat_to_rotmat
-from ..sh import sh_to_rgb
+from ..sh import degree_from_coeffs, num_coeffs
+from .autograd import SHColorFunction
 from .rasterize import rasterize
 
 
@@ -32,12 +33,19 @@ def camera_center(viewmat: torch.Tensor) -> torch.Tensor:
     return -viewmat[:3, :3].T @ viewmat[:3, 3]
 
 
-def sh_colors(means: torch.Tensor, sh: torch.Tensor, viewmat: torch.Tensor, degree: int | None = None) -> torch.Tensor:
-    """Per-Gaussian RGB ``[N, 3]`` seen from this camera, as 3DGS: SH evaluated along
-    the unit direction from the camera centre to each mean, + 0.5, clamped at 0."""
-    dirs = means - to_device(camera_center(viewmat).to(means.dtype), means.device)
-    dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    return sh_to_rgb(sh, dirs, degree)
+def sh_colors(means: torch.Tensor, sh_dc: torch.Tensor, sh_rest: torch.Tensor, viewmat: torch.Tensor,
+              degree: int | None = None) -> torch.Tensor:
+    """Per-Gaussian RGB ``[N, 3]`` seen from this camera, as 3DGS: SH evaluated along the unit direction from
+    the camera centre to each mean, + 0.5, clamped at 0; differentiable in all three tensors.
+
+    The coefficients come as the DC ``[N, 1, 3]`` and the rest ``[N, K−1, 3]`` (a stored ``sh`` passes
+    ``sh[:, :1], sh[:, 1:]``); ``degree`` may be below the stored one (3DGS grows it during training).
+    Warp kernels (:class:`.autograd.SHColorFunction`); :func:`decoupled_gaussian.sh.sh_to_rgb` is their
+    torch reference."""
+    stored = degree_from_coeffs(1 + sh_rest.shape[1])
+    count = num_coeffs(stored if degree is None else min(degree, stored)) - 1
+    centre = tuple(float(v) for v in camera_center(viewmat.detach().double().cpu()))
+    return SHColorFunction.apply(means.float().contiguous(), sh_dc.float(), sh_rest.float(), centre, count)
 
 
 def render_sh(
@@ -52,7 +60,7 @@ def render_sh(
 ) -> tuple[torch.Tensor, torch.Tensor, dict]:
     """RGB image ``[H,W,3]``, alpha ``[H,W,1]`` and meta of :func:`rasterize` for ``camera``."""
     viewmat, K, width, height = camera_tensors(camera)
-    colors = sh_colors(means, sh, viewmat, sh_degree)
+    colors = sh_colors(means, sh[:, :1], sh[:, 1:], viewmat, sh_degree)
     return rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height, background)
 
 

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import warp as wp
 
+from .. import sh as _sh
 from .constants import ALPHA_MAX, ALPHA_MIN, LOW_PASS, T_MIN, TILE_SIZE
 
 # Pairs are binned into 8x8 blocks, each a quarter of a 16x16 tile: a Gaussian enters a
@@ -487,3 +488,108 @@ def project_backward_kernel(
     grad_means[i] = wp.transpose(view.rot) * wp.vec3(g_px, g_py, g_pz)
     grad_quats[i] = g_q
     grad_scales[i] = g_s
+
+
+# --------------------------------------------------------------------------- view-dependent colour
+# 3DGS's SH colour of each Gaussian for one camera, the degree-3 basis of :mod:`decoupled_gaussian.sh` (its torch
+# ``sh_to_rgb`` is the reference the tests hold these to). A Gaussian's colour and gradients are its own, so the
+# launches split over threads with no shared sums.
+vec15 = wp.types.vector(length=15, dtype=wp.float32)
+SH_C0 = wp.constant(_sh.C0)
+SH_C1 = wp.constant(_sh.C1)
+SH_C2_0, SH_C2_1, SH_C2_2, SH_C2_3, SH_C2_4 = (wp.constant(c) for c in _sh.C2)
+SH_C3_0, SH_C3_1, SH_C3_2, SH_C3_3, SH_C3_4, SH_C3_5, SH_C3_6 = (wp.constant(c) for c in _sh.C3)
+
+
+@wp.func
+def sh_rest_basis(d: wp.vec3) -> vec15:
+    """The 15 basis values after the DC term at unit direction ``d`` (degrees 1–3, 3DGS order and signs)."""
+    x, y, z = d[0], d[1], d[2]
+    xx, yy, zz = x * x, y * y, z * z
+    return vec15(
+        -SH_C1 * y, SH_C1 * z, -SH_C1 * x,
+        SH_C2_0 * x * y, SH_C2_1 * y * z, SH_C2_2 * (2.0 * zz - xx - yy), SH_C2_3 * x * z, SH_C2_4 * (xx - yy),
+        SH_C3_0 * y * (3.0 * xx - yy), SH_C3_1 * x * y * z, SH_C3_2 * y * (4.0 * zz - xx - yy),
+        SH_C3_3 * z * (2.0 * zz - 3.0 * xx - 3.0 * yy), SH_C3_4 * x * (4.0 * zz - xx - yy), SH_C3_5 * z * (xx - yy),
+        SH_C3_6 * x * (xx - 3.0 * yy),
+    )
+
+
+@wp.func
+def sh_rest_basis_vjp(d: wp.vec3, s: vec15) -> wp.vec3:
+    """Σ_k s_k ∇B_k(d): the gradient, with respect to the direction, of the rest basis weighted by ``s``."""
+    x, y, z = d[0], d[1], d[2]
+    xx, yy, zz = x * x, y * y, z * z
+    g = wp.vec3(-SH_C1 * s[2], -SH_C1 * s[0], SH_C1 * s[1])
+    g += wp.vec3(SH_C2_0 * y, SH_C2_0 * x, 0.0) * s[3]
+    g += wp.vec3(0.0, SH_C2_1 * z, SH_C2_1 * y) * s[4]
+    g += wp.vec3(-2.0 * SH_C2_2 * x, -2.0 * SH_C2_2 * y, 4.0 * SH_C2_2 * z) * s[5]
+    g += wp.vec3(SH_C2_3 * z, 0.0, SH_C2_3 * x) * s[6]
+    g += wp.vec3(2.0 * SH_C2_4 * x, -2.0 * SH_C2_4 * y, 0.0) * s[7]
+    g += wp.vec3(6.0 * x * y, 3.0 * (xx - yy), 0.0) * (SH_C3_0 * s[8])
+    g += wp.vec3(y * z, x * z, x * y) * (SH_C3_1 * s[9])
+    g += wp.vec3(-2.0 * x * y, 4.0 * zz - xx - 3.0 * yy, 8.0 * y * z) * (SH_C3_2 * s[10])
+    g += wp.vec3(-6.0 * x * z, -6.0 * y * z, 6.0 * zz - 3.0 * xx - 3.0 * yy) * (SH_C3_3 * s[11])
+    g += wp.vec3(4.0 * zz - 3.0 * xx - yy, -2.0 * x * y, 8.0 * x * z) * (SH_C3_4 * s[12])
+    g += wp.vec3(2.0 * x * z, -2.0 * y * z, xx - yy) * (SH_C3_5 * s[13])
+    g += wp.vec3(3.0 * (xx - yy), -6.0 * x * y, 0.0) * (SH_C3_6 * s[14])
+    return g
+
+
+@wp.func
+def sh_raw_color(dc: wp.vec3, rest: wp.array2d(dtype=wp.vec3), i: int, count: int, basis: vec15) -> wp.vec3:
+    """Σ_k B_k c_k + 0.5 over the DC term and the first ``count`` rest coefficients."""
+    c = SH_C0 * dc
+    for k in range(count):
+        c += basis[k] * rest[i, k]
+    return c + wp.vec3(0.5)
+
+
+@wp.kernel
+def sh_color_kernel(
+    offset: int,
+    means: wp.array(dtype=wp.vec3),
+    sh_dc: wp.array2d(dtype=wp.vec3),  # [N, 1]
+    sh_rest: wp.array2d(dtype=wp.vec3),  # [N, K - 1] (or a [1, 1] stand-in when count is 0)
+    count: int,  # rest coefficients of the active degree: 0, 3, 8 or 15
+    center: wp.vec3,
+    colors: wp.array(dtype=wp.vec3),
+):
+    """RGB ``max(Σ B_k c_k + 0.5, 0)`` along the unit direction from the camera centre to the mean (3DGS)."""
+    i = wp.tid() + offset
+    v = means[i] - center
+    d = v / wp.max(wp.length(v), 1.0e-12)
+    c = sh_raw_color(sh_dc[i, 0], sh_rest, i, count, sh_rest_basis(d))
+    colors[i] = wp.vec3(wp.max(c[0], 0.0), wp.max(c[1], 0.0), wp.max(c[2], 0.0))
+
+
+@wp.kernel
+def sh_color_backward_kernel(
+    offset: int,
+    means: wp.array(dtype=wp.vec3),
+    sh_dc: wp.array2d(dtype=wp.vec3),
+    sh_rest: wp.array2d(dtype=wp.vec3),
+    count: int,
+    center: wp.vec3,
+    grad_colors: wp.array(dtype=wp.vec3),
+    grad_means: wp.array(dtype=wp.vec3),
+    grad_dc: wp.array2d(dtype=wp.vec3),
+    grad_rest: wp.array2d(dtype=wp.vec3),  # [N, K - 1]: only the first ``count`` columns are written
+):
+    i = wp.tid() + offset
+    v = means[i] - center
+    r = wp.max(wp.length(v), 1.0e-12)
+    d = v / r
+    basis = sh_rest_basis(d)
+    c = sh_raw_color(sh_dc[i, 0], sh_rest, i, count, basis)
+    g_in = grad_colors[i]
+    # clamp_min's gradient passes where the raw colour is at or above 0
+    g = wp.vec3(wp.where(c[0] >= 0.0, g_in[0], 0.0), wp.where(c[1] >= 0.0, g_in[1], 0.0),
+                wp.where(c[2] >= 0.0, g_in[2], 0.0))
+    grad_dc[i, 0] = SH_C0 * g
+    s = vec15(0.0)
+    for k in range(count):
+        grad_rest[i, k] = basis[k] * g
+        s[k] = wp.dot(sh_rest[i, k], g)
+    g_dir = sh_rest_basis_vjp(d, s)
+    grad_means[i] = (g_dir - d * wp.dot(d, g_dir)) / r

@@ -52,7 +52,7 @@ def render_layout(obj: GaussianCloud, scene: GaussianCloud, cam: Camera, thresho
     both = GaussianCloud.concat([obj.without_extras(), scene.without_extras()])
     viewmat, K, w, h = camera_tensors(cam)  # on the host, where the rasterizer reads the camera
     out = render_planar(both.means, both.quats, both.scales, both.opacities,
-                        sh_colors(both.means, both.sh, viewmat), cam)
+                        sh_colors(both.means, both.sh[:, :1], both.sh[:, 1:], viewmat), cam)
     _, alpha, _ = rasterize(obj.means, obj.quats, obj.scales, obj.opacities,
                             torch.ones(len(obj), 1, device=obj.device), viewmat, K, w, h)
     d = out.median_depth if depth == "median" else out.depth
