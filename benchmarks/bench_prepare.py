@@ -10,8 +10,8 @@ trained with --no-planar. Optionally the real fox capture.
         [--sizes 50000,200000,500000]
 
 ``--capture`` times training steps on a real capture at fixed Gaussian counts
-(the SfM points, each repeated with jitter to the count, planar losses on from
-the first step, densification off), split into the phases of
+(the SfM points, each repeated with jitter to the count, planar losses on and
+SH at full degree from the first timed step, as in a run's second half; densification off), split into the phases of
 ``Trainer.train_step``, with the peak resident memory of the process.
 """
 from __future__ import annotations
@@ -83,7 +83,9 @@ def step_times(capture: Path, downscale: int, sizes: list[int], steps: int, warm
         idx = rng.integers(0, len(dataset.points), n)
         spacing = float(np.median(np.linalg.norm(np.diff(dataset.points[:1000], axis=0), axis=1)))
         points = dataset.points[idx] + rng.normal(0, 0.01 * spacing, (n, 3)).astype(np.float32)
-        config = PrepareConfig(iterations=10 ** 6, normal_from_fraction=0.0).with_dataset_defaults(dataset.meta)
+        # the second half of a run: planar losses on and SH at full degree (reached by the warm-up steps)
+        config = PrepareConfig(iterations=10 ** 6, normal_from_fraction=0.0, sh_up_every=1).with_dataset_defaults(
+            dataset.meta)
         trainer = Trainer(cloud_from_points(points, dataset.point_colors[idx], flat=True), [cams[i] for i in train],
                           images, config, densify=True)
         # accumulate gradients as training does, never edit
