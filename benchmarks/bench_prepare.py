@@ -38,7 +38,7 @@ from decoupled_gaussian.prepare.init import cloud_from_points
 from decoupled_gaussian.prepare.stage import prepare
 from decoupled_gaussian.prepare.train import PHASES, Trainer
 from decoupled_gaussian.render.helpers import render_planar
-from decoupled_gaussian.runtime import configure_threads
+from decoupled_gaussian.runtime import configure_runtime
 from decoupled_gaussian.synthetic.config import SceneConfig
 from decoupled_gaussian.synthetic.scene import make_scene
 from decoupled_gaussian.workspace import Workspace
@@ -107,7 +107,7 @@ def step_times(capture: Path, downscale: int, sizes: list[int], steps: int, warm
 
 
 def main() -> None:
-    configure_threads()
+    configure_runtime()
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_prepare.json"))
     ap.add_argument("--work", type=Path, default=Path("out/bench_prepare"))

@@ -40,7 +40,7 @@ import torch
 
 from decoupled_gaussian.cameras import look_at
 from decoupled_gaussian.render import rasterize
-from decoupled_gaussian.runtime import configure_threads, kernel_threads, kernel_threads_set
+from decoupled_gaussian.runtime import configure_runtime, kernel_threads, kernel_threads_set
 from decoupled_gaussian.warp_interop import WarpLauncher
 
 # Taichi-splatting on Taichi's CPU backend (2 threads), ms: (fwd, fwd+bwd) — the anchor.
@@ -197,7 +197,7 @@ def main() -> None:
     ap.add_argument("--cell", action="append", default=[], metavar="N,W,H,C",
                     help="time these cells instead (N Gaussians, W×H pixels, C channels), e.g. 1000000,1920,1080,3")
     args = ap.parse_args()
-    configure_threads()
+    configure_runtime()
     out = {
         "machine": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),

@@ -52,7 +52,7 @@ from decoupled_gaussian.restore.config import DecoupleConfig
 from decoupled_gaussian.restore.inpaint import dilate_mask, make_inpainter
 from decoupled_gaussian.restore.scene_texture import fine_tune_patch, inpaint_views
 from decoupled_gaussian.restore.stage import decouple_workspace
-from decoupled_gaussian.runtime import configure_threads
+from decoupled_gaussian.runtime import configure_runtime
 from decoupled_gaussian.workspace import Workspace
 
 
@@ -73,7 +73,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_restore.json"))
     args = ap.parse_args()
     log.set_quiet(True)
-    configure_threads()  # one torch thread, as the CLI (runtime.configure_threads)
+    configure_runtime()  # one torch thread, as the CLI (runtime.configure_runtime)
     config = DecoupleConfig.from_json({k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)})
     steps = {"object_iterations": args.object_iterations, "scene_iterations": args.scene_iterations}
     config = replace(config, **{k: v for k, v in steps.items() if v is not None})

@@ -28,7 +28,7 @@ from .presets import (
     read_size_overrides,
     size_for_capture,
 )
-from .runtime import configure_threads
+from .runtime import configure_runtime
 
 EPILOG = """examples:
   dgs make-scene out/duck --object duck --support table   # a benchmark scene with ground truth
@@ -238,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     log.set_quiet(args.quiet)
-    configure_threads()
+    configure_runtime()
     try:
         with sigterm_as_interrupt():
             check_device(getattr(args, "device", None))

@@ -1,6 +1,7 @@
 """Process-wide runtime settings, applied once by the CLI, the tests and the benchmarks."""
 from __future__ import annotations
 
+import ctypes
 import os
 from contextlib import contextmanager
 from pathlib import Path
@@ -8,11 +9,30 @@ from typing import Iterator
 
 from .errors import UserError
 
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
 _kernel_threads: int | None = None  # None: DGS_THREADS or every core, read when first asked
 
 
-def configure_threads() -> int:
-    """Use one torch intra-op thread on CPU unless ``DGS_TORCH_THREADS`` says otherwise.
+def keep_freed_memory() -> None:
+    """Have glibc's malloc serve large blocks from its heap and keep freed memory, instead of mapping each block
+    afresh and unmapping it when freed (its default above a few MB).
+
+    Every training step allocates and frees the same per-Gaussian buffers (a gradient of the SH coefficients is
+    36 MB at 200k Gaussians); mapped afresh, each one page-faults in again and the kernel zeroes its pages.
+    Kept, a 200k prepare step was 8 % faster at the same peak memory (``docs/decisions.md``). Nothing on a
+    system without glibc (the call is absent there)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    mallopt(_M_MMAP_THRESHOLD, 1 << 30)
+    mallopt(_M_TRIM_THRESHOLD, (1 << 31) - 1)
+
+
+def configure_runtime() -> int:
+    """One torch intra-op thread on CPU unless ``DGS_TORCH_THREADS`` says otherwise, and freed memory kept for
+    reuse (:func:`keep_freed_memory`); returns torch's thread count.
 
     Our hot loops are Warp kernels between many small torch ops on 1e4–1e5
     elements, where torch's thread pool spends more on synchronisation than it
@@ -22,6 +42,7 @@ def configure_threads() -> int:
     """
     import torch
 
+    keep_freed_memory()
     n = int(os.environ.get("DGS_TORCH_THREADS", "1"))
     if n > 0:
         torch.set_num_threads(n)

@@ -2,9 +2,9 @@ from pathlib import Path
 
 import pytest
 
-from decoupled_gaussian.runtime import configure_threads
+from decoupled_gaussian.runtime import configure_runtime
 
-configure_threads()
+configure_runtime()
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 

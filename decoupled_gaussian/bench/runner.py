@@ -52,7 +52,7 @@ from ..restore.mesh2gaussians import mesh_to_gaussians
 from ..restore.object import carve_with_unce
 from ..restore.remesh import isotropic_remesh
 from ..restore.stage import decouple_workspace, object_label
-from ..runtime import configure_threads
+from ..runtime import configure_runtime
 from ..segment.config import SegmentConfig
 from ..segment.masks import MaskDir
 from ..segment.stage import segment
@@ -734,7 +734,7 @@ def run_case(case: Case, out: str | Path, lpips_path: str | Path | None = DEFAUL
     stages to run even when their folders are current (:func:`picked`), and everything after them."""
     if quiet is not None:  # worker processes: no interleaved progress bars
         log.set_quiet(quiet)
-    configure_threads()
+    configure_runtime()
     run = CaseRun(case, Path(out) / "cases" / case.name, lpips_path, fid_path, device, rerun)
     for stage in STAGES:
         for one in run.runs_of(stage):
