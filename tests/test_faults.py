@@ -187,6 +187,29 @@ def test_sigterm_saves_the_checkpoint_as_ctrl_c_does(plane, tmp_path):
     assert not Workspace(ws).prepare.checkpoint.exists()
 
 
+def test_sigterm_still_interrupts_once_pycolmap_is_loaded():
+    """Loading pycolmap (any COLMAP dataset, triangulation, dgs sfm) installs glog's SIGTERM handler in C, under
+    the CLI's: a kill then aborted with a stack trace and saved no checkpoint. In a fresh process (pycolmap not
+    yet loaded), inside the CLI's SIGTERM handling, load it as the package does and send SIGTERM: the interrupt
+    must be raised."""
+    code = """
+import os, signal
+from decoupled_gaussian.cli import Terminated, sigterm_as_interrupt
+from decoupled_gaussian.io.colmap import import_pycolmap
+with sigterm_as_interrupt():
+    import_pycolmap("the test")
+    try:
+        os.kill(os.getpid(), signal.SIGTERM)
+        signal.sigtimedwait([], 0.5) if hasattr(signal, "sigtimedwait") else None
+        print("no interrupt")
+    except Terminated:
+        print("interrupted")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip().splitlines()[-1] == "interrupted", (out.returncode,
+                                                                                          out.stderr[-500:])
+
+
 # ------------------------------------------------------------------- cause 7: consistency across reruns
 
 def plant_derived(workspace) -> None:

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import struct
+import threading
 from pathlib import Path
 from typing import Callable, NamedTuple
 
@@ -540,9 +542,26 @@ def _points2d(tokens: list[str]) -> np.ndarray | None:
     return ids.reshape(-1) if np.isfinite(xy).all() else None
 
 
+def import_pycolmap(feature: str):
+    """The ``pycolmap`` module, with this process's SIGTERM handling kept; a UserError naming ``feature`` without it.
+
+    Importing pycolmap installs glog's failure handler for SIGTERM at the C level, under Python's own: a
+    ``kill`` then printed a stack trace and aborted instead of raising where the CLI saves a prepare checkpoint
+    (two bonsai trainings lost their checkpoints so). Python still believes its handler is set, so setting it
+    again takes the signal back."""
+    try:
+        import pycolmap
+    except ImportError:
+        raise UserError(f"{feature} needs the Python package 'pycolmap' (pip install pycolmap)") from None
+    if threading.current_thread() is threading.main_thread():
+        handler = signal.getsignal(signal.SIGTERM)
+        signal.signal(signal.SIGTERM, handler if handler is not None else signal.SIG_DFL)
+    return pycolmap
+
+
 def _read_reconstruction(model: Path):
     """pycolmap's reconstruction, once the files are checked, and what :func:`_check_stored_pose` needs."""
-    import pycolmap
+    pycolmap = import_pycolmap("reading a COLMAP model")
 
     framed = _check_binary_model(model) if (model / "cameras.bin").exists() else _check_text_model(model)
     try:

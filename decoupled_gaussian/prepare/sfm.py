@@ -23,10 +23,11 @@ from pathlib import Path
 
 from .. import log
 from ..errors import UserError
+from ..io.colmap import import_pycolmap
 from ..io.images import IMAGE_SUFFIXES
 from ..io.load import load_dataset
 from ..io.poses import check_pose_layout
-from .triangulate import FeatureMatching, extract_and_match, import_pycolmap
+from .triangulate import FeatureMatching, extract_and_match
 
 MAPPERS = ("global", "incremental")
 
