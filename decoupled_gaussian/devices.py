@@ -22,7 +22,8 @@ places, by library; tests/test_devices.py checks that the hot modules move nothi
   (``io/ply.py``), contact sheets and reports (``demo.py``, ``bench/``). A simulation frame is copied to the host
   once (its Gaussians deformed there, ``simulate/stage.py``) and its render goes back to the device.
 - **Camera constants**: a camera's 25 numbers are Warp launch constants, read on the host
-  (``render/rasterize.py``); the renders hand host tensors, so nothing is read back.
+  (``render/rasterize.py``; the camera centre of the SH colour kernel, ``render/helpers.py``); the renders hand
+  host tensors, so nothing is read back.
 
 And one read-back that is not a library's: the rasterizer sizes its (Gaussian, block) pair buffers from the
 total count (``render/autograd.py``, as gsplat does). The MPM substep reads nothing back; its error code is

@@ -33,6 +33,8 @@ HOST = re.compile(r"\.cpu\(\)|\.numpy\(\)|\.item\(\)|\.tolist\(\)|torch\.device\
 ALLOWED = {
     ("render/rasterize.py", "v = viewmat.detach().double().cpu().tolist()"): "camera constants, host tensors",
     ("render/rasterize.py", "k = K.detach().double().cpu().tolist()"): "camera constants, host tensors",
+    ("render/helpers.py", "centre = tuple(float(v) for v in camera_center(viewmat.detach().double().cpu()))"):
+        "camera constants, host tensors",
     ("prepare/train.py", "self.order = torch.randperm(len(self.cameras), generator=self.generator).tolist()"):
         "the view order, drawn on the host",
     ("simulate/solver.py", "for oid in torch.unique(self.obj).tolist():"): "object masses, once at set-up",

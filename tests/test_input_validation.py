@@ -901,21 +901,26 @@ def test_a_tsdf_larger_than_the_free_memory_is_refused(monkeypatch):
 
 
 def test_the_tsdf_estimate_is_what_open3d_allocates():
-    """Open3D makes (and zeroes) the whole volume at once: the process grows by TSDF_VOXEL_BYTES a voxel."""
-    import open3d as o3d
+    """Open3D makes (and zeroes) the whole volume at once: the process grows by TSDF_VOXEL_BYTES a voxel.
 
+    Measured in a fresh process with malloc's defaults: under ``runtime.keep_freed_memory`` (this process's,
+    from conftest) the volume may land on heap pages already resident, and the growth would understate it."""
     from decoupled_gaussian.restore.config import DecoupleConfig
 
-    def resident() -> int:
-        return int(Path("/proc/self/statm").read_text().split()[1]) * 4096
-
     config = DecoupleConfig(tsdf_resolution=160)
-    before = resident()
-    volume = o3d.pipelines.integration.UniformTSDFVolume(
-        length=1.0, resolution=config.tsdf_resolution, sdf_trunc=0.04,
-        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
-    grown = resident() - before
-    del volume
+    code = f"""
+from pathlib import Path
+import open3d as o3d
+def resident():
+    return int(Path("/proc/self/statm").read_text().split()[1]) * 4096
+before = resident()
+volume = o3d.pipelines.integration.UniformTSDFVolume(length=1.0, resolution={config.tsdf_resolution},
+    sdf_trunc=0.04, color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
+print(resident() - before)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-500:]
+    grown = int(out.stdout.strip().splitlines()[-1])
     assert 0.97 < grown / config.tsdf_bytes() < 1.03, (grown, config.tsdf_bytes())
 
 
