@@ -11,8 +11,9 @@ trained with --no-planar. Optionally the real fox capture.
 
 ``--capture`` times training steps on a real capture at fixed Gaussian counts
 (the SfM points, each repeated with jitter to the count, planar losses on and
-SH at full degree from the first timed step, as in a run's second half; densification off), split into the phases of
-``Trainer.train_step``, with the peak resident memory of the process.
+SH at full degree from the first timed step, as in a run's second half;
+densification off), split into the phases of ``Trainer.train_step``, with the
+peak resident memory of the process.
 """
 from __future__ import annotations
 

@@ -53,6 +53,9 @@ class TriangulateConfig(FeatureMatching):
     """Keep points seen in at least this many views."""
 
 
+FEATURE = "--init triangulate"
+"""What needs pycolmap here, as its missing-package error names it."""
+
 
 def image_names(cameras: list[Camera]) -> list[str]:
     """File names of the images written for COLMAP: the view index keeps them unique and ordered."""
@@ -61,7 +64,7 @@ def image_names(cameras: list[Camera]) -> list[str]:
 
 def posed_reconstruction(cameras: list[Camera], names: list[str]):
     """A ``pycolmap.Reconstruction`` with one pinhole camera, rig, frame and image per view (ids 1..n), no points."""
-    pycolmap = import_pycolmap("--init triangulate")
+    pycolmap = import_pycolmap(FEATURE)
     rec = pycolmap.Reconstruction()
     for i, (c, name) in enumerate(zip(cameras, names), start=1):
         cam = pycolmap.Camera(model="PINHOLE", width=int(c.width), height=int(c.height),
@@ -90,7 +93,7 @@ def _write_images(cameras: list[Camera], names: list[str], folder: Path) -> None
 
 def _write_database(rec, path: Path) -> None:
     """Put our cameras, rigs, frames and images in the database first, so feature extraction keeps their ids."""
-    pycolmap = import_pycolmap("--init triangulate")
+    pycolmap = import_pycolmap(FEATURE)
     with pycolmap.Database.open(str(path)) as db:
         for cam in rec.cameras.values():
             db.write_camera(cam, use_camera_id=True)
@@ -106,7 +109,7 @@ def extract_and_match(db_path: Path, images_dir: Path, names: list[str], setting
                       reader=None, camera_mode=None) -> None:
     """SIFT on ``names`` under ``images_dir`` into the database, then matching: every pair up to
     ``settings.exhaustive_max_views`` views, beyond that each view with its 20 neighbours in the given order."""
-    pycolmap = import_pycolmap("--init triangulate")
+    pycolmap = import_pycolmap(FEATURE)
     cpu = pycolmap.Device.cpu
     log.info(f"{step}: SIFT on {len(names)} views (≤ {settings.max_features} features each)")
     extraction = pycolmap.FeatureExtractionOptions()
@@ -136,7 +139,7 @@ def triangulate_dataset(dataset: Dataset, work_dir: Path, config: TriangulateCon
     ``seed`` seeds COLMAP's RANSAC.
     """
     config = config or TriangulateConfig()
-    pycolmap = import_pycolmap("--init triangulate")
+    pycolmap = import_pycolmap(FEATURE)
     cameras = dataset.cameras
     if len(cameras) < 2:
         raise UserError(f"{dataset.root}: triangulation needs at least 2 posed views, got {len(cameras)}")
