@@ -1,7 +1,7 @@
 """MLS-MPM substep timing (issues 11, 22): ms per substep and its phases, median after warm-up, written as JSON.
 
-Case: N particles uniform in [0.3, 0.7]³ of a unit domain, jelly E = 2e5, ν = 0.3, ρ = 200, Δt = 1e-4, gravity
-on, bounding box; by default 100k at n_grid 128 and 20k at n_grid 64.
+Case: N particles uniform in [0.3, 0.7]³ of a unit domain, jelly E = 2e5, ν = 0.3, ρ = 200, Δt = 1e-4 (scaled
+down above n_grid 128: make_solver), gravity on, bounding box; by default 100k at n_grid 128 and 20k at n_grid 64.
 
 On the CPU each case runs in one process as three solvers from the same state, their substeps interleaved so that
 the load of a shared machine falls on all of them alike:
@@ -44,11 +44,14 @@ PHASES = ("conditions", "p2g", "grid_update", "grid_clear", "g2p")
 
 
 def make_solver(n_particles: int, n_grid: int, device: str, seed: int = 0, **kwargs) -> MPMSolver:
+    """The jelly cube at Δt 1e-4, times 128 / n_grid above n_grid 128: 1e-4 exceeds the elastic CFL bound at 256
+    (8.5e-5), where the solver refuses to start; a substep's work does not depend on Δt."""
     gen = torch.Generator().manual_seed(seed)
     x = 0.3 + 0.4 * torch.rand(n_particles, 3, generator=gen)
     vol = torch.full((n_particles,), 0.4**3 / n_particles)
     return MPMSolver(Particles(x=x.to(device), vol=vol.to(device)), [Material("jelly", E=2e5, nu=0.3, density=200.0)],
-                     [bc.BoundingBox()], SolverOptions(n_grid=n_grid, grid_lim=1.0, dt=1e-4), device=device, **kwargs)
+                     [bc.BoundingBox()], SolverOptions(n_grid=n_grid, grid_lim=1.0, dt=1e-4 * min(1.0, 128 / n_grid)),
+                     device=device, **kwargs)
 
 
 class PhaseClock:

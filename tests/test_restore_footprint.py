@@ -21,6 +21,7 @@ from decoupled_gaussian.restore.inpaint import TeleaInpainter, dilate_mask
 from decoupled_gaussian.restore.poisson import Grid
 from decoupled_gaussian.restore.proxy import centre_points, object_box
 from decoupled_gaussian.restore.scene_texture import inpaint_views
+from decoupled_gaussian.sh import rgb_to_sh0, sh0_to_rgb
 from synthetic_restore import HOLE, RADIUS, _render, ball, flat_cloud, plane, ring
 
 decouple_module = importlib.import_module("decoupled_gaussian.restore.decouple")
@@ -113,6 +114,46 @@ def test_the_plane_fills_the_hole_in_a_narrow_table_top():
     centres, cell = _patch(scene, with_plane=False)
     assert not _fills_the_hole_flat(centres, cell)
     assert centres[:, 2].max() > RADIUS
+
+
+def test_the_patch_replaces_what_lay_hidden_under_the_object_in_the_ring_s_median_colour():
+    """A knitted table top (light and dark Gaussians alternating) with dark, never-seen Gaussians where the ball
+    stands: those go from the restored scene, the rest of the top and its sides stay, and the patch over the
+    footprint is one colour, the ring's median, not its nearest ring Gaussian's light or dark."""
+    table = _small_table(top=HOLE + 0.25)
+    pts = table.means.numpy()
+    light, dark = torch.tensor([0.6, 0.4, 0.7]), torch.tensor([0.2, 0.05, 0.25])
+    knit = (np.round(pts[:, 0] / 0.02) + np.round(pts[:, 1] / 0.02)) % 2 == 0
+    table.sh[:, 0] = rgb_to_sh0(torch.where(torch.from_numpy(knit)[:, None], light, dark))
+    u = np.arange(-HOLE, HOLE, 0.03)
+    x, y = np.meshgrid(u, u)
+    under = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)][np.hypot(x, y).ravel() < HOLE - 0.03]
+    hidden_cloth = flat_cloud(under, np.tile([0, 0, 1.0], (len(under), 1)), np.full((len(under), 3), 0.02), 0.03)
+    scene = GaussianCloud.concat([hidden_cloth.without_extras(), table.without_extras()])
+    config = DecoupleConfig(poisson_depth=6)
+    obj = ball()
+    box, proxy = object_box(obj), centre_points(obj, obj.extras["normals"])
+    grid = Grid.around(*box, 2**config.poisson_depth, config.scene_grid_scale)
+    footprint = object_footprint(proxy.points, np.array([0, 0, 1.0]), 0.0, grid.cell)
+    hidden = decouple_module.hidden_under_object(scene, footprint)
+    assert hidden[: len(under)].all()
+    top = scene.means.numpy()[len(under):]
+    reach = np.hypot(*footprint.onto_plane(proxy.points)[:, :2].T).max() + 3 * grid.cell
+    assert not hidden[len(under):][(np.hypot(top[:, 0], top[:, 1]) > reach) | (top[:, 2] < -0.1)].any()
+    assert decouple_module.hidden_under_object(scene, None).sum() == 0
+
+    kept = scene.subset(torch.from_numpy(~hidden))
+    w_o = decouple_module.object_field(proxy, config)
+    selection = decouple_module.select_scene_inputs(kept, box, w_o, [], [], config)
+    w_s = decouple_module.scene_field(kept, [], selection, grid, config, footprint)
+    patch = decouple_module.patch_under_object(decouple_module.joint_fields(w_s, w_o, config), grid, proxy.points,
+                                               kept, config, footprint).gaussians
+    ring = footprint.ring(kept.means.numpy(), config.support_reach)
+    median = sh0_to_rgb(kept.sh[torch.from_numpy(ring), 0].median(dim=0).values)
+    colours = sh0_to_rgb(patch.sh[:, 0])
+    assert torch.allclose(colours, median.expand_as(colours), atol=1e-6)
+    assert (median - dark).abs().max() < 1e-6 or (median - light).abs().max() < 1e-6  # a colour of the knit
+    np.testing.assert_allclose(patch.opacities.numpy(), config.patch_opacity, rtol=1e-5)
 
 
 def _sphere_silhouette(cam, centre: np.ndarray, radius: float) -> np.ndarray:

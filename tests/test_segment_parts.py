@@ -13,7 +13,7 @@ from decoupled_gaussian.io.masks import write_masks
 from decoupled_gaussian.segment.config import SegmentConfig
 from decoupled_gaussian.segment.features import IGNORE, AffinityModel, smooth_features
 from decoupled_gaussian.segment.masks import MaskDir, SegmentInputs, contiguous_labels, grabcut, mask_seed
-from decoupled_gaussian.segment.select import Click, parse_click, remove_outliers, select_object
+from decoupled_gaussian.segment.select import Click, connected_to_clicks, parse_click, remove_outliers, select_object
 from decoupled_gaussian.support import fit_support_plane, parse_up
 
 
@@ -132,8 +132,8 @@ def test_class_head_vetoes_similar_features_of_another_class():
     # ζ separates the blobs on channels 0/1 although cosine no longer can.
     model = AffinityModel(feats, torch.tensor([[5.0, -5, 0, 0], [-5.0, 5, 0, 0]]), torch.zeros(2))
     x, y = _pixel_of(cam, [-0.5, 0, 0])
-    cfg = SegmentConfig(tau=0.8)
-    assert select_object(cloud, feats, [cam], [Click(0, x, y)], cfg).mask[n:].sum() > 0.9 * n  # cosine alone fails
+    cfg = SegmentConfig(tau=0.8, connect_reach=0)  # the blobs lie apart: without the cut, cosine alone fails
+    assert select_object(cloud, feats, [cam], [Click(0, x, y)], cfg).mask[n:].sum() > 0.9 * n
     sel = select_object(cloud, model, [cam], [Click(0, x, y)], cfg)
     assert sel.query_class == 0 and sel.mask[n:].sum() == 0 and sel.mask[:n].sum() > 0.9 * n
 
@@ -147,6 +147,36 @@ def test_negative_click_removes_the_gaussians_that_look_like_it():
     xb, yb = _pixel_of(cam, [0.5, 0, 0])
     sel = select_object(cloud, feats, [cam], [Click(0, xa, ya)], SegmentConfig(tau=0.8), [Click(0, xb, yb)])
     assert sel.mask[n:].sum() == 0 and sel.mask[:n].sum() > 0.9 * n
+
+
+def test_only_the_parts_connected_to_a_click_stay():
+    """Two blobs that look alike: cosine alone selects both; a click on one keeps it and cuts the other, apart in
+    space; a click on each keeps both."""
+    cloud, feats = _two_blob_cloud()
+    feats[:] = torch.tensor([1.0, 0, 0, 0])
+    cam, n = _camera(), len(cloud) // 2
+    a, b = Click(0, *_pixel_of(cam, [-0.5, 0, 0])), Click(0, *_pixel_of(cam, [0.5, 0, 0]))
+    assert select_object(cloud, feats, [cam], [a], SegmentConfig(tau=0.8, connect_reach=0)).mask.float().mean() > 0.97
+    sel = select_object(cloud, feats, [cam], [a], SegmentConfig(tau=0.8, connect_reach=8.0))
+    assert sel.mask[:n].float().mean() > 0.97 and not sel.mask[n:].any()
+    assert sel.disconnected >= 0.97 * n
+    both = select_object(cloud, feats, [cam], [a, b], SegmentConfig(tau=0.8, connect_reach=8.0))
+    assert both.mask.float().mean() > 0.97 and both.disconnected == 0
+
+
+def test_a_bridge_of_gaussians_joins_two_parts_and_a_gap_cuts_them():
+    g = torch.Generator().manual_seed(3)
+    blobs = torch.cat([torch.randn(300, 3, generator=g) * 0.05 + torch.tensor([x, 0.0, 0.0]) for x in (-1.0, 1.0)])
+    spacing = float(np.median(np.sort(torch.cdist(blobs, blobs).numpy(), 1)[:, 1]))
+    bridge = torch.stack([torch.linspace(-1, 1, int(2 / spacing)), torch.zeros(int(2 / spacing)),
+                          torch.zeros(int(2 / spacing))], 1)
+    click = np.array([[-1.0, 0.0, 0.0]])
+    alone = connected_to_clicks(blobs, torch.ones(600, dtype=torch.bool), click, reach=8.0)
+    assert alone[:300].all() and not alone[300:].any()
+    means = torch.cat([blobs, bridge])
+    joined = connected_to_clicks(means, torch.ones(len(means), dtype=torch.bool), click, reach=8.0)
+    assert joined.all()
+    assert connected_to_clicks(blobs, torch.ones(600, dtype=torch.bool), click, reach=0).all()
 
 
 def test_click_on_empty_space_is_a_user_error():

@@ -58,6 +58,7 @@ from .scene_texture import (
     SupportPixels,
     fine_tune_patch,
     inpaint_views,
+    texture_from_average,
     texture_from_nearest,
 )
 from .texture import TextureParams
@@ -286,24 +287,36 @@ def dense_interior(fields: JointFields, grid: Grid, config: DecoupleConfig) -> n
     return interior_points(fields.object_in_scene, grid) if config.dense else np.zeros((0, 3), np.float32)
 
 
+def hidden_under_object(scene: GaussianCloud, footprint: Footprint | None) -> np.ndarray:
+    """``[N]`` bool: the scene Gaussians over the object's footprint on its support (:meth:`Footprint.covers`),
+    which the restored scene drops for the patch. They lay hidden under the object, unseen and untrained (the
+    bonsai's: 351 dark cloth Gaussians under the stand); kept, they rendered in among the patch and darkened it
+    in blotches. None without a footprint."""
+    if footprint is None:
+        return np.zeros(len(scene), bool)
+    return footprint.covers(scene.means.detach().cpu().numpy())
+
+
 def patch_under_object(fields: JointFields, grid: Grid, object_points: np.ndarray, kept_scene: GaussianCloud,
                        config: DecoupleConfig, footprint: Footprint | None = None) -> Patch:
     """(4) M_S under the object's points, as flattened Gaussians coloured from the nearest kept scene Gaussians,
-    on a support plane from the nearest of its visible ring around the footprint (:meth:`Footprint.ring`).
+    on a support plane in the average colour of its visible ring around the footprint (:meth:`Footprint.ring`,
+    :func:`texture_from_average`).
 
     The patch learns from the scene that will be kept: leftovers of the object would colour it (the demo's
     table showed a yellow duck print) and, rendered in front of it while fine-tuning, hide it from the loss.
     Under a wide object the nearest kept Gaussians lie in the table, below the hidden top (bonsai: pale).
     """
-    source = kept_scene
+    ring = None
     if footprint is not None:  # the box must reach down to the plane, which the object may not touch
         object_points = np.concatenate([object_points, footprint.points()[0]])
         ring = footprint.ring(kept_scene.means.cpu().numpy(), config.support_reach)
-        if ring.sum() >= RING_MIN_GAUSSIANS:
-            source = kept_scene.subset(torch.from_numpy(ring))
     vertices, faces = scene_patch(fields.scene, grid, object_points.min(0), object_points.max(0), config, footprint)
     gaussians = mesh_to_gaussians(vertices, faces, config.flat_scale, config.sh_degree)
-    return Patch(vertices, faces, texture_from_nearest(gaussians, source, config.patch_opacity))
+    if ring is not None and ring.sum() >= RING_MIN_GAUSSIANS:
+        return Patch(vertices, faces, texture_from_average(gaussians, kept_scene.subset(torch.from_numpy(ring)),
+                                                           config.patch_opacity))
+    return Patch(vertices, faces, texture_from_nearest(gaussians, kept_scene, config.patch_opacity))
 
 
 RING_MIN_GAUSSIANS = 10
@@ -376,7 +389,8 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     fields = joint_fields(w_s, w_o, config)
     clock.lap("conflicts")
     dense = dense_interior(fields, w_s.grid, config)
-    kept_scene = scene.subset(torch.from_numpy(~selection.leftovers))
+    hidden = hidden_under_object(scene, footprint)
+    kept_scene = scene.subset(torch.from_numpy(~(selection.leftovers | hidden)))
     object_points = np.concatenate([proxy.points.points, dense]) if len(dense) else proxy.points.points
     patch = patch_under_object(fields, w_s.grid, object_points, kept_scene, config, footprint)
     clock.lap("patch")
@@ -402,6 +416,7 @@ def decouple(obj: GaussianCloud, scene: GaussianCloud, cameras: list[Camera], im
     metrics = _metrics(proxy, selection, len(dense), len(g_o), carved, masks, interior, patch, restored, w_s, w_o,
                        fields.conflicts)
     metrics["support_footprint_points"] = 0 if footprint is None else int(footprint.mask.sum())
+    metrics["scene_hidden_dropped"] = int(hidden.sum())
     return DecoupleResult(carved.cloud, interior, patch.gaussians, restored, proxy.points, meshes, w_s.grid, w_o.grid,
                           fields.conflicts, {"scene": fields.scene, "object_in_scene": fields.object_in_scene},
                           clock.timings, metrics)

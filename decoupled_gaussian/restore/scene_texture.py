@@ -52,6 +52,18 @@ def texture_from_nearest(patch: GaussianCloud, scene: GaussianCloud, opacity: fl
     return GaussianCloud(patch.means, patch.quats, patch.log_scales, logits, sh, dict(patch.extras))
 
 
+def texture_from_average(patch: GaussianCloud, source: GaussianCloud, opacity: float | None = None) -> GaussianCloud:
+    """The patch in one colour, the per-channel median of ``source``'s base colours (bands above 0 zero), and
+    ``opacity`` or the median of the source's. For a patch over a support's footprint, from the visible ring
+    around it: the nearest ring Gaussian of a patterned support (the bonsai's knit, per-channel std 0.16 around
+    a mean of 0.2) is light or dark at random, and interior points took their colours out in radial streaks."""
+    sh = torch.zeros_like(patch.sh)
+    sh[:, 0] = source.sh.detach()[:, 0].median(dim=0).values.to(sh)
+    level = float(source.opacities.detach().median()) if opacity is None else opacity
+    logits = torch.full_like(patch.opacity_logits, math.log(level / (1 - level)))
+    return GaussianCloud(patch.means, patch.quats, patch.log_scales, logits, sh, dict(patch.extras))
+
+
 @dataclass
 class InpaintedViews:
     images: list[torch.Tensor]  # [H, W, 3] inpainted targets

@@ -43,6 +43,12 @@ class SegmentConfig(SupportSearch):
     """A selected Gaussian whose mean neighbour distance exceeds mean + ratio·std of all of them is dropped. Wide:
     the spacing along a surface's edges is long-tailed, and a tight ratio drops object Gaussians there
     (``docs/decisions.md``, "Selection thresholds")."""
+    connect_reach: float = 16.0
+    """Selected centres closer than this many times their median nearest-neighbour spacing are connected; only the
+    selection's parts connected to a click stay (``select.connected_to_clicks``; 0 keeps every part). At 16 the
+    bonsai's tree, pot and stand are one part (2,006 of its 2,009 selected), and the fox's frame and wall pieces
+    (4,238 Gaussians, 0.17–2.2 units from the head) are others (``docs/decisions.md``, "Selections connected to
+    the click")."""
     mask_threshold: float = 0.5
     """Accumulated object opacity above which a pixel belongs to the projected mask M_O^proj."""
     grabcut_rounds: int = 2
@@ -119,6 +125,8 @@ class SegmentConfig(SupportSearch):
                             "0 ≤ plane_level_min_fraction ≤ 1")
         if not 0.0 <= self.label_veto <= 0.5:
             raise UserError(f"segment config: label_veto must be in [0, 0.5], got {self.label_veto}")
+        if self.connect_reach < 0:
+            raise UserError(f"segment config: connect_reach must be ≥ 0, got {self.connect_reach}")
         if self.rim_band < 0 or not 0 < self.base_slab <= 1:
             raise UserError(f"segment config: need rim_band ≥ 0 and 0 < base_slab ≤ 1, got {self.rim_band}, "
                             f"{self.base_slab}")

@@ -4,7 +4,9 @@ The object O is the set of Gaussians whose affinity feature points the same
 way as the α-blended feature ξ(p) under the user's click p (cosine ≥ τ) and,
 when a class head exists, falls in the same class. A statistical outlier
 removal on the selected centres then drops the residual floaters the paper
-removes with KNN. The same function serves the CLI and an interactive viewer.
+removes with KNN, and only the parts of the selection connected in space to a
+click stay (:func:`connected_to_clicks`). The same function serves the CLI and
+an interactive viewer.
 """
 from __future__ import annotations
 
@@ -13,10 +15,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from ..cameras import Camera
 from ..errors import UserError
 from ..gaussians import GaussianCloud
+from ..render.helpers import render_planar
 from .config import SegmentConfig
 from .features import AffinityModel, render_features
 
@@ -61,6 +67,7 @@ class Selection:
     mask: torch.Tensor  # [N] bool, after outlier removal
     matched: int  # Gaussians passing the similarity (and class) test
     outliers: int  # of those, removed as outliers
+    disconnected: int  # of the rest, removed as not connected to a click (connected_to_clicks)
     query_class: int | None  # class of the clicked feature, None without a head
     support_rim: int = 0  # of the rest, moved to the scene as the support's (segment.stage.without_support_rim)
 
@@ -92,6 +99,46 @@ def remove_outliers(means: torch.Tensor, keep: torch.Tensor, k: int, std_ratio: 
     return out
 
 
+def clicked_points(cloud: GaussianCloud, cameras: list[Camera], clicks: list[Click]) -> np.ndarray:
+    """``[K, 3]``: the surface point under each click, its pixel back-projected at the rendered median depth."""
+    points = []
+    for click in clicks:
+        cam = cameras[click.view]
+        with torch.no_grad():
+            r = render_planar(cloud.means, cloud.quats, cloud.scales, cloud.opacities,
+                              torch.zeros(len(cloud), 1, device=cloud.device), cam)
+        x, y = click.pixel()
+        depth = float(r.median_depth[y, x, 0])
+        if depth <= 0:
+            raise UserError(f"click {click.view}:{click.x:g},{click.y:g} hits no surface; click where the trained "
+                            "scene renders something")
+        points.append(cam.backproject(np.float64(x), np.float64(y), np.float64(depth)))
+    return np.asarray(points, np.float64).reshape(-1, 3)
+
+
+def connected_to_clicks(means: torch.Tensor, keep: torch.Tensor, points: np.ndarray, reach: float) -> torch.Tensor:
+    """``keep`` less the Gaussians in no component that holds the kept Gaussian nearest a clicked point.
+
+    Two kept centres are joined when they lie within ``reach`` times the kept centres' median nearest-neighbour
+    spacing. Features trained on 2D masks pick up pieces elsewhere the colour of the object where a mask leaks
+    (the fox: pieces of the picture frame and of the wall, 4,238 of 33,128 Gaussians); the outlier removal
+    keeps them, being dense, and the decouple stage then took them for the object's base and patched the wall
+    over the frame. Apart in space, they are cut here. ``reach`` 0 keeps ``keep``."""
+    idx = torch.nonzero(keep).flatten()
+    if reach <= 0 or len(idx) < 2:
+        return keep.clone()
+    pts = means[idx].detach().cpu().double().numpy()
+    tree = cKDTree(pts)
+    spacing = float(np.median(tree.query(pts, 2)[0][:, 1]))
+    pairs = tree.query_pairs(reach * max(spacing, 1e-12), output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(pts), len(pts)))
+    _, component = connected_components(graph, directed=False)
+    clicked = np.unique(component[tree.query(points)[1]])
+    out = torch.zeros_like(keep)
+    out[idx[torch.from_numpy(np.isin(component, clicked)).to(idx.device)]] = True
+    return out
+
+
 def select_object(cloud: GaussianCloud, model: AffinityModel | torch.Tensor, cameras: list[Camera],
                   clicks: list[Click], config: SegmentConfig, negative: list[Click] = ()) -> Selection:
     """Object Gaussians picked by ``clicks`` (union) minus those closer to a ``negative`` click's feature.
@@ -120,5 +167,7 @@ def select_object(cloud: GaussianCloud, model: AffinityModel | torch.Tensor, cam
     matched = int(keep.sum())
     if matched == 0:
         raise UserError(f"no Gaussian matches the click (tau {config.tau}); lower tau or click elsewhere")
-    final = remove_outliers(cloud.means, keep, config.outlier_k, config.outlier_std_ratio)
-    return Selection(final, matched, matched - int(final.sum()), next(iter(classes)) if classes else None)
+    inliers = remove_outliers(cloud.means, keep, config.outlier_k, config.outlier_std_ratio)
+    final = connected_to_clicks(cloud.means, inliers, clicked_points(cloud, cameras, clicks), config.connect_reach)
+    return Selection(final, matched, matched - int(inliers.sum()), int(inliers.sum()) - int(final.sum()),
+                     next(iter(classes)) if classes else None)
