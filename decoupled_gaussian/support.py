@@ -12,6 +12,7 @@ extends). Both stages import it from here.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -146,7 +147,8 @@ def fit_support_plane(scene_points: np.ndarray, object_points: np.ndarray, camer
     return SupportPlane(normal, offset, gravity, source, near[inl], len(near), threshold)
 
 
-def support_rim(object_points: np.ndarray, plane: SupportPlane, band: float, slab: float) -> np.ndarray:
+def support_rim(object_points: np.ndarray, plane: SupportPlane, band: float, slab: float,
+                 normals: np.ndarray | None = None, up_deg: float = 40.0) -> np.ndarray:
     """``[K]`` bool: the selected Gaussians that are the support's, not the object's.
 
     An object resting on a surface has nothing below it, and on the surface only what lies under its own base.
@@ -155,6 +157,12 @@ def support_rim(object_points: np.ndarray, plane: SupportPlane, band: float, sla
     above the plane), belongs to the surface: the click masks keep the contact rim on purpose (GrabCut decides
     it), and on the bonsai a ring of the cloth around the stand came along with it. A curved bottom touching
     the plane inside its footprint (the duck's belly) stays.
+
+    With the Gaussians' oriented ``normals [K, 3]`` (facing the cameras that saw them), one within ``band`` of
+    the plane that faces up, within ``up_deg`` of its normal, is the surface too, inside the footprint or not:
+    what the object has there are its sides, facing out, and its underside, facing down. On the bonsai 69 of
+    the 113 selected Gaussians in the band faced up, big flat cloth splats at the stand's foot whose centres
+    lay within ``band`` of its footprint: they rendered as a skirt of cloth in the selection's masks.
     """
     from scipy.spatial import ConvexHull, QhullError
 
@@ -173,4 +181,6 @@ def support_rim(object_points: np.ndarray, plane: SupportPlane, band: float, sla
     except QhullError:  # the base's points on a line: no area to stand on
         return rim
     outside = (flat @ facets[:, :2].T + facets[:, 2] > band).any(axis=1)
+    if normals is not None:
+        outside |= np.asarray(normals, np.float64) @ plane.normal >= math.cos(math.radians(up_deg))
     return rim | (on_plane & outside)

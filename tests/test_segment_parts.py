@@ -373,9 +373,10 @@ def _turned(seed: int = 3) -> np.ndarray:
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_support_rim_is_the_cloth_around_the_base_and_below_it_not_the_objects_bottom(seed):
-    """A box stand (sides and top) and a ball on a plane, selected with a ring of the surface around the box and
-    a drape below the plane: exactly the ring and the drape are the support's; the box's lowest side Gaussians and
-    the ball's belly, inside their own footprints, stay. Under a random rotation of the world."""
+    """A box stand (sides and top) and a ball on a plane, selected with a ring of the surface around the box, a
+    drape below the plane and a skirt of surface at the box's foot: exactly the ring, the drape and, given the
+    normals, the skirt are the support's; the box's lowest side Gaussians and the ball's belly, inside their own
+    footprints, stay. Under a random rotation of the world."""
     from decoupled_gaussian.support import SupportPlane, support_rim
 
     rng = np.random.default_rng(seed)
@@ -393,20 +394,33 @@ def test_support_rim_is_the_cloth_around_the_base_and_below_it_not_the_objects_b
     drape = np.c_[0.32 * np.cos(a[:100]), 0.32 * np.sin(a[:100]), rng.uniform(-0.2, -0.05, 100)]
     v = rng.normal(size=(600, 3))
     ball = v / np.linalg.norm(v, axis=1, keepdims=True) * 0.1 + [0.8, 0.0, 0.1]  # touches the plane at its bottom
-    pts = np.vstack([sides, top, ring, drape, ball])
-    truth = np.r_[np.zeros(len(sides) + len(top), bool), np.ones(len(ring) + len(drape), bool), np.zeros(600, bool)]
+    # a skirt: flat surface splats at the box's foot, within the band of its footprint (the bonsai's cloth)
+    skirt = np.c_[rng.uniform(-0.21, 0.21, (2, 200)).T, rng.normal(0, 0.003, 200)]
+    skirt[:100, 0] = np.sign(skirt[:100, 0]) * rng.uniform(0.2, 0.215, 100)
+    pts = np.vstack([sides, top, ring, drape, skirt, ball])
+    # oriented normals: the sides face out, the top and the surface up, the ball away from its centre
+    normals = np.vstack([np.repeat(np.array([[-1.0, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0]]), 400, axis=0),
+                         np.tile([0, 0, 1.0], (400 + 300 + 100 + 200, 1)),
+                         v / np.linalg.norm(v, axis=1, keepdims=True)])
+    truth = np.r_[np.zeros(len(sides) + len(top), bool), np.ones(len(ring) + len(drape), bool),
+                  np.zeros(len(skirt), bool), np.zeros(600, bool)]
+    skirt_at = slice(len(sides) + len(top) + len(ring) + len(drape), len(pts) - 600)
     normal = R[:, 2]
     shift = np.array([0.3, -1.0, 2.0])
     plane = SupportPlane(normal, -float(normal @ shift), -normal, "plane", np.zeros(0, np.int64), 0, 0.01)
     # the box and the ball are two objects: each is tested with the ring and the drape selected with it
-    box, cloth = len(sides) + len(top), len(ring) + len(drape)
+    box, cloth = len(sides) + len(top), len(ring) + len(drape) + len(skirt)
+    in_skirt = np.zeros(len(pts), bool)
+    in_skirt[skirt_at] = True
     for obj in (np.r_[np.ones(box, bool), np.ones(cloth, bool), np.zeros(600, bool)],
                 np.r_[np.zeros(box, bool), np.ones(cloth, bool), np.ones(600, bool)]):
-        rim = support_rim(pts[obj] @ R.T + shift, plane, band=0.02, slab=0.1)
-        is_box = bool(obj[0])
-        if is_box:
-            np.testing.assert_array_equal(rim, truth[obj])
-        else:  # the ring lies outside the ball's footprint too; its belly (within the band) stays
+        world = pts[obj] @ R.T + shift
+        plain = support_rim(world, plane, band=0.02, slab=0.1)
+        oriented = support_rim(world, plane, band=0.02, slab=0.1, normals=normals[obj] @ R.T)
+        if obj[0]:  # the box: the skirt lies within the band of its footprint, and only its normals tell
+            np.testing.assert_array_equal(plain, truth[obj])
+        else:  # the skirt lies outside the ball's footprint as well; the ball's belly (within the band) stays
             belly = (pts[obj][:, 2] < 0.02) & (np.linalg.norm(pts[obj][:, :2] - [0.8, 0.0], axis=1) < 0.1)
-            assert belly.sum() > 5 and not rim[belly].any()
-            np.testing.assert_array_equal(rim, truth[obj])
+            assert belly.sum() > 5 and not oriented[belly].any()
+            np.testing.assert_array_equal(plain, (truth | in_skirt)[obj])
+        np.testing.assert_array_equal(oriented, (truth | in_skirt)[obj])

@@ -101,6 +101,9 @@ class SegmentConfig(SupportSearch):
     0 keeps every selected Gaussian."""
     base_slab: float = 0.1
     """The object's base is its part within this fraction of its height above that band."""
+    rim_up_deg: float = 40.0
+    """A selected Gaussian in that band whose oriented normal lies within this angle of the plane's is the
+    support's surface, wherever it lies (:func:`~decoupled_gaussian.support.support_rim`)."""
     test_every: int = 8
     """Views with index % test_every == 0 are held out from feature training (as in prepare)."""
 
@@ -125,6 +128,8 @@ class SegmentConfig(SupportSearch):
                             "0 ≤ plane_level_min_fraction ≤ 1")
         if not 0.0 <= self.label_veto <= 0.5:
             raise UserError(f"segment config: label_veto must be in [0, 0.5], got {self.label_veto}")
+        if not 0 <= self.rim_up_deg <= 90:
+            raise UserError(f"segment config: rim_up_deg must be in [0, 90], got {self.rim_up_deg}")
         if self.connect_reach < 0:
             raise UserError(f"segment config: connect_reach must be ≥ 0, got {self.connect_reach}")
         if self.rim_band < 0 or not 0 < self.base_slab <= 1:

@@ -158,7 +158,9 @@ def without_support_rim(inputs: SegmentInputs, split: ObjectSplit,
     cfg = inputs.config
     if cfg.rim_band == 0:
         return split, support
-    rim = support_rim(support.object_points, support.plane, cfg.rim_band * support.plane.threshold, cfg.base_slab)
+    normals = split.object.extras.get("normals")
+    rim = support_rim(support.object_points, support.plane, cfg.rim_band * support.plane.threshold, cfg.base_slab,
+                      None if normals is None else normals.detach().cpu().numpy(), cfg.rim_up_deg)
     if not rim.any() or rim.all():
         return split, support
     mask = split.selection.mask.clone()
