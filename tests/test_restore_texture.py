@@ -12,7 +12,7 @@ from decoupled_gaussian.errors import UserError
 from decoupled_gaussian.render.helpers import camera_tensors
 from decoupled_gaussian.render.rasterize import rasterize
 from decoupled_gaussian.restore.config import DecoupleConfig
-from decoupled_gaussian.restore.inpaint import SmoothInpainter, TeleaInpainter, dilate_mask, make_inpainter
+from decoupled_gaussian.restore.inpaint import TeleaInpainter, dilate_mask, make_inpainter
 from decoupled_gaussian.restore.object import (
     blend_colors,
     carve_with_unce,
@@ -117,26 +117,6 @@ def test_telea_fills_a_smooth_image_and_dilation_is_square():
     dot[20, 20] = True
     d = dilate_mask(dot, 21)
     assert d.sum() == 21 * 21 and d[10, 10] and d[30, 30] and not d[9, 20]
-
-
-def test_the_smooth_fill_interpolates_a_ramp_and_averages_a_pattern_without_streaks():
-    y, x = np.mgrid[0:40, 0:40] / 40.0
-    ramp = np.stack([x, y, 0.5 * np.ones_like(x)], -1)
-    mask = np.zeros((40, 40), bool)
-    mask[15:25, 15:25] = True
-    out = SmoothInpainter().inpaint(np.where(mask[..., None], 0.0, ramp), mask)
-    err = np.abs(out[mask] - ramp[mask])
-    assert err.mean() < 0.04 and err.max() < 0.12 and np.allclose(err[:, 2], 0, atol=1e-6)
-    np.testing.assert_allclose(out[~mask], ramp[~mask], atol=1e-6)  # the known pixels as they were
-    # a knit-like pattern (two colours, alternating pixels) around a wide hole: every filled pixel is close to the
-    # pattern's mean, where a march from the border copies its light and dark pixels inwards
-    dark, light = np.array([0.2, 0.05, 0.25]), np.array([0.6, 0.4, 0.7])
-    knit = np.where(((np.add.outer(np.arange(64), np.arange(64)) % 2) == 0)[..., None], dark, light)
-    hole = np.zeros((64, 64), bool)
-    hole[16:48, 12:52] = True
-    filled = SmoothInpainter().inpaint(np.where(hole[..., None], 0.0, knit), hole)[hole]
-    assert np.abs(filled - (dark + light) / 2).max() < 0.05
-    assert np.abs(TeleaInpainter(3).inpaint(knit, hole)[hole] - (dark + light) / 2).max() > 0.1
 
 
 def test_lama_without_its_checkpoint_fails_naming_the_flag(tmp_path):

@@ -8,7 +8,7 @@ from pathlib import Path
 from ..configs import load_config_file
 from ..devices import add_device_flag
 from ..presets import add_quality_flag, workspace_size
-from ..restore.config import INPAINTERS, DecoupleConfig
+from ..restore.config import DecoupleConfig
 
 EPILOG = """examples:
   dgs decouple out/duck_ws --masks out/duck/masks          # object masks M_O^GT from label maps
@@ -43,7 +43,7 @@ def add_parser(sub) -> None:
     p.add_argument("--scene-iterations", type=int, help="scene patch texture fine-tuning steps (default: --quality's)")
     p.add_argument("--poisson-depth", type=int, help="screened Poisson octree depth (default: --quality's)")
     p.add_argument("--tsdf-resolution", type=int, help="TSDF voxels along the object's cube (default: --quality's)")
-    p.add_argument("--inpainter", choices=INPAINTERS, help="2D inpainting (default telea)")
+    p.add_argument("--inpainter", choices=("telea", "lama"), help="2D inpainting (default telea)")
     p.add_argument("--lama-checkpoint", type=Path, metavar="PATH",
                    help="big-lama TorchScript weights for --inpainter lama")
     p.add_argument("--no-proxy", action="store_true", help="ablation: Poisson on object Gaussian centres, not P_O")

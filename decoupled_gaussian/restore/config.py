@@ -17,8 +17,6 @@ MAX_TSDF_RESOLUTION = 1024
 (2^10 cells a side; the presets pair the two, and the finest preset takes 256). A finer one outgrows a workstation's
 memory, and each view's integration visits every voxel; what the machine has free is checked as well."""
 
-INPAINTERS = ("smooth", "telea", "lama")
-"""The 2D inpainters (restore/inpaint.py) by name."""
 MAX_INPAINT_DILATION = 4096
 """The widest dilation square (its kernel is size² bytes): 4096 grows a mask by 2048 px each way, across the whole
 of a 4K view; 1e5 would ask for a 10 GB kernel. The paper's is 21."""
@@ -35,7 +33,7 @@ class TextureFitConfig(PhotometricFit):
     inpaint_dilation: int = 21
     """Side of the square kernel that dilates the object masks M_O^GT before inpainting."""
     inpainter: str = "telea"
-    """'smooth' (pull-push), 'telea' (OpenCV) or 'lama' (needs lama_checkpoint); see inpaint.py."""
+    """'telea' (OpenCV) or 'lama' (needs lama_checkpoint)."""
     lama_checkpoint: str | None = None
     """Path of a big-lama TorchScript file, for inpainter 'lama'."""
     inpaint_radius: int = 5
@@ -279,7 +277,7 @@ class DecoupleConfig(TextureFitConfig):
                 raise UserError(f"decouple config: {name} must be ≥ 0, got {getattr(self, name)}")
         if not self.support_reach > 1:  # the footprint itself is hidden: the seeds lie beyond it
             raise UserError(f"decouple config: support_reach must be > 1 (footprint radii), got {self.support_reach}")
-        if self.inpainter not in INPAINTERS:
-            raise UserError(f"--inpainter must be {', '.join(map(repr, INPAINTERS))}, got '{self.inpainter}'")
+        if self.inpainter not in ("telea", "lama"):
+            raise UserError(f"--inpainter must be 'telea' or 'lama', got '{self.inpainter}'")
         if self.inpainter == "lama" and not self.lama_checkpoint:
             raise UserError("--inpainter lama needs --lama-checkpoint PATH (big-lama TorchScript file)")

@@ -1,13 +1,4 @@
-"""2D inpainting behind one small protocol (paper §4.2.4): a smooth pull-push fill by default, OpenCV Telea, and
-LaMa optional.
-
-Telea marches the boundary's pixels inwards, which on a patterned support draws
-the pattern's darkest and palest pixels as streaks across the hole: the
-bonsai's knitted cloth came out a dark streaky patch with pale and brown
-specks, and every view's streaks differ, so the patch learns their average
-blotches. The pull-push fill is each unknown pixel's weighted average of the
-known ones around it at the finest scale that holds any: the support's colour,
-smooth, the same from every view (``docs/decisions.md``, "The patch's fill").
+"""2D inpainting behind one small protocol (paper §4.2.4): OpenCV Telea by default, LaMa optional.
 
 LaMa needs weights a user brings (a big-lama TorchScript file, as the
 simple-lama-inpainting package loads); none can be downloaded here, so a
@@ -36,39 +27,6 @@ class Inpainter(Protocol):
 def dilate_mask(mask: np.ndarray, size: int) -> np.ndarray:
     """``mask`` dilated by a ``size``×``size`` square (the paper's 21×21 against boundary artifacts)."""
     return cv2.dilate(mask.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
-
-
-class SmoothInpainter:
-    """Pull-push interpolation (Gortler et al. 1996): box-filtered pyramids of the known pixels and of their weight,
-    pulled down to one pixel, then pushed back up, each level's unknown share filled from the level below."""
-
-    name = "smooth"
-
-    def inpaint(self, image: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        known = (~np.asarray(mask, bool)).astype(np.float64)
-        if not known.any():
-            raise ValueError("smooth inpainting needs at least one known pixel")
-        levels = [(np.asarray(image, np.float64) * known[..., None], known)]
-        while max(levels[-1][1].shape) > 1:
-            colour, weight = levels[-1]
-            h, w = (weight.shape[0] + 1) // 2, (weight.shape[1] + 1) // 2
-            levels.append((_halve(colour, h, w), _halve(weight, h, w)))
-        colour, weight = levels[-1]
-        filled = colour / np.maximum(weight, 1e-12)[..., None]
-        for colour, weight in reversed(levels[:-1]):
-            coarse = cv2.resize(filled, (weight.shape[1], weight.shape[0]), interpolation=cv2.INTER_LINEAR)
-            confidence = np.minimum(weight, 1.0)[..., None]
-            filled = colour / np.maximum(weight, 1e-12)[..., None] * confidence + coarse * (1 - confidence)
-        out = np.where(np.asarray(mask, bool)[..., None], filled, image)
-        return np.clip(out, 0, 1).astype(np.float32)
-
-
-def _halve(values: np.ndarray, h: int, w: int) -> np.ndarray:
-    """Sums over 2×2 blocks (the last row and column padded with zeros) down to ``[h, w, ...]``, halved: a known
-    pixel's weight stays 1 where a block holds two or more."""
-    padded = np.zeros((2 * h, 2 * w) + values.shape[2:])
-    padded[:values.shape[0], :values.shape[1]] = values
-    return (padded[0::2, 0::2] + padded[1::2, 0::2] + padded[0::2, 1::2] + padded[1::2, 1::2]) / 2.0
 
 
 class TeleaInpainter:
@@ -115,12 +73,10 @@ class LamaInpainter:
 
 
 def make_inpainter(name: str, lama_checkpoint: str | None = None, radius: int = 5, device: str = "cpu") -> Inpainter:
-    if name == "smooth":
-        return SmoothInpainter()
     if name == "telea":
         return TeleaInpainter(radius)
     if name == "lama":
         if not lama_checkpoint:
             raise UserError("--inpainter lama needs --lama-checkpoint PATH")
         return LamaInpainter(lama_checkpoint, device)
-    raise UserError(f"--inpainter must be 'smooth', 'telea' or 'lama', got '{name}'")
+    raise UserError(f"--inpainter must be 'telea' or 'lama', got '{name}'")
