@@ -175,13 +175,16 @@ def read_size_overrides(path: str | Path) -> dict:
 
 
 # --- the stage time model (seconds on the 2-core development CPU; docs/decisions.md "Stage time model")
-_STEP_S = dict(base=0.03, per_megapixel=4.0, per_million_gaussians=1.4)
+_STEP_S = dict(base=0.03, per_megapixel=2.5, per_million_gaussians=0.87)
 """A prepare step: constant + image pixels + the Gaussians it renders (on average ~60 % of the cap)."""
+_CARVE_SHARE = 0.5
+"""A carving or scene-texture step against a prepare step at the same size: it renders the object or the patch
+alone."""
 
 
-def _step_s(pixels: int, gaussians: float, channels_factor: float = 1.0) -> float:
-    return channels_factor * (_STEP_S["base"] + _STEP_S["per_megapixel"] * pixels / 1e6
-                              + _STEP_S["per_million_gaussians"] * gaussians / 1e6)
+def _step_s(pixels: int, gaussians: float) -> float:
+    return (_STEP_S["base"] + _STEP_S["per_megapixel"] * pixels / 1e6
+            + _STEP_S["per_million_gaussians"] * gaussians / 1e6)
 
 
 def estimate_stage_s(size: RunSize, shape: CaptureShape) -> dict:
@@ -189,9 +192,9 @@ def estimate_stage_s(size: RunSize, shape: CaptureShape) -> dict:
     pixels = shape.width * shape.height
     gaussians = 0.6 * size.max_gaussians
     prepare = size.prepare_iterations * _step_s(pixels, gaussians)
-    segment = size.segment_iterations * _step_s(pixels, gaussians, channels_factor=2.0) + 2.0 * shape.views
-    object_gaussians = 0.1 * gaussians + 8 ** (size.poisson_depth - 6) * 2e4
-    decouple = (size.object_iterations + size.scene_iterations) * _step_s(pixels, object_gaussians) \
+    segment = size.segment_iterations * _step_s(pixels, gaussians) + 1.0 * shape.views
+    object_gaussians = 0.1 * gaussians + 8 ** (size.poisson_depth - 6) * 1.5e4
+    decouple = (size.object_iterations + size.scene_iterations) * _CARVE_SHARE * _step_s(pixels, object_gaussians) \
         + 8 ** (size.poisson_depth - 6) * 6.0 + (size.tsdf_resolution / 64) ** 3 * 3.0 * shape.views / 24
     simulate = size.frames * (0.6 * (size.n_grid / 48) ** 3 + 0.002 * size.video_size)
     return {"prepare": prepare, "segment": segment, "decouple": decouple, "simulate": simulate}
