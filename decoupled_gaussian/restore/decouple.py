@@ -291,7 +291,7 @@ def hidden_under_object(scene: GaussianCloud, footprint: Footprint | None) -> np
     """``[N]`` bool: the scene Gaussians over the object's footprint on its support (:meth:`Footprint.covers`),
     which the restored scene drops for the patch. They lay hidden under the object, unseen and untrained (the
     bonsai's: 351 dark cloth Gaussians under the stand); kept, they rendered in among the patch and darkened it
-    in blotches. None without a footprint."""
+    in blotches. All False without a footprint."""
     if footprint is None:
         return np.zeros(len(scene), bool)
     return footprint.covers(scene.means.detach().cpu().numpy())

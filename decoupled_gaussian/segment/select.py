@@ -100,19 +100,22 @@ def remove_outliers(means: torch.Tensor, keep: torch.Tensor, k: int, std_ratio: 
 
 
 def clicked_points(cloud: GaussianCloud, cameras: list[Camera], clicks: list[Click]) -> np.ndarray:
-    """``[K, 3]``: the surface point under each click, its pixel back-projected at the rendered median depth."""
-    points = []
-    for click in clicks:
-        cam = cameras[click.view]
+    """``[K, 3]``: the surface point under each click, its pixel back-projected at the rendered median depth (one
+    render per clicked view: the fox's three clicks share one)."""
+    depths = {}
+    for view in dict.fromkeys(c.view for c in clicks):
         with torch.no_grad():
             r = render_planar(cloud.means, cloud.quats, cloud.scales, cloud.opacities,
-                              torch.zeros(len(cloud), 1, device=cloud.device), cam)
+                              torch.zeros(len(cloud), 1, device=cloud.device), cameras[view])
+        depths[view] = r.median_depth[..., 0].cpu().numpy()
+    points = []
+    for click in clicks:
         x, y = click.pixel()
-        depth = float(r.median_depth[y, x, 0])
+        depth = float(depths[click.view][y, x])
         if depth <= 0:
             raise UserError(f"click {click.view}:{click.x:g},{click.y:g} hits no surface; click where the trained "
                             "scene renders something")
-        points.append(cam.backproject(np.float64(x), np.float64(y), np.float64(depth)))
+        points.append(cameras[click.view].backproject(np.float64(x), np.float64(y), np.float64(depth)))
     return np.asarray(points, np.float64).reshape(-1, 3)
 
 
