@@ -107,7 +107,7 @@ def carve_bytes(n: int, pixels: int, sh_degree: int, parts: int) -> int:
 def raster_point(n: int, res: int, repeats: int, device: str) -> dict:
     row = bench_cell(n, res, 3, repeats, device)
     parts = WarpLauncher(torch.device(device)).parts(res * res)
-    return {**row, "ms": row["forward_backward_ms"], "cpu_ms": row["forward_backward_cpu_ms"],
+    return {**row, "ms": row["forward_backward_ms"], "cpu_ms": row["forward_backward_cpu_ms"], "parallel": parts > 1,
             "working_set_bytes": raster_bytes(n, res * res, 3, parts)}
 
 
@@ -116,7 +116,8 @@ def mpm_point(n: int, n_grid: int, repeats: int, device: str) -> dict:
     solver.step(2)  # warm-up (kernel load, graph capture on CUDA); median_ms adds one more
     wall, cpu = median_ms(lambda: solver.step(1), repeats, device)
     return {"n_particles": n, "n_grid": n_grid, "dt": solver.options.dt, "p2g_parts": solver.p2g_parts,
-            "ms": wall, "cpu_ms": cpu, "load_average_1min": round(os.getloadavg()[0], 2),
+            "ms": wall, "cpu_ms": cpu, "parallel": solver.p2g_parts > 1,
+            "load_average_1min": round(os.getloadavg()[0], 2),
             "working_set_bytes": simulation_bytes(n_grid, n, False, solver.p2g_parts)}
 
 
@@ -166,7 +167,8 @@ def carve_point(n: int, res: int, repeats: int, device: str) -> dict:
     return {"gaussians": n, "views": len(cameras), "res": res, "sh_degree": config.sh_degree,
             "mask_fraction": round(float(torch.stack(masks).float().mean()), 3),
             "ms": round(statistics.median(steps), 2), "cpu_ms": round(statistics.median(cpu), 2),
-            "carve_call_s": round(whole, 2), "load_average_1min": round(os.getloadavg()[0], 2),
+            "carve_call_s": round(whole, 2), "parallel": False,  # torch's Adam and losses: no split to check
+            "load_average_1min": round(os.getloadavg()[0], 2),
             "working_set_bytes": carve_bytes(n, res * res, config.sh_degree, parts)}
 
 
@@ -198,6 +200,17 @@ def fit(xs: list[float], ts: list[float], cache_list: list[dict], working_sets: 
     return out
 
 
+def starved_points(points: list[dict], threads: int, share: float = 0.65) -> list:
+    """The sizes at which the process got less than ``share`` of the cores its launches were split over: process
+    CPU time over wall time below ``share × threads``. Measured so because the split itself cannot be seen in the
+    timings: the first scaling run's particle series took CPU time = wall time although each of its substeps ran
+    P2G, the grid update and G2P on two threads (``docs/decisions.md``, "How cost grows"); a core taken by another
+    process looks the same. A point's own ``parallel`` (work split at all) is what ``threads`` assumes."""
+    if threads < 2:
+        return []
+    return [p["x"] for p in points if p.get("parallel", True) and p["cpu_ms"] < share * threads * p["ms"]]
+
+
 def run_series(name: str, quick: bool, repeats: int, device: str, cache_list: list[dict]) -> dict:
     label, full, small = SIZES[name]
     fixed = FIXED[name][1 if quick else 0]
@@ -214,7 +227,12 @@ def run_series(name: str, quick: bool, repeats: int, device: str, cache_list: li
         print(f"  {name} x={x:>9}  {p['ms']:10.2f} ms  (cpu {p['cpu_ms']:.2f} ms, working set "
               f"{p['working_set_bytes'] / 1e6:.2f} MB, load {os.getloadavg()[0]:.2f})", flush=True)
     xs, ts = [p["x"] for p in points], [p["ms"] for p in points]
-    result = {"series": name, "x": label.format(fixed), "fixed": fixed, "sizes": xs, "ms": ts,
+    starved = starved_points(points, kernel_threads())
+    if starved:
+        print(f"  {name}: at {', '.join(str(x) for x in starved)} the process ran on fewer cores than its "
+              f"{kernel_threads()} threads (CPU time / wall time): another job had the cores, so these points time "
+              "the machine's load, not the code", flush=True)
+    result = {"starved_sizes": starved, "series": name, "x": label.format(fixed), "fixed": fixed, "sizes": xs, "ms": ts,
               "working_set_bytes": [p["working_set_bytes"] for p in points],
               "load_average_before_after": [round(load_before, 2), round(os.getloadavg()[0], 2)],
               **fit(xs, ts, cache_list, [p["working_set_bytes"] for p in points]), "points": points}

@@ -122,9 +122,10 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     """A jelly duck launched sideways off the table, away from the table's centre, landing on the floor.
 
     The launch is a velocity enforced on every particle for the first 0.04 s
-    (a kick independent of the object's mass). The support plane and gravity
-    come from the segment stage; the table's centre is the centroid of the
-    scene Gaussians on the support plane. The config is in world units, with the
+    (a kick independent of the object's mass; off a wall until it is clear of it,
+    :func:`wall_kick_s`). The support plane and gravity come from the segment stage;
+    the table's centre is the centroid of the scene Gaussians on the support plane.
+    The config is in world units, with the
     scale the simulate stage would take (``metres_per_unit``, the dataset's, or its
     assumption about the object's height) written into it, so the launch is in m/s
     and gravity is 9.8 m/s² (the demo's scene is metric).
@@ -141,7 +142,7 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     normal, offset, gravity = ws.segment.support()
     up = -gravity
     metres, _ = scale_of(workspace_inputs(ws.root), obj, up, metres_per_unit)
-    push, edge = _launch_velocity(ws, obj_centre, normal, offset, up, metres)  # world units/s
+    push, edge, off_wall = _launch_velocity(ws, obj_centre, normal, offset, up, metres)  # world units/s
     if capture and floor is None:
         floor = room_floor(ws, obj.numpy(), up, metres)
     area = None if floor is None or edge is None else _fall_area(obj.numpy(), push, edge, np.asarray(floor[0]), up,
@@ -152,9 +153,10 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
         corners = torch.cartesian_prod(*(torch.tensor(area[2 * i:2 * i + 2]) for i in range(3))).float()
         space = derive_sim_space(corners, torch.from_numpy(up).float(), grid_lim, size.n_grid, margin=0.0,
                                  fall_depth=0.0)
-    kick_s = 0.04
-    # every particle, wherever the kick takes it within its 0.04 s
-    reach = float((obj.max(0).values - obj.min(0).values).max()) + kick_s * float(np.linalg.norm(push))
+    cell_m = grid_lim / size.n_grid / space.scale * metres
+    kick_s = wall_kick_s(float(np.linalg.norm(push)) * metres, cell_m) if off_wall else KICK_S
+    # every particle, wherever the kick takes it: the box is centred on the start, the kick goes one way
+    reach = float((obj.max(0).values - obj.min(0).values).max()) + 2 * kick_s * float(np.linalg.norm(push))
     ref = ws.cameras()[0].center - obj_centre
     if capture:  # azimuth 0 faces the reference camera (video.orbit_cameras)
         radius, azimuth, delta_a, frame_dt = 1.3 * float(np.linalg.norm(ref)), 0.0, 0.5, 0.01
@@ -175,11 +177,10 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
                     "normal": [float(v) for v in floor[1]], "surface": "sticky"})
     frames = size.frames
     if capture and floor is not None:  # until it has landed, and a quarter second to settle
-        landing = LANDING_MARGIN * _landing_time(obj.numpy(), push, up, np.asarray(floor[0]), metres)
+        landing = kick_s + LANDING_MARGIN * _landing_time(obj.numpy(), push, up, np.asarray(floor[0]), metres)
         frames = max(frames, math.ceil((landing + 0.25) / frame_dt))
     material = Material(model="jelly", E=2e5, nu=0.3, density=200.0)
     # finer grids need shorter steps (the elastic bound in metres); a frame holds a whole number of them
-    cell_m = grid_lim / size.n_grid / space.scale * metres
     substep_dt = frame_dt / math.ceil(round(frame_dt / min(4e-4, 0.9 * stable_dt(material, cell_m)), 9))
     return {
         **({} if area is None else {"sim_area": area}),
@@ -194,11 +195,28 @@ def knock_off_config(ws: Workspace, size: RunSize, floor: tuple | None = None, c
     }
 
 
+KICK_S = 0.04
+"""Seconds the launch velocity is enforced on every particle (off a table; off a wall see :func:`wall_kick_s`)."""
+
+WALL_CLEARANCE_CELLS = 2.5
+"""Grid cells the kick off a wall carries the object out before it falls. The wall's Gaussians mark sticky
+Dirichlet nodes, and a particle feels a node 1.5 cells away (the quadratic B-spline), so an object still within
+that reach of the wall below it catches on it as it drops: the fox's head, pushed 2.4 cm (0.6 cell at 64³) off
+its wall by a 0.04 s kick, fell 0.29 units and hung on the wall for the rest of the run."""
+
+
+def wall_kick_s(speed_m_s: float, cell_m: float) -> float:
+    """How long the kick off a wall lasts: :data:`KICK_S`, or as long as ``speed_m_s`` takes to carry the object
+    :data:`WALL_CLEARANCE_CELLS` cells of ``cell_m`` metres out, whichever is longer."""
+    return max(KICK_S, WALL_CLEARANCE_CELLS * cell_m / speed_m_s)
+
+
 def _launch_velocity(ws: Workspace, obj_centre: np.ndarray, normal: np.ndarray, offset: float, up: np.ndarray,
                      metres_per_unit: float, speed: float = 2.5, lift: float = 1.2,
-                     wall_speed: float = 0.6) -> tuple[np.ndarray, float | None]:
+                     wall_speed: float = 0.6) -> tuple[np.ndarray, float | None, bool]:
     """World velocity (world units/s) of ``speed`` m/s toward the support's nearest edge plus ``lift`` m/s up,
-    and how far that edge is (world units; None off a wall or without support Gaussians).
+    how far that edge is (world units; None off a wall or without support Gaussians), and whether the support
+    is a wall.
 
     Off a wall the push is ``wall_speed`` m/s straight out, without lift: the photos of a wall-mounted object
     were taken close in front of it (the fox's from 0.28 m), and the table's 2.5 m/s with lift threw the fox's
@@ -211,7 +229,7 @@ def _launch_velocity(ws: Workspace, obj_centre: np.ndarray, normal: np.ndarray, 
     """
     off_wall = normal - (normal @ up) * up  # a wall-mounted object (support not facing up) is pushed off the wall
     if np.linalg.norm(off_wall) > 0.5:  # already horizontal
-        return off_wall / np.linalg.norm(off_wall) * wall_speed / metres_per_unit, None
+        return off_wall / np.linalg.norm(off_wall) * wall_speed / metres_per_unit, None, True
     scene = read_ply(ws.segment.scene_ply).means.double().numpy()
     on_plane = scene[np.abs(scene @ normal + offset) < 0.01 / metres_per_unit]  # within 1 cm
     e1 = perpendicular(up)
@@ -224,7 +242,7 @@ def _launch_velocity(ws: Workspace, obj_centre: np.ndarray, normal: np.ndarray, 
         away, edge = dirs[int(np.argmin(reach))], float(reach.min())
     else:
         away = e1
-    return (away * speed + up * lift) / metres_per_unit, edge
+    return (away * speed + up * lift) / metres_per_unit, edge, False
 
 
 def _landing_time(obj: np.ndarray, push: np.ndarray, up: np.ndarray, floor_point: np.ndarray,

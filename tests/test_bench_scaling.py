@@ -38,3 +38,11 @@ def test_the_quick_run_writes_every_series(tmp_path):
     assert [s["series"] for s in data["series"]] == ["raster_n", "mpm_grid"]
     assert all(len(s["ms"]) == len(s["sizes"]) == 3 and min(s["ms"]) > 0 for s in data["series"])
     assert plot.stat().st_size > 1000
+
+
+def test_points_that_got_fewer_cores_than_their_threads_are_named():
+    points = [{"x": 10, "ms": 10.0, "cpu_ms": 19.0, "parallel": True},   # both cores
+              {"x": 20, "ms": 10.0, "cpu_ms": 10.2, "parallel": True},   # one core's worth: starved
+              {"x": 30, "ms": 10.0, "cpu_ms": 10.0, "parallel": False}]  # never split: nothing to say
+    assert bench_scaling.starved_points(points, threads=2) == [20]
+    assert bench_scaling.starved_points(points, threads=1) == []

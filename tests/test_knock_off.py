@@ -105,11 +105,21 @@ def test_launch_off_a_wall_is_a_gentle_push_straight_out_and_off_a_table_toward_
     # a table top 0.8 long in x, 0.4 in y: from its centre the nearest edge lies along ±y
     top = np.c_[rng.uniform(-0.4, 0.4, 3000), rng.uniform(-0.2, 0.2, 3000), np.zeros(3000)] @ R.T
     write_ply(ws.segment.scene_ply, flat_cloud(top, np.tile(up, (len(top), 1)), np.full((len(top), 3), 0.5), 0.01))
-    push, edge = demo._launch_velocity(ws, np.zeros(3), up, 0.0, up, 0.1)
-    assert push @ up == pytest.approx(12.0)  # 1.2 m/s up at 0.1 m a unit
+    push, edge, off_wall = demo._launch_velocity(ws, np.zeros(3), up, 0.0, up, 0.1)
+    assert not off_wall and push @ up == pytest.approx(12.0)  # 1.2 m/s up at 0.1 m a unit
     assert abs(push @ R[:, 1]) == pytest.approx(25.0, rel=0.01) and edge == pytest.approx(0.2, abs=0.01)
     # a wall whose normal is horizontal: 0.6 m/s along it, nothing up
     wall_normal = R[:, 0]
-    push, edge = demo._launch_velocity(ws, np.zeros(3), wall_normal, 0.0, up, 0.1)
+    push, edge, off_wall = demo._launch_velocity(ws, np.zeros(3), wall_normal, 0.0, up, 0.1)
     np.testing.assert_allclose(push, 6.0 * wall_normal, atol=1e-9)
-    assert edge is None
+    assert edge is None and off_wall
+
+
+def test_the_kick_off_a_wall_carries_the_object_out_of_the_walls_reach():
+    """0.6 m/s for 0.04 s moves 2.4 cm: 0.6 of a fox grid's 3.9 cm cell, within the 1.5 cells at which the wall's
+    sticky nodes hold a particle. The kick lasts until the object is WALL_CLEARANCE_CELLS out; never below the
+    table's 0.04 s."""
+    cells = demo.WALL_CLEARANCE_CELLS
+    assert demo.wall_kick_s(0.6, 0.039) == pytest.approx(cells * 0.039 / 0.6)
+    assert 0.6 * demo.wall_kick_s(0.6, 0.039) >= 1.5 * 0.039 + 0.039  # out past the stencil, with a cell to spare
+    assert demo.wall_kick_s(0.6, 0.001) == demo.KICK_S

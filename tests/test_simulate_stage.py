@@ -361,6 +361,40 @@ def test_resting_object_touches_the_scene_surface_and_an_impulse_lifts_it_off(tm
     assert runs["leaky"]["scene_points_inside_object"] == len(leak) and runs["floor"]["scene_points_inside_object"] == 0
 
 
+def test_a_few_floaters_in_the_fall_do_not_stop_it_and_a_surface_there_does(tmp_path, monkeypatch):
+    """Scene nodes that only a few Gaussians mark (floaters, leftovers of the object off its surface) are no
+    boundary: a cube falls through five floaters hanging under it onto the floor below, as it falls with no
+    floaters at all. The same floaters kept as boundary nodes (the rule off) catch it in mid-air; and a dense
+    patch of surface in their place is a boundary still."""
+    from decoupled_gaussian.simulate import stage as stage_module
+
+    obj = cloud_at(lattice((-0.1, -0.1, 0.25), (0.1, 0.1, 0.45), 0.025), seed=20)
+    floor = cloud_at(lattice((-0.4, -0.4, -0.01), (0.4, 0.4, 0.0), 0.01), seed=21, degree=0)
+    floaters = cloud_at(torch.tensor([[x, y, 0.12] for x, y in ((0, 0), (-0.06, -0.06), (0.06, -0.06),
+                                                                 (-0.06, 0.06), (0.06, 0.06))]), seed=22, degree=0)
+    patch = cloud_at(lattice((-0.12, -0.12, 0.115), (0.12, 0.12, 0.125), 0.01), seed=23, degree=0)
+    for name, cloud in (("obj", obj), ("floor", floor), ("floaters", GaussianCloud.concat([floor, floaters])),
+                        ("patch", GaussianCloud.concat([floor, patch]))):
+        write_ply(tmp_path / f"{name}.ply", cloud)
+    common = dict(E=5e4, frame_dt=0.02, n_grid=24, g=[0, 0, -G], sim_area=[-0.4, 0.4, -0.4, 0.4, -0.2, 0.6],
+                  metres_per_unit=1.0, frame_num=15, boundary_conditions=[{"type": "bounding_box"}])
+
+    def lowest_centre(scene: str) -> tuple[float, dict]:
+        m = simulate_stage(parse_config(base_config(**common)), out=tmp_path / scene, objects=[tmp_path / "obj.ply"],
+                           scene=tmp_path / f"{scene}.ply", render=RenderOptions(width=16, height=16)).metrics
+        return m["centre_of_mass_end"][2], m
+
+    floor_z, _ = lowest_centre("floor")
+    through, m = lowest_centre("floaters")
+    assert floor_z < 0.15 and through == pytest.approx(floor_z, abs=0.01)  # landed on the floor in 0.3 s
+    assert m["scene_points_sparse"] == len(floaters)
+    caught, _ = lowest_centre("patch")
+    assert caught > 0.2  # on the patch: a surface there holds it
+    monkeypatch.setattr(stage_module, "SPARSE_NODE_SHARE", 0.0)
+    held, m = lowest_centre("floaters")
+    assert held > floor_z + 0.05 and m["scene_points_sparse"] == 0  # the floaters as boundary nodes catch it
+
+
 def test_a_grid_beyond_the_memory_is_refused_before_the_stage_allocates(tmp_path, capsys):
     """The stage's own node-sized arrays (the scene's Dirichlet nodes) come before the solver's: n_grid 10000 with
     a scene ends in one line with the estimate, not in an allocation of terabytes."""

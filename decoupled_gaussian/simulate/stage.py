@@ -318,14 +318,27 @@ def in_sim_area(cfg: SimConfig, world: torch.Tensor) -> torch.Tensor:
     return ((p >= lo) & (p <= hi)).all(dim=1)
 
 
-def scene_dirichlet_points(scene_sim: torch.Tensor, object_sim: torch.Tensor, dx: float) -> tuple[torch.Tensor, int]:
-    """Scene points that mark Dirichlet nodes, and how many were dropped because the object owns their node.
+SPARSE_NODE_SHARE = 0.1
+"""A node that fewer scene points mark than this share of what marks a typical scene point's node (the median over
+the points, not over the nodes: most of a room's nodes hold a few far, big Gaussians) is no boundary."""
+
+
+def scene_dirichlet_points(scene_sim: torch.Tensor, object_sim: torch.Tensor,
+                           dx: float) -> tuple[torch.Tensor, int, int]:
+    """Scene points that mark Dirichlet nodes, how many were dropped because the object owns their node, and how
+    many because too few mark theirs.
 
     Points are lowered by SCENE_CONTACT_DROP cells (simulation z is up). The object owns the nodes its
     particles are nearest to at t = 0 and their horizontal neighbours: scene Gaussians there are
     segmentation leftovers inside or around the restored object (a restore that left a shell of object
     Gaussians in the scene would otherwise pin the object in place). Nodes below the object are never
     owned, so the surface it rests on stays a boundary.
+
+    A reconstructed surface crowds the nodes it crosses (the fox's wall at 64³: 13 or more Gaussians in the
+    node of 99 % of its points; a scene point's node holds 205 in the median); a node that only a few mark
+    (under :data:`SPARSE_NODE_SHARE` of that median) holds floaters or leftovers of the object beyond the
+    nodes it owns. Sticky, they stopped the fox's head in mid-air: 17 leftover fur Gaussians 1.4–2.4 units in
+    front of the wall, in nodes of 1–6, held it where the kick off the wall had carried it.
     """
     lowered = scene_sim - torch.tensor([0.0, 0.0, SCENE_CONTACT_DROP * dx])
     obj = torch.round(object_sim.to(lowered) / dx).long()
@@ -337,7 +350,13 @@ def scene_dirichlet_points(scene_sim: torch.Tensor, object_sim: torch.Tensor, dx
     occupied[obj[:, 0], obj[:, 1], obj[:, 2]] = 1.0
     owned = torch.nn.functional.max_pool3d(occupied[None, None], (3, 3, 1), stride=1, padding=(1, 1, 0))[0, 0] > 0
     inside = owned[pts[:, 0], pts[:, 1], pts[:, 2]]
-    return lowered[~inside], int(inside.sum())
+    kept = pts[~inside]
+    if not len(kept):
+        return lowered[~inside], int(inside.sum()), 0
+    _, node, count = torch.unique(kept, dim=0, return_inverse=True, return_counts=True)
+    marked = count[node]  # per kept point: how many kept points mark its node
+    sparse = marked < max(1, int(SPARSE_NODE_SHARE * float(marked.float().median())))
+    return lowered[~inside][~sparse], int(inside.sum()), int(sparse.sum())
 
 
 def _frame_cloud(cloud0_sim: GaussianCloud, solver, space: SimSpace) -> GaussianCloud:
@@ -369,6 +388,7 @@ class SceneBoundary:
     cloud: GaussianCloud | None  # without extras, on the CPU
     points: torch.Tensor | None  # [K, 3] in simulation coordinates
     inside_object: int = 0  # scene points dropped because the object owns their node
+    sparse: int = 0  # scene points dropped because too few mark their node (floaters)
 
 
 def gather_objects(objects: list[SimObject], opacity_threshold: float) -> ObjectParticles:
@@ -621,6 +641,7 @@ def _run_metrics(cfg: SimConfig, objects: ObjectParticles, particles: Particles,
         "interior_points": 0 if objects.interior is None else int(objects.interior.shape[0]),
         "scene_dirichlet_points": 0 if scene.points is None else int(scene.points.shape[0]),
         "scene_points_inside_object": scene.inside_object,
+        "scene_points_sparse": scene.sparse,
         "world_to_sim": {"R": space.R.tolist(), "origin": space.origin.tolist(), "scale": space.scale,
                          "offset": space.offset.tolist()},
         "centre_of_mass_start": com[0].tolist(), "centre_of_mass_end": com[-1].tolist(),
