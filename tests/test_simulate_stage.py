@@ -395,6 +395,33 @@ def test_a_few_floaters_in_the_fall_do_not_stop_it_and_a_surface_there_does(tmp_
     assert held > floor_z + 0.05 and m["scene_points_sparse"] == 0  # the floaters as boundary nodes catch it
 
 
+def test_leftovers_just_under_the_object_are_its_own_when_the_support_lies_elsewhere(tmp_path):
+    """A dense layer of scene Gaussians half a cell under a cube, far above the floor it will land on (the fox's
+    faint leftovers under its snout, the wall its support): lowered, they marked the nodes below the cube's and
+    held it up. With the support plane known they are the object's, and the cube falls to the floor; without
+    it (bring-your-own PLYs) they stay the boundary they were."""
+    from decoupled_gaussian.simulate.stage import SimInputs, SimObject, run
+
+    obj = cloud_at(lattice((-0.1, -0.1, 0.25), (0.1, 0.1, 0.45), 0.025), seed=30)
+    floor = cloud_at(lattice((-0.4, -0.4, -0.01), (0.4, 0.4, 0.0), 0.01), seed=31, degree=0)
+    layer = cloud_at(lattice((-0.1, -0.1, 0.235), (0.1, 0.1, 0.245), 0.01), seed=32, degree=0)
+    cfg = parse_config(base_config(E=5e4, frame_dt=0.02, n_grid=24, g=[0, 0, -G], metres_per_unit=1.0,
+                                   sim_area=[-0.4, 0.4, -0.4, 0.4, -0.2, 0.6], frame_num=15,
+                                   boundary_conditions=[{"type": "bounding_box"}]))
+    scene = GaussianCloud.concat([floor, layer])
+    up = np.array([0.0, 0.0, 1.0])
+
+    def centre_end(plane) -> tuple[float, dict]:
+        inputs = SimInputs([SimObject(obj)], scene, up, plane=plane)
+        m = run(inputs, cfg, tmp_path / str(plane is not None), RenderOptions(width=16, height=16)).metrics
+        return m["centre_of_mass_end"][2], m
+
+    held, m = centre_end(None)
+    assert held > 0.25 and m["scene_points_inside_object"] == 0  # sits on the lowered layer, a cell down
+    fell, m = centre_end((up, 0.005))  # the floor's top, z = −0.005
+    assert fell < 0.15 and m["scene_points_inside_object"] == len(layer)  # the layer went with the cube
+
+
 def test_a_grid_beyond_the_memory_is_refused_before_the_stage_allocates(tmp_path, capsys):
     """The stage's own node-sized arrays (the scene's Dirichlet nodes) come before the solver's: n_grid 10000 with
     a scene ends in one line with the estimate, not in an allocation of terabytes."""

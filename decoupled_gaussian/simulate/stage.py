@@ -323,8 +323,8 @@ SPARSE_NODE_SHARE = 0.1
 the points, not over the nodes: most of a room's nodes hold a few far, big Gaussians) is no boundary."""
 
 
-def scene_dirichlet_points(scene_sim: torch.Tensor, object_sim: torch.Tensor,
-                           dx: float) -> tuple[torch.Tensor, int, int]:
+def scene_dirichlet_points(scene_sim: torch.Tensor, object_sim: torch.Tensor, dx: float,
+                           off_support: torch.Tensor | None = None) -> tuple[torch.Tensor, int, int]:
     """Scene points that mark Dirichlet nodes, how many were dropped because the object owns their node, and how
     many because too few mark theirs.
 
@@ -332,7 +332,11 @@ def scene_dirichlet_points(scene_sim: torch.Tensor, object_sim: torch.Tensor,
     particles are nearest to at t = 0 and their horizontal neighbours: scene Gaussians there are
     segmentation leftovers inside or around the restored object (a restore that left a shell of object
     Gaussians in the scene would otherwise pin the object in place). Nodes below the object are never
-    owned, so the surface it rests on stays a boundary.
+    owned, so the surface it rests on stays a boundary. That holds for the support only: a scene point away from
+    it (``off_support [K]``, given when the support plane is known) is the object's too when it lies, where it
+    is and not lowered, in a node of the object's or next to one in any direction. Lowered, such a leftover
+    under the object marked the node below the object's: the fox's head, on a wall, sat on 36 faint dark
+    Gaussians that lay up to 0.24 units (half a cell) under its snout.
 
     A reconstructed surface crowds the nodes it crosses (the fox's wall at 64³: 13 or more Gaussians in the
     node of 99 % of its points; a scene point's node holds 205 in the median); a node that only a few mark
@@ -343,13 +347,17 @@ def scene_dirichlet_points(scene_sim: torch.Tensor, object_sim: torch.Tensor,
     lowered = scene_sim - torch.tensor([0.0, 0.0, SCENE_CONTACT_DROP * dx])
     obj = torch.round(object_sim.to(lowered) / dx).long()
     pts = torch.round(lowered / dx).long()
-    lo = torch.minimum(obj.min(0).values, pts.min(0).values if len(pts) else obj.min(0).values) - 1
-    obj, pts = obj - lo, pts - lo
-    shape = (torch.maximum(obj.max(0).values, pts.max(0).values if len(pts) else obj.max(0).values) + 2).tolist()
-    occupied = torch.zeros(shape)
+    at = torch.round(scene_sim / dx).long()  # the nodes the points lie in, not lowered
+    every = torch.cat([obj, pts, at])
+    lo = every.min(0).values - 1
+    obj, pts, at = obj - lo, pts - lo, at - lo
+    occupied = torch.zeros((every.max(0).values - lo + 2).tolist())
     occupied[obj[:, 0], obj[:, 1], obj[:, 2]] = 1.0
     owned = torch.nn.functional.max_pool3d(occupied[None, None], (3, 3, 1), stride=1, padding=(1, 1, 0))[0, 0] > 0
     inside = owned[pts[:, 0], pts[:, 1], pts[:, 2]]
+    if off_support is not None and off_support.any():
+        near = torch.nn.functional.max_pool3d(occupied[None, None], 3, stride=1, padding=1)[0, 0] > 0
+        inside |= off_support.to(inside.device) & near[at[:, 0], at[:, 1], at[:, 2]]
     kept = pts[~inside]
     if not len(kept):
         return lowered[~inside], int(inside.sum()), 0
@@ -465,9 +473,15 @@ def box_config(cfg: SimConfig, inputs: SimInputs, points: torch.Tensor, up: np.n
     return config_in_box(cfg, units), record
 
 
-def scene_boundary(scene: GaussianCloud | None, space: SimSpace, cfg: SimConfig,
-                   object_sim: torch.Tensor) -> SceneBoundary:
-    """The scene's visible Gaussians inside the grid (and the sim_area) as Dirichlet points (§4.3)."""
+SUPPORT_REACH_CELLS = 2.0
+"""Scene points farther than this many cells off the support plane are not the surface the object rests on
+(:func:`scene_dirichlet_points`): beyond the 1.5 cells a particle's stencil reaches, with half a node to spare."""
+
+
+def scene_boundary(scene: GaussianCloud | None, space: SimSpace, cfg: SimConfig, object_sim: torch.Tensor,
+                   plane: tuple[np.ndarray, float] | None = None) -> SceneBoundary:
+    """The scene's visible Gaussians inside the grid (and the sim_area) as Dirichlet points (§4.3); ``plane``
+    (nᵀx + d = 0, world) is the support, when known."""
     if scene is None:
         return SceneBoundary(None, None)
     scene = scene.without_extras().detach().to("cpu")
@@ -476,7 +490,12 @@ def scene_boundary(scene: GaussianCloud | None, space: SimSpace, cfg: SimConfig,
     inside = ((s >= 0) & (s <= cfg.options.grid_lim)).all(dim=1)
     if cfg.sim_area is not None:
         inside &= in_sim_area(cfg, visible)
-    return SceneBoundary(scene, *scene_dirichlet_points(s[inside], object_sim, cfg.options.dx))
+    off_support = None
+    if plane is not None:
+        n, d = plane
+        cells = torch.abs(visible[inside].double() @ torch.as_tensor(n, dtype=torch.float64) + d) * space.scale
+        off_support = cells / cfg.options.dx > SUPPORT_REACH_CELLS
+    return SceneBoundary(scene, *scene_dirichlet_points(s[inside], object_sim, cfg.options.dx, off_support))
 
 
 def frame_cameras(inputs: SimInputs, cfg: SimConfig, objects: ObjectParticles, up: np.ndarray, n_frames: int,
@@ -588,7 +607,7 @@ def run(inputs: SimInputs, cfg: SimConfig, out_dir: str | Path, render: RenderOp
     cloud0_sim = space.cloud_to_sim(objects.cloud)
     particles = build_particles(cloud0_sim.means, None if objects.interior is None else space.to_sim(objects.interior),
                                 cfg.options.dx, object_id=objects.object_id)
-    scene = scene_boundary(inputs.scene, space, cfg, particles.x)
+    scene = scene_boundary(inputs.scene, space, cfg, particles.x, inputs.plane)
     n_frames = cfg.frame_num + 1
     cameras = frame_cameras(inputs, cfg, objects, up, n_frames, render)
     setup_s = time.time() - t0
