@@ -205,10 +205,10 @@ def starved_points(points: list[dict], threads: int, share: float = 0.65) -> lis
     CPU time over wall time below ``share × threads``. Measured so because the split itself cannot be seen in the
     timings: the first scaling run's particle series took CPU time = wall time although each of its substeps ran
     P2G, the grid update and G2P on two threads (``docs/decisions.md``, "How cost grows"); a core taken by another
-    process looks the same. A point's own ``parallel`` (work split at all) is what ``threads`` assumes."""
+    process looks the same. Points whose work was not split (``parallel`` False) are never named."""
     if threads < 2:
         return []
-    return [p["x"] for p in points if p.get("parallel", True) and p["cpu_ms"] < share * threads * p["ms"]]
+    return [p["x"] for p in points if p["parallel"] and p["cpu_ms"] < share * threads * p["ms"]]
 
 
 def run_series(name: str, quick: bool, repeats: int, device: str, cache_list: list[dict]) -> dict:
